@@ -1,0 +1,1 @@
+"""Generated gRPC stubs (grpcio-tools); do not edit."""
