@@ -1,0 +1,107 @@
+"""Conversions between the project's types and ROS messages: time stamps, ping images and
+sonar geometry.
+
+Time: float seconds <-> ROS ``time`` (uint32 sec, uint32 nsec). A stamp is rounded exactly
+to the nearest nanosecond on write and read back as ``ns / 1e9`` correctly rounded, so a
+stamp that is a whole number of nanoseconds (``k / 5.0``, ``np.arange(n) / 200.0``, ...)
+round-trips bit-exactly; others come back within 0.5 ns.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from fractions import Fraction
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from mapper.logs.errors import LogArgumentError
+
+NS_PER_S = 1_000_000_000
+MAX_ROS1_NS = (2**32 - 1) * NS_PER_S
+CENTIDEG_PER_RAD = 18000.0 / math.pi
+
+
+def stamp_to_ns(stamp: float, name: str = "stamp") -> int:
+    """Float seconds -> integer nanoseconds (exact rounding). Raises for negative/NaN."""
+    if not isinstance(stamp, int | float | np.floating | np.integer) or not math.isfinite(stamp):
+        raise LogArgumentError(f"{name}: must be a finite number of seconds (got {stamp!r})")
+    ns = round(Fraction(float(stamp)) * NS_PER_S)
+    if ns < 0 or ns > MAX_ROS1_NS:
+        raise LogArgumentError(
+            f"{name}: {stamp} s is outside ROS 1 time (0 .. 2^32 s); shift the clock origin"
+        )
+    return int(ns)
+
+
+def ns_to_stamp(ns: int) -> float:
+    return ns / NS_PER_S
+
+
+def header_stamp_ns(header) -> int:
+    """Nanoseconds of a deserialised ``std_msgs/Header`` (ROS 1 or ROS 2 spelling)."""
+    t = header.stamp
+    return int(t.sec) * NS_PER_S + int(t.nanosec)
+
+
+def make_time(typestore, ns: int):
+    Time = typestore.types["builtin_interfaces/msg/Time"]
+    return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
+
+
+def make_header(typestore, ns: int, frame_id: str = "", seq: int = 0):
+    Header = typestore.types["std_msgs/msg/Header"]
+    return Header(seq=seq, stamp=make_time(typestore, ns), frame_id=frame_id)
+
+
+def encode_image(img: np.ndarray, fmt: str, jpeg_quality: int = 80) -> np.ndarray:
+    """uint8 ``(h, w)`` -> compressed bytes as a uint8 array (PNG lossless, JPEG lossy)."""
+    buf = io.BytesIO()
+    pil = Image.fromarray(np.ascontiguousarray(img), mode="L")
+    if fmt == "png":
+        # Level 1: sonar speckle hardly compresses further, and writing stays fast.
+        pil.save(buf, format="PNG", compress_level=1)
+    elif fmt == "jpeg":
+        pil.save(buf, format="JPEG", quality=jpeg_quality)
+    else:
+        raise LogArgumentError(f"compression: must be 'png' or 'jpeg' (got {fmt!r})")
+    return np.frombuffer(buf.getvalue(), dtype=np.uint8)
+
+
+class ImageDecodeError(Exception):
+    """Raised by :func:`decode_image`; the reader adds topic and stamp."""
+
+
+def decode_image(data: np.ndarray | bytes) -> np.ndarray:
+    """Compressed JPEG/PNG bytes -> uint8 ``(h, w)``. Colour images are converted to grey."""
+    try:
+        with Image.open(io.BytesIO(bytes(data))) as pil:
+            pil.load()
+            if pil.mode == "L":
+                arr = np.asarray(pil)
+            elif pil.mode in ("RGB", "RGBA", "P", "LA"):
+                arr = np.asarray(pil.convert("L"))
+            else:
+                raise ImageDecodeError(f"pixel mode {pil.mode!r} is not 8-bit (expected mono8)")
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise ImageDecodeError(f"cannot decode the image ({e})") from None
+    return arr
+
+
+def bearings_to_centideg(bearings_rep103: np.ndarray, bearing_sign: int) -> np.ndarray:
+    """REP 103 bearings (rad) -> logged int16 bearings (0.01 deg, device sign)."""
+    logged = np.rint(bearing_sign * np.asarray(bearings_rep103) * CENTIDEG_PER_RAD)
+    if np.abs(logged).max(initial=0) > 32767:
+        raise LogArgumentError("bearings: beyond +-327.67 deg, not representable as int16")
+    return logged.astype(np.int16)
+
+
+def centideg_to_bearings(logged: np.ndarray, bearing_sign: int) -> np.ndarray:
+    """Logged int16 bearings (0.01 deg, device sign) -> REP 103 bearings (rad)."""
+    return bearing_sign * (np.asarray(logged, dtype=np.float64) * math.pi / 18000.0)
+
+
+def ranges_from_resolution(range_resolution: float, n: int) -> np.ndarray:
+    """Bin centres of an Oculus ping: bin i at ``range_resolution * (1 + i)`` (m)."""
+    return range_resolution * (1.0 + np.arange(n))

@@ -1,0 +1,348 @@
+"""Write dive logs as ROS 1 bags, with the messages real BlueROV2 + Oculus vehicles record."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from types import TracebackType
+from typing import Literal
+
+import numpy as np
+from rosbags.rosbag1 import Writer, WriterError
+
+from mapper.logs import schema
+from mapper.logs.codec import (
+    bearings_to_centideg,
+    encode_image,
+    make_header,
+    ranges_from_resolution,
+    stamp_to_ns,
+)
+from mapper.logs.errors import LogArgumentError, LogError
+from mapper.logs.schema import Topics
+from mapper.measurements import DepthSample, DvlSample, ImuSample, PoseSample
+from mapper.rig import Rig, SonarConfig
+from mapper.sonar import PolarImage, SonarPair
+from mapper.transforms import quat_to_matrix
+
+Which = Literal["horizontal", "vertical"]
+_SALINITY_PPT = {"fresh": 0.0, "salt": 35.0}
+_SPEED_OF_SOUND = {"fresh": 1481.0, "salt": 1500.0}
+
+
+def _vec3(v, name: str, finite: bool = True) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (3,):
+        raise LogArgumentError(f"{name}: expected shape (3,), got {a.shape}")
+    if finite and not np.isfinite(a).all():
+        raise LogArgumentError(f"{name}: contains NaN or inf ({a})")
+    return a
+
+
+def _quat(q, name: str) -> np.ndarray:
+    a = np.asarray(q, dtype=np.float64)
+    if a.shape != (4,) or not np.isfinite(a).all():
+        raise LogArgumentError(f"{name}: expected 4 finite numbers (x, y, z, w), got {a}")
+    return a
+
+
+class DiveLogWriter:
+    """Context manager writing one dive to a ROS 1 bag.
+
+    ``rig`` gives the topics (unless ``topics`` is passed), each sonar's bearing sign, part
+    number and fire settings, and the water for pressure. Pings are stored as
+    ``sonar_oculus/OculusPing`` with a PNG (lossless, the default and what the simulator
+    uses) or JPEG (quality 80, as the public driver publishes) image. Image columns are
+    flipped so that logged bearings increase along the columns like the device's; the
+    reader flips them back, so a write -> read round-trip is bit-exact for images and for
+    float64 navigation fields. Logged bearings are int16 centidegrees, so bearings come
+    back rounded to 0.005 deg, and stamps to 1 ns (see :mod:`mapper.logs.codec`).
+
+    ``overwrite=True`` replaces an existing file; otherwise an existing path is an error.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig,
+        compression: str = "png",
+        *,
+        topics: Topics | None = None,
+        overwrite: bool = False,
+        jpeg_quality: int = 80,
+    ) -> None:
+        if compression not in ("png", "jpeg"):
+            raise LogArgumentError(f"compression: must be 'png' or 'jpeg' (got {compression!r})")
+        self.path = Path(path)
+        self.rig = rig
+        self.compression = compression
+        self.jpeg_quality = int(jpeg_quality)
+        self.topics = topics or Topics.from_rig(rig)
+        self._ts = schema.typestore()
+        self._conns: dict[str, object] = {}
+        self._ping_ids = {"horizontal": 0, "vertical": 0}
+        self._scene: str | None = None
+        self._t_min: int | None = None
+        self.counts: dict[str, int] = {}
+        if self.path.exists():
+            if not overwrite:
+                raise LogError(f"{self.path}: exists already; remove it or pass overwrite=True")
+            if self.path.is_dir():
+                raise LogError(f"{self.path}: is a directory, not a bag file")
+            self.path.unlink()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = Writer(self.path)
+        try:
+            self._writer.open()
+        except (WriterError, OSError) as e:
+            raise LogError(f"{self.path}: cannot create the bag ({e})") from None
+        self._open = True
+
+    # -- context manager -----------------------------------------------------------------
+    def __enter__(self) -> DiveLogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Write the scene (if any), the index, and close the file. Idempotent."""
+        if not self._open:
+            return
+        if self._scene is not None:
+            String = self._ts.types[schema.STRING]
+            conn = self._connection(self.topics.scene, schema.STRING, latching=1)
+            self._put(conn, self._t_min or 0, String(data=self._scene), count=False)
+            self.counts[self.topics.scene] = 1
+        self._open = False
+        self._writer.close()
+
+    # -- plumbing --------------------------------------------------------------------------
+    def _connection(self, topic: str, msgtype: str, latching: int | None = None):
+        conn = self._conns.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(
+                topic, msgtype, typestore=self._ts, callerid="/mapper", latching=latching
+            )
+            self._conns[topic] = conn
+        return conn
+
+    def _put(self, conn, ns: int, msg, count: bool = True) -> None:
+        if not self._open:
+            raise LogError(f"{self.path}: the writer is closed")
+        data = self._ts.serialize_ros1(msg, conn.msgtype)
+        self._writer.write(conn, ns, data)
+        self._t_min = ns if self._t_min is None else min(self._t_min, ns)
+        if count:
+            self.counts[conn.topic] = self.counts.get(conn.topic, 0) + 1
+
+    # -- sonar -----------------------------------------------------------------------------
+    def write_pair(self, pair: SonarPair, ping_id: int | None = None) -> None:
+        """Write both pings of a pair, each at its own stamp, with the same ``ping_id``."""
+        if not isinstance(pair, SonarPair):
+            raise LogArgumentError(f"pair: expected a SonarPair, got {type(pair).__name__}")
+        self.write_ping(pair.horizontal, "horizontal", ping_id=ping_id)
+        self.write_ping(pair.vertical, "vertical", ping_id=ping_id)
+
+    def write_ping(self, image: PolarImage, which: Which, ping_id: int | None = None) -> None:
+        """Write one ping of the ``which`` sonar. Intensities must be uint8 and ranges the
+        Oculus grid ``range_resolution * (1 + i)``."""
+        if which not in ("horizontal", "vertical"):
+            raise LogArgumentError(f"which: must be 'horizontal' or 'vertical' (got {which!r})")
+        if not isinstance(image, PolarImage):
+            raise LogArgumentError(f"image: expected a PolarImage, got {type(image).__name__}")
+        if image.intensities.dtype != np.uint8:
+            raise LogArgumentError(
+                f"image.intensities: a logged ping is 8-bit; quantise to uint8 first "
+                f"(got {image.intensities.dtype})"
+            )
+        n_r, n_b = image.shape
+        if n_r < 1 or n_b < 2:
+            raise LogArgumentError(f"image: needs >= 1 range bin and >= 2 beams, got {image.shape}")
+        res = float(image.ranges[0])
+        if not np.allclose(image.ranges, ranges_from_resolution(res, n_r), rtol=0, atol=1e-9):
+            raise LogArgumentError(
+                "image.ranges: an Oculus ping holds bins at range_resolution * (1 + i); "
+                f"these ranges are not on that grid (first {image.ranges[0]}, last {image.ranges[-1]})"
+            )
+        sonar: SonarConfig = getattr(self.rig, which)
+        logged = bearings_to_centideg(image.bearings, sonar.bearing_sign)
+        img = image.intensities
+        if logged[-1] < logged[0]:  # the device orders columns by increasing logged bearing
+            logged = logged[::-1]
+            img = img[:, ::-1]
+        if not (np.diff(logged.astype(np.int32)) > 0).all():
+            raise LogArgumentError(
+                "image.bearings: two beams round to the same 0.01 deg; the log cannot hold them"
+            )
+        if ping_id is None:
+            ping_id = self._ping_ids[which]
+        self._ping_ids[which] = int(ping_id) + 1
+        ns = stamp_to_ns(image.stamp, "image.stamp")
+        ts = self._ts
+        header = make_header(ts, ns, frame_id=f"{which}_sonar", seq=int(ping_id) % 2**32)
+        Fire = ts.types[schema.OCULUS_FIRE]
+        Ping = ts.types[schema.OCULUS_PING]
+        Compressed = ts.types["sensor_msgs/msg/CompressedImage"]
+        water = self.rig.pressure.water
+        fire = Fire(
+            header=header,
+            mode=int(sonar.mode),
+            gamma=127,
+            flags=0,
+            range=float(res * n_r),
+            gain=float(sonar.gain_percent),
+            speed_of_sound=_SPEED_OF_SOUND.get(water, 1500.0),
+            salinity=_SALINITY_PPT.get(water, 0.0),
+        )
+        msg = Ping(
+            header=header,
+            fire_msg=fire,
+            ping_id=int(ping_id) % 2**32,
+            part_number=int(sonar.part_number),
+            start_time=(ns // 1_000_000) % 2**32,
+            bearings=np.ascontiguousarray(logged),
+            range_resolution=res,
+            num_ranges=n_r,
+            num_beams=n_b,
+            ping=Compressed(
+                header=header,
+                format=self.compression,
+                data=encode_image(img, self.compression, self.jpeg_quality),
+            ),
+        )
+        topic = self.topics.horizontal if which == "horizontal" else self.topics.vertical
+        self._put(self._connection(topic, schema.OCULUS_PING), ns, msg)
+
+    # -- navigation ------------------------------------------------------------------------
+    def write_imu(self, s: ImuSample) -> None:
+        """``sensor_msgs/Imu``. Without an orientation, ``orientation_covariance[0] = -1``
+        (the ROS convention for "no orientation"). Covariances come from the rig's noise."""
+        ts = self._ts
+        ns = stamp_to_ns(s.stamp, "s.stamp")
+        w = _vec3(s.angular_velocity, "s.angular_velocity")
+        a = _vec3(s.linear_acceleration, "s.linear_acceleration")
+        imu = self.rig.imu
+        ocov = np.zeros(9)
+        if s.orientation is None:
+            q = np.zeros(4)
+            ocov[0] = -1.0
+        else:
+            q = _quat(s.orientation, "s.orientation")
+            ocov[[0, 4, 8]] = imu.orientation_sigma_rad**2
+        gcov = np.zeros(9)
+        gcov[[0, 4, 8]] = imu.gyro_noise_density**2 * imu.rate_hz
+        acov = np.zeros(9)
+        acov[[0, 4, 8]] = imu.accel_noise_density**2 * imu.rate_hz
+        V3 = ts.types["geometry_msgs/msg/Vector3"]
+        Q = ts.types["geometry_msgs/msg/Quaternion"]
+        Imu = ts.types[schema.IMU]
+        msg = Imu(
+            header=make_header(ts, ns, "imu"),
+            orientation=Q(x=q[0], y=q[1], z=q[2], w=q[3]),
+            orientation_covariance=ocov,
+            angular_velocity=V3(x=w[0], y=w[1], z=w[2]),
+            angular_velocity_covariance=gcov,
+            linear_acceleration=V3(x=a[0], y=a[1], z=a[2]),
+            linear_acceleration_covariance=acov,
+        )
+        self._put(self._connection(self.topics.imu, schema.IMU), ns, msg)
+
+    def write_dvl(self, s: DvlSample) -> None:
+        """``rti_dvl/DVL``. An invalid sample (no bottom lock) is written as the RTI driver
+        records it: every velocity component ``-99.999`` m/s."""
+        ts = self._ts
+        ns = stamp_to_ns(s.stamp, "s.stamp")
+        if s.valid:
+            v = _vec3(s.velocity, "s.velocity")
+        else:
+            v = np.full(3, schema.DVL_INVALID_VELOCITY)
+        alt = float(s.altitude)
+        if math.isinf(alt):
+            raise LogArgumentError(f"s.altitude: must be finite or NaN (unknown), got {alt}")
+        V3 = ts.types["geometry_msgs/msg/Vector3"]
+        Dvl = ts.types[schema.RTI_DVL]
+        msg = Dvl(
+            header=make_header(ts, ns, "dvl"),
+            velocity=V3(x=v[0], y=v[1], z=v[2]),
+            temperature=0.0,  # not simulated
+            altitude=alt,
+            time=ns / 1e9,
+        )
+        self._put(self._connection(self.topics.dvl, schema.RTI_DVL), ns, msg)
+
+    def write_depth(self, s: DepthSample) -> None:
+        """``bar30_depth/Depth``: pressures in mbar as float32 (``pressure_diff`` relative to
+        the rig's atmospheric pressure), ``depth`` m as float32. The reader takes depth from
+        ``pressure_abs`` through the rig (see :class:`~mapper.logs.reader.DiveLog`)."""
+        ts = self._ts
+        ns = stamp_to_ns(s.stamp, "s.stamp")
+        p, d = float(s.pressure), float(s.depth)
+        if not (math.isfinite(p) and math.isfinite(d)) or p <= 0:
+            raise LogArgumentError(
+                f"s: pressure must be finite and > 0 Pa and depth finite (got {p}, {d})"
+            )
+        atm = self.rig.pressure.atmospheric_pressure_pa
+        Depth = ts.types[schema.BAR30_DEPTH]
+        msg = Depth(
+            header=make_header(ts, ns, "bar30"),
+            time=np.float32(ns / 1e9),
+            pressure_abs=np.float32(p / schema.MBAR_TO_PA),
+            pressure_diff=np.float32((p - atm) / schema.MBAR_TO_PA),
+            temperature=np.float32(0.0),  # not simulated
+            depth=np.float32(d),
+        )
+        self._put(self._connection(self.topics.depth, schema.BAR30_DEPTH), ns, msg)
+
+    # -- ground truth ----------------------------------------------------------------------
+    def write_ground_truth(self, s: PoseSample) -> None:
+        """``nav_msgs/Odometry`` (frame ``map``, child ``base_link``): ``T_map_body`` and, per
+        the nav_msgs convention, the linear velocity in the body frame. A missing velocity
+        is flagged by ``twist.covariance[0] = -1``."""
+        ts = self._ts
+        ns = stamp_to_ns(s.stamp, "s.stamp")
+        p = _vec3(s.position, "s.position")
+        q = _quat(s.orientation, "s.orientation")
+        tcov = np.zeros(36)
+        if s.velocity is None:
+            vb = np.zeros(3)
+            tcov[0] = -1.0
+        else:
+            vb = quat_to_matrix(q).T @ _vec3(s.velocity, "s.velocity")
+        t = ts.types
+        msg = t[schema.ODOMETRY](
+            header=make_header(ts, ns, "map"),
+            child_frame_id="base_link",
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](
+                    position=t["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                    orientation=t["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+                ),
+                covariance=np.zeros(36),
+            ),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](
+                    linear=t["geometry_msgs/msg/Vector3"](x=vb[0], y=vb[1], z=vb[2]),
+                    angular=t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                ),
+                covariance=tcov,
+            ),
+        )
+        self._put(self._connection(self.topics.ground_truth, schema.ODOMETRY), ns, msg)
+
+    def write_scene(self, scene: dict) -> None:
+        """Record the simulated scene as JSON (``std_msgs/String``, latched). Written once,
+        at :meth:`close`, stamped with the log's first message time; a second call replaces
+        the first."""
+        if not isinstance(scene, dict):
+            raise LogArgumentError(f"scene: expected a dict, got {type(scene).__name__}")
+        try:
+            self._scene = json.dumps(scene, allow_nan=False, sort_keys=True)
+        except (TypeError, ValueError) as e:
+            raise LogArgumentError(f"scene: not JSON-serialisable ({e})") from None
