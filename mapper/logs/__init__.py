@@ -6,7 +6,17 @@ merges the navigation streams. Message schemas and units: :mod:`mapper.logs.sche
 """
 
 from mapper.logs.errors import LogArgumentError, LogError
+from mapper.logs.reader import DiveLog, LogSummary, TopicSummary, match_pairs
 from mapper.logs.schema import Topics
 from mapper.logs.writer import DiveLogWriter
 
-__all__ = ["DiveLogWriter", "LogArgumentError", "LogError", "Topics"]
+__all__ = [
+    "DiveLog",
+    "DiveLogWriter",
+    "LogArgumentError",
+    "LogError",
+    "LogSummary",
+    "TopicSummary",
+    "Topics",
+    "match_pairs",
+]

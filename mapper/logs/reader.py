@@ -1,0 +1,590 @@
+"""Read dive logs: sonar ping pairs matched by time, merged navigation, ground truth, scene.
+
+Both ROS 1 bags (``*.bag``) and ROS 2 bags (a directory, or a ``.db3`` / ``.mcap`` file inside
+one) are read through ``rosbags.highlevel.AnyReader``, which deserialises each message with
+the definition embedded in the bag. Every failure -- a missing or truncated file, a missing
+sonar topic, an unexpected message type, an undecodable image, a size disagreement, a
+non-finite navigation value -- is raised as one :class:`~mapper.logs.errors.LogError` that
+names the file, topic and message.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from mapper.logs import schema
+from mapper.logs.codec import (
+    ImageDecodeError,
+    centideg_to_bearings,
+    decode_image,
+    header_stamp_ns,
+    ns_to_stamp,
+    ranges_from_resolution,
+)
+from mapper.logs.errors import LogError
+from mapper.logs.schema import Topics, ros1_name
+from mapper.measurements import DepthSample, DvlSample, ImuSample, NavSample, PoseSample
+from mapper.rig import Rig, SonarConfig, default_rig
+from mapper.sonar import PolarImage, SonarError, SonarPair
+from mapper.transforms import quat_to_matrix
+
+# Fields the reader uses, per message type: a bag whose own definition lacks one is refused
+# at open, naming the field, instead of failing deep inside a loop.
+_REQUIRED_FIELDS = {
+    schema.OCULUS_PING: (
+        "header",
+        "bearings",
+        "range_resolution",
+        "num_ranges",
+        "num_beams",
+        "ping",
+    ),
+    schema.IMU: (
+        "header",
+        "orientation",
+        "orientation_covariance",
+        "angular_velocity",
+        "linear_acceleration",
+    ),
+    schema.RTI_DVL: ("header", "velocity", "altitude"),
+    schema.BAR30_DEPTH: ("header", "pressure_abs", "depth"),
+    schema.ODOMETRY: ("header", "pose", "twist"),
+    schema.STRING: ("data",),
+}
+
+
+def match_pairs(h_stamps: np.ndarray, v_stamps: np.ndarray, slop: float) -> list[tuple[int, int]]:
+    """Approximate time synchroniser: pair horizontal ping ``i`` with vertical ping ``j``.
+
+    Candidates are all (i, j) with ``|t_h[i] - t_v[j]| <= slop``; they are accepted in order
+    of increasing time difference (ties by i, then j), each ping used at most once, so each
+    horizontal ping gets the nearest vertical ping that is still free. Unpaired pings are
+    dropped. Returns pairs sorted by ``i``. Stamps in seconds.
+    """
+    h = np.asarray(h_stamps, dtype=np.float64)
+    v = np.asarray(v_stamps, dtype=np.float64)
+    if slop < 0 or not math.isfinite(slop):
+        raise LogError(f"slop: must be a finite number of seconds >= 0 (got {slop})")
+    if h.size == 0 or v.size == 0:
+        return []
+    order = np.argsort(v, kind="stable")
+    vs = v[order]
+    lo = np.searchsorted(vs, h - slop, side="left")
+    hi = np.searchsorted(vs, h + slop, side="right")
+    n = hi - lo
+    ii = np.repeat(np.arange(h.size), n)
+    offs = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    jj = order[np.repeat(lo, n) + offs]
+    dt = np.abs(h[ii] - v[jj])
+    keep = dt <= slop  # guard against rounding at the window edges
+    ii, jj, dt = ii[keep], jj[keep], dt[keep]
+    pairs: list[tuple[int, int]] = []
+    used_h = np.zeros(h.size, bool)
+    used_v = np.zeros(v.size, bool)
+    for k in np.lexsort((jj, ii, dt)):
+        i, j = int(ii[k]), int(jj[k])
+        if not used_h[i] and not used_v[j]:
+            used_h[i] = used_v[j] = True
+            pairs.append((i, j))
+    pairs.sort()
+    return pairs
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """One topic of a log: ROS 1 type name, count, first/last bag time (s), mean rate (Hz)."""
+
+    topic: str
+    msgtype: str
+    count: int
+    first: float
+    last: float
+    rate_hz: float
+    role: str | None
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    """What ``mapper inspect`` prints."""
+
+    path: str
+    format: str
+    start: float
+    end: float
+    duration: float
+    topics: tuple[TopicSummary, ...]
+    n_pairs_estimate: int
+    missing: tuple[str, ...]
+
+    def table(self) -> str:
+        """A plain-text table: one row per topic, then duration, pairs and missing roles."""
+        head = ("topic", "type", "role", "count", "rate Hz", "first s", "last s")
+        rows = [
+            (
+                t.topic,
+                t.msgtype,
+                t.role or "-",
+                str(t.count),
+                f"{t.rate_hz:.2f}" if t.count > 1 else "-",
+                f"{t.first:.3f}",
+                f"{t.last:.3f}",
+            )
+            for t in self.topics
+        ]
+        widths = [max(len(r[k]) for r in [head, *rows]) for k in range(len(head))]
+        right = {3, 4, 5, 6}
+
+        def fmt(r: tuple[str, ...]) -> str:
+            return "  ".join(
+                c.rjust(w) if k in right else c.ljust(w)
+                for k, (c, w) in enumerate(zip(r, widths, strict=True))
+            ).rstrip()
+
+        lines = [
+            f"{self.path} ({self.format}): {len(self.topics)} topics, "
+            f"{sum(t.count for t in self.topics)} messages, {self.duration:.3f} s "
+            f"({self.start:.3f} .. {self.end:.3f})",
+            fmt(head),
+            fmt(tuple("-" * w for w in widths)),
+            *(fmt(r) for r in rows),
+            f"sonar pairs (estimate): {self.n_pairs_estimate}",
+        ]
+        if self.missing:
+            lines.append("missing: " + ", ".join(self.missing))
+        return "\n".join(lines)
+
+
+def _is_ros2(path: Path) -> bool:
+    return path.is_dir() or path.suffix in (".db3", ".mcap")
+
+
+def _finite(topic: str, idx: int, stamp: float, field: str, values) -> None:
+    arr = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise LogError(
+            f"{topic}: message {idx} at stamp {stamp:.6f} s has a non-finite {field} "
+            f"({np.array2string(arr, precision=4)}); the recording is damaged"
+        )
+
+
+class DiveLog:
+    """A dive log opened for reading. Use :meth:`open`; close with :meth:`close` or ``with``.
+
+    Opening validates the file, the presence of both sonar topics and the message type (and
+    the fields the reader needs) on every known topic that is present. Contents -- images
+    and navigation values -- are checked as they are read.
+    """
+
+    def __init__(self, path: Path, rig: Rig, topics: Topics, reader, depth_from_pressure: bool):
+        self.path = path
+        self.rig = rig
+        self.topics = topics
+        self.depth_from_pressure = depth_from_pressure
+        self._reader = reader
+        self._conns: dict[str, list] = {}
+        for c in reader.connections:
+            self._conns.setdefault(c.topic, []).append(c)
+        self._times: dict[str, np.ndarray] | None = None
+        self._sonar_stamps: dict[str, np.ndarray] | None = None
+
+    # -- opening ---------------------------------------------------------------------------
+    @classmethod
+    def open(
+        cls,
+        path: str | Path,
+        rig: Rig | None = None,
+        topics: Topics | None = None,
+        *,
+        depth_from_pressure: bool = True,
+    ) -> DiveLog:
+        """Open a log. ``rig`` defaults to the built-in rig, ``topics`` to the rig's.
+
+        ``depth_from_pressure``: depth comes from ``pressure_abs`` through the rig's water
+        density and atmospheric pressure (the driver's own ``depth`` field assumes salt
+        water unless configured); ``False`` uses the logged ``depth`` field.
+        """
+        from rosbags.highlevel import AnyReader
+
+        path = Path(path)
+        rig = rig or default_rig()
+        topics = topics or Topics.from_rig(rig)
+        if not path.exists():
+            raise LogError(f"{path}: no such file or directory")
+        bag_path = path
+        if path.is_file() and path.suffix in (".db3", ".mcap"):
+            bag_path = path.parent
+        kind = "ROS 2 bag" if _is_ros2(path) else "ROS 1 bag"
+        try:
+            reader = AnyReader([bag_path], default_typestore=schema.typestore())
+            reader.open()
+        except Exception as e:  # noqa: BLE001 - any failure here means an unreadable file
+            raise LogError(
+                f"{path}: not a readable {kind} ({type(e).__name__}: {e}); the file may be "
+                "truncated or corrupt (a ROS 1 bag cut short loses its index; `rosbag reindex` "
+                "can rebuild it)"
+            ) from None
+        log = cls(path, rig, topics, reader, depth_from_pressure)
+        try:
+            log._validate()
+        except BaseException:
+            log.close()
+            raise
+        return log
+
+    def _validate(self) -> None:
+        present = self._reader.topics
+        listing = ", ".join(
+            f"{t} ({ros1_name(i.msgtype or '?')}, {i.msgcount})" for t, i in sorted(present.items())
+        )
+        for role, topic in (
+            ("horizontal", self.topics.horizontal),
+            ("vertical", self.topics.vertical),
+        ):
+            info = present.get(topic)
+            if info is None or info.msgcount == 0:
+                raise LogError(
+                    f"{self.path}: no messages on the {role} sonar topic {topic}; the log has "
+                    f"{listing or 'no topics'}. Pass other topics (Topics / --{role}-topic) "
+                    "if the sonar was recorded under another name"
+                )
+        fielddefs = self._reader.typestore.fielddefs
+        roles = self.topics.roles()
+        for topic, expected in self.topics.expected_types().items():
+            if topic not in present:
+                continue
+            for conn in self._conns.get(topic, []):
+                if conn.msgtype != expected:
+                    raise LogError(
+                        f"{self.path}: topic {topic} ({roles[topic]}) carries "
+                        f"{ros1_name(conn.msgtype)}, expected {ros1_name(expected)}"
+                    )
+                names = {f[0] for f in fielddefs.get(conn.msgtype, ((), ()))[1]}
+                missing = [f for f in _REQUIRED_FIELDS[expected] if f not in names]
+                if missing:
+                    raise LogError(
+                        f"{self.path}: topic {topic}: the recorded {ros1_name(expected)} "
+                        f"definition lacks field {missing[0]!r}; this is not the message the "
+                        "reader knows"
+                    )
+
+    def close(self) -> None:
+        if self._reader is not None:
+            try:
+                self._reader.close()
+            finally:
+                self._reader = None
+
+    def __enter__(self) -> DiveLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- low level -------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._reader is None:
+            raise LogError(f"{self.path}: the log is closed")
+
+    def _messages(self, topics: list[str]) -> Iterator[tuple[str, int, object]]:
+        """(topic, per-topic index, message) in bag order, with errors turned into LogError."""
+        self._check_open()
+        conns = [c for t in topics for c in self._conns.get(t, [])]
+        if not conns:
+            return
+        counters = dict.fromkeys(topics, 0)
+        it = self._reader.messages(connections=conns)
+        while True:
+            try:
+                conn, _, raw = next(it)
+            except StopIteration:
+                return
+            except Exception as e:  # noqa: BLE001 - rosbags raises many kinds on bad data
+                raise LogError(
+                    f"{self.path}: cannot read messages on {', '.join(topics)} "
+                    f"({type(e).__name__}: {e}); the file is truncated or corrupt"
+                ) from None
+            idx = counters[conn.topic]
+            counters[conn.topic] = idx + 1
+            try:
+                msg = self._reader.deserialize(raw, conn.msgtype)
+            except Exception as e:  # noqa: BLE001
+                raise LogError(
+                    f"{self.path}: topic {conn.topic}: message {idx} "
+                    f"({ros1_name(conn.msgtype)}) does not deserialise ({e}); it is corrupt"
+                ) from None
+            yield conn.topic, idx, msg
+
+    def _topic_times(self) -> dict[str, np.ndarray]:
+        """Bag record times (ns) per topic, from the ROS 1 index or by a pass over the data."""
+        if self._times is None:
+            times: dict[str, list] = {t: [] for t in self._conns}
+            for topic, conns in self._conns.items():
+                for c in conns:
+                    idx = getattr(c.owner, "indexes", None)
+                    if idx is not None and c.id in idx:
+                        times[topic].extend(e.time for e in idx[c.id])
+                    else:
+                        times[topic] = None  # type: ignore[assignment]
+            if any(v is None for v in times.values()):
+                times = {t: [] for t in self._conns}
+                for conn, t, _ in self._reader.messages():
+                    times[conn.topic].append(t)
+            self._times = {t: np.sort(np.asarray(v, dtype=np.int64)) for t, v in times.items()}
+        return self._times
+
+    # -- properties ------------------------------------------------------------------------
+    @property
+    def start(self) -> float:
+        """Earliest bag time (s)."""
+        ts = [v[0] for v in self._topic_times().values() if v.size]
+        return ns_to_stamp(int(min(ts))) if ts else 0.0
+
+    @property
+    def end(self) -> float:
+        """Latest bag time (s)."""
+        ts = [v[-1] for v in self._topic_times().values() if v.size]
+        return ns_to_stamp(int(max(ts))) if ts else 0.0
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+    @property
+    def n_pairs_estimate(self) -> int:
+        """min(horizontal, vertical) ping counts; :meth:`pairs` may give fewer."""
+        info = self._reader.topics
+        return min(info[self.topics.horizontal].msgcount, info[self.topics.vertical].msgcount)
+
+    def summary(self) -> LogSummary:
+        times = self._topic_times()
+        info = self._reader.topics
+        roles = self.topics.roles()
+        rows = []
+        for topic in sorted(self._conns):
+            t = times[topic]
+            first = ns_to_stamp(int(t[0])) if t.size else 0.0
+            last = ns_to_stamp(int(t[-1])) if t.size else 0.0
+            rate = (t.size - 1) / (last - first) if t.size > 1 and last > first else 0.0
+            rows.append(
+                TopicSummary(
+                    topic=topic,
+                    msgtype=ros1_name(info[topic].msgtype or "(mixed)"),
+                    count=int(info[topic].msgcount),
+                    first=first,
+                    last=last,
+                    rate_hz=float(rate),
+                    role=roles.get(topic),
+                )
+            )
+        missing = tuple(
+            f"{role} ({topic})"
+            for topic, role in roles.items()
+            if topic not in self._conns and role not in ("ground truth", "scene")
+        )
+        return LogSummary(
+            path=str(self.path),
+            format="ROS 2" if _is_ros2(self.path) else "ROS 1",
+            start=self.start,
+            end=self.end,
+            duration=self.duration,
+            topics=tuple(rows),
+            n_pairs_estimate=self.n_pairs_estimate,
+            missing=missing,
+        )
+
+    # -- sonar -----------------------------------------------------------------------------
+    def _sonar_index(self) -> dict[str, np.ndarray]:
+        """Header stamps (s) of every ping per sonar topic, in bag order (first pass)."""
+        if self._sonar_stamps is None:
+            th, tv = self.topics.horizontal, self.topics.vertical
+            stamps: dict[str, list[float]] = {th: [], tv: []}
+            for topic, _, msg in self._messages([th, tv]):
+                stamps[topic].append(ns_to_stamp(header_stamp_ns(msg.header)))
+            self._sonar_stamps = {t: np.asarray(v, dtype=np.float64) for t, v in stamps.items()}
+        return self._sonar_stamps
+
+    def _ping_to_image(self, msg, sonar: SonarConfig, topic: str, idx: int) -> PolarImage:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header))
+        where = f"{self.path}: topic {topic}: ping {idx} (stamp {stamp:.6f} s)"
+        n_r, n_b = int(msg.num_ranges), int(msg.num_beams)
+        try:
+            img = decode_image(msg.ping.data)
+        except ImageDecodeError as e:
+            raise LogError(f"{where}: {e}") from None
+        if img.shape != (n_r, n_b):
+            raise LogError(
+                f"{where}: the image is {img.shape[1]} x {img.shape[0]} (beams x range bins) "
+                f"but num_beams x num_ranges say {n_b} x {n_r}"
+            )
+        if len(msg.bearings) != n_b:
+            raise LogError(f"{where}: {len(msg.bearings)} bearings for num_beams = {n_b}")
+        res = float(msg.range_resolution)
+        if not (math.isfinite(res) and res > 0):
+            raise LogError(f"{where}: range_resolution must be > 0 m (got {res})")
+        bearings = centideg_to_bearings(msg.bearings, sonar.bearing_sign)
+        if n_b > 1 and bearings[-1] < bearings[0]:
+            bearings = bearings[::-1].copy()
+            img = img[:, ::-1]
+        try:
+            return PolarImage(
+                intensities=np.ascontiguousarray(img),
+                ranges=ranges_from_resolution(res, n_r),
+                bearings=bearings,
+                stamp=stamp,
+                vertical_aperture=sonar.vertical_aperture_rad,
+            )
+        except SonarError as e:
+            raise LogError(f"{where}: {e}") from None
+
+    @staticmethod
+    def _resize_like(v: PolarImage, h: PolarImage) -> PolarImage:
+        """The vertical image resampled (bilinear) to the horizontal's shape, as the paper's
+        authors did; ranges and bearings are respaced evenly over the vertical's own span,
+        so the geometry of each pixel stays true."""
+        n_r, n_b = h.shape
+        img = np.asarray(
+            Image.fromarray(v.intensities).resize((n_b, n_r), resample=Image.Resampling.BILINEAR)
+        )
+        return PolarImage(
+            intensities=img,
+            ranges=np.linspace(v.ranges[0], v.ranges[-1], n_r),
+            bearings=np.linspace(v.bearings[0], v.bearings[-1], n_b),
+            stamp=v.stamp,
+            vertical_aperture=v.vertical_aperture,
+        )
+
+    def pairs(self, slop: float | None = None) -> Iterator[SonarPair]:
+        """Horizontal/vertical pings paired by header stamp (:func:`match_pairs`, slop
+        ``rig.pair_slop_s`` by default), in horizontal ping order. Pings without a partner
+        are dropped. If the two images differ in shape, the vertical one is resized to the
+        horizontal's (:meth:`_resize_like`)."""
+        slop = self.rig.pair_slop_s if slop is None else float(slop)
+        th, tv = self.topics.horizontal, self.topics.vertical
+        stamps = self._sonar_index()
+        matched = match_pairs(stamps[th], stamps[tv], slop)
+        return self._iter_pairs(matched)
+
+    def _iter_pairs(self, matched: list[tuple[int, int]]) -> Iterator[SonarPair]:
+        th, tv = self.topics.horizontal, self.topics.vertical
+        want = {th: {i for i, _ in matched}, tv: {j for _, j in matched}}
+        have: dict[tuple[str, int], PolarImage] = {}
+        nxt = 0
+        for topic, idx, msg in self._messages([th, tv]):
+            if idx not in want[topic]:
+                continue
+            sonar = self.rig.horizontal if topic == th else self.rig.vertical
+            have[(topic, idx)] = self._ping_to_image(msg, sonar, topic, idx)
+            while nxt < len(matched):
+                i, j = matched[nxt]
+                if (th, i) not in have or (tv, j) not in have:
+                    break
+                h, v = have.pop((th, i)), have.pop((tv, j))
+                if v.shape != h.shape:
+                    v = self._resize_like(v, h)
+                nxt += 1
+                yield SonarPair(horizontal=h, vertical=v)
+
+    # -- navigation ------------------------------------------------------------------------
+    def _imu(self, topic: str, idx: int, msg, offset: float) -> ImuSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+        w = msg.angular_velocity
+        a = msg.linear_acceleration
+        q = msg.orientation
+        gyro = np.array([w.x, w.y, w.z], dtype=np.float64)
+        acc = np.array([a.x, a.y, a.z], dtype=np.float64)
+        _finite(topic, idx, stamp, "angular_velocity", gyro)
+        _finite(topic, idx, stamp, "linear_acceleration", acc)
+        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+        if msg.orientation_covariance[0] == -1.0 or not quat.any():
+            orientation = None
+        else:
+            _finite(topic, idx, stamp, "orientation", quat)
+            orientation = quat
+        return ImuSample(stamp, gyro, acc, orientation)
+
+    def _dvl(self, topic: str, idx: int, msg, offset: float) -> DvlSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+        v = np.array([msg.velocity.x, msg.velocity.y, msg.velocity.z], dtype=np.float64)
+        _finite(topic, idx, stamp, "velocity", v)
+        alt = float(msg.altitude)
+        if math.isinf(alt):
+            _finite(topic, idx, stamp, "altitude", alt)
+        lost = bool(np.any(np.abs(v) >= schema.DVL_INVALID_THRESHOLD)) or alt <= 0.0
+        if lost:
+            return DvlSample(stamp, np.full(3, np.nan), False, alt if alt > 0 else math.nan)
+        return DvlSample(stamp, v, True, alt)
+
+    def _depth(self, topic: str, idx: int, msg, offset: float) -> DepthSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+        p_mbar = float(msg.pressure_abs)
+        depth_field = float(msg.depth)
+        _finite(topic, idx, stamp, "pressure_abs", p_mbar)
+        _finite(topic, idx, stamp, "depth", depth_field)
+        pressure = p_mbar * schema.MBAR_TO_PA
+        if self.depth_from_pressure and pressure > 0:
+            depth = float(self.rig.pressure.depth_from_pressure(pressure))
+        else:
+            depth = depth_field
+            if pressure <= 0:
+                pressure = float(self.rig.pressure.pressure_from_depth(depth))
+        return DepthSample(stamp, depth, pressure)
+
+    def nav(self) -> Iterator[NavSample]:
+        """IMU, DVL and depth samples merged by stamp (``rig.nav_time_offset_s`` added).
+
+        Each topic keeps the order in which it was recorded: duplicate or out-of-order stamps
+        are passed through, not repaired (the navigation stage drops and counts them); the
+        merge interleaves topics by stamp, IMU before DVL before depth on ties. A lost DVL
+        bottom lock (a velocity sentinel such as -99.999 or -32.768 m/s, or altitude <= 0)
+        gives ``DvlSample(valid=False)`` with NaN velocity. Non-finite values are a
+        :class:`LogError` naming topic and stamp.
+        """
+        offset = float(self.rig.nav_time_offset_s)
+        t = self.topics
+        convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
+        streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
+        for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
+            streams[topic].append(convert[topic](topic, idx, msg, offset))
+        return heapq.merge(*streams.values(), key=lambda s: s.stamp)
+
+    def ground_truth(self) -> list[PoseSample]:
+        """Ground-truth ``T_map_body`` poses (map-frame velocity), [] if the log has none."""
+        out = []
+        topic = self.topics.ground_truth
+        for _, idx, msg in self._messages([topic]):
+            stamp = ns_to_stamp(header_stamp_ns(msg.header))
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            pos = np.array([p.x, p.y, p.z], dtype=np.float64)
+            quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+            _finite(topic, idx, stamp, "pose", np.r_[pos, quat])
+            lin = msg.twist.twist.linear
+            if msg.twist.covariance[0] == -1.0:
+                vel = None
+            else:
+                vb = np.array([lin.x, lin.y, lin.z], dtype=np.float64)
+                _finite(topic, idx, stamp, "twist", vb)
+                vel = quat_to_matrix(quat) @ vb
+            out.append(PoseSample(stamp, pos, quat, vel))
+        return out
+
+    def scene(self) -> dict | None:
+        """The simulated scene recorded in the log (JSON on the scene topic), or None."""
+        for topic, idx, msg in self._messages([self.topics.scene]):
+            try:
+                scene = json.loads(msg.data)
+            except json.JSONDecodeError as e:
+                raise LogError(
+                    f"{self.path}: topic {topic}: message {idx} is not JSON ({e})"
+                ) from None
+            if not isinstance(scene, dict):
+                raise LogError(f"{self.path}: topic {topic}: message {idx} is not a JSON object")
+            return scene
+        return None
