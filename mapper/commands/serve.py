@@ -1,0 +1,153 @@
+"""``mapper serve``: run the gRPC mapping service (live ingest, planner queries, export)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "serve",
+        help="run the gRPC mapping server",
+        description=(
+            "Serve the occupancy map over gRPC (mapper.v1.MapperService, grpc.health.v1, "
+            "reflection). Frames arrive by the Ingest stream or --replay of a dive log. "
+            "SIGTERM/SIGINT finish in-flight calls, then save the map."
+        ),
+    )
+    p.add_argument("--address", default="127.0.0.1:50051", help="host:port (default %(default)s)")
+    p.add_argument("--rig", default=None, help="rig TOML (default: built-in BlueROV2 Heavy)")
+    p.add_argument("--preset", choices=("tank", "field"), default=None, help="sonar range preset")
+    p.add_argument("--config", default=None, help="pipeline TOML (default: the paper's settings)")
+    p.add_argument("--map", default=None, help="resume from this saved map file")
+    p.add_argument(
+        "--map-dir", default="maps", help="directory for Save/Load and snapshots (%(default)s)"
+    )
+    p.add_argument(
+        "--snapshot-interval",
+        type=float,
+        default=10.0,
+        help="seconds between crash-safety snapshots (default %(default)s)",
+    )
+    p.add_argument("--replay", default=None, help="dive log (ROS bag) to replay into the map")
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="replay speed factor; 0 = as fast as possible"
+    )
+    p.add_argument("--token", default=None, help="require this bearer token (or @FILE)")
+    p.add_argument("--tls-cert", default=None, help="PEM server certificate chain (enables TLS)")
+    p.add_argument("--tls-key", default=None, help="PEM private key of --tls-cert")
+    p.add_argument("--grace", type=float, default=10.0, help="shutdown grace for calls (s)")
+    p.add_argument("--max-points", type=int, default=None, help="max points per query")
+    p.add_argument("--max-box-voxels", type=int, default=None, help="max voxels per grid query")
+    p.add_argument("--max-message-mb", type=float, default=None, help="max gRPC message (MiB)")
+    p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+    p.set_defaults(func=run)
+    return p
+
+
+def _replay(servicer, path: str, rig, speed: float, stop) -> None:
+    import logging
+    import time
+
+    from mapper.logs import DiveLog
+    from mapper.pipeline import merge_streams
+    from mapper.sonar import SonarPair
+
+    log = logging.getLogger("mapper.service")
+    dive = DiveLog.open(path, rig)
+    t_wall0 = time.monotonic()
+    t_log0 = None
+    n = 0
+    last = None
+    for item in merge_streams(dive.pairs(), dive.nav()):
+        if stop.is_set():
+            break
+        if speed > 0:
+            if t_log0 is None:
+                t_log0 = item.stamp
+            delay = t_wall0 + (item.stamp - t_log0) / speed - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+        kind = "pair" if isinstance(item, SonarPair) else "nav"
+        last = servicer.submit_item(kind, item)
+        n += kind == "pair"
+        if n and n % 50 == 0 and kind == "pair":
+            log.info("replay: %d frames submitted", n)
+    if last is not None:
+        try:
+            last.result()
+        except Exception as e:  # the stream goes on after a bad message
+            log.warning("replay: last message rejected: %s", e)
+    log.info("replay of %s done: %d frames", path, n)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import logging
+    import signal
+    import threading
+    from pathlib import Path
+
+    from mapper.rig import load_rig
+    from mapper.service.auth import read_token
+    from mapper.service.limits import ServiceError, ServiceLimits
+    from mapper.service.server import MapperServer, ServerConfig
+
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    rig = load_rig(args.rig)
+    if args.preset:
+        rig = rig.with_preset(args.preset)
+    pipeline_config = None
+    if args.config:
+        from mapper.pipeline import PipelineConfig
+
+        pipeline_config = PipelineConfig.from_toml(args.config)
+    if args.speed < 0:
+        raise ServiceError(f"--speed: must be >= 0, got {args.speed}")
+    if args.replay and not Path(args.replay).exists():
+        raise ServiceError(f"--replay: no such file {args.replay}")
+    limits = ServiceLimits()
+    changes = {}
+    if args.max_points:
+        changes["max_points_per_query"] = args.max_points
+    if args.max_box_voxels:
+        changes["max_box_voxels"] = args.max_box_voxels
+    if args.max_message_mb:
+        changes["max_message_bytes"] = int(args.max_message_mb * 1024 * 1024)
+    limits = dataclasses.replace(limits, **changes)
+    config = ServerConfig(
+        address=args.address,
+        map_dir=Path(args.map_dir),
+        snapshot_interval=args.snapshot_interval,
+        limits=limits,
+        token=read_token(args.token),
+        tls_cert=Path(args.tls_cert) if args.tls_cert else None,
+        tls_key=Path(args.tls_key) if args.tls_key else None,
+        grace=args.grace,
+    )
+    server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    server.start()
+    print(f"mapper serve: listening on {server.address}", flush=True)
+    if args.replay:
+        threading.Thread(
+            target=_replay,
+            args=(server.servicer, args.replay, rig, args.speed, stop),
+            name="replay",
+            daemon=True,
+        ).start()
+    while not stop.wait(0.5):
+        pass
+    logging.getLogger("mapper.service").info("shutting down: finishing calls, then saving")
+    server.stop()
+    print(f"mapper serve: stopped; map saved to {server.store.snapshot_path}", flush=True)
+    return 0

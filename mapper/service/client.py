@@ -1,0 +1,332 @@
+"""Python client of the ``mapper.v1`` service: numpy in, numpy out.
+
+>>> from mapper.client import MapperClient
+>>> with MapperClient("127.0.0.1:50051") as c:
+...     dist, grad, nearest = c.distance([[1.0, 2.0, -3.0]])
+
+Points are ``(N, 3)`` arrays in the map frame (m). Server errors raise
+:class:`MapperRpcError` carrying the gRPC status ``code`` and the server's message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+
+from mapper.errors import MapperError
+from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.service import convert
+from mapper.service.limits import ServiceLimits
+from mapper.service.proto_gen import mapper_pb2 as pb
+from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+from mapper.sonar import SonarPair
+
+
+class MapperRpcError(MapperError):
+    """A call failed; ``code`` is the ``grpc.StatusCode``."""
+
+    def __init__(self, code: grpc.StatusCode, details: str, method: str) -> None:
+        super().__init__(f"{method}: {code.name}: {details}")
+        self.code = code
+        self.details = details
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    """One acknowledgement of the ingest stream."""
+
+    seq: int
+    status: str  # "accepted" | "integrated" | "rejected"
+    frame_id: int
+    n_points: int
+    map_version: int
+    moved_frames: int
+    error: str
+
+
+_STATUS = {
+    pb.INGEST_STATUS_ACCEPTED: "accepted",
+    pb.INGEST_STATUS_INTEGRATED: "integrated",
+    pb.INGEST_STATUS_REJECTED: "rejected",
+}
+
+
+def _ack(a: pb.IngestAck) -> IngestResult:
+    return IngestResult(
+        seq=a.seq,
+        status=_STATUS.get(a.status, "unspecified"),
+        frame_id=a.frame_id,
+        n_points=a.n_points,
+        map_version=a.map_version,
+        moved_frames=a.moved_frames,
+        error=a.error,
+    )
+
+
+def _pts(points, name: str) -> pb.Points:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape[0] == 3:
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {p.shape}")
+    return pb.Points(xyz=p.ravel().tolist())
+
+
+def _vec3(values, name: str) -> list[float]:
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.shape != (3,):
+        raise ValueError(f"{name}: expected 3 values, got {v.shape}")
+    return v.tolist()
+
+
+def _n3(values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).reshape(-1, 3)
+
+
+class MapperClient:
+    """A connection to a mapper server.
+
+    ``token`` sends ``authorization: Bearer <token>``; ``root_certificates`` (PEM bytes or a
+    path) switches to TLS. ``timeout`` (s) is the default deadline of every unary call.
+    """
+
+    def __init__(
+        self,
+        target: str = "127.0.0.1:50051",
+        *,
+        token: str | None = None,
+        root_certificates: bytes | str | Path | None = None,
+        server_name: str | None = None,
+        timeout: float = 30.0,
+        limits: ServiceLimits | None = None,
+    ) -> None:
+        options = list((limits or ServiceLimits()).grpc_options())
+        if root_certificates is not None:
+            if not isinstance(root_certificates, bytes):
+                root_certificates = Path(root_certificates).read_bytes()
+            if server_name:
+                options.append(("grpc.ssl_target_name_override", server_name))
+            creds = grpc.ssl_channel_credentials(root_certificates=root_certificates)
+            self.channel = grpc.secure_channel(target, creds, options=options)
+        else:
+            self.channel = grpc.insecure_channel(target, options=options)
+        self.stub = pb_grpc.MapperServiceStub(self.channel)
+        self.timeout = timeout
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.target = target
+
+    # -- plumbing --------------------------------------------------------------------------
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> MapperClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _call(self, name: str, request, timeout: float | None = None):
+        try:
+            return getattr(self.stub, name)(
+                request, timeout=timeout or self.timeout, metadata=self._metadata
+            )
+        except grpc.RpcError as e:
+            raise MapperRpcError(e.code(), e.details() or "", name) from None
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Block until the channel is connected (raises MapperRpcError on timeout)."""
+        try:
+            grpc.channel_ready_future(self.channel).result(timeout=timeout)
+        except grpc.FutureTimeoutError:
+            raise MapperRpcError(
+                grpc.StatusCode.UNAVAILABLE, f"no server at {self.target}", "connect"
+            ) from None
+
+    def health(self, service: str = "") -> str:
+        """``grpc.health.v1`` status name, e.g. ``"SERVING"``."""
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        stub = health_pb2_grpc.HealthStub(self.channel)
+        try:
+            r = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=self.timeout)
+        except grpc.RpcError as e:
+            raise MapperRpcError(e.code(), e.details() or "", "Health.Check") from None
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(r.status)
+
+    # -- queries ---------------------------------------------------------------------------
+    def occupancy(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """States (int8: -1 unknown, 0 free, 1 occupied) and probabilities at ``points``."""
+        r = self._call("QueryOccupancy", pb.OccupancyRequest(points=_pts(points, "points")))
+        return np.asarray(r.states, np.int8), np.asarray(r.probability, np.float32)
+
+    def distance(
+        self, points, max_distance: float = 0.0, unknown_as_occupied: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance (N,) m to the nearest obstacle, unit gradient (N, 3), nearest point (N, 3)."""
+        r = self._call(
+            "QueryDistance",
+            pb.DistanceRequest(
+                points=_pts(points, "points"),
+                max_distance=float(max_distance),
+                unknown_as_occupied=bool(unknown_as_occupied),
+            ),
+        )
+        return np.asarray(r.distance, np.float64), _n3(r.gradient), _n3(r.nearest)
+
+    def distance_response(self, points, **kwargs) -> pb.DistanceResponse:
+        """The raw response (with ``map_version``)."""
+        return self._call(
+            "QueryDistance", pb.DistanceRequest(points=_pts(points, "points"), **kwargs)
+        )
+
+    def grid(self, box_min, box_max) -> tuple[np.ndarray, np.ndarray, float]:
+        """Dense int8 grid ``[ix, iy, iz]``, origin (m, min corner of voxel 0), resolution (m)."""
+        r = self._call(
+            "QueryGrid",
+            pb.GridRequest(box_min=_vec3(box_min, "box_min"), box_max=_vec3(box_max, "box_max")),
+        )
+        g = np.frombuffer(r.states, dtype=np.int8).reshape(r.nx, r.ny, r.nz)
+        return g, np.asarray(r.origin, np.float64), float(r.resolution)
+
+    def raycast(
+        self, origins, directions, max_range: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hit flags (N,) bool, hit points (N, 3) m (NaN on misses), distances (N,) m."""
+        r = self._call(
+            "Raycast",
+            pb.RaycastRequest(
+                origins=_pts(origins, "origins"),
+                directions=_pts(directions, "directions"),
+                max_range=float(max_range),
+            ),
+        )
+        hit = np.frombuffer(r.hit, dtype=np.uint8).astype(bool)
+        return hit, _n3(r.points), np.asarray(r.distance, np.float64)
+
+    def stats(self) -> dict:
+        """Map statistics as a dict (see ``mapper.v1.Stats``)."""
+        r = self._call("GetStats", pb.StatsRequest())
+        return {
+            "voxels": r.voxels,
+            "occupied_voxels": r.occupied_voxels,
+            "frames_integrated": r.frames_integrated,
+            "keyframes": r.keyframes,
+            "last_update_stamp": r.last_update_stamp,
+            "map_version": r.map_version,
+            "resolution": r.resolution,
+            "bounds_min": list(r.bounds_min),
+            "bounds_max": list(r.bounds_max),
+            "ingest_queue": r.ingest_queue,
+        }
+
+    # -- management ------------------------------------------------------------------------
+    def clear_box(self, box_min, box_max) -> int:
+        r = self._call(
+            "ClearBox",
+            pb.ClearBoxRequest(
+                box_min=_vec3(box_min, "box_min"), box_max=_vec3(box_max, "box_max")
+            ),
+        )
+        return r.map_version
+
+    def clear_sphere(self, center, radius: float) -> int:
+        r = self._call(
+            "ClearSphere", pb.ClearSphereRequest(center=_vec3(center, "center"), radius=radius)
+        )
+        return r.map_version
+
+    def reset(self) -> int:
+        return self._call("Reset", pb.ResetRequest()).map_version
+
+    def save(self, name: str = "") -> str:
+        """Save on the server (a file name in its map directory); returns the server path."""
+        return self._call("Save", pb.SaveRequest(name=name)).path
+
+    def load(self, name: str = "") -> int:
+        return self._call("Load", pb.LoadRequest(name=name)).map_version
+
+    def export(self, path: str | Path, kind: str = "mesh", chunk_size: int = 0) -> dict:
+        """Download the mesh (``kind="mesh"``) or occupied cloud (``"points"``) as PLY."""
+        fmt = {"mesh": pb.EXPORT_FORMAT_MESH_PLY, "points": pb.EXPORT_FORMAT_POINTS_PLY}.get(kind)
+        if fmt is None:
+            raise ValueError(f"kind: expected 'mesh' or 'points', got {kind!r}")
+        import hashlib
+
+        path = Path(path)
+        tmp = path.with_name(path.name + ".part")
+        digest = hashlib.sha256()
+        last = None
+        try:
+            with open(tmp, "wb") as f:
+                for chunk in self.stub.Export(
+                    pb.ExportRequest(format=fmt, chunk_size=chunk_size),
+                    timeout=self.timeout,
+                    metadata=self._metadata,
+                ):
+                    f.write(chunk.data)
+                    digest.update(chunk.data)
+                    last = chunk
+        except grpc.RpcError as e:
+            tmp.unlink(missing_ok=True)
+            raise MapperRpcError(e.code(), e.details() or "", "Export") from None
+        if last is None or digest.hexdigest() != last.sha256:
+            tmp.unlink(missing_ok=True)
+            raise MapperRpcError(grpc.StatusCode.DATA_LOSS, "checksum mismatch", "Export")
+        tmp.replace(path)
+        return {"path": str(path), "bytes": last.total_size, "map_version": last.map_version}
+
+    # -- ingest ----------------------------------------------------------------------------
+    def integrate_cloud(
+        self, stamp: float, points_body, T_map_body: np.ndarray | None = None
+    ) -> IngestResult:
+        """Integrate one fused body-frame cloud (at ``T_map_body`` if given)."""
+        msg = convert.cloud_to_proto(stamp, np.asarray(points_body, np.float64), T_map_body)
+        return _ack(self._call("IntegrateCloud", msg))
+
+    @staticmethod
+    def ingest_request(item, seq: int = 0) -> pb.IngestRequest:
+        """A SonarPair, nav sample or ``(stamp, points_body, T_map_body|None)`` -> request."""
+        if isinstance(item, SonarPair):
+            return pb.IngestRequest(seq=seq, pair=convert.pair_to_proto(item))
+        if isinstance(item, ImuSample | DvlSample | DepthSample):
+            return convert.nav_to_request(item, seq)
+        if isinstance(item, pb.IngestRequest):
+            return item
+        if isinstance(item, tuple) and len(item) in (2, 3):
+            return pb.IngestRequest(seq=seq, cloud=convert.cloud_to_proto(*item))
+        raise TypeError(f"ingest item: unsupported type {type(item).__name__}")
+
+    def ingest(self, items: Iterable, timeout: float | None = None) -> Iterator[IngestResult]:
+        """Stream items (see :meth:`ingest_request`) and yield one result per item, in order.
+
+        Items are numbered from 0 in ``seq``. The stream ends when ``items`` is exhausted and
+        every ack arrived.
+        """
+        requests = (self.ingest_request(it, i) for i, it in enumerate(items))
+        try:
+            for a in self.stub.Ingest(requests, timeout=timeout, metadata=self._metadata):
+                yield _ack(a)
+        except grpc.RpcError as e:
+            raise MapperRpcError(e.code(), e.details() or "", "Ingest") from None
+
+    def watch(self, since_version: int = 0, min_interval: float = 0.0, timeout=None):
+        """Yield ``(from_version, to_version, full, centers (N,3), states (N,) int8)``."""
+        try:
+            for u in self.stub.WatchUpdates(
+                pb.WatchRequest(since_version=since_version, min_interval=min_interval),
+                timeout=timeout,
+                metadata=self._metadata,
+            ):
+                yield (
+                    u.from_version,
+                    u.to_version,
+                    u.full,
+                    _n3(u.centers.xyz),
+                    np.frombuffer(u.states, np.int8),
+                )
+        except grpc.RpcError as e:
+            raise MapperRpcError(e.code(), e.details() or "", "WatchUpdates") from None

@@ -1,0 +1,601 @@
+"""The gRPC mapping server: ingest, planner queries, map management, export, updates.
+
+Threading model: gRPC worker threads decode and validate requests, then either read the latest
+published :class:`~mapper.service.snapshots.MapView` (queries, export, stats: many readers, no
+lock) or submit a job to the :class:`~mapper.service.snapshots.MapStore` writer thread
+(ingest, clear, reset, load: the single writer). A frame is acknowledged only after the view
+that contains it is published, so a client that got the ack can query the frame.
+
+Every handler runs under :func:`_guard`: a bad request gets INVALID_ARGUMENT or
+RESOURCE_EXHAUSTED naming the field, an unexpected exception gets INTERNAL (logged) and the
+server keeps serving.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import queue
+import re
+import tempfile
+import threading
+import time
+from concurrent import futures
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from mapper.errors import MapperError
+from mapper.service import convert
+from mapper.service.auth import BearerTokenInterceptor
+from mapper.service.limits import (
+    FAILED_PRECONDITION,
+    INVALID_ARGUMENT,
+    NOT_FOUND,
+    RESOURCE_EXHAUSTED,
+    RequestError,
+    ServiceError,
+    ServiceLimits,
+)
+from mapper.service.proto_gen import mapper_pb2 as pb
+from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+from mapper.service.snapshots import MapStore, MapView, read_meta
+
+log = logging.getLogger("mapper.service")
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["MapperService"].full_name
+_CODES = {
+    INVALID_ARGUMENT: grpc.StatusCode.INVALID_ARGUMENT,
+    RESOURCE_EXHAUSTED: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    NOT_FOUND: grpc.StatusCode.NOT_FOUND,
+    FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
+}
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
+
+
+def _abort(context: grpc.ServicerContext, e: Exception) -> None:
+    if isinstance(e, RequestError):
+        context.abort(_CODES.get(e.code, grpc.StatusCode.INVALID_ARGUMENT), str(e))
+    elif isinstance(e, MapperError) and isinstance(e, ValueError):
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+    elif isinstance(e, MapperError):
+        context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+    log.exception("internal error")
+    context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(e).__name__}: {e}")
+
+
+def _is_abort(e: BaseException) -> bool:
+    # context.abort() raises a bare ``Exception()`` after setting the status; re-raise it
+    return type(e) is Exception
+
+
+def _guard(method):
+    """Map exceptions of a unary handler to documented status codes."""
+
+    @functools.wraps(method)
+    def wrapper(self, request, context):
+        _check_deadline(context)
+        try:
+            return method(self, request, context)
+        except Exception as e:
+            if _is_abort(e):
+                raise
+            _abort(context, e)
+
+    return wrapper
+
+
+def _guard_stream(method):
+    """As :func:`_guard`, for handlers that yield responses."""
+
+    @functools.wraps(method)
+    def wrapper(self, request, context):
+        _check_deadline(context)
+        try:
+            yield from method(self, request, context)
+        except Exception as e:
+            if _is_abort(e):
+                raise
+            _abort(context, e)
+
+    return wrapper
+
+
+def _check_deadline(context: grpc.ServicerContext) -> None:
+    remaining = context.time_remaining()
+    if remaining is not None and remaining <= 0:
+        context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline exceeded before start")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """How ``mapper serve`` runs. Times in seconds."""
+
+    address: str = "127.0.0.1:50051"
+    #: Directory for Save/Load names and the periodic snapshot.
+    map_dir: Path = field(default_factory=lambda: Path("maps"))
+    #: File name (in map_dir) of the periodic crash-safety snapshot.
+    snapshot_name: str = "snapshot.map"
+    #: Seconds between crash-safety snapshots (a crash loses at most this much).
+    snapshot_interval: float = 10.0
+    limits: ServiceLimits = field(default_factory=ServiceLimits)
+    token: str | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    #: Seconds that in-flight calls get to finish on shutdown.
+    grace: float = 10.0
+
+
+class MapperServicer(pb_grpc.MapperServiceServicer):
+    """The ``mapper.v1.MapperService`` implementation over a :class:`MapStore`."""
+
+    def __init__(self, store: MapStore, rig: Any, config: ServerConfig) -> None:
+        self.store = store
+        self.rig = rig
+        self.config = config
+        self.limits = config.limits
+        self._apertures = (
+            float(rig.horizontal.vertical_aperture_rad),
+            float(rig.vertical.vertical_aperture_rad),
+        )
+        self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
+
+    # -- ingest ----------------------------------------------------------------------------
+    def _decode_ingest(self, req: pb.IngestRequest):
+        """IngestRequest -> (kind, payload) or raise RequestError."""
+        kind = req.WhichOneof("payload")
+        if kind is None:
+            raise RequestError("payload", "empty: set one of pair, imu, dvl, depth, cloud")
+        if kind == "pair":
+            return kind, convert.pair_from_proto(
+                req.pair, "pair", self._apertures, self.limits.max_image_pixels
+            )
+        if kind == "imu":
+            return kind, convert.imu_from_proto(req.imu, "imu")
+        if kind == "dvl":
+            return kind, convert.dvl_from_proto(req.dvl, "dvl")
+        if kind == "depth":
+            return kind, convert.depth_from_proto(req.depth, "depth")
+        return kind, convert.cloud_from_proto(req.cloud, "cloud", self.limits.max_cloud_points)
+
+    def submit_item(self, kind: str, payload: Any):
+        """Queue one decoded ingest item on the writer; returns a Future of the ack fields."""
+        store = self.store
+
+        if kind == "pair":
+
+            def job(p):
+                r = p.add_pair(payload)
+                store.note_frame(r)
+                return r
+
+        elif kind == "cloud":
+            stamp, pts, T = payload
+
+            def job(p):
+                r = p.add_cloud(stamp, pts, T)
+                store.note_frame(r)
+                return r
+
+        else:
+
+            def job(p):
+                p.add_nav(payload)
+                return None
+
+        return store.submit(job, mutates=kind in ("pair", "cloud"))
+
+    def _ack(self, seq: int, fut) -> pb.IngestAck:
+        try:
+            result = fut.result()
+        except Exception as e:
+            if not isinstance(e, MapperError):
+                log.exception("ingest message %d failed", seq)
+            return pb.IngestAck(
+                seq=seq, status=pb.INGEST_STATUS_REJECTED, error=f"{type(e).__name__}: {e}"
+            )
+        if result is None:
+            return pb.IngestAck(
+                seq=seq, status=pb.INGEST_STATUS_ACCEPTED, map_version=self.store.view.version
+            )
+        return pb.IngestAck(
+            seq=seq,
+            status=pb.INGEST_STATUS_INTEGRATED,
+            frame_id=int(result.frame_id),
+            n_points=int(result.n_points),
+            moved_frames=int(result.moved_frames),
+            map_version=self.store.view.version,
+        )
+
+    def Ingest(self, request_iterator, context):
+        # A reader thread decodes and submits, so the writer can batch messages of a
+        # pipelining client; acks are yielded in request order.
+        pending: queue.Queue = queue.Queue(self.limits.max_ingest_in_flight)
+        done = object()
+
+        def reader():
+            try:
+                for req in request_iterator:
+                    try:
+                        kind, payload = self._decode_ingest(req)
+                        fut = self.submit_item(kind, payload)
+                    except Exception as e:
+                        fut = futures.Future()
+                        fut.set_exception(
+                            e if isinstance(e, MapperError) else RequestError("payload", str(e))
+                        )
+                    pending.put((req.seq, fut))
+            except Exception as e:  # the client went away or cancelled
+                log.debug("ingest stream ended: %s", e)
+            finally:
+                pending.put(done)
+
+        t = threading.Thread(target=reader, name="ingest-reader", daemon=True)
+        t.start()
+        while True:
+            item = pending.get()
+            if item is done:
+                break
+            seq, fut = item
+            yield self._ack(seq, fut)
+
+    @_guard
+    def IntegrateCloud(self, request, context):
+        payload = convert.cloud_from_proto(request, "cloud", self.limits.max_cloud_points)
+        return self._ack(0, self.submit_item("cloud", payload))
+
+    # -- queries ---------------------------------------------------------------------------
+    def _points(self, msg: pb.Points, field: str) -> np.ndarray:
+        return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+
+    @_guard
+    def QueryOccupancy(self, request, context):
+        pts = self._points(request.points, "points")
+        view = self.store.view
+        if not len(pts):
+            return pb.OccupancyResponse(map_version=view.version)
+        states = view.map.occupancy(pts)
+        prob = view.map.probability(pts)
+        return pb.OccupancyResponse(
+            states=np.asarray(states, np.int32).tolist(),
+            probability=np.asarray(prob, np.float32).tolist(),
+            map_version=view.version,
+        )
+
+    @_guard
+    def QueryDistance(self, request, context):
+        pts = self._points(request.points, "points")
+        md = convert.finite_scalar(request.max_distance, "max_distance")
+        if md == 0:
+            md = self.limits.default_max_distance_m
+        if md < 0:
+            raise RequestError("max_distance", f"must be > 0, got {md}")
+        if md > self.limits.max_distance_m:
+            raise RequestError(
+                "max_distance",
+                f"{md} m exceeds the server limit of {self.limits.max_distance_m} m",
+                RESOURCE_EXHAUSTED,
+            )
+        view = self.store.view
+        if not len(pts):
+            return pb.DistanceResponse(map_version=view.version)
+        dist, grad, nearest = view.map.distance(
+            pts, max_distance=md, unknown_as_occupied=bool(request.unknown_as_occupied)
+        )
+        return pb.DistanceResponse(
+            distance=np.asarray(dist, np.float64).tolist(),
+            gradient=np.asarray(grad, np.float64).ravel().tolist(),
+            nearest=np.asarray(nearest, np.float64).ravel().tolist(),
+            map_version=view.version,
+        )
+
+    @_guard
+    def QueryGrid(self, request, context):
+        lo, hi = convert.box_from_proto(request.box_min, request.box_max, "")
+        view = self.store.view
+        res = float(view.map.config.resolution)
+        n = np.ceil((hi - lo) / res - 1e-9)
+        total = float(np.prod(n))
+        if total > self.limits.max_box_voxels:
+            raise RequestError(
+                "box_max",
+                f"box of {int(n[0])} x {int(n[1])} x {int(n[2])} voxels exceeds the limit of "
+                f"{self.limits.max_box_voxels}; query smaller boxes",
+                RESOURCE_EXHAUSTED,
+            )
+        grid, origin, resolution = view.map.occupancy_grid(lo, hi)
+        grid = np.ascontiguousarray(grid, dtype=np.int8)
+        return pb.GridResponse(
+            nx=grid.shape[0],
+            ny=grid.shape[1],
+            nz=grid.shape[2],
+            states=grid.tobytes(),
+            origin=np.asarray(origin, float).tolist(),
+            resolution=float(resolution),
+            map_version=view.version,
+        )
+
+    @_guard
+    def Raycast(self, request, context):
+        origins = self._points(request.origins, "origins")
+        dirs = self._points(request.directions, "directions")
+        if len(origins) != len(dirs):
+            raise RequestError(
+                "directions.xyz", f"{len(dirs)} directions for {len(origins)} origins"
+            )
+        norms = np.linalg.norm(dirs, axis=1)
+        if len(dirs) and not (norms > 1e-12).all():
+            raise RequestError(
+                "directions.xyz", f"zero-length direction at ray {int(np.argmin(norms))}"
+            )
+        max_range = convert.finite_scalar(request.max_range, "max_range", positive=True)
+        if max_range > self.limits.max_ray_range_m:
+            raise RequestError(
+                "max_range",
+                f"{max_range} m exceeds the server limit of {self.limits.max_ray_range_m} m",
+                RESOURCE_EXHAUSTED,
+            )
+        view = self.store.view
+        if not len(origins):
+            return pb.RaycastResponse(map_version=view.version)
+        hit, points, distance = view.map.raycast(origins, dirs / norms[:, None], max_range)
+        return pb.RaycastResponse(
+            hit=np.asarray(hit, bool).astype(np.uint8).tobytes(),
+            points=np.asarray(points, np.float64).ravel().tolist(),
+            distance=np.asarray(distance, np.float64).tolist(),
+            map_version=view.version,
+        )
+
+    # -- management ------------------------------------------------------------------------
+    def _write(self, fn, context) -> Any:
+        remaining = context.time_remaining()
+        return self.store.submit(fn).result(timeout=remaining)
+
+    @_guard
+    def ClearBox(self, request, context):
+        lo, hi = convert.box_from_proto(request.box_min, request.box_max, "")
+        self._write(lambda p: p.map.clear_box(lo, hi), context)
+        return pb.MapUpdateResponse(map_version=self.store.view.version)
+
+    @_guard
+    def ClearSphere(self, request, context):
+        c = convert.array_from_repeated(request.center, "center", 3)
+        r = convert.finite_scalar(request.radius, "radius", positive=True)
+        self._write(lambda p: p.map.clear_sphere(c, r), context)
+        return pb.MapUpdateResponse(map_version=self.store.view.version)
+
+    @_guard
+    def Reset(self, request, context):
+        self._write(lambda p: p.map.reset(), context)
+        return pb.MapUpdateResponse(map_version=self.store.view.version)
+
+    def _map_path(self, name: str) -> Path:
+        if not name:
+            return self.config.map_dir / self.config.snapshot_name
+        if not _NAME_RE.match(name) or ".." in name:
+            raise RequestError(
+                "name", f"{name!r} is not a plain file name (letters, digits, _ . -; no '..')"
+            )
+        return self.config.map_dir / name
+
+    @_guard
+    def Save(self, request, context):
+        path = self._map_path(request.name)
+        view = self.store.view
+        self.store.save_view(path, view)
+        return pb.MapUpdateResponse(map_version=view.version, path=str(path))
+
+    @_guard
+    def Load(self, request, context):
+        from mapper.voxel import OccupancyMap
+
+        path = self._map_path(request.name)
+        if not path.exists():
+            raise RequestError("name", f"no map file {path}", NOT_FOUND)
+        loaded = OccupancyMap.load(path)
+        counters = read_meta(path)
+        self._write(lambda p: self.store.replace_map(loaded, counters), context)
+        return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
+
+    @_guard_stream
+    def Export(self, request, context):
+        fmt = int(request.format)
+        if fmt not in (pb.EXPORT_FORMAT_MESH_PLY, pb.EXPORT_FORMAT_POINTS_PLY):
+            raise RequestError("format", f"unknown or unspecified ExportFormat {fmt}")
+        chunk = int(request.chunk_size) or 1024 * 1024
+        if chunk > self.limits.max_chunk_bytes:
+            raise RequestError(
+                "chunk_size",
+                f"{chunk} bytes exceeds the limit of {self.limits.max_chunk_bytes}",
+                RESOURCE_EXHAUSTED,
+            )
+        view = self.store.view
+        with tempfile.TemporaryDirectory(prefix="mapper-export-") as tmp:
+            path = Path(tmp) / "export.ply"
+            if fmt == pb.EXPORT_FORMAT_MESH_PLY:
+                view.map.export_mesh(path)
+            else:
+                view.map.export_points(path)
+            total = path.stat().st_size
+            digest = hashlib.sha256()
+            with open(path, "rb") as f:
+                offset = 0
+                while True:
+                    data = f.read(chunk)
+                    digest.update(data)
+                    last = offset + len(data) >= total
+                    if not context.is_active():
+                        return
+                    yield pb.ExportChunk(
+                        data=data,
+                        offset=offset,
+                        total_size=total,
+                        sha256=digest.hexdigest() if last else "",
+                        map_version=view.version,
+                    )
+                    offset += len(data)
+                    if last:
+                        break
+
+    @_guard
+    def GetStats(self, request, context):
+        return self.stats_message(self.store.view)
+
+    def stats_message(self, view: MapView) -> pb.Stats:
+        s = view.map.stats()
+        msg = pb.Stats(
+            voxels=int(s.get("voxels", s.get("n_voxels", 0))),
+            occupied_voxels=int(s.get("occupied_voxels", s.get("n_occupied", 0))),
+            frames_integrated=view.frames_integrated,
+            keyframes=view.keyframes,
+            last_update_stamp=view.last_update_stamp,
+            map_version=view.version,
+            resolution=float(view.map.config.resolution),
+            ingest_queue=self.store.pending,
+        )
+        lo, hi = s.get("bounds_min"), s.get("bounds_max")
+        if lo is not None and hi is not None and len(lo) == 3:
+            msg.bounds_min.extend(np.asarray(lo, float).tolist())
+            msg.bounds_max.extend(np.asarray(hi, float).tolist())
+        return msg
+
+    @_guard_stream
+    def WatchUpdates(self, request, context):
+        interval = float(request.min_interval) or 0.2
+        if not np.isfinite(interval) or not 0.01 <= interval <= 60:
+            raise RequestError("min_interval", f"must be within [0.01, 60] s, got {interval}")
+        if not self._watchers.acquire(blocking=False):
+            raise RequestError(
+                "WatchUpdates",
+                f"already {self.limits.max_watchers} watchers; try later",
+                RESOURCE_EXHAUSTED,
+            )
+        try:
+            since = int(request.since_version)
+            view = self.store.view
+            epoch = view.epoch
+            first = True
+            while context.is_active():
+                if not first:
+                    view = self.store.wait_for_change(since, epoch, timeout=1.0)
+                    if not context.is_active() or self.store._stopping.is_set():
+                        return
+                if view.version == since and view.epoch == epoch and not first:
+                    continue
+                full = view.epoch != epoch or view.version < since
+                update = self._delta(view, 0 if full else since, full)
+                first = False
+                epoch = view.epoch
+                since = view.version
+                if update is not None:
+                    yield update
+                time.sleep(interval)
+        finally:
+            self._watchers.release()
+
+    def _delta(self, view: MapView, since: int, full: bool) -> pb.MapUpdate | None:
+        centers, states = view.map.changed_since(since)
+        centers = np.asarray(centers, np.float64).reshape(-1, 3)
+        if not len(centers) and not full and since == view.version:
+            return None
+        return pb.MapUpdate(
+            from_version=since,
+            to_version=view.version,
+            full=full,
+            centers=convert.points_to_proto(centers),
+            states=np.asarray(states, np.int8).tobytes(),
+            resolution=float(view.map.config.resolution),
+        )
+
+
+class MapperServer:
+    """A running server: gRPC + health + reflection over one :class:`MapStore`."""
+
+    def __init__(
+        self,
+        rig: Any,
+        config: ServerConfig | None = None,
+        *,
+        pipeline_config: Any = None,
+        map_file: str | Path | None = None,
+    ) -> None:
+        from mapper.pipeline import DivePipeline
+        from mapper.voxel import OccupancyMap
+
+        self.config = config or ServerConfig()
+        self.rig = rig
+        self.config.map_dir.mkdir(parents=True, exist_ok=True)
+        occupancy_map, counters = None, {}
+        if map_file is not None:
+            path = Path(map_file)
+            if not path.exists():
+                raise ServiceError(f"--map: no such file {path}")
+            occupancy_map = OccupancyMap.load(path)
+            counters = read_meta(path)
+        self.store = MapStore(
+            lambda m: DivePipeline(rig, pipeline_config, occupancy_map=m),
+            occupancy_map,
+            snapshot_path=self.config.map_dir / self.config.snapshot_name,
+            snapshot_interval=self.config.snapshot_interval,
+            counters=counters,
+        )
+        self.servicer = MapperServicer(self.store, rig, self.config)
+        lim = self.config.limits
+        interceptors = [BearerTokenInterceptor(self.config.token)] if self.config.token else []
+        self._server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=lim.max_workers, thread_name_prefix="grpc"),
+            interceptors=interceptors,
+            options=lim.grpc_options(),
+            maximum_concurrent_rpcs=lim.max_concurrent_rpcs,
+        )
+        pb_grpc.add_MapperServiceServicer_to_server(self.servicer, self._server)
+        self.health = health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self._server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self._server
+        )
+        if self.config.tls_cert or self.config.tls_key:
+            from mapper.service.auth import server_credentials
+
+            if not (self.config.tls_cert and self.config.tls_key):
+                raise ServiceError("--tls-cert and --tls-key must be given together")
+            creds = server_credentials(self.config.tls_cert, self.config.tls_key)
+            self.port = self._server.add_secure_port(self.config.address, creds)
+        else:
+            self.port = self._server.add_insecure_port(self.config.address)
+        if not self.port:
+            raise ServiceError(f"cannot bind {self.config.address}")
+        self._stopped = threading.Event()
+
+    @property
+    def address(self) -> str:
+        host = self.config.address.rsplit(":", 1)[0]
+        return f"{host}:{self.port}"
+
+    def start(self) -> None:
+        self.store.start()
+        self._server.start()
+        for name in ("", SERVICE_NAME):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info("mapper serving on %s (pid %d)", self.address, os.getpid())
+
+    def stop(self, grace: float | None = None, save: bool = True) -> None:
+        """Graceful stop: refuse new calls, let in-flight calls finish, drain the writer,
+        save the final snapshot."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        self.health.enter_graceful_shutdown()
+        ev = self._server.stop(self.config.grace if grace is None else grace)
+        ev.wait()
+        self.store.stop(save=save)
+
+    def wait(self) -> None:
+        self._server.wait_for_termination()

@@ -1,0 +1,279 @@
+"""The server's map: one writer, many readers, consistent snapshots, periodic persistence.
+
+:class:`MapStore` owns the one :class:`~mapper.pipeline.DivePipeline` (and through it the live
+:class:`~mapper.voxel.OccupancyMap`). Every mutation runs on a single writer thread, in
+submission order. After a batch of mutations the writer takes ``map.snapshot()`` (a consistent
+copy) and publishes it as an immutable :class:`MapView`; readers only ever touch the latest
+published view, so a query sees exactly one map version and never a half-integrated frame.
+Swapping the view is one reference assignment.
+
+Crash safety: a saver thread writes the latest view to ``snapshot_path`` every
+``snapshot_interval`` seconds when the version changed (the map's ``save`` is atomic and
+checksummed) plus a small JSON sidecar with the pipeline counters. A ``kill -9`` therefore
+loses at most one interval; ``stop()`` drains the writer and saves a final snapshot.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mapper.service.limits import ServiceError
+
+log = logging.getLogger("mapper.service")
+
+
+@dataclass(frozen=True)
+class MapView:
+    """One published, read-only map version with the pipeline counters at that version."""
+
+    map: Any  # an OccupancyMap snapshot; never mutated after publication
+    version: int
+    epoch: int  # increases when the map object is replaced (load); deltas do not cross it
+    frames_integrated: int
+    keyframes: int
+    last_update_stamp: float
+    published_at: float = field(default_factory=time.monotonic)
+
+
+def _meta_path(path: Path) -> Path:
+    return path.with_name(path.name + ".meta.json")
+
+
+def read_meta(path: Path) -> dict:
+    p = _meta_path(Path(path))
+    if not p.exists():
+        return {}
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        log.warning("ignoring unreadable snapshot metadata %s", p)
+        return {}
+
+
+def _write_meta(path: Path, meta: dict) -> None:
+    p = _meta_path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(meta, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, p)
+
+
+_STOP = object()
+
+
+class MapStore:
+    """Single-writer owner of the pipeline and publisher of consistent map views."""
+
+    def __init__(
+        self,
+        pipeline_factory: Callable[[Any], Any],
+        occupancy_map: Any = None,
+        *,
+        snapshot_path: str | Path | None = None,
+        snapshot_interval: float = 10.0,
+        counters: dict | None = None,
+    ) -> None:
+        """``pipeline_factory(map_or_None) -> DivePipeline``; ``counters`` restores the
+        frames/keyframes/stamp of a resumed map (see :func:`read_meta`)."""
+        if snapshot_interval <= 0:
+            raise ServiceError(f"snapshot_interval: must be > 0 s, got {snapshot_interval}")
+        self._factory = pipeline_factory
+        self._pipeline = pipeline_factory(occupancy_map)
+        c = counters or {}
+        self._frames_base = int(c.get("frames_integrated", 0))
+        self._keyframes = int(c.get("keyframes", 0))
+        self._keyframe_ids: set[int] = set()
+        self._last_stamp = float(c.get("last_update_stamp", 0.0))
+        self._epoch = 0
+        self.snapshot_path = Path(snapshot_path) if snapshot_path else None
+        self.snapshot_interval = float(snapshot_interval)
+        self._jobs: queue.Queue = queue.Queue()
+        self._changed = threading.Condition()
+        self._save_lock = threading.Lock()
+        self._saved_version: tuple[int, int] | None = None
+        self._stopping = threading.Event()
+        self._view = self._make_view()
+        self._writer = threading.Thread(target=self._writer_loop, name="map-writer", daemon=True)
+        self._saver = threading.Thread(target=self._saver_loop, name="map-saver", daemon=True)
+        self._started = False
+
+    # -- readers -------------------------------------------------------------------------
+    @property
+    def view(self) -> MapView:
+        """The latest published view (consistent; safe from any thread)."""
+        return self._view
+
+    @property
+    def pending(self) -> int:
+        return self._jobs.qsize()
+
+    def wait_for_change(self, version: int, epoch: int, timeout: float) -> MapView:
+        """Block until the published view differs from (version, epoch) or timeout."""
+        with self._changed:
+            self._changed.wait_for(
+                lambda: (
+                    self._view.version != version
+                    or self._view.epoch != epoch
+                    or self._stopping.is_set()
+                ),
+                timeout=timeout,
+            )
+            return self._view
+
+    # -- writer ----------------------------------------------------------------------------
+    def start(self) -> None:
+        if not self._started:
+            self._started = True
+            self._writer.start()
+            if self.snapshot_path is not None:
+                self._saver.start()
+
+    def submit(self, fn: Callable[[Any], Any], mutates: bool = True) -> Future:
+        """Run ``fn(pipeline)`` on the writer thread; the future resolves after the result is
+        published (so a caller that saw the future finish sees its effect in queries)."""
+        fut: Future = Future()
+        if self._stopping.is_set():
+            fut.set_exception(ServiceError("server is shutting down"))
+            return fut
+        self._jobs.put((fn, mutates, fut))
+        return fut
+
+    def _writer_loop(self) -> None:
+        while True:
+            item = self._jobs.get()
+            if item is _STOP:
+                return
+            batch = [item]
+            # coalesce whatever is already queued: one snapshot for the whole batch
+            while len(batch) < 64:
+                try:
+                    nxt = self._jobs.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is _STOP:
+                    self._jobs.put(_STOP)
+                    break
+                batch.append(nxt)
+            results = []
+            dirty = False
+            for fn, mutates, fut in batch:
+                try:
+                    results.append((fut, True, fn(self._pipeline)))
+                    dirty |= mutates
+                except BaseException as e:  # a bad message must not kill the writer
+                    if not isinstance(e, Exception):
+                        raise
+                    results.append((fut, False, e))
+                    dirty |= mutates
+            if dirty:
+                try:
+                    self._publish()
+                except Exception:
+                    log.exception("publishing a map snapshot failed")
+            for fut, ok, value in results:
+                if ok:
+                    fut.set_result(value)
+                else:
+                    fut.set_exception(value)
+
+    def _make_view(self) -> MapView:
+        live = self._pipeline.map
+        return MapView(
+            map=live.snapshot(),
+            version=int(live.version),
+            epoch=self._epoch,
+            frames_integrated=self._frames_base + int(self._pipeline.frames_integrated),
+            keyframes=max(self._keyframes, len(self._keyframe_ids)),
+            last_update_stamp=self._last_stamp,
+        )
+
+    def _publish(self) -> None:
+        view = self._make_view()
+        with self._changed:
+            self._view = view
+            self._changed.notify_all()
+
+    # called on the writer thread by the server's jobs
+    def note_frame(self, result: Any) -> None:
+        self._last_stamp = max(self._last_stamp, float(result.stamp))
+        kid = getattr(result, "keyframe_id", None)
+        if kid is not None and int(kid) >= 0:
+            self._keyframe_ids.add(int(kid))
+
+    def replace_map(self, occupancy_map: Any, counters: dict | None = None) -> None:
+        """Writer-thread only: start a new pipeline on ``occupancy_map`` (load)."""
+        self._pipeline = self._factory(occupancy_map)
+        c = counters or {}
+        self._frames_base = int(c.get("frames_integrated", 0))
+        self._keyframes = int(c.get("keyframes", 0))
+        self._keyframe_ids = set()
+        self._last_stamp = float(c.get("last_update_stamp", 0.0))
+        self._epoch += 1
+
+    # -- persistence -----------------------------------------------------------------------
+    def save_view(self, path: str | Path, view: MapView | None = None) -> Path:
+        """Write a view (default: the latest) atomically to ``path`` with its counters."""
+        view = view or self._view
+        path = Path(path)
+        with self._save_lock:
+            view.map.save(path)
+            _write_meta(
+                path,
+                {
+                    "frames_integrated": view.frames_integrated,
+                    "keyframes": view.keyframes,
+                    "last_update_stamp": view.last_update_stamp,
+                    "version": view.version,
+                    "saved_at_unix": time.time(),
+                },
+            )
+        return path
+
+    def _saver_loop(self) -> None:
+        while not self._stopping.wait(self.snapshot_interval):
+            self._save_snapshot()
+
+    def _save_snapshot(self) -> None:
+        view = self._view
+        key = (view.epoch, view.version)
+        if self.snapshot_path is None or key == self._saved_version:
+            return
+        try:
+            self.save_view(self.snapshot_path, view)
+            self._saved_version = key
+            log.info("snapshot v%d saved to %s", view.version, self.snapshot_path)
+        except Exception:
+            log.exception("periodic snapshot to %s failed", self.snapshot_path)
+
+    def stop(self, save: bool = True, timeout: float = 60.0) -> None:
+        """Finish queued writes, stop the threads and (optionally) save a final snapshot."""
+        if self._started and not self._stopping.is_set():
+            self._jobs.put(_STOP)
+            self._writer.join(timeout)
+        self._stopping.set()
+        with self._changed:
+            self._changed.notify_all()
+        if self._saver.is_alive():
+            self._saver.join(timeout)
+        if save:
+            self._save_snapshot()
+        # fail whatever arrived after the stop marker
+        while True:
+            try:
+                item = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if item is not _STOP:
+                item[2].set_exception(ServiceError("server is shutting down"))
