@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import math
+import zlib
 from fractions import Fraction
 
 import numpy as np
@@ -84,8 +85,10 @@ def decode_image(data: np.ndarray | bytes) -> np.ndarray:
                 arr = np.asarray(pil.convert("L"))
             else:
                 raise ImageDecodeError(f"pixel mode {pil.mode!r} is not 8-bit (expected mono8)")
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
-        raise ImageDecodeError(f"cannot decode the image ({e})") from None
+    except ImageDecodeError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, zlib.error) as e:
+        raise ImageDecodeError(f"cannot decode the image ({type(e).__name__}: {e})") from None
     return arr
 
 

@@ -84,6 +84,7 @@ class DiveLogWriter:
         self._ping_ids = {"horizontal": 0, "vertical": 0}
         self._scene: str | None = None
         self._t_min: int | None = None
+        self._last_ns: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         if self.path.exists():
             if not overwrite:
@@ -134,10 +135,15 @@ class DiveLogWriter:
         return conn
 
     def _put(self, conn, ns: int, msg, count: bool = True) -> None:
+        """Write ``msg`` (header stamp ``ns``). The bag record time is the stamp, held
+        non-decreasing per topic like the receive time ``rosbag record`` logs, so a reader
+        sees each topic in the order it was written even if its stamps go back."""
         if not self._open:
             raise LogError(f"{self.path}: the writer is closed")
         data = self._ts.serialize_ros1(msg, conn.msgtype)
-        self._writer.write(conn, ns, data)
+        bag_ns = max(ns, self._last_ns.get(conn.topic, 0))
+        self._last_ns[conn.topic] = bag_ns
+        self._writer.write(conn, bag_ns, data)
         self._t_min = ns if self._t_min is None else min(self._t_min, ns)
         if count:
             self.counts[conn.topic] = self.counts.get(conn.topic, 0) + 1
