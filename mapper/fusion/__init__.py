@@ -1,0 +1,22 @@
+"""Orthogonal sonar fusion (McConnell, Martin & Englot, IROS 2020) and the single-sonar
+baseline (Westman & Kaess, IROS 2019). Pure per-frame code: no I/O, never imports the
+simulator, the odometry or the voxel map.
+"""
+
+from mapper.fusion.baseline import BaselineCloud, BaselineConfig, WestmanKaessBaseline
+from mapper.fusion.cfar import cfar_detect, cfar_threshold
+from mapper.fusion.config import PRESETS, FusionConfig, FusionError
+from mapper.fusion.fuse import FusedCloud, OrthogonalFusion
+
+__all__ = [
+    "PRESETS",
+    "BaselineCloud",
+    "BaselineConfig",
+    "FusedCloud",
+    "FusionConfig",
+    "FusionError",
+    "OrthogonalFusion",
+    "WestmanKaessBaseline",
+    "cfar_detect",
+    "cfar_threshold",
+]

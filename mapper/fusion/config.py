@@ -1,0 +1,155 @@
+"""Typed configuration of the orthogonal sonar fusion (defaults reproduce the paper).
+
+McConnell, Martin & Englot, "Fusing Concurrent Orthogonal Wide-aperture Sonar Images for
+Dense Underwater 3D Reconstruction" (IROS 2020): SOCA-CFAR features, DBSCAN clusters,
+cluster association by the L2 cost of [mu, sigma^2, r_min, r_max], feature association by
+the L2 cost of normalised [r, gamma, mu_x, mu_y] with threshold 0.1, bijective, "fast"
+(k = 10 random candidates) or "brute" (every candidate). Where the paper is silent the
+choice is documented on the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from mapper.errors import MapperError
+
+
+class FusionError(MapperError, ValueError):
+    """A fusion argument or setting is invalid."""
+
+
+DETECTORS = ("ca", "soca", "goca", "os")
+WINDOWS = ("1d", "2d")
+MODES = ("fast", "brute")
+CLUSTER_ASSIGNMENTS = ("greedy", "hungarian")
+
+#: The four configurations of the paper's Tables I and II.
+PRESETS: dict[str, dict[str, Any]] = {
+    "brute_nocluster": {"mode": "brute", "clustering": False},
+    "fast_nocluster": {"mode": "fast", "clustering": False},
+    "brute_cluster": {"mode": "brute", "clustering": True},
+    "fast_cluster": {"mode": "fast", "clustering": True},
+}
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Every parameter of :class:`~mapper.fusion.OrthogonalFusion`.
+
+    CFAR (paper IV-A; values of the authors' public stereo-matching code):
+      ``detector`` "ca" | "soca" | "goca" | "os"; ``train`` and ``guard`` are the TOTAL
+      numbers of training and guard cells of the 1-D window along range (half on each side
+      of the cell under test); with ``window="2d"`` each of the four arms of the cross
+      window is ``train // 2`` cells deep and ``2 * (guard // 2) + 1`` wide around a guard
+      box of half-size ``guard // 2``. ``pfa`` is the design false-alarm probability;
+      ``exact=False`` uses the paper's Eq. 5 factor alpha = N (P_fa^(-1/N) - 1) with N the
+      cells of one group; ``exact=True`` solves the exact exponential-noise false-alarm
+      equation of the chosen detector. ``os_rank`` is the order statistic of OS-CFAR as a
+      fraction of the training cells. ``min_intensity`` is the second gate (raw units,
+      ``None`` disables it).
+    Features (paper IV-C): ``kernel`` is the i of mu_x / mu_y (pixels each side).
+    Clustering (IV-B): DBSCAN ``eps`` (m, in each image's own metric plane) and
+      ``min_samples``; ``clustering=False`` takes the whole overlap as candidates.
+    Cluster association: ``cluster_assignment`` "greedy" (the paper: each horizontal
+      cluster to its cheapest vertical cluster) or "hungarian" (one-to-one,
+      ``scipy.optimize.linear_sum_assignment``); pairs costing more than ``cluster_gate``
+      (m) are dropped.
+    Feature association (IV-C): ``mode`` "fast" | "brute", ``k`` random candidates in fast
+      mode, ``threshold`` on the normalised L2 cost (Eq. 11).
+    Fusion: ``refine_iterations`` re-aligns the matched vertical feature with the
+      horizontal bearing instead of the zero-elevation guess (0 = the paper's alignment).
+    """
+
+    detector: str = "soca"
+    train: int = 20
+    guard: int = 10
+    pfa: float = 0.2
+    min_intensity: float | None = 50.0
+    window: str = "1d"
+    exact: bool = False
+    os_rank: float = 0.75
+    kernel: int = 2
+    clustering: bool = True
+    eps: float = 0.1
+    min_samples: int = 5
+    cluster_assignment: str = "greedy"
+    cluster_gate: float = math.inf
+    mode: str = "fast"
+    k: int = 10
+    threshold: float = 0.1
+    refine_iterations: int = 3
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> FusionError:
+            return FusionError(f"FusionConfig.{name}: {why} (got {getattr(self, name)!r})")
+
+        for name, allowed in (
+            ("detector", DETECTORS),
+            ("window", WINDOWS),
+            ("mode", MODES),
+            ("cluster_assignment", CLUSTER_ASSIGNMENTS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise bad(name, f"must be one of {list(allowed)}")
+        for name, lo in (("train", 2), ("guard", 0), ("kernel", 1), ("min_samples", 1), ("k", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise bad(name, f"must be an integer >= {lo}")
+        if self.train % 2:
+            raise bad("train", "must be even (half the training cells on each side)")
+        if not isinstance(self.refine_iterations, int) or not 0 <= self.refine_iterations <= 20:
+            raise bad("refine_iterations", "must be an integer in [0, 20]")
+        if not (0.0 < self.pfa < 1.0):
+            raise bad("pfa", "must lie in (0, 1)")
+        if not (0.0 < self.os_rank <= 1.0):
+            raise bad("os_rank", "must lie in (0, 1]")
+        if self.min_intensity is not None and not math.isfinite(self.min_intensity):
+            raise bad("min_intensity", "must be finite or None")
+        if not (self.eps > 0 and math.isfinite(self.eps)):
+            raise bad("eps", "must be a positive distance in metres")
+        if not (self.threshold > 0):
+            raise bad("threshold", "must be positive")
+        if not (self.cluster_gate > 0):
+            raise bad("cluster_gate", "must be positive (inf disables the gate)")
+        for name in ("exact", "clustering"):
+            if not isinstance(getattr(self, name), bool):
+                raise bad(name, "must be true or false")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FusionConfig:
+        """Strict construction from a (TOML) table: an unknown key raises FusionError."""
+        if not isinstance(d, dict):
+            raise FusionError(f"fusion config: expected a table, got {type(d).__name__}")
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        for key in d:
+            if key not in names:
+                raise FusionError(
+                    f"fusion config: {key}: unknown key; allowed keys are {sorted(names)}"
+                )
+        kwargs = {}
+        for key, value in d.items():
+            default = names[key].default
+            if (
+                isinstance(default, float)
+                and isinstance(value, int)
+                and not isinstance(value, bool)
+            ):
+                value = float(value)
+            if key == "min_intensity" and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            kwargs[key] = value
+        try:
+            return cls(**kwargs)
+        except TypeError as e:  # pragma: no cover - defensive
+            raise FusionError(f"fusion config: {e}") from None
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> FusionConfig:
+        """One of the paper's four configurations: brute|fast _ cluster|nocluster."""
+        if name not in PRESETS:
+            raise FusionError(f"fusion preset: {name!r} unknown; choose one of {sorted(PRESETS)}")
+        return cls.from_dict({**PRESETS[name], **overrides})

@@ -1,0 +1,203 @@
+"""The per-frame algorithm object: one concurrent image pair -> one fused 3D cloud.
+
+Pipeline (paper Fig. 3): CFAR on both images -> features inside the companion's aperture
+-> DBSCAN per image -> cluster association -> bijective feature association -> fused points
+p = ((R_h + R_v) / 2, theta_h, phi_v) by Eq. 1 in the horizontal sonar frame -> body frame.
+Pure: no I/O, no state between frames (the fast mode's random candidates are seeded by the
+object's seed and the frame stamp, so a frame always gives the same cloud).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapper.fusion.cfar import cfar_detect
+from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
+from mapper.fusion.clustering import cluster_features
+from mapper.fusion.config import FusionConfig, FusionError
+from mapper.fusion.feature_association import (
+    bijective_match,
+    candidate_edges,
+    normalised_descriptors,
+)
+from mapper.fusion.features import extract_features
+from mapper.fusion.free_space import first_returns
+from mapper.fusion.overlap import OverlapGeometry, check_overlap, compute_overlap, refine_vertical
+from mapper.rig import Rig
+from mapper.sonar import PolarImage, SonarPair, spherical_to_cartesian
+from mapper.transforms import apply
+
+
+@dataclass(frozen=True)
+class FusedCloud:
+    """The fused cloud of one image pair.
+
+    ``points`` are in the BODY frame, ``points_sonar`` in the horizontal sonar frame (m).
+    ``intensity`` is the mean raw intensity of the two matched features, ``cost`` the
+    normalised match cost (Eq. 11), ``cluster_h`` / ``cluster_v`` the DBSCAN labels of the
+    two features (-1 without clustering). ``first_return_h`` / ``_v`` give each beam's
+    nearest detection over the whole image (m, +inf where the beam saw nothing).
+    """
+
+    stamp: float
+    points: np.ndarray
+    points_sonar: np.ndarray
+    intensity: np.ndarray
+    cost: np.ndarray
+    cluster_h: np.ndarray
+    cluster_v: np.ndarray
+    first_return_h: np.ndarray
+    first_return_v: np.ndarray
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def _empty_cloud(stamp, fr_h, fr_v, timings) -> FusedCloud:
+    z3 = np.zeros((0, 3))
+    return FusedCloud(
+        stamp=float(stamp),
+        points=z3,
+        points_sonar=z3.copy(),
+        intensity=np.zeros(0, np.float32),
+        cost=np.zeros(0, np.float32),
+        cluster_h=np.zeros(0, np.int32),
+        cluster_v=np.zeros(0, np.int32),
+        first_return_h=fr_h,
+        first_return_v=fr_v,
+        timings_ms=timings,
+    )
+
+
+def _as_float(image: PolarImage, which: str) -> np.ndarray:
+    x = image.intensities
+    if not isinstance(x, np.ndarray) or x.ndim != 2:
+        raise FusionError(f"pair.{which}.intensities: expected a 2-D array")
+    if x.dtype == np.uint8:
+        return x.astype(np.float32)
+    if x.dtype != np.float32:
+        raise FusionError(f"pair.{which}.intensities: dtype must be uint8 or float32 ({x.dtype})")
+    if not np.isfinite(x).all():
+        raise FusionError(f"pair.{which}.intensities: contains NaN or inf; clean the image first")
+    return x
+
+
+class OrthogonalFusion:
+    """Orthogonal sonar fusion after McConnell, Martin & Englot (IROS 2020)."""
+
+    def __init__(self, rig: Rig, config: FusionConfig | None = None, seed: int = 0) -> None:
+        if not isinstance(rig, Rig):
+            raise FusionError(f"rig: expected a mapper.rig.Rig, got {type(rig).__name__}")
+        config = FusionConfig() if config is None else config
+        if not isinstance(config, FusionConfig):
+            raise FusionError(f"config: expected a FusionConfig, got {type(config).__name__}")
+        if not isinstance(seed, int | np.integer) or seed < 0:
+            raise FusionError(f"seed: must be a non-negative integer (got {seed!r})")
+        self.rig = rig
+        self.config = config
+        self.seed = int(seed)
+        self.T_body_h = rig.T_body_horizontal
+        self.T_body_v = rig.T_body_vertical
+        self._geom_key: tuple | None = None
+        self._geom: OverlapGeometry | None = None
+
+    # ------------------------------------------------------------------
+    def geometry(self, pair: SonarPair) -> OverlapGeometry:
+        """Overlap masks and alignment maps for this pair's image geometry (cached)."""
+        h, v = pair.horizontal, pair.vertical
+        key = (
+            h.ranges.tobytes(),
+            h.bearings.tobytes(),
+            float(h.vertical_aperture),
+            v.ranges.tobytes(),
+            v.bearings.tobytes(),
+            float(v.vertical_aperture),
+        )
+        if key != self._geom_key:
+            self._geom = compute_overlap(h, v, self.T_body_h, self.T_body_v)
+            self._geom_key = key
+        return self._geom
+
+    def _detect(self, x: np.ndarray) -> np.ndarray:
+        c = self.config
+        return cfar_detect(
+            x, c.detector, c.train, c.guard, c.pfa, c.min_intensity, c.window, c.exact, c.os_rank
+        )
+
+    def process(self, pair: SonarPair) -> FusedCloud:
+        """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
+        if not isinstance(pair, SonarPair):
+            raise FusionError(f"pair: expected a mapper.sonar.SonarPair, got {type(pair).__name__}")
+        c = self.config
+        h, v = pair.horizontal, pair.vertical
+        t0 = time.perf_counter()
+        xh, xv = _as_float(h, "horizontal"), _as_float(v, "vertical")
+        timings = {"cfar": 0.0, "cluster": 0.0, "associate": 0.0, "fuse": 0.0}
+        if xh.size == 0 or xv.size == 0:
+            fr_h, fr_v = np.full(h.shape[1], np.inf), np.full(v.shape[1], np.inf)
+            return _empty_cloud(pair.stamp, fr_h, fr_v, {**timings, "total": 0.0})
+        geom = self.geometry(pair)
+        check_overlap(geom)
+
+        det_h, det_v = self._detect(xh), self._detect(xv)
+        fr_h, fr_v = first_returns(det_h, h.ranges), first_returns(det_v, v.ranges)
+        fh = extract_features(xh, det_h & geom.h.mask, h.ranges, h.bearings, c.kernel)
+        fv = extract_features(xv, det_v & geom.v.mask, v.ranges, v.bearings, c.kernel)
+        t1 = time.perf_counter()
+        timings["cfar"] = (t1 - t0) * 1e3
+        if fh.size == 0 or fv.size == 0:
+            timings["total"] = timings["cfar"]
+            return _empty_cloud(pair.stamp, fr_h, fr_v, timings)
+        r_v_al = geom.v_range_h[fv.row, fv.col]  # zero-elevation alignment (paper V-C)
+
+        # Clusters and their association -> candidate groups.
+        if c.clustering:
+            lab_h = cluster_features(fh.xy(), c.eps, c.min_samples)
+            lab_v = cluster_features(fv.xy(), c.eps, c.min_samples)
+            ids_h, desc_h = cluster_descriptors(fh.r, lab_h)
+            ids_v, desc_v = cluster_descriptors(r_v_al, lab_v)
+            ih, iv, _ = associate_clusters(desc_h, desc_v, c.cluster_assignment, c.cluster_gate)
+            groups = [
+                (np.flatnonzero(lab_h == ids_h[a]), np.flatnonzero(lab_v == ids_v[b]))
+                for a, b in zip(ih, iv, strict=True)
+            ]
+        else:
+            lab_h = np.full(fh.size, -1, np.int32)
+            lab_v = np.full(fv.size, -1, np.int32)
+            groups = [(np.arange(fh.size), np.arange(fv.size))]
+        t2 = time.perf_counter()
+        timings["cluster"] = (t2 - t1) * 1e3
+
+        D_h, D_v = normalised_descriptors(fh, fv, r_v_al)
+        rng = np.random.default_rng([self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)])
+        eh, ev, ec = candidate_edges(D_h, D_v, groups, c.mode, c.k, c.threshold, rng)
+        mh, mv, mc = bijective_match(eh, ev, ec, fh.size, fv.size)
+        t3 = time.perf_counter()
+        timings["associate"] = (t3 - t2) * 1e3
+
+        theta = fh.angle[mh]
+        r_h = fh.r[mh]
+        r_al, el_al = refine_vertical(
+            fv.r[mv], fv.angle[mv], theta, r_h, geom.T_h_v, c.refine_iterations
+        )
+        p_s = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al).reshape(-1, 3)
+        p_b = apply(self.T_body_h, p_s)
+        t4 = time.perf_counter()
+        timings["fuse"] = (t4 - t3) * 1e3
+        timings["total"] = (t4 - t0) * 1e3
+        return FusedCloud(
+            stamp=float(pair.stamp),
+            points=p_b,
+            points_sonar=p_s,
+            intensity=(0.5 * (fh.gamma[mh] + fv.gamma[mv])).astype(np.float32),
+            cost=mc.astype(np.float32),
+            cluster_h=lab_h[mh].astype(np.int32),
+            cluster_v=lab_v[mv].astype(np.int32),
+            first_return_h=fr_h,
+            first_return_v=fr_v,
+            timings_ms=timings,
+        )

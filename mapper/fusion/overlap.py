@@ -1,0 +1,121 @@
+"""Aperture overlap (paper V-B) and vertical->horizontal alignment (paper V-C).
+
+Everything here depends only on the image geometry and the rig mounts, so
+:class:`OverlapGeometry` is computed once per geometry and reused frame after frame.
+
+Alignment: a vertical-sonar pixel (range r, beam angle beta) is placed at zero out-of-plane
+angle in its own frame, moved through the extrinsic ``T_h_v`` into the horizontal sonar frame
+(any rotation and translation, not only the paper's 10 cm vertical offset) and converted back
+to (range, bearing, elevation) there. The zero out-of-plane guess is used for association only;
+:func:`refine_vertical` redoes the alignment with the horizontal bearing of the matched feature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapper.fusion.config import FusionError
+from mapper.sonar import PolarImage, cartesian_to_spherical, overlap_mask, spherical_to_cartesian
+from mapper.transforms import apply, invert
+
+
+@dataclass(frozen=True)
+class ImageOverlap:
+    """The part of one image inside its companion's aperture."""
+
+    mask: np.ndarray  # (n_ranges, n_beams) bool
+    c0: int  # first overlap column
+    c1: int  # one past the last overlap column
+
+    @property
+    def empty(self) -> bool:
+        return self.c1 <= self.c0
+
+
+@dataclass(frozen=True)
+class OverlapGeometry:
+    """Overlap masks of both images and the vertical pixels' aligned coordinates."""
+
+    h: ImageOverlap
+    v: ImageOverlap
+    T_h_v: np.ndarray  # 4x4, vertical sonar frame -> horizontal sonar frame
+    v_range_h: np.ndarray  # (n_ranges_v, n_beams_v) range in the horizontal frame, 0 elevation
+    v_elev_h: np.ndarray  # (n_ranges_v, n_beams_v) elevation in the horizontal frame
+
+
+def _image_overlap(mask: np.ndarray) -> ImageOverlap:
+    cols = np.flatnonzero(mask.any(axis=0))
+    if cols.size == 0:
+        return ImageOverlap(mask, 0, 0)
+    return ImageOverlap(mask, int(cols[0]), int(cols[-1]) + 1)
+
+
+def compute_overlap(
+    h: PolarImage, v: PolarImage, T_body_h: np.ndarray, T_body_v: np.ndarray
+) -> OverlapGeometry:
+    """Overlap masks (paper V-B, through the rig mounts) and the aligned vertical pixels."""
+    mask_h = overlap_mask(
+        h,
+        T_body_h,
+        (float(v.bearings[0]), float(v.bearings[-1])) if v.bearings.size else (0.0, -1.0),
+        v.vertical_aperture,
+        float(v.ranges[-1]) if v.ranges.size else 0.0,
+        T_body_v,
+    )
+    mask_v = overlap_mask(
+        v,
+        T_body_v,
+        (float(h.bearings[0]), float(h.bearings[-1])) if h.bearings.size else (0.0, -1.0),
+        h.vertical_aperture,
+        float(h.ranges[-1]) if h.ranges.size else 0.0,
+        T_body_h,
+    )
+    T_h_v = invert(T_body_h) @ T_body_v
+    n_r, n_b = v.shape
+    if v.intensities.size:
+        rr, bb = np.meshgrid(v.ranges, v.bearings, indexing="ij")
+        p = apply(T_h_v, spherical_to_cartesian(rr.ravel(), bb.ravel(), 0.0))
+        r_h, _, el_h = cartesian_to_spherical(p)
+        r_h, el_h = r_h.reshape(n_r, n_b), el_h.reshape(n_r, n_b)
+    else:
+        r_h = el_h = np.zeros((n_r, n_b))
+    return OverlapGeometry(_image_overlap(mask_h), _image_overlap(mask_v), T_h_v, r_h, el_h)
+
+
+def refine_vertical(
+    r_v: np.ndarray,
+    beta_v: np.ndarray,
+    theta_h: np.ndarray,
+    r_h: np.ndarray,
+    T_h_v: np.ndarray,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertical features' (range, elevation) in the horizontal frame, re-aligned.
+
+    Starts from the zero out-of-plane guess; each iteration fuses the point with the
+    matched horizontal bearing ``theta_h`` and range ``r_h``, reads its out-of-plane angle
+    in the vertical frame and re-aligns the vertical feature with it. The true point is a
+    fixed point, so exact feature pairs are recovered exactly through any extrinsic.
+    """
+    T_v_h = invert(T_h_v)
+    psi = np.zeros_like(r_v)
+    r_al = el_al = None
+    for it in range(iterations + 1):
+        # Vertical sonar frame: beam angle about its z, out-of-plane psi (its "elevation").
+        p_v = spherical_to_cartesian(r_v, beta_v, psi)
+        r_al, _, el_al = cartesian_to_spherical(apply(T_h_v, p_v))
+        if it == iterations:
+            break
+        p_h = spherical_to_cartesian(0.5 * (r_h + r_al), theta_h, el_al)
+        _, _, psi = cartesian_to_spherical(apply(T_v_h, p_h))
+    return r_al, el_al
+
+
+def check_overlap(geom: OverlapGeometry) -> None:
+    if geom.h.empty or geom.v.empty:
+        raise FusionError(
+            "pair: the two sonars' apertures do not overlap for this rig and image geometry "
+            "(no pixel of one image lies inside the other's aperture); check the mounts"
+        )

@@ -1,0 +1,89 @@
+"""Cluster and feature association: bijectivity (property test) and cluster constraints."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
+from mapper.fusion.feature_association import bijective_match, candidate_edges
+
+
+def _greedy_reference(eh, ev, c):
+    """Take pairs in order of increasing cost, skipping used features (a plain loop)."""
+    used_h, used_v, out = set(), set(), set()
+    for i in np.lexsort((ev, eh, c)):
+        if eh[i] not in used_h and ev[i] not in used_v:
+            used_h.add(int(eh[i]))
+            used_v.add(int(ev[i]))
+            out.add((int(eh[i]), int(ev[i])))
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(1, 30),
+    st.integers(1, 30),
+    st.integers(0, 300),
+    st.integers(0, 2**31 - 1),
+)
+def test_matching_is_bijective_and_greedy(n_h, n_v, n_e, seed):
+    rng = np.random.default_rng(seed)
+    eh = rng.integers(0, n_h, n_e)
+    ev = rng.integers(0, n_v, n_e)
+    c = rng.random(n_e)
+    mh, mv, mc = bijective_match(eh, ev, c, n_h, n_v)
+    assert len(set(mh.tolist())) == mh.size  # no horizontal feature used twice
+    assert len(set(mv.tolist())) == mv.size  # no vertical feature used twice
+    edges = set(zip(eh.tolist(), ev.tolist(), strict=True))
+    assert set(zip(mh.tolist(), mv.tolist(), strict=True)) <= edges
+    # Maximal: no candidate pair has both features left unmatched ...
+    free = ~np.isin(eh, mh) & ~np.isin(ev, mv)
+    assert not free.any()
+    # ... and, for distinct costs, the same as taking pairs globally by increasing cost.
+    assert set(zip(mh.tolist(), mv.tolist(), strict=True)) == _greedy_reference(eh, ev, c)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["brute", "fast"]))
+def test_candidates_never_cross_unmatched_clusters(seed, mode):
+    rng = np.random.default_rng(seed)
+    n_h, n_v = 60, 50
+    lab_h = rng.integers(-1, 4, n_h)
+    lab_v = rng.integers(-1, 4, n_v)
+    D_h = rng.random((n_h, 4)) * 0.1
+    D_v = rng.random((n_v, 4)) * 0.1
+    pairs = {(0, 1), (2, 2), (3, 1)}  # associated clusters (h label, v label)
+    groups = [(np.flatnonzero(lab_h == a), np.flatnonzero(lab_v == b)) for a, b in pairs]
+    eh, ev, c = candidate_edges(D_h, D_v, groups, mode, 3, 0.5, rng)
+    mh, mv, _ = bijective_match(eh, ev, c, n_h, n_v)
+    for a, b in zip(lab_h[eh], lab_v[ev], strict=True):
+        assert (int(a), int(b)) in pairs
+    for a, b in zip(lab_h[mh], lab_v[mv], strict=True):
+        assert (int(a), int(b)) in pairs
+    assert (c < 0.5).all()
+
+
+def test_brute_finds_every_pair_below_threshold():
+    rng = np.random.default_rng(1)
+    D_h, D_v = rng.random((40, 4)), rng.random((30, 4))
+    g = [(np.arange(40), np.arange(30))]
+    eh, ev, c = candidate_edges(D_h, D_v, g, "brute", 10, 0.3, rng)
+    full = np.linalg.norm(D_h[:, None] - D_v[None], axis=2)
+    assert len(eh) == int((full < 0.3).sum())
+    np.testing.assert_allclose(c, full[eh, ev])
+
+
+def test_cluster_descriptors_and_association():
+    r = np.array([1.0, 1.1, 1.2, 3.0, 3.2, 9.0])
+    lab = np.array([0, 0, 0, 5, 5, -1])
+    ids, d = cluster_descriptors(r, lab)
+    assert ids.tolist() == [0, 5]
+    np.testing.assert_allclose(d[0], [1.1, np.var([1.0, 1.1, 1.2]), 1.0, 1.2])
+    np.testing.assert_allclose(d[1], [3.1, 0.01, 3.0, 3.2])
+    dv = np.array([[3.05, 0.01, 2.95, 3.2], [1.12, 0.006, 1.0, 1.25], [1.1, 0.0067, 1.0, 1.2]])
+    ih, iv, _ = associate_clusters(d, dv, "greedy")
+    assert dict(zip(ih.tolist(), iv.tolist(), strict=True)) == {0: 2, 1: 0}
+    ih, iv, _ = associate_clusters(np.vstack([d, d[:1]]), dv, "hungarian")
+    assert len(set(iv.tolist())) == len(iv)  # one-to-one
+    ih, iv, c = associate_clusters(d, dv[:1], "greedy", gate=0.5)
+    assert ih.tolist() == [1] and (c <= 0.5).all()  # the far pair is gated out
