@@ -61,8 +61,9 @@ def encode_image(img: np.ndarray, fmt: str, jpeg_quality: int = 80) -> np.ndarra
     buf = io.BytesIO()
     pil = Image.fromarray(np.ascontiguousarray(img), mode="L")
     if fmt == "png":
-        # Level 1: sonar speckle hardly compresses further, and writing stays fast.
-        pil.save(buf, format="PNG", compress_level=1)
+        # Huffman-only deflate (zlib strategy 2): speckle has no long repeats for LZ77 to
+        # find, so this is both faster and smaller than the default strategy on sonar pings.
+        pil.save(buf, format="PNG", compress_level=1, compress_type=zlib.Z_HUFFMAN_ONLY)
     elif fmt == "jpeg":
         pil.save(buf, format="JPEG", quality=jpeg_quality)
     else:
