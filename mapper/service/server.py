@@ -301,13 +301,14 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         lo, hi = convert.box_from_proto(request.box_min, request.box_max, "")
         view = self.store.view
         res = float(view.map.config.resolution)
-        n = np.ceil((hi - lo) / res - 1e-9)
+        n = np.floor(hi / res) - np.floor(lo / res) + 1  # voxels covering the box, per axis
         total = float(np.prod(n))
-        if total > self.limits.max_box_voxels:
+        limit = min(self.limits.max_box_voxels, int(view.map.config.max_box_voxels))
+        if total > limit:
             raise RequestError(
                 "box_max",
                 f"box of {int(n[0])} x {int(n[1])} x {int(n[2])} voxels exceeds the limit of "
-                f"{self.limits.max_box_voxels}; query smaller boxes",
+                f"{limit}; query smaller boxes",
                 RESOURCE_EXHAUSTED,
             )
         grid, origin, resolution = view.map.occupancy_grid(lo, hi)
@@ -346,6 +347,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(origins):
             return pb.RaycastResponse(map_version=view.version)
         hit, points, distance = view.map.raycast(origins, dirs / norms[:, None], max_range)
+        distance = np.where(np.asarray(hit, bool), distance, max_range)  # contract: misses
         return pb.RaycastResponse(
             hit=np.asarray(hit, bool).astype(np.uint8).tobytes(),
             points=np.asarray(points, np.float64).ravel().tolist(),
@@ -449,10 +451,10 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return self.stats_message(self.store.view)
 
     def stats_message(self, view: MapView) -> pb.Stats:
-        s = view.map.stats()
+        s = view.stats
         msg = pb.Stats(
-            voxels=int(s.get("voxels", s.get("n_voxels", 0))),
-            occupied_voxels=int(s.get("occupied_voxels", s.get("n_occupied", 0))),
+            voxels=int(s.get("voxels", 0)),
+            occupied_voxels=int(s.get("occupied", 0)),
             frames_integrated=view.frames_integrated,
             keyframes=view.keyframes,
             last_update_stamp=view.last_update_stamp,
@@ -501,7 +503,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             self._watchers.release()
 
     def _delta(self, view: MapView, since: int, full: bool) -> pb.MapUpdate | None:
-        centers, states = view.map.changed_since(since)
+        from mapper.voxel import MapError
+
+        try:
+            centers, states = view.map.changed_since(since)
+        except MapError:  # the version predates a reset: send the whole map
+            full = True
+        if full:
+            # every stored block changed after the last reset of this map
+            since = 0
+            centers, states = view.map.changed_since(int(getattr(view.map, "_reset_version", 0)))
         centers = np.asarray(centers, np.float64).reshape(-1, 3)
         if not len(centers) and not full and since == view.version:
             return None

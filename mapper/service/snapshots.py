@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mapper.service.limits import ServiceError
 
 log = logging.getLogger("mapper.service")
@@ -42,6 +44,7 @@ class MapView:
     frames_integrated: int
     keyframes: int
     last_update_stamp: float
+    stats: dict = field(default_factory=dict)  # the snapshot's ``stats()``
     published_at: float = field(default_factory=time.monotonic)
 
 
@@ -71,6 +74,7 @@ def _write_meta(path: Path, meta: dict) -> None:
 
 
 _STOP = object()
+_ORIGIN = np.zeros((1, 3))
 
 
 class MapStore:
@@ -92,9 +96,9 @@ class MapStore:
         self._factory = pipeline_factory
         self._pipeline = pipeline_factory(occupancy_map)
         c = counters or {}
-        self._frames_base = int(c.get("frames_integrated", 0))
         self._keyframes = int(c.get("keyframes", 0))
         self._keyframe_ids: set[int] = set()
+        self.warm_distance = True
         self._last_stamp = float(c.get("last_update_stamp", 0.0))
         self._epoch = 0
         self.snapshot_path = Path(snapshot_path) if snapshot_path else None
@@ -190,13 +194,31 @@ class MapStore:
 
     def _make_view(self) -> MapView:
         live = self._pipeline.map
+        version = int(live.version)
+        if int(live.stats().get("blocks", 1)) == 0:
+            # an empty map: a fresh empty map answers every query the same way (and Open3D
+            # cannot clone an empty hash map)
+            snap = type(live)(live.config)
+        else:
+            snap = live.snapshot()
+        # Build the snapshot's lazy caches (voxel states, the distance index) here, on the
+        # writer thread, so that no reader pays for them on its first query.
+        stats = dict(snap.stats())
+        occ = snap.occupied_points()
+        if len(occ):
+            half = 0.5 * float(snap.config.resolution)
+            stats["bounds_min"] = (occ.min(axis=0) - half).tolist()
+            stats["bounds_max"] = (occ.max(axis=0) + half).tolist()
+        if self.warm_distance:
+            snap.distance(_ORIGIN, max_distance=1.0)
         return MapView(
-            map=live.snapshot(),
-            version=int(live.version),
+            map=snap,
+            version=version,
             epoch=self._epoch,
-            frames_integrated=self._frames_base + int(self._pipeline.frames_integrated),
+            frames_integrated=int(stats.get("frames", 0)),
             keyframes=max(self._keyframes, len(self._keyframe_ids)),
             last_update_stamp=self._last_stamp,
+            stats=stats,
         )
 
     def _publish(self) -> None:
@@ -216,7 +238,6 @@ class MapStore:
         """Writer-thread only: start a new pipeline on ``occupancy_map`` (load)."""
         self._pipeline = self._factory(occupancy_map)
         c = counters or {}
-        self._frames_base = int(c.get("frames_integrated", 0))
         self._keyframes = int(c.get("keyframes", 0))
         self._keyframe_ids = set()
         self._last_stamp = float(c.get("last_update_stamp", 0.0))

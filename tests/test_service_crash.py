@@ -1,0 +1,71 @@
+"""Crash safety: ``kill -9`` of ``mapper serve`` during ingest, restart from its periodic
+snapshot: the map comes back with a loss of at most the snapshot interval."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+from service_helpers import free_port, imu_at, pose, serve_subprocess, wait_serving, wall_cloud
+
+INTERVAL = 1.0  # s between snapshots
+SAVE_SLACK = 0.5  # s: a snapshot started before the kill may still be writing
+
+
+def test_kill_9_during_ingest_loses_at_most_the_interval(tmp_path):
+    port = free_port()
+    proc = serve_subprocess(
+        ["--map-dir", str(tmp_path), "--snapshot-interval", str(INTERVAL)], port, tmp_path
+    )
+    ack_times: list[float] = []
+    try:
+        c = wait_serving(port, proc)
+
+        def frames():
+            yield imu_at(0.0)
+            for i in range(10_000):
+                # one wall per frame at a distinct x, so each frame is identifiable in the map
+                yield (0.1 * i, wall_cloud(x=2.0 + 0.2 * (i % 40), half=0.3), pose(0, 0, -i * 0.2))
+                time.sleep(0.05)
+
+        t0 = time.monotonic()
+        for a in c.ingest(frames()):
+            if a.seq == 0:
+                continue
+            assert a.status == "integrated", a.error
+            ack_times.append(time.monotonic())
+            if time.monotonic() - t0 > 3.5 * INTERVAL:
+                proc.send_signal(signal.SIGKILL)
+                t_kill = time.monotonic()
+                break
+        c.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    snap = tmp_path / "snapshot.map"
+    assert snap.exists()
+    acked = np.array(ack_times)
+    must_have = int((acked <= t_kill - INTERVAL - SAVE_SLACK).sum())
+
+    port = free_port()
+    proc = serve_subprocess(
+        ["--map-dir", str(tmp_path / "again"), "--map", str(snap)], port, tmp_path
+    )
+    try:
+        c = wait_serving(port, proc)
+        restored = c.stats()["frames_integrated"]
+        assert must_have <= restored <= len(acked), (must_have, restored, len(acked))
+        assert len(acked) - restored <= int(np.sum(acked > t_kill - INTERVAL - SAVE_SLACK))
+        # the restored frames are really in the map: each one's wall is occupied
+        centres = np.array(
+            [[2.0 + 0.2 * (i % 40), 0.0, -i * 0.2] for i in range(restored)], dtype=float
+        )
+        states, _ = c.occupancy(centres)
+        assert (states == 1).all()
+        c.close()
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=60)
