@@ -903,3 +903,44 @@ def test_inspect_check_and_errors(tmp_path, capsys):
     assert main(["inspect", str(tmp_path / "none.bag")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("mapper: error:") and "none.bag" in err
+
+
+# ----------------------------------------------------------------------------------------
+# ROS 2
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_ros2_roundtrip(tmp_path, storage):
+    rig = small_rig()
+    path = tmp_path / f"dive_{storage}"
+    rng = np.random.default_rng(2)
+    pair = SonarPair(ping(rig.horizontal, 0.2, rng), ping(rig.vertical, 0.25, rng))
+    with DiveLogWriter(path, rig, ros2_storage=storage) as w:
+        w.write_pair(pair)
+        w.write_imu(ImuSample(0.1, np.array([0.1, 0.2, 0.3]), np.array([0, 0, 9.8]), None))
+        w.write_dvl(DvlSample(0.15, np.array([0.3, 0.0, -0.1]), True, 2.5))
+        w.write_scene({"name": "bop"})
+    assert path.is_dir() and (path / "metadata.yaml").exists()
+    with DiveLog.open(path, rig) as log:
+        (got,) = list(log.pairs())
+        nav = list(log.nav())
+        assert log.scene() == {"name": "bop"}
+        summary = log.summary()
+    np.testing.assert_array_equal(got.horizontal.intensities, pair.horizontal.intensities)
+    np.testing.assert_array_equal(got.vertical.intensities, pair.vertical.intensities)
+    assert got.vertical.stamp == 0.25
+    np.testing.assert_array_equal(nav[0].angular_velocity, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(nav[1].velocity, [0.3, 0.0, -0.1])
+    assert summary.format == "ROS 2" and summary.n_pairs_estimate == 1
+    # the storage file itself also opens (its directory is the bag)
+    (inner,) = [p for p in path.iterdir() if p.suffix in (".mcap", ".db3")]
+    with DiveLog.open(inner, rig) as log:
+        assert len(list(log.pairs())) == 1
+    with pytest.raises(LogError, match="exists"):
+        DiveLogWriter(path, rig)
+    DiveLogWriter(path, rig, overwrite=True).close()
+
+
+def test_writer_path_suffix(tmp_path):
+    with pytest.raises(LogArgumentError, match="path"):
+        DiveLogWriter(tmp_path / "dive.bg", small_rig())

@@ -52,8 +52,11 @@ def make_time(typestore, ns: int):
 
 
 def make_header(typestore, ns: int, frame_id: str = "", seq: int = 0):
+    """A ``std_msgs/Header``; ``seq`` only where the type has it (ROS 1)."""
     Header = typestore.types["std_msgs/msg/Header"]
-    return Header(seq=seq, stamp=make_time(typestore, ns), frame_id=frame_id)
+    if "seq" in Header.__dataclass_fields__:
+        return Header(seq=seq, stamp=make_time(typestore, ns), frame_id=frame_id)
+    return Header(stamp=make_time(typestore, ns), frame_id=frame_id)
 
 
 def encode_image(img: np.ndarray, fmt: str, jpeg_quality: int = 80) -> np.ndarray:

@@ -223,7 +223,7 @@ class DiveLog:
             bag_path = path.parent
         kind = "ROS 2 bag" if _is_ros2(path) else "ROS 1 bag"
         try:
-            reader = AnyReader([bag_path], default_typestore=schema.typestore())
+            reader = AnyReader([bag_path], default_typestore=schema.typestore(_is_ros2(path)))
             reader.open()
         except Exception as e:  # noqa: BLE001 - any failure here means an unreadable file
             raise LogError(

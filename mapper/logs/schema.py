@@ -87,10 +87,12 @@ measurement: no ROV moves at 30 m/s."""
 MBAR_TO_PA = 100.0
 
 
-@lru_cache(maxsize=1)
-def typestore() -> Typestore:
-    """ROS 1 Noetic types plus the Oculus, RTI DVL and Bar30 messages (cached, read-only)."""
-    store = get_typestore(Stores.ROS1_NOETIC)
+@lru_cache(maxsize=2)
+def typestore(ros2: bool = False) -> Typestore:
+    """ROS 1 Noetic (or, with ``ros2``, ROS 2 Humble) types plus the Oculus, RTI DVL and
+    Bar30 messages (cached, read-only). The same ``.msg`` text serves both: in ROS 2,
+    ``Header`` resolves to the ``std_msgs/msg/Header`` without ``seq``."""
+    store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
     types: dict = {}
     for name, text in MSG_DEFINITIONS.items():
         types.update(get_types_from_msg(text, name))

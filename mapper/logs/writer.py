@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
 
 import numpy as np
 from rosbags.rosbag1 import Writer, WriterError
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.rosbag2 import WriterError as WriterError2
 
 from mapper.logs import schema
 from mapper.logs.codec import (
@@ -59,7 +63,10 @@ class DiveLogWriter:
     float64 navigation fields. Logged bearings are int16 centidegrees, so bearings come
     back rounded to 0.005 deg, and stamps to 1 ns (see :mod:`mapper.logs.codec`).
 
-    ``overwrite=True`` replaces an existing file; otherwise an existing path is an error.
+    The format follows the path: ``*.bag`` is a ROS 1 bag; a path without a suffix is a
+    ROS 2 bag directory (``ros2_storage`` ``"mcap"`` or ``"sqlite3"``, CDR serialisation,
+    definitions embedded), which :class:`~mapper.logs.reader.DiveLog` reads the same way.
+    ``overwrite=True`` replaces an existing log; otherwise an existing path is an error.
     """
 
     def __init__(
@@ -71,6 +78,7 @@ class DiveLogWriter:
         topics: Topics | None = None,
         overwrite: bool = False,
         jpeg_quality: int = 80,
+        ros2_storage: str = "mcap",
     ) -> None:
         if compression not in ("png", "jpeg"):
             raise LogArgumentError(f"compression: must be 'png' or 'jpeg' (got {compression!r})")
@@ -79,7 +87,20 @@ class DiveLogWriter:
         self.compression = compression
         self.jpeg_quality = int(jpeg_quality)
         self.topics = topics or Topics.from_rig(rig)
-        self._ts = schema.typestore()
+        if self.path.suffix == ".bag":
+            self.ros2 = False
+        elif self.path.suffix == "":
+            self.ros2 = True
+            if ros2_storage not in ("mcap", "sqlite3"):
+                raise LogArgumentError(
+                    f"ros2_storage: must be 'mcap' or 'sqlite3' (got {ros2_storage!r})"
+                )
+        else:
+            raise LogArgumentError(
+                f"path: {self.path.name!r}: name a ROS 1 bag '*.bag', or a ROS 2 bag directory "
+                "without a suffix"
+            )
+        self._ts = schema.typestore(ros2=self.ros2)
         self._conns: dict[str, object] = {}
         self._ping_ids = {"horizontal": 0, "vertical": 0}
         self._scene: str | None = None
@@ -90,13 +111,22 @@ class DiveLogWriter:
             if not overwrite:
                 raise LogError(f"{self.path}: exists already; remove it or pass overwrite=True")
             if self.path.is_dir():
-                raise LogError(f"{self.path}: is a directory, not a bag file")
-            self.path.unlink()
+                if not (self.path / "metadata.yaml").exists():
+                    raise LogError(
+                        f"{self.path}: is a directory but not a ROS 2 bag; not removing it"
+                    )
+                shutil.rmtree(self.path)
+            else:
+                self.path.unlink()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = Writer(self.path)
         try:
+            if self.ros2:
+                plugin = StoragePlugin.MCAP if ros2_storage == "mcap" else StoragePlugin.SQLITE3
+                self._writer = Writer2(self.path, version=9, storage_plugin=plugin)
+            else:
+                self._writer = Writer(self.path)
             self._writer.open()
-        except (WriterError, OSError) as e:
+        except (WriterError, WriterError2, OSError) as e:
             raise LogError(f"{self.path}: cannot create the bag ({e})") from None
         self._open = True
 
@@ -128,9 +158,12 @@ class DiveLogWriter:
     def _connection(self, topic: str, msgtype: str, latching: int | None = None):
         conn = self._conns.get(topic)
         if conn is None:
-            conn = self._writer.add_connection(
-                topic, msgtype, typestore=self._ts, callerid="/mapper", latching=latching
-            )
+            if self.ros2:
+                conn = self._writer.add_connection(topic, msgtype, typestore=self._ts)
+            else:
+                conn = self._writer.add_connection(
+                    topic, msgtype, typestore=self._ts, callerid="/mapper", latching=latching
+                )
             self._conns[topic] = conn
         return conn
 
@@ -140,7 +173,10 @@ class DiveLogWriter:
         sees each topic in the order it was written even if its stamps go back."""
         if not self._open:
             raise LogError(f"{self.path}: the writer is closed")
-        data = self._ts.serialize_ros1(msg, conn.msgtype)
+        if self.ros2:
+            data = self._ts.serialize_cdr(msg, conn.msgtype)
+        else:
+            data = self._ts.serialize_ros1(msg, conn.msgtype)
         bag_ns = max(ns, self._last_ns.get(conn.topic, 0))
         self._last_ns[conn.topic] = bag_ns
         self._writer.write(conn, bag_ns, data)
