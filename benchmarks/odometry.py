@@ -1,0 +1,250 @@
+"""Odometry benchmark: dead reckoning vs the iSAM2 pose graph on a simulated pier dive, and
+iSAM2 update time with 1000 keyframes.
+
+    python benchmarks/odometry.py --json benchmarks/results/odometry.json
+
+Writes ``{"ate_dr_m", "ate_graph_m", "depth_rmse_m", "isam2_update_ms_median", "keyframes",
+...}`` and a markdown table beside it (``.md``), plus the TUM trajectories and per-keyframe
+covariances. Sonar clouds are ground-truth clouds: rays over the overlap cone of the sonar
+pair cast into the simulated scene from the true sonar pose, with range noise, expressed in
+the body frame (the stand-in for fused clouds until fusion is wired in).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from mapper.eval.trajectory import evaluate, write_tum  # noqa: E402
+from mapper.odometry import NavConfig, Navigator  # noqa: E402
+from mapper.rig import default_rig  # noqa: E402
+from mapper.transforms import invert  # noqa: E402
+
+
+def make_dive(duration_s: float, seed: int, rig):
+    """(rig, imu, dvl, depth, trajectory, scene) of a pier-field dive."""
+    try:
+        from mapper.sim.dive import simulate_dive
+
+        d = simulate_dive("pier", duration_s=duration_s, seed=seed)
+        return d.rig, d.imu, d.dvl, d.depth, d.trajectory, d.scene
+    except ImportError:
+        from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
+        from mapper.sim.scenes import make_scene
+        from mapper.sim.trajectories import make_trajectory
+
+        scene = make_scene("pier", floor=True)
+        traj = make_trajectory("pier", scene, duration_s)
+        rng = np.random.default_rng(seed)
+        imu = simulate_imu(traj, rig, rng)
+        dvl = simulate_dvl(traj, rig, rng)
+        depth = simulate_depth(traj, rig, rng)
+        return rig, imu, dvl, depth, traj, scene
+
+
+def overlap_cloud(scene, T_map_body, rig, rng, n_az=48, n_el=48, noise_m=0.02):
+    """Surface points seen in the sonar pair's overlap cone, body frame (N, 3)."""
+    half_az = rig.vertical.vertical_aperture_rad / 2  # the vertical sonar's fan width
+    half_el = rig.horizontal.vertical_aperture_rad / 2
+    az, el = np.meshgrid(np.linspace(-half_az, half_az, n_az), np.linspace(-half_el, half_el, n_el))
+    az, el = az.ravel(), el.ravel()
+    d_s = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    T_ms = T_map_body @ rig.T_body_horizontal
+    d_m = d_s @ T_ms[:3, :3].T
+    o_m = np.broadcast_to(T_ms[:3, 3], d_m.shape)
+    t, _, ids = scene.intersect(np.ascontiguousarray(o_m), d_m)
+    ok = (ids >= 0) & (t <= rig.horizontal.range_m) & (t >= 0.5)
+    r = t[ok] + rng.normal(0.0, noise_m, ok.sum())
+    p_s = d_s[ok] * r[:, None]
+    return p_s @ rig.T_body_horizontal[:3, :3].T + rig.T_body_horizontal[:3, 3]
+
+
+def run_dive(args, config: NavConfig) -> dict:
+    rig = default_rig()
+    if args.pitch_deg is not None:
+        rig = rig.with_pitch(math.radians(args.pitch_deg))
+    rig, imu, dvl, depth, traj, scene = make_dive(args.duration, args.seed, rig)
+    if args.pitch_deg is not None:
+        rig = rig.with_pitch(math.radians(args.pitch_deg))
+    nav = sorted(imu + dvl + depth, key=lambda s: s.stamp)
+    off = rig.nav_time_offset_s
+    frame_t = np.arange(0.0, traj.duration, 1.0 / args.sonar_hz)
+    T_true = traj.pose(frame_t)
+    rng = np.random.default_rng(args.seed + 1)
+    navigator = Navigator(rig, config)
+    placements, i = [], 0
+    t0 = time.perf_counter()
+    t_cloud = 0.0
+    for k, t in enumerate(frame_t):
+        while i < len(nav) and nav[i].stamp + off <= t:
+            navigator.add_nav(nav[i])
+            i += 1
+        c0 = time.perf_counter()
+        cloud = overlap_cloud(scene, T_true[k], rig, rng) if config.icp else None
+        t_cloud += time.perf_counter() - c0
+        placements.append(navigator.add_frame(float(t), cloud))
+    navigator.finish()
+    wall = time.perf_counter() - t0 - t_cloud
+    # Frame poses from the final graph, dead reckoning at the same stamps.
+    kf = {k: T for k, _, T in navigator.keyframes()}
+    T_graph = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in placements])
+    dr_t, dr_T = navigator.dead_reckoning()
+    idx = np.searchsorted(dr_t, frame_t)
+    idx = np.clip(idx, 0, len(dr_t) - 1)
+    T_dr = dr_T[idx]
+    e_dr = evaluate(frame_t, T_dr, frame_t, T_true)
+    e_g = evaluate(frame_t, T_graph, frame_t, T_true)
+    kf_t = np.array([s for _, s, _ in navigator.keyframes()])
+    kf_T = np.stack([T for _, _, T in navigator.keyframes()])
+    out = Path(args.json).with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_tum(f"{out}_graph.tum", frame_t, T_graph)
+    write_tum(f"{out}_dr.tum", frame_t, T_dr)
+    write_tum(f"{out}_gt.tum", frame_t, T_true)
+    covs = np.stack([navigator.keyframe_covariance(k) for k in range(len(kf_t))])
+    np.savez(f"{out}_keyframes.npz", stamps=kf_t, poses=kf_T, covariances=covs)
+    s = navigator.stats
+    return {
+        "ate_dr_m": e_dr.ate_rmse_m,
+        "ate_graph_m": e_g.ate_rmse_m,
+        "ate_ratio": e_g.ate_rmse_m / e_dr.ate_rmse_m,
+        "depth_rmse_m": e_g.depth_rmse_m,
+        "depth_rmse_dr_m": e_dr.depth_rmse_m,
+        "rpe_dr_trans_m": e_dr.rpe_trans_rmse_m,
+        "rpe_graph_trans_m": e_g.rpe_trans_rmse_m,
+        "rpe_dr_rot_deg": e_dr.rpe_rot_rmse_deg,
+        "rpe_graph_rot_deg": e_g.rpe_rot_rmse_deg,
+        "keyframes": int(s["keyframes"]),
+        "icp_factors": int(s["icp_factors"]),
+        "icp_rejected": int(s["icp_rejected"]),
+        "loop_closures": int(s["loop_closures"]),
+        "loop_rejected": int(s["loop_rejected"]),
+        "dvl_dropouts": int(s["dvl_dropouts"]),
+        "dive_isam2_ms_median": float(s["isam2_ms_median"]),
+        "navigator_s_per_dive_s": wall / traj.duration,
+        "duration_s": float(traj.duration),
+        "frames": len(frame_t),
+    }
+
+
+def run_scaling(n_keyframes: int, seed: int) -> dict:
+    """iSAM2 update time as keyframes 1..n are added to a lawnmower-with-revisits graph with
+    odometry, depth, attitude, sequential-ICP-like and loop-closure factors (one loop closure
+    per ``NavConfig.loop_min_interval`` keyframes, as the Navigator gates them)."""
+    import gtsam
+
+    from mapper.odometry.factors import robust
+    from mapper.odometry.graph import PoseGraph
+
+    rng = np.random.default_rng(seed)
+    cfg = NavConfig()
+    g = PoseGraph(cfg)
+    # a lap of 50 keyframes around a 10 m x 10 m square, repeated: loop closures each lap
+    lap = 50
+    loop_every = max(1, cfg.loop_min_interval)
+    poses = []
+    for k in range(n_keyframes):
+        a = 2 * np.pi * (k % lap) / lap
+        T = np.eye(4)
+        T[:3, :3] = gtsam.Rot3.Yaw(a + np.pi / 2).matrix()
+        T[:3, 3] = [8 * np.cos(a), 8 * np.sin(a), -2.0 - 0.01 * (k // lap)]
+        poses.append(T)
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.003, 0.003, 0.01, 0.03, 0.03, 0.03]))
+    icp = robust(
+        gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 0.01, 0.1, 0.1, 0.1])),
+        "huber",
+        1.345,
+    )
+
+    def noisy(T, s):
+        return T @ gtsam.Pose3.Expmap(rng.normal(0, s, 6)).matrix()
+
+    T_est = poses[0]
+    for k in range(n_keyframes):
+        if k == 0:
+            g.add_keyframe(poses[0])
+            g.add_prior(0, poses[0], np.array([1e-3] * 6))
+        else:
+            rel = noisy(invert(poses[k - 1]) @ poses[k], 0.005)
+            T_est = g.pose(k - 1) @ rel
+            g.add_keyframe(T_est)
+            g.add_between(k - 1, k, rel, odo)
+            for j in range(max(0, k - 3), k - 1):
+                g.add_between(j, k, noisy(invert(poses[j]) @ poses[k], 0.003), icp)
+            if k >= lap and k % loop_every == 0:
+                g.add_between(k - lap, k, noisy(invert(poses[k - lap]) @ poses[k], 0.003), icp)
+        g.add_depth(k, -poses[k][2, 3] + rng.normal(0, 0.02), 0.02)
+        g.add_attitude(k, poses[k][:3, :3].T @ np.array([0, 0, 1.0]), 0.01)
+        g.update()
+    ms = np.asarray(g.update_ms)
+    return {
+        "isam2_update_ms_median": float(np.median(ms)),
+        "isam2_update_ms_median_last100": float(np.median(ms[-100:])),
+        "isam2_update_ms_p95": float(np.percentile(ms, 95)),
+        "scaling_keyframes": n_keyframes,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", default="benchmarks/results/odometry.json")
+    ap.add_argument("--duration", type=float, default=300.0, help="dive length (s)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sonar-hz", type=float, default=5.0)
+    ap.add_argument("--pitch-deg", type=float, default=None, help="sonar pair pitch override")
+    ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
+    ap.add_argument("--between", default="dead_reckoning")
+    ap.add_argument("--no-icp", action="store_true")
+    args = ap.parse_args(argv)
+    config = NavConfig(between=args.between, icp=not args.no_icp, loop_closures=not args.no_icp)
+    res = run_dive(args, config)
+    res.update(run_scaling(args.keyframes, args.seed))
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    rows = [
+        ("ATE RMSE, dead reckoning (m)", res["ate_dr_m"], ""),
+        ("ATE RMSE, pose graph (m)", res["ate_graph_m"], "<= 50 % of DR"),
+        ("ATE ratio graph / DR", res["ate_ratio"], "<= 0.5"),
+        ("Depth RMSE, graph (m)", res["depth_rmse_m"], "<= 0.05"),
+        (
+            "RPE trans per frame, DR / graph (m)",
+            f"{res['rpe_dr_trans_m']:.4f} / {res['rpe_graph_trans_m']:.4f}",
+            "",
+        ),
+        ("Keyframes (dive)", res["keyframes"], ""),
+        ("ICP factors / rejected", f"{res['icp_factors']} / {res['icp_rejected']}", ""),
+        ("Loop closures / rejected", f"{res['loop_closures']} / {res['loop_rejected']}", ""),
+        (
+            f"Median iSAM2 update, {res['scaling_keyframes']} keyframes (ms)",
+            res["isam2_update_ms_median"],
+            "<= 10",
+        ),
+        ("Median iSAM2 update, last 100 keyframes (ms)", res["isam2_update_ms_median_last100"], ""),
+        ("Navigator CPU s per dive s", res["navigator_s_per_dive_s"], "< 0.2 (5x real time)"),
+    ]
+    md = ["| metric | value | target |", "|---|---|---|"]
+    for name, v, tgt in rows:
+        md.append(
+            f"| {name} | {v:.4f} | {tgt} |" if isinstance(v, float) else f"| {name} | {v} | {tgt} |"
+        )
+    cmd = "python benchmarks/odometry.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    md.append("")
+    md.append(
+        f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}. `{cmd}`"
+    )
+    path.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""The 6-DOF iSAM2 pose graph over keyframes (GTSAM 4.3).
+
+Keys: ``X(k)`` Pose3 ``T_map_body`` of keyframe k; in IMU-preintegration mode also ``V(k)``
+(map-frame velocity, m/s) and ``B(k)`` (``imuBias.ConstantBias``). Factors are queued with
+the ``add_*`` methods and handed to iSAM2 by :meth:`update`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from mapper.odometry import factors
+from mapper.odometry.config import NavConfig, NavError
+
+
+def diag_noise(sigmas: np.ndarray) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
+
+
+class PoseGraph:
+    """iSAM2 over keyframe poses; all poses are 4x4 ``T_map_body`` numpy arrays."""
+
+    def __init__(self, config: NavConfig) -> None:
+        self.config = config
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(config.isam2_relinearize_threshold)
+        p.relinearizeSkip = int(max(1, config.isam2_relinearize_skip))
+        self.isam = gtsam.ISAM2(p)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self.n = 0
+        self._poses = np.zeros((0, 4, 4))
+        self.update_ms: list[float] = []
+        self.estimate = gtsam.Values()
+        self.with_nav_state = False
+
+    # ------------------------------------------------------------------ building
+    def add_keyframe(
+        self,
+        T_init: np.ndarray,
+        *,
+        v_init: np.ndarray | None = None,
+        bias_init: gtsam.imuBias.ConstantBias | None = None,
+    ) -> int:
+        """A new pose variable (initial guess ``T_init``); returns its keyframe id."""
+        k = self.n
+        self._values.insert(X(k), gtsam.Pose3(np.asarray(T_init, dtype=np.float64)))
+        if v_init is not None:
+            self.with_nav_state = True
+            self._values.insert(V(k), np.asarray(v_init, dtype=np.float64))
+            self._values.insert(B(k), bias_init or gtsam.imuBias.ConstantBias())
+        self.n += 1
+        return k
+
+    def _check(self, *ks: int) -> None:
+        for k in ks:
+            if not 0 <= k < self.n:
+                raise NavError(f"keyframe_id: {k} is not a keyframe (0..{self.n - 1})")
+
+    def add_prior(self, k: int, T: np.ndarray, sigmas: np.ndarray) -> None:
+        self._check(k)
+        self._graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T), diag_noise(sigmas)))
+
+    def add_nav_priors(
+        self, k: int, v: np.ndarray, v_sigma: float, bias_sigmas: np.ndarray
+    ) -> None:
+        self._graph.add(
+            gtsam.PriorFactorVector(
+                V(k), np.asarray(v, float), gtsam.noiseModel.Isotropic.Sigma(3, v_sigma)
+            )
+        )
+        self._graph.add(
+            gtsam.PriorFactorConstantBias(
+                B(k), gtsam.imuBias.ConstantBias(), diag_noise(bias_sigmas)
+            )
+        )
+
+    def add_between(self, i: int, j: int, T_ij: np.ndarray, noise: gtsam.noiseModel.Base) -> None:
+        """Relative pose ``T_i_j = T_map_i^-1 T_map_j`` (odometry, ICP or a loop closure)."""
+        self._check(i, j)
+        self._graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_ij), noise))
+
+    def add_depth(self, k: int, depth_m: float, sigma_m: float) -> None:
+        """Depth (m, positive down) of keyframe k's body origin."""
+        self._check(k)
+        self._graph.add(factors.depth_factor(X(k), depth_m, sigma_m))
+
+    def add_attitude(self, k: int, up_body: np.ndarray, sigma_rad: float) -> None:
+        self._check(k)
+        self._graph.add(factors.attitude_factor(X(k), up_body, sigma_rad))
+
+    def add_imu(self, i: int, j: int, pim: gtsam.PreintegratedCombinedMeasurements) -> None:
+        self._check(i, j)
+        self._graph.add(gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), pim))
+
+    def add_dvl(self, k: int, v_body: np.ndarray, sigma_mps: float) -> None:
+        self._check(k)
+        self._graph.add(
+            factors.dvl_velocity_factor(
+                X(k), V(k), v_body, gtsam.noiseModel.Isotropic.Sigma(3, sigma_mps)
+            )
+        )
+
+    # ------------------------------------------------------------------ solving
+    def update(self, extra_iterations: int = 0) -> float:
+        """Hand the queued factors to iSAM2; returns the update time (ms, iSAM2 only)."""
+        t0 = time.perf_counter()
+        self.isam.update(self._graph, self._values)
+        for _ in range(extra_iterations):
+            self.isam.update()
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.update_ms.append(ms)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self.estimate = self.isam.calculateEstimate()
+        m = gtsam.utilities.extractPose3(self.estimate)
+        P = np.zeros((len(m), 4, 4))
+        P[:, :3, :3] = m[:, :9].reshape(-1, 3, 3)
+        P[:, :3, 3] = m[:, 9:]
+        P[:, 3, 3] = 1.0
+        self._poses = P
+        return ms
+
+    def poses(self) -> np.ndarray:
+        """(K, 4, 4) current estimates of every keyframe in the solved graph."""
+        return self._poses
+
+    def pose(self, k: int) -> np.ndarray:
+        self._check(k)
+        if k >= len(self._poses):
+            return self._values.atPose3(X(k)).matrix()
+        return self._poses[k]
+
+    def covariance(self, k: int) -> np.ndarray:
+        """6x6 marginal covariance of keyframe k in GTSAM's [rot, trans] body-frame order."""
+        self._check(k)
+        return np.array(self.isam.marginalCovariance(X(k)))
+
+    def velocity(self, k: int) -> np.ndarray:
+        return np.array(self.estimate.atVector(V(k)))
+
+    def bias(self, k: int) -> gtsam.imuBias.ConstantBias:
+        return self.estimate.atConstantBias(B(k))

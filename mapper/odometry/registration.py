@@ -1,0 +1,99 @@
+"""Sonar cloud registration with Open3D ICP (point-to-plane with a robust kernel, or
+point-to-point), with an information matrix in GTSAM's [rot, trans] tangent order."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from mapper._open3d import o3d
+from mapper.odometry.config import NavError
+
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class Registration:
+    """ICP result: ``T_target_source`` maps source-frame points into the target frame."""
+
+    T_target_source: np.ndarray
+    fitness: float  # fraction of source points with a correspondence
+    inlier_rmse: float  # m
+    n_correspondences: int
+    information: np.ndarray  # 6x6 on the right (source-frame) perturbation, [rot, trans]
+
+
+def prepare_cloud(points: np.ndarray, voxel_m: float, normal_radius_m: float | None = None):
+    """Voxel-downsampled Open3D cloud with normals from ``(N, 3) float64`` points (m)."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise NavError(f"cloud_body: expected shape (N, 3), got {pts.shape}")
+    pts = pts[np.isfinite(pts).all(axis=1)].astype(np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if voxel_m > 0 and len(pts):
+        pcd = pcd.voxel_down_sample(voxel_m)
+    if len(pcd.points) >= 3:
+        r = normal_radius_m if normal_radius_m is not None else max(3 * voxel_m, 0.1)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=r, max_nn=30))
+    return pcd
+
+
+def overlap(source, target, T_target_source: np.ndarray, max_dist_m: float) -> float:
+    """Fraction of source points within ``max_dist_m`` of the target after the transform."""
+    if len(source.points) == 0 or len(target.points) == 0:
+        return 0.0
+    return float(reg.evaluate_registration(source, target, max_dist_m, T_target_source).fitness)
+
+
+def _kernel(kind: str, k: float):
+    if kind == "huber":
+        return reg.HuberLoss(k)
+    if kind == "cauchy":
+        return reg.CauchyLoss(k)
+    return reg.L2Loss()
+
+
+def register(
+    source,
+    target,
+    T_init: np.ndarray,
+    *,
+    method: str = "point_to_plane",
+    max_correspondence_m: float = 0.5,
+    max_iterations: int = 40,
+    kernel: str = "huber",
+    kernel_k: float = 0.1,
+    coarse_factor: float = 0.0,
+    sigma_m: float = 0.1,
+) -> Registration:
+    """ICP of ``source`` onto ``target`` (Open3D clouds) from ``T_init`` (target <- source).
+
+    ``coarse_factor > 0`` runs a first pass with ``coarse_factor * max_correspondence_m``.
+    The information is ``(sum J^T J) / (N sigma_m^2)`` over the correspondences, i.e. as if the
+    cloud carried one independent point of noise ``sigma_m`` per geometric direction; it keeps
+    degenerate directions (a wall seen head-on) weak.
+    """
+    if method == "point_to_plane":
+        est = reg.TransformationEstimationPointToPlane(_kernel(kernel, kernel_k))
+    elif method == "point_to_point":
+        est = reg.TransformationEstimationPointToPoint(False)
+    else:
+        raise NavError(f"nav.icp_method: unknown {method!r}")
+    crit = reg.ICPConvergenceCriteria(max_iteration=int(max_iterations))
+    T = np.asarray(T_init, dtype=np.float64)
+    if coarse_factor > 0:
+        T = reg.registration_icp(
+            source, target, coarse_factor * max_correspondence_m, T, est, crit
+        ).transformation
+    res = reg.registration_icp(source, target, max_correspondence_m, T, est, crit)
+    T = np.array(res.transformation)
+    n = len(np.asarray(res.correspondence_set))
+    info_left = np.array(
+        reg.get_information_matrix_from_point_clouds(source, target, max_correspondence_m, T)
+    )
+    info_left = info_left / (max(n, 1) * sigma_m**2) + 1e-6 * np.eye(6)
+    Ad = gtsam.Pose3(T).AdjointMap()
+    info = Ad.T @ info_left @ Ad
+    return Registration(T, float(res.fitness), float(res.inlier_rmse), n, 0.5 * (info + info.T))

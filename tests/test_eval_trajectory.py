@@ -1,0 +1,82 @@
+"""Trajectory metrics: ATE with/without SE(3) alignment, RPE, depth RMSE, TUM files."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mapper.eval.trajectory import (
+    TrajectoryError,
+    associate,
+    ate,
+    depth_rmse,
+    evaluate,
+    read_tum,
+    rpe,
+    write_tum,
+)
+
+
+def _traj(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    P = np.tile(np.eye(4), (n, 1, 1))
+    t = np.linspace(0, 20, n)
+    P[:, :3, 3] = np.c_[3 * np.cos(t / 3), 2 * np.sin(t / 3), -2 + 0.1 * np.sin(t)]
+    P[:, :3, :3] = Rotation.from_rotvec(
+        np.c_[0.05 * np.sin(t), 0.02 * np.cos(t), t / 3]
+    ).as_matrix()
+    return t, P, rng
+
+
+def test_rigidly_moved_trajectory_has_zero_aligned_ate_and_known_unaligned_ate():
+    t, P, _ = _traj()
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", 0.4).as_matrix()
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    Q = T @ P
+    e, T_al = ate(Q, P, "se3")
+    assert e < 1e-9
+    np.testing.assert_allclose(T_al @ T, np.eye(4), atol=1e-9)
+    # a pure translation of 0.3 m: unaligned ATE is exactly 0.3
+    S = P.copy()
+    S[:, :3, 3] += [0.3, 0.0, 0.0]
+    assert ate(S, P, "none")[0] == pytest.approx(0.3)
+    assert depth_rmse(S, P) == pytest.approx(0.0)
+    S[:, 2, 3] += 0.04
+    assert depth_rmse(S, P) == pytest.approx(0.04)
+    # RPE is invariant to a global rigid motion
+    assert rpe(Q, P)[0] < 1e-9 and rpe(Q, P)[1] < 1e-6
+
+
+def test_ate_of_noisy_trajectory_matches_noise_level():
+    t, P, rng = _traj(2000)
+    Q = P.copy()
+    Q[:, :3, 3] += rng.normal(0, 0.05, (len(P), 3))
+    e = evaluate(t, Q, t, P)
+    assert e.ate_rmse_m == pytest.approx(0.05 * np.sqrt(3), rel=0.05)
+    assert e.n == 2000
+
+
+def test_association_by_nearest_stamp_within_tolerance():
+    ie, ig = associate(np.array([0.0, 1.005, 2.5]), np.array([0.0, 1.0, 2.0, 3.0]), max_dt=0.01)
+    assert list(ie) == [0, 1] and list(ig) == [0, 1]
+
+
+def test_tum_round_trip(tmp_path):
+    t, P, _ = _traj(50)
+    f = tmp_path / "x.tum"
+    write_tum(f, t, P)
+    rows = f.read_text().splitlines()
+    assert rows[0].startswith("#") and len(rows[1].split()) == 8
+    t2, P2 = read_tum(f)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+    np.testing.assert_allclose(P2, P, atol=1e-8)
+
+
+def test_bad_input_raises():
+    t, P, _ = _traj(10)
+    with pytest.raises(TrajectoryError, match="poses_est"):
+        evaluate(t, P[:, :3], t, P)
+    with pytest.raises(TrajectoryError, match="increasing"):
+        evaluate(t[::-1], P, t, P)
+    with pytest.raises(TrajectoryError, match="align"):
+        ate(P, P, "sim3x")
