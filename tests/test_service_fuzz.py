@@ -101,7 +101,7 @@ def message_strategy(descriptor, depth: int = 0) -> st.SearchStrategy:
 
 
 def _repeated(field) -> bool:
-    return getattr(field, "is_repeated", None) or field.label == F.LABEL_REPEATED
+    return bool(field.is_repeated)
 
 
 def _lookup(descriptor):

@@ -331,10 +331,13 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             raise RequestError(
                 "directions.xyz", f"{len(dirs)} directions for {len(origins)} origins"
             )
-        norms = np.linalg.norm(dirs, axis=1)
-        if len(dirs) and not (norms > 1e-12).all():
+        with np.errstate(over="ignore"):
+            norms = np.linalg.norm(dirs, axis=1)
+        bad = ~((norms > 1e-12) & np.isfinite(norms))
+        if bad.any():
             raise RequestError(
-                "directions.xyz", f"zero-length direction at ray {int(np.argmin(norms))}"
+                "directions.xyz",
+                f"zero-length or overflowing direction at ray {int(np.flatnonzero(bad)[0])}",
             )
         max_range = convert.finite_scalar(request.max_range, "max_range", positive=True)
         if max_range > self.limits.max_ray_range_m:
