@@ -135,8 +135,9 @@ def test_roundtrip_images_bit_exact(tmp_path):
 
 
 def test_columns_flipped_on_disk_and_back(tmp_path):
-    # Oculus bearings are positive to starboard: on disk the logged bearings increase along
-    # the columns, so column 0 is the port-most REP 103 beam... of the flipped image.
+    # Oculus bearings are positive to starboard and increase along the columns on disk, so
+    # column 0 on disk is the port-most beam (logged -65 deg), which is the last column of
+    # the REP 103 image (bearings increase to port).
     rig = small_rig()
     path = tmp_path / "flip.bag"
     written = write_basic_log(path, rig, n=1)
@@ -145,10 +146,9 @@ def test_columns_flipped_on_disk_and_back(tmp_path):
         conn = next(c for c in r.connections if c.topic == rig.horizontal.topic)
         _, _, raw = next(r.messages(connections=[conn]))
     msg = ts.deserialize_ros1(raw, conn.msgtype)
+    assert rig.horizontal.bearing_sign == -1
     assert (np.diff(msg.bearings.astype(int)) > 0).all()
-    assert msg.bearings[0] == round(
-        math.degrees(-rig.horizontal.bearing_sign * -1.1344640137963142) * 100
-    )
+    assert msg.bearings[0] == -6500 and msg.bearings[-1] == 6500
     from mapper.logs.codec import decode_image
 
     on_disk = decode_image(msg.ping.data)

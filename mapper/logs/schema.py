@@ -14,8 +14,12 @@ Units as the drivers publish them:
   ``range_resolution * (1 + i)`` m; ``ping`` is an 8-bit single-channel JPEG or PNG image,
   width = beams, height = range bins.
 - ``rti_dvl/DVL``: ``velocity`` m/s in the DVL frame, ``altitude`` m, ``temperature`` deg C,
-  ``time`` the device clock (s). The RTI driver divides the PRTI01 sentence's mm/s by 1000;
-  a lost bottom lock is recorded with the sentinel ``-99.999`` m/s (PRTI01's -99999 mm/s).
+  ``time`` the device clock (s). The public RTI driver divides the PRTI01/PRTI03 sentence's
+  mm/s by 1000 and passes the values through, with no validity flag. Our choice for a lost
+  bottom lock: the writer records every component as ``-99.999`` m/s (a -99999 mm/s "bad
+  value"; that Rowe uses exactly this number is *not verified* against its manual). The
+  reader treats any component with magnitude >= 30 m/s (so also the int16 sentinel
+  -32.768 m/s other DVLs emit) or an altitude <= 0 as lost lock; NaN/inf is an error.
 - ``bar30_depth/Depth``: ``pressure_abs`` and ``pressure_diff`` in mbar (hPa), as the
   BlueROV2 driver copies them from MAVLink ``SCALED_PRESSURE2.press_abs/press_diff``;
   ``depth`` m; ``temperature`` deg C; ``time`` s since autopilot boot.
