@@ -1,0 +1,224 @@
+"""Typed configuration, states, inputs and per-frame statistics of the voxel occupancy map.
+
+The log-odds defaults are OctoMap's (hit 0.7, miss 0.4, clamp 0.12 / 0.97, occupied
+threshold 0.5). Units are SI: metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from mapper.errors import MapperError
+
+UNKNOWN, FREE, OCCUPIED = -1, 0, 1
+"""Voxel states returned as int8 by the queries."""
+
+
+class MapError(MapperError, ValueError):
+    """A bad argument to the occupancy map, a refused query or a bad map file."""
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Occupancy map settings.
+
+    ``resolution`` is the voxel edge (m): 0.10 for the field, 0.05 for tank scenes.
+    ``max_range`` (m) caps generic point-cloud insertion when the caller passes none.
+    ``carve_margin`` (m) is how far in front of a beam's first return free space stops;
+    ``None`` means one voxel. ``max_box_voxels`` bounds dense box queries.
+    """
+
+    resolution: float = 0.10
+    prob_hit: float = 0.7
+    prob_miss: float = 0.4
+    clamp_min: float = 0.12
+    clamp_max: float = 0.97
+    occupied_threshold: float = 0.5
+    max_range: float = 10.0
+    carve_margin: float | None = None
+    max_box_voxels: int = 2_000_000
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise MapError(
+                f"resolution: must be a positive number of metres, got {self.resolution}"
+            )
+        for name in ("prob_hit", "prob_miss", "clamp_min", "clamp_max", "occupied_threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
+                raise MapError(f"{name}: must be a probability in (0, 1), got {v!r}")
+        if self.prob_hit <= 0.5:
+            raise MapError(f"prob_hit: must exceed 0.5 to mark hits occupied, got {self.prob_hit}")
+        if self.prob_miss >= 0.5:
+            raise MapError(
+                f"prob_miss: must be below 0.5 to mark misses free, got {self.prob_miss}"
+            )
+        if self.clamp_min >= self.clamp_max:
+            raise MapError(
+                f"clamp_min: must be below clamp_max ({self.clamp_min} >= {self.clamp_max})"
+            )
+        if not (np.isfinite(self.max_range) and self.max_range > 0):
+            raise MapError(f"max_range: must be a positive number of metres, got {self.max_range}")
+        if self.carve_margin is not None and not (
+            np.isfinite(self.carve_margin) and self.carve_margin >= 0
+        ):
+            raise MapError(f"carve_margin: must be >= 0 m or None, got {self.carve_margin}")
+        if not (isinstance(self.max_box_voxels, int) and self.max_box_voxels > 0):
+            raise MapError(f"max_box_voxels: must be a positive int, got {self.max_box_voxels!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MapConfig:
+        """Build from a mapping (e.g. a TOML table). Unknown keys raise :class:`MapError`."""
+        if not isinstance(d, dict):
+            raise MapError(f"map config: expected a table, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        for key in d:
+            if key not in known:
+                raise MapError(f"map config: unknown key {key!r}; known keys: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @property
+    def log_hit(self) -> float:
+        return _logit(self.prob_hit)
+
+    @property
+    def log_miss(self) -> float:
+        return _logit(self.prob_miss)
+
+    @property
+    def log_min(self) -> float:
+        return _logit(self.clamp_min)
+
+    @property
+    def log_max(self) -> float:
+        return _logit(self.clamp_max)
+
+    @property
+    def log_threshold(self) -> float:
+        return _logit(self.occupied_threshold)
+
+    @property
+    def margin(self) -> float:
+        """Carving margin in metres (one voxel unless configured)."""
+        return self.resolution if self.carve_margin is None else float(self.carve_margin)
+
+
+def _as_transform(T: np.ndarray, name: str) -> np.ndarray:
+    if not isinstance(T, np.ndarray) or T.shape != (4, 4):
+        raise MapError(f"{name}: expected a (4, 4) transform, got {getattr(T, 'shape', type(T))}")
+    if not np.issubdtype(T.dtype, np.floating):
+        raise MapError(f"{name}: dtype must be floating point, got {T.dtype}")
+    T = T.astype(np.float64)
+    if not np.isfinite(T).all():
+        raise MapError(f"{name}: contains NaN or inf")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise MapError(f"{name}: the rotation block is not a proper rotation")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise MapError(f"{name}: the last row must be [0, 0, 0, 1]")
+    return T
+
+
+@dataclass(frozen=True)
+class SonarFan:
+    """Free-space evidence of one sonar image.
+
+    ``T_body_sonar`` (4, 4) is the mount; ``bearings`` (n_beams,) rad, strictly increasing,
+    in the sonar frame (about its z axis); ``first_return`` (n_beams,) m is the range of
+    the first bright cell of each beam, ``+inf`` when the beam saw nothing up to
+    ``max_range``. ``vertical_aperture`` (rad) is the full out-of-plane aperture; the arc
+    of each dark cell, |elevation| <= aperture / 2, is free. ``min_range`` and
+    ``max_range`` (m) bound the image.
+    """
+
+    T_body_sonar: np.ndarray
+    bearings: np.ndarray
+    first_return: np.ndarray
+    vertical_aperture: float
+    min_range: float
+    max_range: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_body_sonar", _as_transform(self.T_body_sonar, "T_body_sonar"))
+        b = self.bearings
+        if not isinstance(b, np.ndarray) or b.ndim != 1 or b.size == 0:
+            raise MapError(
+                f"bearings: expected a non-empty 1-D array, got {getattr(b, 'shape', b)}"
+            )
+        if not np.issubdtype(b.dtype, np.floating) or not np.isfinite(b).all():
+            raise MapError("bearings: must be finite floating point radians")
+        if b.size > 1 and not (np.diff(b) > 0).all():
+            raise MapError("bearings: must be strictly increasing")
+        fr = self.first_return
+        if not isinstance(fr, np.ndarray) or fr.shape != b.shape:
+            raise MapError(
+                f"first_return: expected shape {b.shape} to match bearings, got "
+                f"{getattr(fr, 'shape', type(fr).__name__)}"
+            )
+        if not np.issubdtype(fr.dtype, np.floating) or np.isnan(fr).any() or (fr == -np.inf).any():
+            raise MapError("first_return: must be floating point metres, +inf for no return")
+        if not (0 < self.vertical_aperture < np.pi):
+            raise MapError(
+                f"vertical_aperture: must be in (0, pi) rad, got {self.vertical_aperture}"
+            )
+        if not (0 <= self.min_range < self.max_range and np.isfinite(self.max_range)):
+            raise MapError(
+                f"min_range/max_range: need 0 <= min_range < max_range < inf, got "
+                f"{self.min_range}, {self.max_range}"
+            )
+        object.__setattr__(self, "bearings", b.astype(np.float64))
+        object.__setattr__(self, "first_return", fr.astype(np.float64))
+
+    @classmethod
+    def from_image(
+        cls,
+        intensities: np.ndarray,
+        ranges: np.ndarray,
+        bearings: np.ndarray,
+        T_body_sonar: np.ndarray,
+        vertical_aperture: float,
+        threshold: float,
+    ) -> SonarFan:
+        """Fan of a polar image ``(n_ranges, n_beams)``: first range bin above ``threshold``."""
+        img = np.asarray(intensities)
+        if img.ndim != 2 or img.shape != (len(ranges), len(bearings)):
+            raise MapError(
+                f"intensities: expected shape ({len(ranges)}, {len(bearings)}), got {img.shape}"
+            )
+        bright = img > threshold
+        any_bright = bright.any(axis=0)
+        first = np.argmax(bright, axis=0)
+        fr = np.where(any_bright, np.asarray(ranges, float)[first], np.inf)
+        ranges = np.asarray(ranges, float)
+        return cls(
+            T_body_sonar=np.asarray(T_body_sonar, float),
+            bearings=np.asarray(bearings, float),
+            first_return=fr,
+            vertical_aperture=float(vertical_aperture),
+            min_range=float(ranges[0]),
+            max_range=float(ranges[-1]),
+        )
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """What one integration did: points in, non-finite points dropped, points beyond range,
+    voxels that received a hit and voxels that received a miss, and the wall time (s)."""
+
+    frame_id: int | None
+    points: int
+    dropped_nonfinite: int
+    beyond_range: int
+    occupied_updates: int
+    free_updates: int
+    seconds: float

@@ -1,0 +1,54 @@
+"""Per-frame contributions and re-placement.
+
+A frame is kept as its inputs: body-frame points, sonar fans and the pose. Its contribution
+(one hit per voxel holding a point, one miss per voxel carved by any fan and holding no
+point) is a pure function of those inputs, so removing a frame recomputes it at the old pose
+and subtracts the same integer counts; re-placing it subtracts at the old pose and adds at
+the new one. Because the store keeps unclamped integer counts, the result is identical to
+integrating the frame at its new pose from scratch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapper.voxel.carving import carve_fan
+from mapper.voxel.config import SonarFan
+from mapper.voxel.store import BlockMasks, keys_to_blocks, union_blocks
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One integrated frame: pose ``T_map_body`` (4, 4), finite body points (N, 3), fans."""
+
+    frame_id: int
+    T_map_body: np.ndarray
+    points_body: np.ndarray
+    fans: tuple[SonarFan, ...]
+
+    def nbytes(self) -> int:
+        return int(self.points_body.nbytes + sum(f.bearings.nbytes * 2 + 128 for f in self.fans))
+
+
+def frame_contribution(
+    T_map_body: np.ndarray,
+    points_body: np.ndarray,
+    fans: Sequence[SonarFan],
+    resolution: float,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block keys (T, 3) and hit / miss masks (T, 512) of one frame at ``T_map_body``."""
+    pts = points_body @ T_map_body[:3, :3].T + T_map_body[:3, 3]
+    hit_keys = np.floor(pts / resolution).astype(np.int32)
+    hk, (hm,) = keys_to_blocks(hit_keys)
+    carved = [carve_fan(f, T_map_body, resolution, margin) for f in fans]
+    bkeys, masks = union_blocks(BlockMasks(hk, hm), *carved)
+    hit = masks[0]
+    free = np.zeros_like(hit)
+    for m in masks[1:]:
+        free |= m
+    free &= ~hit
+    return bkeys, hit, free

@@ -1,0 +1,507 @@
+"""The occupancy map facade: the one object the pipeline, the server and the exporters use.
+
+Thread-safety: the map is single-writer. Mutating calls (``integrate_frame``,
+``move_frames``, ``remove_frame``, ``insert_pointcloud``, ``clear_*``, ``reset``) must come
+from one thread, and readers must not query the live object while it is being written
+(Open3D's tensor API does not release or rely on the GIL). Readers take ``snapshot()``: a
+deep copy of the store with its own caches, consistent at one ``version``, which the server
+swaps atomically after each write batch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mapper.voxel.config import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    FrameStats,
+    MapConfig,
+    MapError,
+    SonarFan,
+    _as_transform,
+)
+from mapper.voxel.frames import FrameRecord, frame_contribution
+from mapper.voxel.queries import (
+    DistanceIndex,
+    box_keys,
+    dense_box,
+    probabilities_of,
+    raycast,
+    states_of,
+)
+from mapper.voxel.raycast_insert import scan_blocks
+from mapper.voxel.store import VoxelStore
+
+_KEY_LIMIT = float(2**30)
+
+
+def _check_points(points: object, name: str, allow_nonfinite: bool) -> tuple[np.ndarray, int]:
+    """Validate (N, 3) floating points; returns the finite rows (float64) and how many were
+    dropped. With ``allow_nonfinite=False`` any NaN/inf raises."""
+    if not isinstance(points, np.ndarray):
+        raise MapError(
+            f"{name}: expected a numpy array of shape (N, 3), got {type(points).__name__}"
+        )
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise MapError(f"{name}: expected shape (N, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.floating):
+        raise MapError(f"{name}: dtype must be float32 or float64, got {points.dtype}")
+    p = points.astype(np.float64, copy=False)
+    finite = np.isfinite(p).all(axis=1)
+    n_bad = int(len(p) - finite.sum())
+    if n_bad:
+        if not allow_nonfinite:
+            raise MapError(
+                f"{name}: {n_bad} rows contain NaN or inf (first at row {np.argmin(finite)})"
+            )
+        p = p[finite]
+    return p, n_bad
+
+
+def _check_vec3(v: object, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64) if not isinstance(v, np.ndarray) else v
+    if a.shape != (3,) or not np.issubdtype(a.dtype, np.number):
+        raise MapError(f"{name}: expected a 3-vector, got shape {getattr(a, 'shape', None)}")
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise MapError(f"{name}: contains NaN or inf")
+    return a
+
+
+class OccupancyMap:
+    """Sparse log-odds voxel occupancy map (map frame, z up, metres) on an Open3D hash map.
+
+    Evidence is kept as unclamped integer hit/miss counts per voxel and clamped when read,
+    so frames can be removed and re-placed exactly. ``version`` increments on every
+    mutation.
+    """
+
+    def __init__(self, config: MapConfig | None = None) -> None:
+        config = MapConfig() if config is None else config
+        if not isinstance(config, MapConfig):
+            raise MapError(f"config: expected a MapConfig, got {type(config).__name__}")
+        self.config = config
+        self._store = VoxelStore()
+        self._frames: dict[int, FrameRecord] = {}
+        self._version = 0
+        self._reset_version = 0
+        self._dropped = 0
+        self._last_update_stamp: float | None = None
+        self._cache: dict[str, tuple[int, object]] = {}
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def version(self) -> int:
+        """Map version; increments on every mutation."""
+        return self._version
+
+    def _bump(self) -> int:
+        self._version += 1
+        self._last_update_stamp = time.time()
+        return self._version
+
+    def _cached(self, name: str, build):
+        hit = self._cache.get(name)
+        if hit is not None and hit[0] == self._version:
+            return hit[1]
+        value = build()
+        self._cache[name] = (self._version, value)
+        return value
+
+    def _keys(self, points: np.ndarray) -> np.ndarray:
+        q = points / self.config.resolution
+        if len(q) and np.abs(q).max() >= _KEY_LIMIT:
+            raise MapError("points: coordinates too far from the map origin for this resolution")
+        return np.floor(q).astype(np.int32)
+
+    def _centres(self, keys: np.ndarray) -> np.ndarray:
+        return (keys.astype(np.float64) + 0.5) * self.config.resolution
+
+    def _apply(self, bkeys: np.ndarray, hit: np.ndarray, miss: np.ndarray, sign: int) -> None:
+        self._store.add(bkeys, hit, miss, sign, self._version)
+
+    # ------------------------------------------------------------------ sonar frames
+    def integrate_frame(
+        self,
+        frame_id: int,
+        T_map_body: np.ndarray,
+        points_body: np.ndarray,
+        fans: Sequence[SonarFan] = (),
+    ) -> FrameStats:
+        """Integrate one frame: a hit per voxel holding a fused point (body frame, m) and a
+        miss per voxel carved free by the fans. The frame is kept for re-placement; an
+        existing ``frame_id`` is replaced."""
+        t0 = time.perf_counter()
+        if not isinstance(frame_id, (int, np.integer)):
+            raise MapError(f"frame_id: expected an int, got {type(frame_id).__name__}")
+        frame_id = int(frame_id)
+        T = _as_transform(T_map_body, "T_map_body")
+        pts, n_bad = _check_points(points_body, "points_body", allow_nonfinite=True)
+        fans = tuple(fans)
+        for i, f in enumerate(fans):
+            if not isinstance(f, SonarFan):
+                raise MapError(f"fans[{i}]: expected a SonarFan, got {type(f).__name__}")
+        self._keys(pts @ T[:3, :3].T + T[:3, 3])  # range check before any mutation
+        if frame_id in self._frames:
+            self._remove(self._frames.pop(frame_id))
+        rec = FrameRecord(frame_id, T, np.ascontiguousarray(pts), fans)
+        bkeys, hit, miss = self._contribution(rec, T)
+        self._bump()
+        self._apply(bkeys, hit, miss, +1)
+        self._frames[frame_id] = rec
+        self._dropped += n_bad
+        return FrameStats(
+            frame_id,
+            int(len(points_body)),
+            n_bad,
+            0,
+            int(hit.sum()),
+            int(miss.sum()),
+            time.perf_counter() - t0,
+        )
+
+    def _contribution(self, rec: FrameRecord, T: np.ndarray):
+        return frame_contribution(
+            T, rec.points_body, rec.fans, self.config.resolution, self.config.margin
+        )
+
+    def _remove(self, rec: FrameRecord) -> None:
+        bkeys, hit, miss = self._contribution(rec, rec.T_map_body)
+        self._bump()
+        self._apply(bkeys, hit, miss, -1)
+
+    def move_frames(self, new_poses: Mapping[int, np.ndarray]) -> int:
+        """Re-place frames at new poses ``{frame_id: T_map_body}``; unknown ids raise.
+        Returns the number of frames moved. Equal to integrating them there from scratch."""
+        if not isinstance(new_poses, Mapping):
+            raise MapError(
+                f"new_poses: expected a mapping frame_id -> (4, 4), got {type(new_poses).__name__}"
+            )
+        checked = {}
+        for fid, T in new_poses.items():
+            if fid not in self._frames:
+                raise MapError(f"new_poses: frame_id {fid} was never integrated")
+            checked[fid] = _as_transform(T, f"new_poses[{fid}]")
+        moved = 0
+        for fid, T in checked.items():
+            rec = self._frames[fid]
+            if np.array_equal(T, rec.T_map_body):
+                continue
+            self._remove(rec)
+            new = FrameRecord(fid, T, rec.points_body, rec.fans)
+            bkeys, hit, miss = self._contribution(new, T)
+            self._apply(bkeys, hit, miss, +1)
+            self._frames[fid] = new
+            moved += 1
+        return moved
+
+    def remove_frame(self, frame_id: int) -> None:
+        """Subtract a frame's evidence exactly and forget it."""
+        if frame_id not in self._frames:
+            raise MapError(f"frame_id: {frame_id} was never integrated")
+        self._remove(self._frames.pop(frame_id))
+
+    def frame_ids(self) -> list[int]:
+        return sorted(self._frames)
+
+    def frame_pose(self, frame_id: int) -> np.ndarray:
+        if frame_id not in self._frames:
+            raise MapError(f"frame_id: {frame_id} was never integrated")
+        return self._frames[frame_id].T_map_body.copy()
+
+    # ------------------------------------------------------------------ generic sensors
+    def insert_pointcloud(
+        self, points_map: np.ndarray, origin_map: np.ndarray, max_range: float | None = None
+    ) -> FrameStats:
+        """Ray-cast insertion of map-frame points seen from ``origin_map`` (OctoMap
+        semantics, see ``raycast_insert``). Not re-placeable."""
+        t0 = time.perf_counter()
+        pts, n_bad = _check_points(points_map, "points_map", allow_nonfinite=True)
+        origin = _check_vec3(origin_map, "origin_map")
+        rng = self.config.max_range if max_range is None else float(max_range)
+        if not (np.isfinite(rng) and rng > 0):
+            raise MapError(f"max_range: must be a positive number of metres, got {max_range}")
+        self._keys(pts)
+        self._keys(origin[None])
+        bkeys, hm, fm, n_far = scan_blocks(pts, origin, self.config.resolution, rng)
+        self._bump()
+        self._apply(bkeys, hm, fm, +1)
+        self._dropped += n_bad
+        return FrameStats(
+            None,
+            int(len(points_map)),
+            n_bad,
+            n_far,
+            int(hm.sum()),
+            int(fm.sum()),
+            time.perf_counter() - t0,
+        )
+
+    # ------------------------------------------------------------------ point queries
+    def _query_counts(self, points: object, name: str = "points") -> np.ndarray:
+        p, _ = _check_points(points, name, allow_nonfinite=False)
+        return self._store.lookup(self._keys(p))
+
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        """(N,) int8 UNKNOWN / FREE / OCCUPIED at map-frame points (N, 3)."""
+        return states_of(self._query_counts(points), self.config)
+
+    def probability(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float32 occupancy probability (clamped); 0.5 where unknown."""
+        return probabilities_of(self._query_counts(points), self.config)
+
+    def _all_states(self) -> tuple[np.ndarray, np.ndarray]:
+        """Block keys (A, 3) and states (A, 512) of every stored block (cached)."""
+
+        def build():
+            buf, keys = self._store.active()
+            counts = self._store.counts_view()[buf]
+            return keys.copy(), states_of(counts.transpose(0, 2, 1), self.config)
+
+        return self._cached("states", build)
+
+    def _voxels_with(self, state: int) -> np.ndarray:
+        keys, st = self._all_states()
+        b, v = np.nonzero(st == state)
+        if len(b) == 0:
+            return np.zeros((0, 3), np.int32)
+        return (keys[b] << 3) + _local_offsets()[v]
+
+    def occupied_points(self) -> np.ndarray:
+        """(M, 3) centres of the occupied voxels (map frame, m)."""
+        return self._cached("occupied", lambda: self._centres(self._voxels_with(OCCUPIED)))
+
+    def free_points(self) -> np.ndarray:
+        """(M, 3) centres of the free voxels (map frame, m)."""
+        return self._centres(self._voxels_with(FREE))
+
+    def _distance_index(self, unknown_as_occupied: bool) -> DistanceIndex:
+        if not unknown_as_occupied:
+            return self._cached("dist", lambda: DistanceIndex(self.occupied_points()))
+        return self._cached(
+            "dist_unknown", lambda: DistanceIndex(self._centres(self._frontier_keys()))
+        )
+
+    def _frontier_keys(self) -> np.ndarray:
+        """Occupied voxels plus unknown voxels face-adjacent to a known one. Along any
+        segment the voxels traversed are face-adjacent, so the nearest unknown voxel is
+        within half a voxel diagonal of the nearest frontier voxel."""
+        keys, st = self._all_states()
+        b, v = np.nonzero(st != UNKNOWN)
+        known = (keys[b] << 3) + _local_offsets()[v]
+        occ = self._voxels_with(OCCUPIED)
+        nbrs = [occ]
+        for axis in range(3):
+            for s in (-1, 1):
+                n = known.copy()
+                n[:, axis] += s
+                nbrs_state = states_of(self._store.lookup(n), self.config)
+                nbrs.append(n[nbrs_state == UNKNOWN])
+        allk = np.concatenate(nbrs)
+        if len(allk) == 0:
+            return allk
+        return np.unique(allk, axis=0)
+
+    def distance(
+        self, points: np.ndarray, max_distance: float = 5.0, unknown_as_occupied: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance (N,) m from each point to the nearest occupied voxel centre, the unit
+        gradient (N, 3) pointing away from it, and that centre (N, 3). Beyond
+        ``max_distance`` the distance is ``max_distance``, the gradient 0 and the nearest
+        point NaN. With ``unknown_as_occupied`` unknown voxels count as obstacles (a point
+        in an unknown voxel gets distance 0 and gradient 0)."""
+        p, _ = _check_points(points, "points", allow_nonfinite=False)
+        if not (np.isfinite(max_distance) and max_distance > 0):
+            raise MapError(f"max_distance: must be a positive number of metres, got {max_distance}")
+        dist, grad, nearest = self._distance_index(bool(unknown_as_occupied)).query(
+            p, float(max_distance)
+        )
+        if unknown_as_occupied and len(p):
+            unk = states_of(self._store.lookup(self._keys(p)), self.config) == UNKNOWN
+            dist[unk] = 0.0
+            grad[unk] = 0.0
+            nearest[unk] = p[unk]
+        return dist, grad, nearest
+
+    def raycast(
+        self, origins: np.ndarray, directions: np.ndarray, max_range: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First occupied voxel along each ray: ``hit`` (N,) bool, the point where the ray
+        enters it (N, 3) (NaN if no hit) and the distance (N,) m (inf if no hit)."""
+        o, _ = _check_points(origins, "origins", allow_nonfinite=False)
+        d, _ = _check_points(directions, "directions", allow_nonfinite=False)
+        if len(o) != len(d):
+            raise MapError(f"directions: expected {len(o)} rows to match origins, got {len(d)}")
+        if len(d) and (np.linalg.norm(d, axis=1) == 0).any():
+            raise MapError("directions: contains zero vectors")
+        if not (np.isfinite(max_range) and max_range > 0):
+            raise MapError(f"max_range: must be a positive number of metres, got {max_range}")
+        if len(o) == 0:
+            return np.zeros(0, bool), np.zeros((0, 3)), np.zeros(0)
+        return raycast(self._store, self.config, o, d, float(max_range))
+
+    # ------------------------------------------------------------------ boxes
+    def _box(self, box_min: object, box_max: object) -> tuple[np.ndarray, np.ndarray, int]:
+        lo = _check_vec3(box_min, "box_min")
+        hi = _check_vec3(box_max, "box_max")
+        if (hi < lo).any():
+            raise MapError(f"box_max: must be >= box_min on every axis ({hi} < {lo})")
+        kmin, kmax = box_keys(lo, hi, self.config.resolution)
+        n = int(np.prod(kmax - kmin + 1))
+        return kmin, kmax, n
+
+    def occupancy_grid(
+        self, box_min: np.ndarray, box_max: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Dense int8 states (nx, ny, nz) of the voxels covering the box, the map-frame
+        corner (3,) of voxel [0, 0, 0] and the resolution. Refused beyond max_box_voxels."""
+        kmin, kmax, n = self._box(box_min, box_max)
+        if n > self.config.max_box_voxels:
+            raise MapError(
+                f"box: {n} voxels requested, above max_box_voxels={self.config.max_box_voxels}; "
+                "query a smaller box"
+            )
+        counts, _, _ = dense_box(self._store, kmin, kmax)
+        return states_of(counts, self.config), kmin * self.config.resolution, self.config.resolution
+
+    def clear_box(self, box_min: np.ndarray, box_max: np.ndarray) -> int:
+        """Forget all evidence inside the box (voxels become unknown); returns how many
+        known voxels were cleared. Frames integrated before a clear are still re-placeable,
+        but their subtraction inside the cleared region floors at zero."""
+        kmin, kmax, _ = self._box(box_min, box_max)
+        buf, keys = self._store.active()
+        if len(buf) == 0:
+            return 0
+        vk = (keys[:, None, :] << 3) + _local_offsets()[None]
+        mask = ((vk >= kmin) & (vk <= kmax)).all(axis=2)
+        return self._zero(buf, mask)
+
+    def clear_sphere(self, center: np.ndarray, radius: float) -> int:
+        """Forget all evidence of voxels whose centre lies within ``radius`` m of ``center``."""
+        c = _check_vec3(center, "center")
+        if not (np.isfinite(radius) and radius >= 0):
+            raise MapError(f"radius: must be a non-negative number of metres, got {radius}")
+        buf, keys = self._store.active()
+        if len(buf) == 0:
+            return 0
+        res = self.config.resolution
+        bc = (keys.astype(np.float64) * 8 + 4) * res
+        near = np.linalg.norm(bc - c, axis=1) <= radius + 8 * res
+        buf, keys = buf[near], keys[near]
+        vk = (keys[:, None, :] << 3) + _local_offsets()[None]
+        centres = (vk + 0.5) * res
+        mask = ((centres - c) ** 2).sum(axis=2) <= radius * radius
+        return self._zero(buf, mask)
+
+    def _zero(self, buf: np.ndarray, mask: np.ndarray) -> int:
+        keep = mask.any(axis=1)
+        if not keep.any():
+            return 0
+        self._bump()
+        return self._store.zero(buf[keep], mask[keep], self._version)
+
+    def reset(self) -> None:
+        """Drop every voxel and every frame."""
+        self._store = VoxelStore()
+        self._frames.clear()
+        self._bump()
+        self._reset_version = self._version
+
+    # ------------------------------------------------------------------ streaming, stats
+    def changed_since(self, version: int) -> tuple[np.ndarray, np.ndarray]:
+        """Voxels of every 8^3 block changed after ``version``: centres (M, 3) and int8
+        states (M,), UNKNOWN included, so a client copy can overwrite those blocks. A
+        version before the last ``reset`` raises :class:`MapError` (re-fetch the map)."""
+        if not isinstance(version, (int, np.integer)) or version < 0 or version > self._version:
+            raise MapError(f"version: expected an int in [0, {self._version}], got {version!r}")
+        if version < self._reset_version:
+            raise MapError(
+                f"version: {version} predates the reset at version {self._reset_version}; "
+                "fetch the whole map again"
+            )
+        buf, keys = self._store.active()
+        changed = self._store.stamps_view()[buf, 0] > version
+        buf, keys = buf[changed], keys[changed]
+        if len(buf) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int8)
+        st = states_of(self._store.counts_view()[buf].transpose(0, 2, 1), self.config)
+        vk = (keys[:, None, :] << 3) + _local_offsets()[None]
+        return self._centres(vk.reshape(-1, 3)), st.reshape(-1)
+
+    def stats(self) -> dict:
+        """Voxel counts (known total / occupied / free), frames, bytes, version, stamp."""
+        _, st = self._all_states()
+        occ = int((st == OCCUPIED).sum())
+        free = int((st == FREE).sum())
+        frame_bytes = sum(r.nbytes() for r in self._frames.values())
+        return {
+            "voxels": occ + free,
+            "occupied": occ,
+            "free": free,
+            "blocks": self._store.n_blocks(),
+            "frames": len(self._frames),
+            "bytes": self._store.nbytes() + frame_bytes,
+            "store_bytes": self._store.nbytes(),
+            "dropped_points": self._dropped,
+            "version": self._version,
+            "last_update_stamp": self._last_update_stamp,
+            "resolution": self.config.resolution,
+        }
+
+    def snapshot(self) -> OccupancyMap:
+        """A consistent copy for concurrent readers (the store is cloned; frame records are
+        immutable and shared). Querying the copy never touches the live map."""
+        snap = OccupancyMap.__new__(OccupancyMap)
+        snap.config = self.config
+        snap._store = self._store.clone()
+        snap._frames = dict(self._frames)
+        snap._version = self._version
+        snap._reset_version = self._reset_version
+        snap._dropped = self._dropped
+        snap._last_update_stamp = self._last_update_stamp
+        snap._cache = dict(self._cache)
+        return snap
+
+    # ------------------------------------------------------------------ persistence, export
+    def save(self, path: str | Path) -> None:
+        """Write the map (config, voxels, frames) to one file atomically."""
+        from mapper.voxel.persistence import save_map
+
+        save_map(self, Path(path))
+
+    @classmethod
+    def load(cls, path: str | Path) -> OccupancyMap:
+        """Read a map written by :meth:`save`; MapError if truncated, corrupt or foreign."""
+        from mapper.voxel.persistence import load_map
+
+        return load_map(Path(path))
+
+    def extract_mesh(self, color_by_height: bool = True):
+        """Triangle mesh (legacy ``o3d.geometry.TriangleMesh``) of the occupied surfaces."""
+        from mapper.voxel.mesh import extract_mesh
+
+        return extract_mesh(self, color_by_height)
+
+    def export_mesh(self, path: str | Path) -> None:
+        """Write the mesh as .ply, .obj or .stl (by suffix)."""
+        from mapper.voxel.mesh import export_mesh
+
+        export_mesh(self, Path(path))
+
+    def export_points(self, path: str | Path) -> None:
+        """Write the occupied voxel centres as .ply or .pcd (by suffix)."""
+        from mapper.voxel.mesh import export_points
+
+        export_points(self, Path(path))
+
+
+def _local_offsets() -> np.ndarray:
+    from mapper.voxel.store import _LOCAL
+
+    return _LOCAL

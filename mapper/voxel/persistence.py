@@ -1,0 +1,144 @@
+"""One-file map persistence with a format version and a checksum, written atomically.
+
+Layout: ``MAGIC`` (8 bytes) | format version (uint32 LE) | payload length (uint64 LE) |
+SHA-256 of the payload (32 bytes) | payload. The payload is an uncompressed ``.npz`` (no
+pickles) holding the config as JSON, the blocks (keys, hit/miss counts, stamps) and every
+frame's inputs (pose, body points, fans), so a loaded map can still re-place frames.
+The file is written to a temporary sibling, fsynced and renamed over the target.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mapper.voxel.config import MapConfig, MapError, SonarFan
+from mapper.voxel.frames import FrameRecord
+from mapper.voxel.store import VoxelStore
+
+MAGIC = b"MAPVOXL\x00"
+FORMAT_VERSION = 1
+_HEADER = struct.Struct("<8sIQ32s")
+
+
+def _payload(m) -> bytes:
+    bkeys, counts, stamps = m._store.export()
+    frames = [m._frames[k] for k in sorted(m._frames)]
+    fans = [(i, f) for i, r in enumerate(frames) for f in r.fans]
+    meta = {
+        "config": m.config.to_dict(),
+        "version": m._version,
+        "reset_version": m._reset_version,
+        "dropped": m._dropped,
+        "last_update_stamp": m._last_update_stamp,
+    }
+    arrays = {
+        "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        "bkeys": bkeys,
+        "counts": counts,
+        "stamps": stamps,
+        "frame_ids": np.array([r.frame_id for r in frames], np.int64),
+        "frame_poses": np.array([r.T_map_body for r in frames], np.float64).reshape(-1, 4, 4),
+        "frame_npts": np.array([len(r.points_body) for r in frames], np.int64),
+        "frame_points": (
+            np.concatenate([r.points_body for r in frames]) if frames else np.zeros((0, 3))
+        ),
+        "fan_frame": np.array([i for i, _ in fans], np.int64),
+        "fan_T": np.array([f.T_body_sonar for _, f in fans], np.float64).reshape(-1, 4, 4),
+        "fan_scalars": np.array(
+            [[f.vertical_aperture, f.min_range, f.max_range] for _, f in fans], np.float64
+        ).reshape(-1, 3),
+        "fan_nbeams": np.array([len(f.bearings) for _, f in fans], np.int64),
+        "fan_bearings": np.concatenate([f.bearings for _, f in fans]) if fans else np.zeros(0),
+        "fan_first_return": (
+            np.concatenate([f.first_return for _, f in fans]) if fans else np.zeros(0)
+        ),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def save_map(m, path: Path) -> None:
+    payload = _payload(m)
+    header = _HEADER.pack(MAGIC, FORMAT_VERSION, len(payload), hashlib.sha256(payload).digest())
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise MapError(f"path: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(header)
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_map(path: Path):
+    from mapper.voxel.occupancy_map import OccupancyMap
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise MapError(f"{path}: cannot read map file ({e})") from e
+    if len(data) < _HEADER.size:
+        raise MapError(
+            f"{path}: truncated map file ({len(data)} bytes, header needs {_HEADER.size})"
+        )
+    magic, version, length, digest = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise MapError(f"{path}: not a mapper voxel map (bad magic {magic!r})")
+    if version != FORMAT_VERSION:
+        raise MapError(
+            f"{path}: map format version {version}, this build reads version {FORMAT_VERSION}"
+        )
+    payload = data[_HEADER.size :]
+    if len(payload) < length:
+        raise MapError(f"{path}: truncated map file: payload has {len(payload)} of {length} bytes")
+    if len(payload) > length:
+        raise MapError(f"{path}: corrupt map file: {len(payload) - length} trailing bytes")
+    if hashlib.sha256(payload).digest() != digest:
+        raise MapError(f"{path}: corrupt map file: checksum mismatch")
+    try:
+        z = np.load(io.BytesIO(payload), allow_pickle=False)
+        a = {k: z[k] for k in z.files}
+        meta = json.loads(a["meta"].tobytes().decode())
+        config = MapConfig.from_dict(meta["config"])
+    except MapError:
+        raise
+    except Exception as e:  # a valid checksum over a malformed payload
+        raise MapError(f"{path}: malformed map payload ({e})") from e
+    m = OccupancyMap(config)
+    m._store = VoxelStore.from_arrays(a["bkeys"], a["counts"], a["stamps"])
+    m._version = int(meta["version"])
+    m._reset_version = int(meta["reset_version"])
+    m._dropped = int(meta["dropped"])
+    m._last_update_stamp = meta["last_update_stamp"]
+    pt_off = np.concatenate([[0], np.cumsum(a["frame_npts"])])
+    fan_off = np.concatenate([[0], np.cumsum(a["fan_nbeams"])])
+    fans_of: dict[int, list[SonarFan]] = {}
+    for j, fi in enumerate(a["fan_frame"]):
+        s, e = fan_off[j], fan_off[j + 1]
+        ap, lo, hi = a["fan_scalars"][j]
+        fans_of.setdefault(int(fi), []).append(
+            SonarFan(a["fan_T"][j], a["fan_bearings"][s:e], a["fan_first_return"][s:e], ap, lo, hi)
+        )
+    for i, fid in enumerate(a["frame_ids"]):
+        pts = np.ascontiguousarray(a["frame_points"][pt_off[i] : pt_off[i + 1]])
+        m._frames[int(fid)] = FrameRecord(
+            int(fid), a["frame_poses"][i].copy(), pts, tuple(fans_of.get(i, ()))
+        )
+    return m

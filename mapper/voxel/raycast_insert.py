@@ -1,0 +1,197 @@
+"""Generic point-cloud insertion by ray casting from the sensor origin (OctoMap semantics).
+
+Per scan, every voxel a ray passes through before its end point's voxel receives one miss,
+and every end point's voxel receives one hit; a voxel that is both hit and passed in the
+same scan counts as hit only. Points beyond ``max_range`` clear free space up to
+``max_range`` and add no hit. This matches OctoMap's ``insertPointCloud``.
+
+Traversal is exact and vectorised: a segment visits its start voxel plus one voxel per
+crossing of a voxel boundary plane. For each axis the crossings of all rays are enumerated
+at once (``np.repeat``), the entered voxel is known along that axis and obtained by
+flooring the crossing point along the other two. No per-ray loop; rays are chunked only to
+bound memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
+
+_CHUNK_CROSSINGS = 3_000_000
+_SCRATCH_VOXELS = 96_000_000
+
+
+def _floor_keys(p: np.ndarray, res: float) -> np.ndarray:
+    return np.floor(p / res).astype(np.int32)
+
+
+def traverse(
+    origins: np.ndarray, ends: np.ndarray, res: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxels visited by segments ``origins[i] -> ends[i]`` ((N, 3) m, map frame).
+
+    Returns ``(ray, keys, t)``: for every visit the ray index (M,), the voxel key (M, 3)
+    int32 and the segment parameter in [0, 1] where the segment enters the voxel (0 for the
+    start voxel). Visits are not ordered and the end voxel is included.
+    """
+    origins = np.broadcast_to(origins, ends.shape)
+    k0 = _floor_keys(origins, res)
+    k1 = _floor_keys(ends, res)
+    d = ends - origins
+    n_ax = np.abs(k1.astype(np.int64) - k0)
+    rays = [np.arange(len(ends))]
+    keys = [k0]
+    ts = [np.zeros(len(ends))]
+    for a in range(3):
+        n = n_ax[:, a]
+        total = int(n.sum())
+        if total == 0:
+            continue
+        ray = np.repeat(np.arange(len(ends)), n)
+        first = np.cumsum(n) - n
+        c = np.arange(total) - np.repeat(first, n) + 1  # 1..n_a
+        step = np.sign(d[ray, a]).astype(np.int64)
+        entered = k0[ray, a].astype(np.int64) + step * c
+        plane = np.where(step > 0, entered, entered + 1) * res
+        t = (plane - origins[ray, a]) / d[ray, a]
+        k = np.empty((total, 3), np.int32)
+        k[:, a] = entered
+        for b in range(3):
+            if b != a:
+                k[:, b] = np.floor((origins[ray, b] + d[ray, b] * t) / res)
+        rays.append(ray)
+        keys.append(k)
+        ts.append(t)
+    return np.concatenate(rays), np.concatenate(keys), np.concatenate(ts)
+
+
+def _lut(n_blocks_after: int, length: int, stride_blocks: int, local_weight: int) -> np.ndarray:
+    """Block-major flat-index contribution of one axis' relative voxel index."""
+    k = np.arange(length, dtype=np.int64)
+    return ((k >> 3) * stride_blocks * BLOCK_VOXELS + (k & 7) * local_weight).astype(np.int64)
+
+
+def scan_blocks(
+    points: np.ndarray, origin: np.ndarray, res: float, max_range: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One scan of finite map-frame ``points`` seen from ``origin`` as blocks: unique block
+    keys (T, 3), hit masks and free masks (T, 512) (free excludes hits), and the number of
+    points beyond ``max_range``.
+
+    The scan's bounding box (block aligned) gets a dense block-major bool scratch array;
+    each axis' crossings of all rays are enumerated with ``np.repeat`` as arithmetic
+    progressions in voxel units, and their block-major indices come from three per-axis
+    lookup tables, so each visit costs a handful of int32/float32 operations and one
+    scatter. Scans whose box exceeds the scratch limit fall back to :func:`scan_keys`.
+    """
+    d = points - origin
+    dist = np.sqrt((d * d).sum(axis=1))
+    far = dist > max_range
+    n_far = int(far.sum())
+    ends = points.copy()
+    if n_far:
+        ends[far] = origin + d[far] * (max_range / dist[far])[:, None]
+    vo = origin / res
+    ve = ends / res
+    k0 = np.floor(vo).astype(np.int64)
+    k1 = np.floor(ve).astype(np.int64)
+    lo = (np.minimum(k0, k1.min(axis=0, initial=k0.min())) >> 3) << 3
+    hi = np.maximum(k0, k1.max(axis=0, initial=k0.max()))
+    nb = ((hi - lo) >> 3) + 1
+    if int(np.prod(nb)) * BLOCK_VOXELS > _SCRATCH_VOXELS:
+        hits, free, n_far = scan_keys(points, origin, res, max_range)
+        bkeys, (hm, fm) = keys_to_blocks(hits, free)
+        fm &= ~hm
+        return bkeys, hm, fm, n_far
+    length = nb * BLOCK
+    luts = [
+        _lut(nb[0], length[0], nb[1] * nb[2], 64),
+        _lut(nb[1], length[1], nb[2], 8),
+        _lut(nb[2], length[2], 1, 1),
+    ]
+    Orel = vo - lo
+    Erel = ve - lo
+    k0r = k0 - lo
+    k1r = k1 - lo
+    D = Erel - Orel
+    n_box = int(np.prod(nb)) * BLOCK_VOXELS
+    free = np.zeros(n_box, bool)
+    free[luts[0][k0r[0]] + luts[1][k0r[1]] + luts[2][k0r[2]]] = True
+    # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
+    # stops before it); rays ending on a point mark it, and hits override free below.
+    groups = [np.flatnonzero(~far), np.flatnonzero(far)]
+    for gi, rows in enumerate(groups):
+        if len(rows) == 0:
+            continue
+        Dg, k1g = D[rows], k1r[rows]
+        if gi == 1:
+            end_flat = luts[0][k1g[:, 0]] + luts[1][k1g[:, 1]] + luts[2][k1g[:, 2]]
+        for a in range(3):
+            n = np.abs(k1g[:, a] - k0r[a])
+            sel = np.flatnonzero(n)
+            if len(sel) == 0:
+                continue
+            n = n[sel]
+            Da = Dg[sel, a]
+            s = np.sign(Da).astype(np.int64)
+            first_plane = np.where(s > 0, k0r[a] + 1, k0r[a])
+            t0 = (first_plane - Orel[a]) / Da
+            dt = 1.0 / np.abs(Da)
+            total = int(n.sum())
+            c = np.arange(total, dtype=np.int32)
+            c -= np.repeat((np.cumsum(n) - n).astype(np.int32), n)
+            ka = np.repeat(k0r[a] + s, n).astype(np.int32)
+            ka += c * np.repeat(s.astype(np.int32), n)
+            flat = luts[a][ka]
+            cf = c.astype(np.float32)
+            for b in range(3):
+                if b == a:
+                    continue
+                A = (Orel[b] + Dg[sel, b] * t0).astype(np.float32)
+                B = (Dg[sel, b] * dt).astype(np.float32)
+                q = np.repeat(A, n)
+                q += cf * np.repeat(B, n)
+                np.clip(q, 0, length[b] - 1, out=q)
+                flat += luts[b][q.astype(np.int32)]
+            if gi == 1:
+                flat = flat[flat != np.repeat(end_flat[sel], n)]
+            free[flat] = True
+    hit = np.zeros(n_box, bool)
+    kh = k1r[~far]
+    hit[luts[0][kh[:, 0]] + luts[1][kh[:, 1]] + luts[2][kh[:, 2]]] = True
+    free &= ~hit
+    free2 = free.reshape(-1, BLOCK_VOXELS)
+    hit2 = hit.reshape(-1, BLOCK_VOXELS)
+    touched = np.flatnonzero(free2.any(axis=1) | hit2.any(axis=1))
+    rel = np.stack(np.unravel_index(touched, tuple(nb)), axis=1)
+    bkeys = (rel + (lo >> 3)).astype(np.int32)
+    return bkeys, hit2[touched], free2[touched], n_far
+
+
+def scan_keys(
+    points: np.ndarray, origin: np.ndarray, res: float, max_range: float
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Hit keys (H, 3) and free keys (F, 3) (duplicates allowed; hits win later) of one scan
+    of finite map-frame points from ``origin``, and the number of points beyond range."""
+    d = points - origin
+    dist = np.sqrt((d * d).sum(axis=1))
+    far = dist > max_range
+    ends = points.copy()
+    if far.any():
+        ends[far] = origin + d[far] * (max_range / dist[far])[:, None]
+    hits = _floor_keys(points[~far], res)
+    k0 = _floor_keys(origin[None], res).astype(np.int64)
+    n_cross = np.abs(_floor_keys(ends, res) - k0).sum(axis=1) + 1
+    free = []
+    cum = np.cumsum(n_cross)
+    cuts = np.searchsorted(cum, np.arange(_CHUNK_CROSSINGS, int(cum[-1]), _CHUNK_CROSSINGS))
+    edges = np.unique(np.concatenate([[0], cuts + 1, [len(ends)]]).clip(0, len(ends)))
+    for start, stop in zip(edges[:-1], edges[1:], strict=True):
+        e = ends[start:stop]
+        ray, keys, _ = traverse(origin[None], e, res)
+        end_keys = _floor_keys(e, res)
+        keep = (keys != end_keys[ray]).any(axis=1)
+        free.append(keys[keep])
+    free_keys = np.concatenate(free) if free else np.zeros((0, 3), np.int32)
+    return hits, free_keys, int(far.sum())

@@ -1,0 +1,210 @@
+"""Occupancy map: distances vs brute force, re-placement, persistence, mesh export."""
+
+import numpy as np
+import pytest
+
+from mapper._open3d import o3d
+from mapper.transforms import make_transform, rpy_to_matrix
+from mapper.voxel import UNKNOWN, MapConfig, MapError, OccupancyMap, SonarFan
+from mapper.voxel.persistence import _HEADER
+
+RES = 0.1
+
+
+def scene_map(seed=0, n_frames=3):
+    """A map from a few sonar frames of a sloped seabed plus a post, at random poses."""
+    rng = np.random.default_rng(seed)
+    m = OccupancyMap(MapConfig(resolution=RES))
+    frames = []
+    bearings = np.linspace(-0.6, 0.6, 64)
+    for i in range(n_frames):
+        T = make_transform(rng.uniform(-0.5, 0.5, 3), rpy_to_matrix(0, 0.3, rng.uniform(-0.3, 0.3)))
+        pts = np.c_[
+            rng.uniform(2, 6, 4000), rng.uniform(-2, 2, 4000), rng.uniform(-1.5, -1.2, 4000)
+        ]
+        post = np.c_[np.full(500, 4.0), rng.uniform(-0.2, 0.2, 500), rng.uniform(-1.2, 0.5, 500)]
+        pts = np.vstack([pts, post])
+        fr = rng.uniform(2.0, 7.0, len(bearings))
+        fr[::7] = np.inf
+        fans = [
+            SonarFan(np.eye(4), bearings, fr, np.deg2rad(20), 0.1, 8.0),
+            SonarFan(
+                make_transform(np.zeros(3), rpy_to_matrix(np.pi / 2, 0, 0)),
+                bearings,
+                fr[::-1].copy(),
+                np.deg2rad(20),
+                0.1,
+                8.0,
+            ),
+        ]
+        m.integrate_frame(i, T, pts, fans)
+        frames.append((i, T, pts, fans))
+    return m, frames
+
+
+def canonical(m: OccupancyMap) -> dict:
+    """Known voxels -> (hits, misses), independent of block allocation."""
+    keys, counts, _ = m._store.export()
+    known = counts.sum(axis=1) > 0  # (A, 512)
+    b, v = np.nonzero(known)
+    from mapper.voxel.store import _LOCAL
+
+    vk = (keys[b] << 3) + _LOCAL[v]
+    c = counts[b, :, v]
+    return {tuple(k): tuple(x) for k, x in zip(vk.tolist(), c.tolist(), strict=True)}
+
+
+def test_distance_matches_brute_force():
+    m, _ = scene_map()
+    occ = m.occupied_points()
+    assert len(occ) > 100
+    rng = np.random.default_rng(5)
+    q = rng.uniform(occ.min(0) - 1, occ.max(0) + 1, (300, 3))
+    q = np.vstack([q, [[50.0, 50, 50]]])
+    dist, grad, nearest = m.distance(q, max_distance=2.0)
+    d_all = np.linalg.norm(q[:, None, :] - occ[None], axis=2)
+    bf = d_all.min(axis=1)
+    capped = bf > 2.0
+    np.testing.assert_allclose(dist[~capped], bf[~capped], atol=1e-9)
+    assert (dist[capped] == 2.0).all() and (grad[capped] == 0).all()
+    assert np.isnan(nearest[capped]).all()
+    np.testing.assert_allclose(np.linalg.norm(q[~capped] - nearest[~capped], axis=1), bf[~capped])
+    g = grad[~capped]
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(g, (q[~capped] - nearest[~capped]) / dist[~capped, None])
+    # the gradient points away from the obstacle: stepping along it increases the distance
+    # (except near equidistant ties, where the distance is 1-Lipschitz)
+    step = m.distance(q[~capped] + 0.01 * g, max_distance=2.0)[0]
+    assert (step >= dist[~capped] - 0.01 - 1e-9).all()
+    assert np.mean(step > dist[~capped]) > 0.9
+
+
+def test_distance_unknown_as_occupied_bound():
+    m, _ = scene_map(n_frames=1)
+    rng = np.random.default_rng(2)
+    free = m.free_points()
+    q = free[rng.choice(len(free), 200, replace=False)] + rng.uniform(-0.04, 0.04, (200, 3))
+    d_occ = m.distance(q, 1.0)[0]
+    d_unk, _, _ = m.distance(q, 1.0, unknown_as_occupied=True)
+    assert (d_unk <= d_occ + 1e-9).all()
+    # brute force nearest unknown voxel centre on a dense grid around the queries
+    lo, hi = q.min(0) - 1.2, q.max(0) + 1.2
+    grid, origin, res = m.occupancy_grid(lo, hi)
+    idx = np.argwhere(grid == UNKNOWN)
+    cent = origin + (idx + 0.5) * res
+    occ = m.occupied_points()
+    obst = np.vstack([cent, occ])
+    from scipy.spatial import cKDTree
+
+    bf = np.minimum(cKDTree(obst).query(q)[0], 1.0)
+    assert (d_unk >= bf - 1e-9).all()
+    assert (d_unk <= bf + np.sqrt(3) / 2 * RES + 1e-9).all()
+    inside_unknown = m.distance(np.array([[100.0, 0, 0]]), 1.0, unknown_as_occupied=True)[0]
+    assert inside_unknown[0] == 0.0
+
+
+def test_replacing_a_moved_frame_equals_integrating_from_scratch():
+    m, frames = scene_map(seed=1, n_frames=4)
+    T_new = make_transform(np.array([0.7, -0.4, 0.2]), rpy_to_matrix(0.05, 0.25, 0.4))
+    assert m.move_frames({2: T_new}) == 1
+    fresh = OccupancyMap(MapConfig(resolution=RES))
+    for i, T, pts, fans in frames:
+        fresh.integrate_frame(i, T_new if i == 2 else T, pts, fans)
+    assert canonical(m) == canonical(fresh)
+    np.testing.assert_array_equal(
+        np.sort(m.occupied_points(), axis=0), np.sort(fresh.occupied_points(), axis=0)
+    )
+    # removing a frame equals never integrating it
+    m.remove_frame(1)
+    fresh2 = OccupancyMap(MapConfig(resolution=RES))
+    for i, T, pts, fans in frames:
+        if i != 1:
+            fresh2.integrate_frame(i, T_new if i == 2 else T, pts, fans)
+    assert canonical(m) == canonical(fresh2)
+    assert m.frame_ids() == [0, 2, 3]
+    with pytest.raises(MapError, match="frame_id"):
+        m.remove_frame(1)
+
+
+def test_many_moves_leave_no_clamping_artefacts():
+    m, frames = scene_map(seed=2, n_frames=3)
+    ref = canonical(m)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        m.move_frames({i: make_transform(rng.normal(0, 0.3, 3), np.eye(3)) for i, *_ in frames})
+    m.move_frames({i: T for i, T, *_ in frames})
+    assert canonical(m) == ref
+
+
+def test_save_load_identical(tmp_path):
+    m, frames = scene_map()
+    m.insert_pointcloud(np.array([[1.0, 2.0, 3.0]]), np.zeros(3))
+    path = tmp_path / "map.vox"
+    m.save(path)
+    m2 = OccupancyMap.load(path)
+    assert canonical(m2) == canonical(m)
+    assert m2.version == m.version and m2.config == m.config
+    assert m2.stats()["occupied"] == m.stats()["occupied"]
+    assert m2.frame_ids() == m.frame_ids()
+    # the loaded map can still re-place its frames exactly
+    T = make_transform(np.array([0.3, 0.1, 0.0]), np.eye(3))
+    m.move_frames({1: T})
+    m2.move_frames({1: T})
+    assert canonical(m2) == canonical(m)
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_corrupt_truncated_and_foreign_files_detected(tmp_path):
+    m, _ = scene_map(n_frames=1)
+    path = tmp_path / "map.vox"
+    m.save(path)
+    data = bytearray(path.read_bytes())
+    bad = tmp_path / "bad.vox"
+    for offset in (_HEADER.size + 10, len(data) // 2, len(data) - 1):
+        d = bytearray(data)
+        d[offset] ^= 0x01
+        bad.write_bytes(bytes(d))
+        with pytest.raises(MapError, match="checksum"):
+            OccupancyMap.load(bad)
+    bad.write_bytes(bytes(data[: len(data) - 100]))
+    with pytest.raises(MapError, match="truncated"):
+        OccupancyMap.load(bad)
+    bad.write_bytes(bytes(data[:20]))
+    with pytest.raises(MapError, match="truncated"):
+        OccupancyMap.load(bad)
+    d = bytearray(data)
+    d[8] = 99  # format version field
+    bad.write_bytes(bytes(d))
+    with pytest.raises(MapError, match="version 99"):
+        OccupancyMap.load(bad)
+    bad.write_bytes(b"PLY\n" + bytes(data[4:]))
+    with pytest.raises(MapError, match="magic"):
+        OccupancyMap.load(bad)
+    with pytest.raises(MapError, match="cannot read"):
+        OccupancyMap.load(tmp_path / "missing.vox")
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".stl"])
+def test_mesh_export_reads_back(tmp_path, suffix):
+    m, _ = scene_map(n_frames=1)
+    path = tmp_path / f"mesh{suffix}"
+    m.export_mesh(path)
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    assert len(mesh.triangles) > 100
+    v = np.asarray(mesh.vertices)
+    occ = m.occupied_points()
+    assert (v.min(0) > occ.min(0) - RES).all() and (v.max(0) < occ.max(0) + RES).all()
+
+
+def test_mesh_colour_and_points_export(tmp_path):
+    m, _ = scene_map(n_frames=1)
+    mesh = m.extract_mesh(color_by_height=True)
+    assert mesh.has_vertex_colors() and len(mesh.triangles) > 0
+    for suffix in (".ply", ".pcd"):
+        m.export_points(tmp_path / f"pts{suffix}")
+        pc = o3d.io.read_point_cloud(str(tmp_path / f"pts{suffix}"))
+        assert len(pc.points) == m.stats()["occupied"]
+    with pytest.raises(MapError, match="format"):
+        m.export_mesh(tmp_path / "mesh.xyz")
+    with pytest.raises(MapError, match="no occupied"):
+        OccupancyMap().export_mesh(tmp_path / "empty.ply")
