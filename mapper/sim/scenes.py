@@ -63,18 +63,27 @@ class Cylinder:
 
     def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = o.shape[0]
+        t_out = np.full(n, np.inf)
+        n_out = np.zeros((n, 3))
         ox, oy = o[:, 0] - self.center_xy[0], o[:, 1] - self.center_xy[1]
         a = d[:, 0] ** 2 + d[:, 1] ** 2
         b = 2.0 * (ox * d[:, 0] + oy * d[:, 1])
         c = ox * ox + oy * oy - self.radius**2
         disc = b * b - 4.0 * a * c
+        # A ray that meets the solid (side or caps) passes within the radius in plan view,
+        # or starts above/below the disc and runs vertically: cull all the others first.
+        idx = np.flatnonzero((disc >= 0) | (a <= _EPS))
+        if idx.size == 0:
+            return t_out, n_out
+        o, d, ox, oy = o[idx], d[idx], ox[idx], oy[idx]
+        a, b, disc = a[idx], b[idx], disc[idx]
         with np.errstate(invalid="ignore", divide="ignore"):
             t_side = (-b - np.sqrt(disc)) / (2.0 * a)
         z_side = o[:, 2] + t_side * d[:, 2]
         ok = (disc >= 0) & (a > _EPS) & (t_side > _EPS)
         ok &= (z_side >= self.z_min) & (z_side <= self.z_max)
         t = np.where(ok, t_side, np.inf)
-        normals = np.zeros((n, 3))
+        normals = np.zeros((idx.size, 3))
         with np.errstate(invalid="ignore"):
             normals[:, 0] = (ox + t_side * d[:, 0]) / self.radius
             normals[:, 1] = (oy + t_side * d[:, 1]) / self.radius
@@ -87,7 +96,9 @@ class Cylinder:
             better = okc & (tc < t)
             t = np.where(better, tc, t)
             normals[better] = (0.0, 0.0, sign)
-        return t, normals
+        t_out[idx] = t
+        n_out[idx] = normals
+        return t_out, n_out
 
     def mesh(self, resolution: int = 64) -> tuple[np.ndarray, np.ndarray]:
         from mapper._open3d import o3d

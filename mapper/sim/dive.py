@@ -1,0 +1,193 @@
+"""Whole simulated dives: a scene, a trajectory, navigation sensors and sonar frame pairs.
+
+The built-in dives reproduce the three setups of McConnell, Martin & Englot, "Fusing
+Concurrent Orthogonal Wide-aperture Sonar Images for Dense Underwater 3D Reconstruction"
+(IROS 2020): the tank piling (5 m range, sonars 20 deg down, circular-segment orbit at
+fixed depth), the blowout-preventer mock-up (5 m, level, orbits at several depths) and the
+pier pilings in the field (10 m, level, fixed depth; here looped so it revisits places).
+
+Everything is deterministic given ``spec.seed``: every sensor and every ping draws from its
+own generator seeded by ``(seed, stream[, frame index])``, so frames can be generated in any
+order and a change to one stream leaves the others untouched.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapper.measurements import DepthSample, DvlSample, ImuSample, PoseSample
+from mapper.rig import Rig, default_rig
+from mapper.sim.nav_sensors import ground_truth, simulate_depth, simulate_dvl, simulate_imu
+from mapper.sim.scenes import SCENE_NAMES, Scene, make_scene
+from mapper.sim.sonar_model import ImageModel, PixelTruth, SimError, render
+from mapper.sim.trajectories import Trajectory, make_trajectory
+from mapper.sonar import SonarPair
+
+# Generator stream ids (the second seed word).
+_STREAM_IMU, _STREAM_DVL, _STREAM_DEPTH = 1, 2, 3
+_STREAM_HORIZONTAL, _STREAM_VERTICAL = 10, 11
+
+
+@dataclass(frozen=True)
+class DiveSpec:
+    """What to simulate. ``pitch_deg`` is the sonar pair's grazing angle (positive down);
+    ``preset`` the rig's range preset (``"tank"`` 5 m / 1 cm, ``"field"`` 10 m / 2 cm). The
+    vertical sonar pings ``vertical_delay_s`` after the horizontal one."""
+
+    scene: str
+    trajectory: str
+    duration_s: float
+    preset: str
+    pitch_deg: float
+    sonar_rate_hz: float = 5.0
+    vertical_delay_s: float = 0.01
+    seed: int = 0
+    floor: bool = True
+    walls: bool = False
+    ground_truth_rate_hz: float = 50.0
+
+    def __post_init__(self) -> None:
+        if self.scene not in SCENE_NAMES:
+            raise SimError(
+                f"scene: unknown scene {self.scene!r}; choose one of {list(SCENE_NAMES)}"
+            )
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise SimError(f"duration_s: must be a positive number (got {self.duration_s})")
+        if not (math.isfinite(self.sonar_rate_hz) and self.sonar_rate_hz > 0):
+            raise SimError(f"sonar_rate_hz: must be positive (got {self.sonar_rate_hz})")
+        if not 0 <= self.vertical_delay_s < 1.0 / self.sonar_rate_hz:
+            raise SimError(
+                f"vertical_delay_s: must be in [0, 1 / sonar_rate_hz) (got {self.vertical_delay_s})"
+            )
+        if not -90 <= self.pitch_deg <= 90:
+            raise SimError(f"pitch_deg: must be within [-90, 90] (got {self.pitch_deg})")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise SimError(f"seed: must be a non-negative integer (got {self.seed})")
+
+
+DIVES: dict[str, DiveSpec] = {
+    "piling": DiveSpec("piling", "orbit", 120.0, "tank", 20.0),
+    "bop": DiveSpec("bop", "orbit_depths", 180.0, "tank", 0.0),
+    "pier": DiveSpec("pier", "pier", 360.0, "field", 0.0),
+}
+
+
+@dataclass
+class SimFrame:
+    """One simulated sonar pair with its truth. ``stamp`` is the horizontal ping time (s);
+    the poses are the true ``T_map_body`` at each sonar's own ping time."""
+
+    index: int
+    stamp: float
+    pair: SonarPair
+    truth_h: PixelTruth
+    truth_v: PixelTruth
+    T_map_body_h: np.ndarray
+    T_map_body_v: np.ndarray
+
+
+class SimulatedDive:
+    """A dive: ``spec``, the ``rig`` (preset and pitch applied), ``scene``, ``trajectory``,
+    the navigation streams ``imu``, ``dvl``, ``depth``, ``ground_truth`` (lists in time
+    order) and the sonar frames, generated one at a time by :meth:`frames`."""
+
+    def __init__(self, spec: DiveSpec, rig: Rig, image_model: ImageModel | None = None):
+        self.spec = spec
+        self.rig = rig.with_preset(spec.preset).with_pitch(math.radians(spec.pitch_deg))
+        self.image_model = image_model or ImageModel()
+        self.scene: Scene = make_scene(spec.scene, floor=spec.floor, walls=spec.walls)
+        self.trajectory: Trajectory = make_trajectory(spec.trajectory, self.scene, spec.duration_s)
+        seed = int(spec.seed)
+        self.imu: list[ImuSample] = simulate_imu(
+            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_IMU])
+        )
+        self.dvl: list[DvlSample] = simulate_dvl(
+            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_DVL])
+        )
+        self.depth: list[DepthSample] = simulate_depth(
+            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_DEPTH])
+        )
+        self.ground_truth: list[PoseSample] = ground_truth(
+            self.trajectory, spec.ground_truth_rate_hz
+        )
+
+    @property
+    def frame_stamps(self) -> np.ndarray:
+        """Horizontal ping times (s): ``(k + 0.5) / sonar_rate_hz`` inside the dive."""
+        n = int(math.floor(self.spec.duration_s * self.spec.sonar_rate_hz + 1e-9))
+        t = (np.arange(n) + 0.5) / self.spec.sonar_rate_hz
+        return t[t + self.spec.vertical_delay_s <= self.spec.duration_s]
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_stamps)
+
+    def frame(self, index: int) -> SimFrame:
+        """Frame ``index`` alone (deterministic, independent of any other frame)."""
+        stamps = self.frame_stamps
+        if not 0 <= index < len(stamps):
+            raise SimError(f"index: must be in [0, {len(stamps)}) (got {index})")
+        t_h = float(stamps[index])
+        t_v = t_h + self.spec.vertical_delay_s
+        T_h, T_v = self.trajectory.pose(np.array([t_h, t_v]))
+        seed = int(self.spec.seed)
+        img_h, truth_h = render(
+            self.scene,
+            T_h @ self.rig.T_body_horizontal,
+            self.rig.horizontal,
+            np.random.default_rng([seed, _STREAM_HORIZONTAL, index]),
+            stamp=t_h,
+            model=self.image_model,
+        )
+        img_v, truth_v = render(
+            self.scene,
+            T_v @ self.rig.T_body_vertical,
+            self.rig.vertical,
+            np.random.default_rng([seed, _STREAM_VERTICAL, index]),
+            stamp=t_v,
+            model=self.image_model,
+        )
+        return SimFrame(index, t_h, SonarPair(img_h, img_v), truth_h, truth_v, T_h, T_v)
+
+    def frames(self, progress: bool = False) -> Iterator[SimFrame]:
+        """All frames in time order, generated lazily (never all images in memory)."""
+        indices = range(self.n_frames)
+        if progress:
+            from tqdm import tqdm
+
+            indices = tqdm(indices, desc=f"simulating {self.spec.scene}", unit="frame")
+        for k in indices:
+            yield self.frame(k)
+
+    def nav_samples(self) -> Iterator[ImuSample | DvlSample | DepthSample]:
+        """IMU, DVL and depth samples merged in stamp order."""
+        return heapq.merge(self.imu, self.dvl, self.depth, key=lambda s: s.stamp)
+
+
+def simulate_dive(
+    spec: DiveSpec | str,
+    rig: Rig | None = None,
+    image_model: ImageModel | None = None,
+    **overrides,
+) -> SimulatedDive:
+    """Simulate a dive: a :class:`DiveSpec` or the name of a built-in one (``DIVES``), with
+    field overrides, e.g. ``simulate_dive("pier", duration_s=60, seed=3)``. ``rig`` defaults
+    to the built-in BlueROV2 Heavy; the spec's preset and pitch are applied to it."""
+    if isinstance(spec, str):
+        if spec not in DIVES:
+            raise SimError(f"spec: unknown dive {spec!r}; choose one of {sorted(DIVES)}")
+        spec = DIVES[spec]
+    if not isinstance(spec, DiveSpec):
+        raise SimError(f"spec: expected a DiveSpec or a dive name, got {type(spec).__name__}")
+    names = {f.name for f in dataclasses.fields(DiveSpec)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise SimError(f"{unknown[0]}: not a DiveSpec field; fields are {sorted(names)}")
+    spec = dataclasses.replace(spec, **overrides)
+    return SimulatedDive(spec, rig if rig is not None else default_rig(), image_model)

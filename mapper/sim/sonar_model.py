@@ -1,0 +1,327 @@
+"""Imaging-sonar image formation (numpy): a polar intensity image and per-pixel truth.
+
+For one ping of a sonar at ``T_map_sonar`` the model does, per beam (one azimuth per beam):
+
+1. Cast ``n_elevation_rays`` sub-rays across the vertical aperture and keep each ray's
+   first hit on the analytic scene (so objects shadow what lies behind them).
+2. Give each hit the energy ``reflectivity * cos(incidence)^m * b(phi) * dphi``, times the
+   two-way spreading ``r^-spreading_exponent`` and absorption ``10^(-2 alpha r / 10)``,
+   times the time-varied gain ``r^tvg_exponent * 10^(2 alpha_tvg r / 10)``. ``b`` is the
+   two-way elevation beam pattern (Gaussian, ``elevation_edge_db`` down at the aperture
+   edge). With ``m = 1`` this is Lambert's law per unit solid angle: the backscatter
+   ``mu cos^2`` per unit area times the ``1 / cos`` area a ray's solid angle intercepts.
+3. Consecutive sub-rays that hit the same surface without a jump bound a surface strip;
+   its energy is spread uniformly over the range bins between their ranges, and SUMMED per
+   (range bin, beam) cell. Surfaces facing the sonar compress many elevations into few
+   bins and shine (bright leading edges); surfaces at grazing incidence spread thin.
+4. Optionally (``ghost_probability`` per ping) add a multipath ghost: a fainter copy of
+   the returns of a sector of beams, delayed by an extra path (a second return).
+5. Speckle and blur, coherently: each cell holds a complex Gaussian scatterer amplitude of
+   its energy; the amplitudes are blurred by the amplitude point-spread function along
+   range (the pulse) and across beams (the azimuth beam pattern), together with complex
+   Gaussian receiver noise (a Rayleigh-amplitude floor), and the square-law detector
+   gives the power. Speckle is then fully developed (exponential, i.e. Gamma(L, 1/L) with
+   L = ``speckle_looks`` looks averaged) with grains the size of a resolution cell. Weak
+   wide azimuth sidelobes are added incoherently.
+6. Log-compress to dB and quantise to uint8.
+
+Per-pixel truth is the elevation (sonar frame, up positive) and surface id of the
+strongest noise-free contribution to each cell, NaN / -1 where no surface returns.
+Frames: the sonar frame has x along the boresight, y to port, z up; bearing theta about z
+(positive to port), elevation phi towards +z (paper Eq. 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from mapper.errors import MapperError
+from mapper.rig import SonarConfig
+from mapper.sonar import PolarImage
+
+
+class SimError(MapperError, ValueError):
+    """A simulator argument is invalid."""
+
+
+def water_absorption_db_per_m(frequency_hz: float) -> float:
+    """Absorption of sound in fresh water, dB/m: about 0.22 dB/m at 1 MHz, growing with f^2
+    (viscous absorption; 0.12 dB/m at 750 kHz, 0.32 dB/m at 1.2 MHz)."""
+    return 0.22 * (frequency_hz / 1e6) ** 2
+
+
+@dataclass(frozen=True)
+class ImageModel:
+    """Parameters of the image model; defaults are physically sensible for the Oculus
+    M750d / M1200d in wide mode. Energies are relative to a normal-incidence surface of
+    reflectivity 1 filling the whole vertical aperture in one range bin (0 dB)."""
+
+    n_elevation_rays: int = 64  # sub-rays across the vertical aperture per beam
+    elevation_edge_db: float = 3.0  # two-way beam pattern loss at the aperture edge
+    incidence_exponent: float = 1.0  # m in cos(incidence)^m (Lambert per solid angle)
+    spreading_exponent: float = 2.0  # two-way spreading of an area target, r^-2
+    absorption_db_per_m: float | None = None  # None: from the sonar frequency
+    tvg_exponent: float = 2.0  # time-varied gain r^k ...
+    tvg_absorption_fraction: float = 1.0  # ... and this fraction of absorption undone
+    reference_range_m: float = 1.0  # range at which spreading and TVG are unity
+    jump_factor: float = 40.0  # consecutive sub-rays further apart than this x r dphi: a jump
+    range_blur_m: float = 0.01  # range point-spread sigma (pulse length), m
+    beamwidth_rad: float = float(np.deg2rad(1.0))  # azimuth -3 dB width at 750 kHz
+    reference_frequency_hz: float = 750e3  # beamwidth scales with 1 / frequency
+    sidelobe_level: float = 0.004  # energy fraction in the wide azimuth sidelobes
+    sidelobe_width_rad: float = float(np.deg2rad(3.0))  # their sigma
+    speckle_looks: int = 1  # independent coherent looks averaged: Gamma(L, 1/L) speckle
+    floor_texture: float = 0.6  # log-amplitude of the fixed reflectivity texture of floors
+    noise_floor: float = 10 ** (-45 / 10)  # mean power of receiver noise (Rayleigh amplitude)
+    ghost_probability: float = 0.1  # chance per ping of a multipath ghost
+    ghost_gain: tuple[float, float] = (0.05, 0.25)  # its energy relative to the direct path
+    ghost_extra_path_m: tuple[float, float] = (0.4, 2.0)  # its extra range
+    ghost_sector: tuple[float, float] = (0.15, 0.5)  # fraction of the beams it covers
+    db_min: float = -50.0  # dB mapped to 0
+    db_max: float = 3.0  # dB mapped to 255
+
+    def __post_init__(self) -> None:
+        if self.n_elevation_rays < 2:
+            raise SimError(f"n_elevation_rays: must be >= 2 (got {self.n_elevation_rays})")
+        if not self.db_max > self.db_min:
+            raise SimError("db_max: must exceed db_min")
+        if int(self.speckle_looks) != self.speckle_looks or self.speckle_looks < 1:
+            raise SimError(f"speckle_looks: must be an integer >= 1 (got {self.speckle_looks})")
+        if not 0.0 <= self.ghost_probability <= 1.0:
+            raise SimError(f"ghost_probability: must be in [0, 1] (got {self.ghost_probability})")
+
+
+@dataclass(frozen=True)
+class PixelTruth:
+    """Per-pixel ground truth of one image: ``elevation`` (n_ranges, n_beams) float32 rad in
+    the sonar frame (NaN where no surface returns) and ``surface_id`` int16 (-1 where none),
+    from the strongest noise-free contribution to each cell."""
+
+    elevation: np.ndarray
+    surface_id: np.ndarray
+
+
+def _check_pose(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise SimError(f"T_map_sonar: expected a finite 4x4 transform, got shape {T.shape}")
+    return T
+
+
+def elevation_angles(sonar: SonarConfig, model: ImageModel) -> np.ndarray:
+    """Sub-ray elevations (rad), uniform across the vertical aperture, edges included."""
+    half = sonar.vertical_aperture_rad / 2
+    return np.linspace(-half, half, model.n_elevation_rays)
+
+
+_TEXTURE_RNG = np.random.default_rng(20200401)
+_TEXTURE_K = _TEXTURE_RNG.normal(size=(16, 3))
+_TEXTURE_K *= (
+    2 * np.pi / np.geomspace(0.25, 4.0, 16)[:, None] / np.linalg.norm(_TEXTURE_K, axis=1)[:, None]
+)
+_TEXTURE_PHASE = _TEXTURE_RNG.uniform(0, 2 * np.pi, 16)
+
+
+def surface_texture(points: np.ndarray, sigma: float) -> np.ndarray:
+    """Fixed, smooth reflectivity texture of sediment (floors, walls) at map points (N, 3):
+    log-normal with log-amplitude ``sigma`` and unit mean, features 0.25-4 m across. The
+    same place always looks the same, from any pose."""
+    g = np.sin(points @ _TEXTURE_K.T + _TEXTURE_PHASE).sum(axis=1) * np.sqrt(2.0 / 16)
+    return np.exp(sigma * g - 0.5 * sigma**2)
+
+
+def clean_energy(
+    scene, T_map_sonar: np.ndarray, sonar: SonarConfig, model: ImageModel = ImageModel()
+) -> tuple[np.ndarray, PixelTruth]:
+    """Noise-free energy image (n_ranges, n_beams) float64 (1 = the 0 dB reference) and the
+    per-pixel truth: steps 1-3 of the module docstring."""
+    T = _check_pose(T_map_sonar)
+    theta = sonar.bearings
+    phi = elevation_angles(sonar, model)
+    n_b, n_k, n_r = len(theta), len(phi), sonar.n_ranges
+    res = sonar.range_resolution_m
+    dphi = float(phi[1] - phi[0])
+    # Ray directions (n_k, n_b, 3) in the sonar frame, then the map frame.
+    cp, sp = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    d_s = np.stack(
+        [cp * np.cos(theta)[None], cp * np.sin(theta)[None], np.broadcast_to(sp, (n_k, n_b))],
+        axis=-1,
+    ).reshape(-1, 3)
+    d_m = d_s @ T[:3, :3].T
+    o_m = np.broadcast_to(T[:3, 3], d_m.shape)
+    t, normals, ids = scene.intersect(o_m, d_m)
+    r_max = sonar.ranges[-1] + res
+    hit = (ids >= 0) & (t <= r_max)
+    # Energy per sub-ray.
+    cos_inc = np.clip(-np.einsum("ij,ij->i", normals, d_m), 0.0, 1.0)
+    refl = np.asarray(scene.reflectivity, dtype=np.float64)
+    alpha = (
+        model.absorption_db_per_m
+        if model.absorption_db_per_m is not None
+        else water_absorption_db_per_m(sonar.frequency_hz)
+    )
+    rr = np.where(hit, t, 1.0) / model.reference_range_m
+    gain_db = -2 * alpha * (1 - model.tvg_absorption_fraction) * np.where(hit, t, 0.0)
+    spread = rr ** (model.tvg_exponent - model.spreading_exponent)
+    half = sonar.vertical_aperture_rad / 2
+    k_pat = (model.elevation_edge_db / 10 * np.log(10)) / half**2
+    pattern = np.exp(-k_pat * phi**2)
+    e_ref = float((pattern.sum() - 0.5 * (pattern[0] + pattern[-1])) * dphi)  # trapezoid
+    e = np.zeros(t.shape)
+    tex = np.ones(int(hit.sum()))
+    if model.floor_texture > 0:
+        bg = ~np.asarray([p.structure for p in scene.primitives])[ids[hit]]
+        pts = o_m[hit][bg] + t[hit][bg, None] * d_m[hit][bg]
+        tex[bg] = surface_texture(pts, model.floor_texture)
+    e[hit] = (
+        tex
+        * refl[ids[hit]]
+        * cos_inc[hit] ** model.incidence_exponent
+        * spread[hit]
+        * 10 ** (gain_db[hit] / 10)
+    )
+    e = e.reshape(n_k, n_b) * (pattern[:, None] * dphi / e_ref)
+    t = np.where(hit, t, np.nan).reshape(n_k, n_b)
+    ids = np.where(hit, ids, -1).reshape(n_k, n_b)
+    hit = hit.reshape(n_k, n_b)
+    # Strips between consecutive sub-rays on the same surface.
+    jump = model.jump_factor * np.fmax(t[:-1], t[1:]) * dphi + 2 * res
+    with np.errstate(invalid="ignore"):
+        seg = hit[:-1] & hit[1:] & (ids[:-1] == ids[1:]) & (np.abs(t[1:] - t[:-1]) <= jump)
+    # A sub-ray's energy goes half to each neighbouring strip (the trapezoid rule across
+    # the aperture); a half whose strip is broken (another surface, a jump, a miss) stays
+    # at the sub-ray's own range. Halves beyond the aperture edges do not exist.
+    no_left = np.vstack([np.zeros((1, n_b), bool), ~seg])
+    no_right = np.vstack([~seg, np.zeros((1, n_b), bool)])
+    point_e = 0.5 * e * (no_left.astype(float) + no_right)
+    # Pieces: strips then isolated halves, in continuous bin units u (bin i is [i, i+1)).
+    beams = np.broadcast_to(np.arange(n_b), (n_k, n_b))
+    phis = np.broadcast_to(phi[:, None], (n_k, n_b))
+    r0 = sonar.ranges[0] - res / 2
+    kk, bb = np.nonzero(seg)
+    ta, tb = t[kk, bb], t[kk + 1, bb]
+    swap = tb < ta
+    pa, pb = phis[kk, bb], phis[kk + 1, bb]
+    pk, bk = np.nonzero(hit & (point_e > 0))
+    u_lo = np.concatenate([np.where(swap, tb, ta), t[pk, bk]])
+    u_hi = np.concatenate([np.where(swap, ta, tb), t[pk, bk]])
+    ph_lo = np.concatenate([np.where(swap, pb, pa), phis[pk, bk]])
+    ph_hi = np.concatenate([np.where(swap, pa, pb), phis[pk, bk]])
+    energy = np.concatenate([0.5 * (e[kk, bb] + e[kk + 1, bb]), point_e[pk, bk]])
+    beam = np.concatenate([bb, beams[pk, bk]])
+    sid = np.concatenate([ids[kk, bb], ids[pk, bk]])
+    u_lo = (u_lo - r0) / res
+    u_hi = (u_hi - r0) / res
+    keep = (u_hi >= 0) & (u_lo < n_r) & (energy > 0)
+    u_lo, u_hi, ph_lo, ph_hi = u_lo[keep], u_hi[keep], ph_lo[keep], ph_hi[keep]
+    energy, beam, sid = energy[keep], beam[keep], sid[keep]
+    b0 = np.floor(u_lo).astype(np.int64)
+    b1 = np.floor(u_hi).astype(np.int64)
+    counts = b1 - b0 + 1
+    rep = np.repeat(np.arange(len(b0)), counts)
+    starts = np.cumsum(counts) - counts
+    b = b0[rep] + (np.arange(rep.size) - starts[rep])
+    width = (u_hi - u_lo)[rep]
+    lo, hi = u_lo[rep], u_hi[rep]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(width > 1e-12, (np.minimum(hi, b + 1.0) - np.maximum(lo, b)) / width, 1.0)
+        s = np.where(width > 1e-12, np.clip((b + 0.5 - lo) / width, 0.0, 1.0), 0.5)
+    inside = (b >= 0) & (b < n_r)
+    b, rep, frac, s = b[inside], rep[inside], frac[inside], s[inside]
+    ec = energy[rep] * frac
+    cell = b * n_b + beam[rep]
+    img = np.bincount(cell, weights=ec, minlength=n_r * n_b).reshape(n_r, n_b)
+    # Truth: the strongest contribution per cell.
+    best = np.zeros(n_r * n_b)
+    np.maximum.at(best, cell, ec)
+    win = (ec >= best[cell]) & (ec > 0)
+    elev = np.full(n_r * n_b, np.nan, dtype=np.float32)
+    sids = np.full(n_r * n_b, -1, dtype=np.int16)
+    ph = ph_lo[rep] + s * (ph_hi[rep] - ph_lo[rep])
+    elev[cell[win]] = ph[win]
+    sids[cell[win]] = sid[rep][win]
+    truth = PixelTruth(elev.reshape(n_r, n_b), sids.reshape(n_r, n_b))
+    return img, truth
+
+
+def _amplitude_kernel(sigma_intensity: float) -> np.ndarray:
+    """Gaussian amplitude point-spread kernel whose intensity |h|^2 has standard deviation
+    ``sigma_intensity`` (cells), normalised so sum(h^2) = 1 (mean energy preserved)."""
+    if sigma_intensity <= 1e-3:
+        return np.ones(1, dtype=np.float32)
+    sa = sigma_intensity * np.sqrt(2.0)
+    half = max(1, int(np.ceil(2.5 * sa)))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    h = np.exp(-(x**2) / (4.0 * sigma_intensity**2))
+    return (h / np.sqrt((h * h).sum())).astype(np.float32)
+
+
+def _ghost(img: np.ndarray, res: float, model: ImageModel, rng: np.random.Generator) -> None:
+    """Add, in place, a delayed fainter copy of a sector of beams (a second return)."""
+    n_r, n_b = img.shape
+    shift = int(round(rng.uniform(*model.ghost_extra_path_m) / res))
+    gain = rng.uniform(*model.ghost_gain)
+    width = max(2, int(rng.uniform(*model.ghost_sector) * n_b))
+    start = int(rng.integers(0, max(1, n_b - width)))
+    if 0 < shift < n_r:
+        img[shift:, start : start + width] += gain * img[:-shift, start : start + width]
+
+
+def render(
+    scene,
+    T_map_sonar: np.ndarray,
+    sonar: SonarConfig,
+    rng: np.random.Generator,
+    stamp: float = 0.0,
+    model: ImageModel = ImageModel(),
+) -> tuple[PolarImage, PixelTruth]:
+    """Simulate one ping of ``sonar`` at ``T_map_sonar`` (4x4, map <- sonar) in ``scene``.
+
+    Returns a uint8 :class:`~mapper.sonar.PolarImage` on the sonar's grid (bearings
+    increasing, REP 103) and its :class:`PixelTruth`. Deterministic given ``rng``.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise SimError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
+    img, truth = clean_energy(scene, T_map_sonar, sonar, model)
+    res = sonar.range_resolution_m
+    if model.ghost_probability > 0 and rng.random() < model.ghost_probability:
+        _ghost(img, res, model, rng)
+    img = img.astype(np.float32)
+    w_r = _amplitude_kernel(model.range_blur_m / res)
+    dtheta = float(sonar.bearings[1] - sonar.bearings[0])
+    bw = model.beamwidth_rad * model.reference_frequency_hz / sonar.frequency_hz
+    w_b = _amplitude_kernel(bw / 2.3548 / dtheta)
+    # Receiver noise enters with the echoes and passes the same beamformer and matched
+    # filter; the kernels keep its mean power.
+    amp = np.sqrt(
+        img * np.float32(0.5 * (1.0 - model.sidelobe_level)) + np.float32(model.noise_floor / 2)
+    )
+    power = np.zeros_like(img)
+    for _ in range(model.speckle_looks):
+        # Complex Gaussian scatterer amplitudes per cell, spread by the amplitude PSF.
+        f = rng.standard_normal((2, *img.shape), dtype=np.float32)
+        f *= amp
+        f = ndimage.correlate1d(f, w_r, axis=1, mode="constant")
+        f = ndimage.correlate1d(f, w_b, axis=2, mode="constant")
+        power += f[0] * f[0] + f[1] * f[1]
+    img_out = power / np.float32(model.speckle_looks)
+    if model.sidelobe_level > 0:
+        n = max(1, int(round(model.sidelobe_width_rad / dtheta * np.sqrt(3.0))))
+        wide = ndimage.uniform_filter1d(img, n, axis=1, mode="constant")
+        wide = ndimage.uniform_filter1d(wide, n, axis=1, mode="constant")
+        img_out += np.float32(model.sidelobe_level) * wide
+    img = img_out
+    db = 10.0 * np.log10(np.maximum(img, 1e-30))
+    q = (db - model.db_min) * (255.0 / (model.db_max - model.db_min))
+    out = np.clip(q, 0, 255).astype(np.uint8)
+    image = PolarImage(
+        out,
+        sonar.ranges,
+        sonar.bearings,
+        stamp=float(stamp),
+        vertical_aperture=sonar.vertical_aperture_rad,
+    )
+    return image, truth
