@@ -944,3 +944,47 @@ def test_ros2_roundtrip(tmp_path, storage):
 def test_writer_path_suffix(tmp_path):
     with pytest.raises(LogArgumentError, match="path"):
         DiveLogWriter(tmp_path / "dive.bg", small_rig())
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_compressed_chunks(tmp_path, compression):
+    rig = small_rig()
+    path = tmp_path / f"{compression}.bag"
+    rng = np.random.default_rng(9)
+    pair = SonarPair(ping(rig.horizontal, 0.0, rng), ping(rig.vertical, 0.0, rng))
+    with DiveLogWriter(path, rig, chunk_compression=compression) as w:
+        w.write_pair(pair)
+        w.write_imu(ImuSample(0.0, np.ones(3), np.zeros(3)))
+    with Bag1Reader(path) as r:
+        assert r.chunks and all(c.decompressor is not None for c in r.chunks.values())
+    with DiveLog.open(path, rig) as log:
+        (got,) = list(log.pairs())
+        assert len(list(log.nav())) == 1
+    np.testing.assert_array_equal(got.horizontal.intensities, pair.horizontal.intensities)
+
+
+def test_split_recording(tmp_path):
+    # rosbag record --split: one dive in several files, read as one log
+    rig = small_rig()
+    rng = np.random.default_rng(10)
+    paths = [tmp_path / "dive_0.bag", tmp_path / "dive_1.bag"]
+    with DiveLogWriter(paths[0], rig) as w:
+        for k in range(3):
+            w.write_pair(
+                SonarPair(ping(rig.horizontal, k / 5, rng), ping(rig.vertical, k / 5, rng))
+            )
+        w.write_imu(ImuSample(0.5, np.ones(3), np.zeros(3)))
+    with DiveLogWriter(paths[1], rig) as w:
+        for k in range(3, 5):
+            w.write_pair(
+                SonarPair(ping(rig.horizontal, k / 5, rng), ping(rig.vertical, k / 5, rng))
+            )
+        w.write_imu(ImuSample(0.1, np.ones(3), np.zeros(3)))
+    with DiveLog.open(paths, rig) as log:
+        stamps = [p.stamp for p in log.pairs()]
+        nav = [s.stamp for s in log.nav()]
+        assert log.summary().n_pairs_estimate == 5
+    assert stamps == [0.0, 0.2, 0.4, 0.6, 0.8]
+    assert nav == [0.1, 0.5]
+    with pytest.raises(LogError, match="no such file"):
+        DiveLog.open([paths[0], tmp_path / "dive_2.bag"], rig)

@@ -15,7 +15,9 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
             "With --check, also decode every sonar pair and navigation message."
         ),
     )
-    p.add_argument("log", help="dive log (ROS 1 .bag or ROS 2 bag)")
+    p.add_argument(
+        "log", nargs="+", help="dive log: a ROS 1 .bag (or several split ones) or a ROS 2 bag"
+    )
     p.add_argument("--rig", default=None, help="rig TOML (default: built-in BlueROV2 Heavy)")
     p.add_argument("--horizontal-topic", default=None, help="horizontal sonar topic")
     p.add_argument("--vertical-topic", default=None, help="vertical sonar topic")
@@ -44,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
         topics = dataclasses.replace(topics, horizontal=args.horizontal_topic)
     if args.vertical_topic:
         topics = dataclasses.replace(topics, vertical=args.vertical_topic)
-    with DiveLog.open(args.log, rig, topics) as log:
+    path = args.log[0] if len(args.log) == 1 else args.log
+    with DiveLog.open(path, rig, topics) as log:
         print(log.summary().table())
         if not args.check:
             return 0

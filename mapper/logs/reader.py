@@ -13,7 +13,7 @@ from __future__ import annotations
 import heapq
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -199,7 +199,7 @@ class DiveLog:
     @classmethod
     def open(
         cls,
-        path: str | Path,
+        path: str | Path | Sequence[str | Path],
         rig: Rig | None = None,
         topics: Topics | None = None,
         *,
@@ -207,30 +207,42 @@ class DiveLog:
     ) -> DiveLog:
         """Open a log. ``rig`` defaults to the built-in rig, ``topics`` to the rig's.
 
+        ``path`` is a ROS 1 ``.bag``, a ROS 2 bag (directory, ``.db3`` or ``.mcap``), or a
+        list of ROS 1 bags split from one recording (read as one log, merged by time).
         ``depth_from_pressure``: depth comes from ``pressure_abs`` through the rig's water
         density and atmospheric pressure (the driver's own ``depth`` field assumes salt
         water unless configured); ``False`` uses the logged ``depth`` field.
         """
         from rosbags.highlevel import AnyReader
 
-        path = Path(path)
+        paths = [Path(p) for p in ([path] if isinstance(path, str | Path) else path)]
+        if not paths:
+            raise LogError("path: no dive log given")
         rig = rig or default_rig()
         topics = topics or Topics.from_rig(rig)
-        if not path.exists():
-            raise LogError(f"{path}: no such file or directory")
-        bag_path = path
-        if path.is_file() and path.suffix in (".db3", ".mcap"):
-            bag_path = path.parent
-        kind = "ROS 2 bag" if _is_ros2(path) else "ROS 1 bag"
+        for p in paths:
+            if not p.exists():
+                raise LogError(f"{p}: no such file or directory")
+        if len(paths) > 1 and any(_is_ros2(p) or p.suffix != ".bag" for p in paths):
+            raise LogError(
+                f"{paths[0]}: several files can only be read together if all are ROS 1 .bag files"
+            )
+        label = paths[0] if len(paths) == 1 else Path(f"{paths[0]} (+{len(paths) - 1} more)")
+        bag_paths = [
+            p.parent if p.is_file() and p.suffix in (".db3", ".mcap") else p for p in paths
+        ]
+        ros2 = _is_ros2(paths[0])
+        kind = "ROS 2 bag" if ros2 else "ROS 1 bag"
         try:
-            reader = AnyReader([bag_path], default_typestore=schema.typestore(_is_ros2(path)))
+            reader = AnyReader(bag_paths, default_typestore=schema.typestore(ros2))
             reader.open()
         except Exception as e:  # noqa: BLE001 - any failure here means an unreadable file
             raise LogError(
-                f"{path}: not a readable {kind} ({type(e).__name__}: {e}); the file may be "
+                f"{label}: not a readable {kind} ({type(e).__name__}: {e}); the file may be "
                 "truncated or corrupt (a ROS 1 bag cut short loses its index; `rosbag reindex` "
                 "can rebuild it)"
             ) from None
+        path = label
         log = cls(path, rig, topics, reader, depth_from_pressure)
         try:
             log._validate()

@@ -66,7 +66,9 @@ class DiveLogWriter:
     The format follows the path: ``*.bag`` is a ROS 1 bag; a path without a suffix is a
     ROS 2 bag directory (``ros2_storage`` ``"mcap"`` or ``"sqlite3"``, CDR serialisation,
     definitions embedded), which :class:`~mapper.logs.reader.DiveLog` reads the same way.
-    ``overwrite=True`` replaces an existing log; otherwise an existing path is an error.
+    ``chunk_compression`` (``"bz2"`` or ``"lz4"``, ROS 1 only) compresses the bag's chunks
+    as ``rosbag record --bz2/--lz4`` does. ``overwrite=True`` replaces an existing log;
+    otherwise an existing path is an error.
     """
 
     def __init__(
@@ -79,6 +81,7 @@ class DiveLogWriter:
         overwrite: bool = False,
         jpeg_quality: int = 80,
         ros2_storage: str = "mcap",
+        chunk_compression: str | None = None,
     ) -> None:
         if compression not in ("png", "jpeg"):
             raise LogArgumentError(f"compression: must be 'png' or 'jpeg' (got {compression!r})")
@@ -125,6 +128,13 @@ class DiveLogWriter:
                 self._writer = Writer2(self.path, version=9, storage_plugin=plugin)
             else:
                 self._writer = Writer(self.path)
+                if chunk_compression is not None:
+                    fmt = {"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}
+                    if chunk_compression not in fmt:
+                        raise LogArgumentError(
+                            f"chunk_compression: must be None, 'bz2' or 'lz4' (got {chunk_compression!r})"
+                        )
+                    self._writer.set_compression(fmt[chunk_compression])
             self._writer.open()
         except (WriterError, WriterError2, OSError) as e:
             raise LogError(f"{self.path}: cannot create the bag ({e})") from None
