@@ -1,0 +1,313 @@
+"""The one dive pipeline: sonar pairs and navigation samples in, a consistent map out.
+
+``mapper reconstruct`` and the gRPC server's ingest both drive a :class:`DivePipeline`; there
+is no second implementation of this loop. Per sonar frame it runs, in order:
+
+1. per-frame fusion of the orthogonal pair into a body-frame cloud (:mod:`mapper.fusion`);
+2. the pose graph, which places the frame relative to a keyframe (:mod:`mapper.odometry`);
+3. the voxel map: occupied evidence from the cloud, free space carved from both images, and
+   re-placement of every frame whose keyframe the graph moved (:mod:`mapper.voxel`).
+
+The stages never import each other; they meet here. Inputs must arrive in time order (nav
+samples up to a ping's stamp before the ping): :func:`merge_streams` does that for logs.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+import tomllib
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapper.errors import MapperError
+from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
+from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.odometry import NavConfig, Navigator
+from mapper.rig import Rig
+from mapper.sonar import SonarPair
+from mapper.voxel import MapConfig, OccupancyMap, SonarFan
+
+NavSample = ImuSample | DvlSample | DepthSample
+
+
+class PipelineError(MapperError, ValueError):
+    """A pipeline setting or input is invalid."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of every stage. Defaults reproduce the paper (fast matching with clustering).
+
+    ``carve`` turns sonar free-space carving on; ``keep_clouds`` keeps each frame's fused cloud
+    so that per-frame clouds can be written after the dive.
+    """
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    navigation: NavConfig = field(default_factory=NavConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    carve: bool = True
+    keep_clouds: bool = True
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
+        """Strict: tables ``[fusion]``, ``[navigation]``, ``[map]``, ``[pipeline]``."""
+        allowed = {"fusion", "navigation", "map", "pipeline"}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise PipelineError(
+                f"config: unknown table [{unknown[0]}]; allowed tables are {sorted(allowed)}"
+            )
+        pipe = dict(data.get("pipeline", {}))
+        extra = sorted(set(pipe) - {"carve", "keep_clouds"})
+        if extra:
+            raise PipelineError(
+                f"config: pipeline.{extra[0]}: unknown key; allowed keys are carve, keep_clouds"
+            )
+        for key, value in pipe.items():
+            if not isinstance(value, bool):
+                raise PipelineError(
+                    f"config: pipeline.{key}: expected true or false, got {value!r}"
+                )
+        return cls(
+            fusion=FusionConfig.from_dict(data.get("fusion", {})),
+            navigation=NavConfig.from_dict(data.get("navigation", {})),
+            map=MapConfig.from_dict(data.get("map", {})),
+            **pipe,
+        )
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> PipelineConfig:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except OSError as e:
+            raise PipelineError(
+                f"config {path}: cannot read ({e.strerror}); check the path"
+            ) from None
+        except tomllib.TOMLDecodeError as e:
+            raise PipelineError(f"config {path}: not valid TOML ({e})") from None
+        try:
+            return cls.from_dict(data)
+        except MapperError as e:
+            raise PipelineError(f"config {path}: {e}") from None
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What one frame did. ``moved_frames`` counts frames re-placed after graph updates."""
+
+    frame_id: int
+    stamp: float
+    n_points: int
+    keyframe_id: int
+    is_keyframe: bool
+    moved_frames: int
+    T_map_body: np.ndarray
+    timings_ms: dict[str, float]
+    cloud: FusedCloud | None = None
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class DivePipeline:
+    """Fusion -> pose graph -> voxel map, frame by frame. Single writer: not thread-safe."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        config: PipelineConfig | None = None,
+        occupancy_map: OccupancyMap | None = None,
+    ) -> None:
+        self.rig = rig
+        self.config = config or PipelineConfig()
+        self.fusion = OrthogonalFusion(rig, self.config.fusion)
+        self.navigator = Navigator(rig, self.config.navigation)
+        self._map = occupancy_map if occupancy_map is not None else OccupancyMap(self.config.map)
+        # A resumed map keeps its frames; new frame ids continue after them.
+        self._next_frame_id = max(self._map.frame_ids(), default=-1) + 1
+        # Each frame hangs off one keyframe by a fixed relative pose, so that when the graph
+        # moves the keyframe, every frame on it is re-placed rigidly with it.
+        self._anchor: dict[int, tuple[int, np.ndarray]] = {}
+        self._frames_of: dict[int, list[int]] = defaultdict(list)
+        self.clouds: dict[int, FusedCloud] = {}
+        self.stamps: dict[int, float] = {}
+        self.timings: dict[str, list[float]] = defaultdict(list)
+        self._last_stamp = -np.inf
+
+    @property
+    def map(self) -> OccupancyMap:
+        return self._map
+
+    @property
+    def frames_integrated(self) -> int:
+        return len(self._anchor)
+
+    def add_nav(self, sample: NavSample) -> None:
+        """Feed one navigation sample (IMU, DVL or depth), in time order."""
+        t0 = time.perf_counter()
+        self.navigator.add_nav(sample)
+        self.timings["navigation_ms"].append(_ms(t0))
+
+    def _fans(self, pair: SonarPair, cloud: FusedCloud) -> list[SonarFan]:
+        fans = []
+        for which, image, first in (
+            ("horizontal", pair.horizontal, cloud.first_return_h),
+            ("vertical", pair.vertical, cloud.first_return_v),
+        ):
+            fans.append(
+                SonarFan(
+                    T_body_sonar=self.rig.sonar_mount(which),
+                    bearings=image.bearings,
+                    first_return=first,
+                    vertical_aperture=float(image.vertical_aperture),
+                    min_range=float(image.ranges[0]),
+                    max_range=float(image.ranges[-1]),
+                )
+            )
+        return fans
+
+    def _check_time(self, stamp: float, what: str) -> None:
+        if not np.isfinite(stamp):
+            raise PipelineError(f"{what}.stamp: must be finite (got {stamp})")
+        if stamp < self._last_stamp:
+            raise PipelineError(
+                f"{what}.stamp: {stamp:.6f} s is earlier than the previous frame "
+                f"({self._last_stamp:.6f} s); feed frames in time order"
+            )
+        self._last_stamp = stamp
+
+    def add_pair(self, pair: SonarPair) -> FrameResult:
+        """Fuse one concurrent ping pair and place it in the map."""
+        self._check_time(pair.stamp, "pair")
+        t0 = time.perf_counter()
+        cloud = self.fusion.process(pair)
+        t_fusion = _ms(t0)
+        fans = self._fans(pair, cloud) if self.config.carve else []
+        return self._integrate(pair.stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, None)
+
+    def add_cloud(
+        self, stamp: float, points_body: np.ndarray, T_map_body: np.ndarray | None = None
+    ) -> FrameResult:
+        """Place an already-fused body-frame cloud; at ``T_map_body`` if given, else at the
+        navigation estimate (then it follows its keyframe when the graph moves it)."""
+        self._check_time(stamp, "cloud")
+        points = np.asarray(points_body)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise PipelineError(f"points_body: expected shape (N, 3), got {points.shape}")
+        if T_map_body is not None:
+            T = np.asarray(T_map_body, dtype=np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise PipelineError("T_map_body: expected a finite 4x4 transform")
+        return self._integrate(float(stamp), points.astype(np.float64), [], None, {}, T_map_body)
+
+    def _integrate(
+        self,
+        stamp: float,
+        points: np.ndarray,
+        fans: list[SonarFan],
+        cloud: FusedCloud | None,
+        timings: dict[str, float],
+        fixed_pose: np.ndarray | None,
+    ) -> FrameResult:
+        t0 = time.perf_counter()
+        placement = self.navigator.add_frame(stamp, points if len(points) else None)
+        timings["graph_ms"] = _ms(t0)
+        frame_id = self._next_frame_id
+        self._next_frame_id += 1
+        T = placement.T_map_body if fixed_pose is None else np.asarray(fixed_pose, np.float64)
+
+        t0 = time.perf_counter()
+        self._map.integrate_frame(frame_id, T, points, fans)
+        timings["map_ms"] = _ms(t0)
+        if fixed_pose is None:
+            self._anchor[frame_id] = (placement.keyframe_id, placement.T_keyframe_frame)
+            self._frames_of[placement.keyframe_id].append(frame_id)
+        else:
+            self._anchor[frame_id] = (-1, T)
+        self.stamps[frame_id] = stamp
+        if cloud is not None and self.config.keep_clouds:
+            self.clouds[frame_id] = cloud
+
+        t0 = time.perf_counter()
+        moved = self._replace_moved()
+        timings["replace_ms"] = _ms(t0)
+        for key, value in timings.items():
+            self.timings[key].append(value)
+        if cloud is not None:
+            for key, value in cloud.timings_ms.items():
+                self.timings[f"fusion.{key}"].append(value)
+        return FrameResult(
+            frame_id=frame_id,
+            stamp=stamp,
+            n_points=len(points),
+            keyframe_id=placement.keyframe_id,
+            is_keyframe=placement.is_keyframe,
+            moved_frames=moved,
+            T_map_body=T,
+            timings_ms=timings,
+            cloud=cloud,
+        )
+
+    def _replace_moved(self) -> int:
+        moved = self.navigator.pop_moved_keyframes()
+        if not moved:
+            return 0
+        new_poses = {
+            fid: T_map_kf @ self._anchor[fid][1]
+            for kf, T_map_kf in moved.items()
+            for fid in self._frames_of.get(kf, ())
+        }
+        if new_poses:
+            self._map.move_frames(new_poses)
+        return len(new_poses)
+
+    def frame_pose(self, frame_id: int) -> np.ndarray:
+        """Current ``T_map_body`` of an integrated frame."""
+        kf, T_rel = self._anchor[frame_id]
+        return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
+
+    def finish(self) -> None:
+        """Final optimisation, then re-place what it moved."""
+        self.navigator.finish()
+        self._replace_moved()
+
+    def stage_ms(self) -> dict[str, float]:
+        """Median time per call of each stage (ms)."""
+        return {k: float(np.median(v)) for k, v in self.timings.items() if v}
+
+
+def merge_streams(
+    pairs: Iterable[SonarPair], nav: Iterable[NavSample]
+) -> Iterator[SonarPair | NavSample]:
+    """Interleave pairs and nav samples by stamp; nav first on ties, so a ping sees the
+    navigation up to its own time. Each input must already be in time order."""
+    keyed_pairs = ((p.stamp, 1, i, p) for i, p in enumerate(pairs))
+    keyed_nav = ((s.stamp, 0, i, s) for i, s in enumerate(nav))
+    for _, _, _, item in heapq.merge(keyed_nav, keyed_pairs, key=lambda k: (k[0], k[1], k[2])):
+        yield item
+
+
+def run(
+    pipeline: DivePipeline,
+    stream: Iterable[SonarPair | NavSample],
+    on_frame: Callable[[FrameResult], None] | None = None,
+) -> int:
+    """Feed a merged stream through the pipeline; returns the number of frames."""
+    n = 0
+    for item in stream:
+        if isinstance(item, SonarPair):
+            result = pipeline.add_pair(item)
+            n += 1
+            if on_frame is not None:
+                on_frame(result)
+        else:
+            pipeline.add_nav(item)
+    return n

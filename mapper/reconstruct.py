@@ -1,0 +1,174 @@
+"""Offline reconstruction of a dive log: the ``mapper reconstruct`` job.
+
+Reads a ROS bag, runs it through the one :class:`~mapper.pipeline.DivePipeline`, and writes
+per-frame clouds, the merged cloud, the mesh, the voxel map, the trajectory (TUM) and a report
+with figures into an output folder. Accuracy against ground truth is reported when the log
+carries it (simulated dives record their scene and true poses).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mapper._open3d import o3d
+from mapper.eval.trajectory import evaluate, write_tum
+from mapper.logs import DiveLog
+from mapper.pipeline import DivePipeline, FrameResult, PipelineConfig, merge_streams, run
+from mapper.report import ReportData, write_report
+from mapper.rig import Rig
+from mapper.transforms import apply, quat_to_matrix
+
+MAP_FILE = "map.vmap"
+
+
+@dataclass
+class ReconstructionResult:
+    """Summary of one reconstruction; paths point into the output folder."""
+
+    out_dir: Path
+    frames: int
+    points: int
+    voxels: dict
+    dive_s: float
+    wall_s: float
+    stage_ms: dict[str, float]
+    metrics: dict[str, float] = field(default_factory=dict)
+    report: Path | None = None
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.dive_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def _poses_from_samples(samples) -> tuple[np.ndarray, np.ndarray]:
+    stamps = np.array([s.stamp for s in samples], dtype=np.float64)
+    poses = np.tile(np.eye(4), (len(samples), 1, 1))
+    for i, s in enumerate(samples):
+        poses[i, :3, :3] = quat_to_matrix(s.orientation)
+        poses[i, :3, 3] = s.position
+    return stamps, poses
+
+
+def _write_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if intensity is not None and len(intensity):
+        g = np.clip(np.asarray(intensity, np.float64) / 255.0, 0, 1)
+        pcd.colors = o3d.utility.Vector3dVector(np.repeat(g[:, None], 3, axis=1))
+    if not o3d.io.write_point_cloud(str(path), pcd):
+        raise OSError(f"could not write {path}")
+
+
+def reconstruct(
+    log_path: str | Path,
+    out_dir: str | Path,
+    rig: Rig | None = None,
+    config: PipelineConfig | None = None,
+    progress: bool = True,
+    write_frame_clouds: bool = True,
+) -> ReconstructionResult:
+    """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = DiveLog.open(log_path, rig)
+    rig = log.rig
+    pipeline = DivePipeline(rig, config)
+
+    t_start = time.perf_counter()
+    bar = tqdm(total=log.n_pairs_estimate, unit="frame", desc="reconstruct", disable=not progress)
+    n_points = 0
+
+    def on_frame(result: FrameResult) -> None:
+        nonlocal n_points
+        n_points += result.n_points
+        bar.update(1)
+        bar.set_postfix(points=n_points, refresh=False)
+
+    frames = run(pipeline, merge_streams(log.pairs(), log.nav()), on_frame)
+    pipeline.finish()
+    bar.close()
+
+    # Every frame at its final, optimised pose.
+    ids = sorted(pipeline.stamps)
+    stamps = np.array([pipeline.stamps[i] for i in ids])
+    poses = np.array([pipeline.frame_pose(i) for i in ids]).reshape(-1, 4, 4)
+    clouds_dir = out / "clouds"
+    clouds_dir.mkdir(exist_ok=True)
+    merged, merged_intensity = [], []
+    for k, fid in enumerate(ids):
+        cloud = pipeline.clouds.get(fid)
+        if cloud is None or not len(cloud.points):
+            continue
+        pts = apply(poses[k], cloud.points)
+        merged.append(pts)
+        merged_intensity.append(cloud.intensity)
+        if write_frame_clouds:
+            _write_ply(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
+    points = np.vstack(merged) if merged else np.zeros((0, 3))
+    intensity = np.concatenate(merged_intensity) if merged_intensity else np.zeros(0)
+    _write_ply(out / "cloud.ply", points, intensity)
+    pipeline.map.export_mesh(out / "mesh.ply")
+    pipeline.map.save(out / MAP_FILE)
+    write_tum(out / "trajectory.tum", stamps, poses)
+    dr_stamps, dr_poses = pipeline.navigator.dead_reckoning()
+    write_tum(out / "trajectory_dead_reckoning.tum", dr_stamps, dr_poses)
+    wall = time.perf_counter() - t_start
+
+    metrics: dict[str, float] = {}
+    structure = None
+    gt_samples = log.ground_truth()
+    gt = _poses_from_samples(gt_samples) if gt_samples else None
+    scene_dict = log.scene()
+    if scene_dict is not None:
+        from mapper.eval.surface import surface_metrics
+        from mapper.sim.scenes import Scene
+
+        scene = Scene.from_dict(scene_dict)
+        structure = scene.structure_mesh()
+        metrics.update(surface_metrics(points, scene.sdf, radius=0.05))
+    if gt is not None and len(stamps):
+        errors = evaluate(stamps, poses, *gt, max_dt=0.05)
+        metrics["ate_rmse_m"] = errors.ate_rmse_m
+        metrics["depth_rmse_m"] = errors.depth_rmse_m
+        if len(dr_stamps):
+            metrics["ate_dead_reckoning_m"] = evaluate(
+                dr_stamps, dr_poses, *gt, max_dt=0.05
+            ).ate_rmse_m
+
+    dive_s = float(log.duration)
+    stage_ms = pipeline.stage_ms()
+    result = ReconstructionResult(
+        out_dir=out,
+        frames=frames,
+        points=len(points),
+        voxels=pipeline.map.stats(),
+        dive_s=dive_s,
+        wall_s=wall,
+        stage_ms=stage_ms,
+        metrics=metrics,
+    )
+    result.report = write_report(
+        ReportData(
+            title=f"Dive {Path(log_path).name}",
+            points=points,
+            trajectory=(stamps, poses),
+            dead_reckoning=(dr_stamps, dr_poses),
+            ground_truth=gt,
+            structure=structure,
+            metrics=metrics,
+            stage_ms=stage_ms,
+            summary={
+                "frames": str(frames),
+                "points": str(len(points)),
+                "dive duration": f"{dive_s:.1f} s",
+                "wall time": f"{wall:.1f} s ({result.realtime_factor:.1f}x real time)",
+            },
+            artefacts=["clouds/", "cloud.ply", "mesh.ply", MAP_FILE, "trajectory.tum"],
+        ),
+        out,
+    )
+    return result
