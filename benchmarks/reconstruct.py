@@ -25,16 +25,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    from mapper.sim.record import record_dive
-
     from mapper.reconstruct import reconstruct
+    from mapper.sim.dive import simulate_dive
+    from mapper.sim.record import write_dive
 
     cache = RESULTS / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     bag = cache / f"{args.scene}_{int(args.duration)}s_seed{args.seed}.bag"
     if not bag.exists():
         print(f"simulating {args.duration:.0f} s {args.scene} dive into {bag} ...", flush=True)
-        record_dive(args.scene, bag, duration_s=args.duration, seed=args.seed, progress=True)
+        dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
+        write_dive(dive, bag, overwrite=True, progress=True)
     with tempfile.TemporaryDirectory() as tmp:
         result = reconstruct(bag, tmp, progress=True, write_frame_clouds=True)
     payload = {

@@ -8,6 +8,7 @@ carries it (simulated dives record their scene and true poses).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,7 @@ from mapper.logs import DiveLog
 from mapper.pipeline import DivePipeline, FrameResult, PipelineConfig, merge_streams, run
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
-from mapper.transforms import apply, quat_to_matrix
+from mapper.transforms import apply, invert, quat_to_matrix
 
 MAP_FILE = "map.vmap"
 
@@ -63,6 +64,20 @@ def _write_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = No
         raise OSError(f"could not write {path}")
 
 
+def recorded_rig(log: DiveLog) -> Rig:
+    """The log's rig with the range preset and sonar pitch that a simulated log records
+    beside its scene; the log's own rig when it records none (real recordings: pass --rig)."""
+    record = (log.scene() or {}).get("rig")
+    if not record:
+        return log.rig
+    rig = log.rig
+    if record.get("preset") in rig.presets:
+        rig = rig.with_preset(record["preset"])
+    if "pitch_deg" in record:
+        rig = rig.with_pitch(math.radians(float(record["pitch_deg"])))
+    return rig
+
+
 def reconstruct(
     log_path: str | Path,
     out_dir: str | Path,
@@ -75,6 +90,10 @@ def reconstruct(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log = DiveLog.open(log_path, rig)
+    if rig is None:
+        recorded = recorded_rig(log)
+        if recorded is not log.rig:
+            log = DiveLog.open(log_path, recorded)
     rig = log.rig
     pipeline = DivePipeline(rig, config)
 
@@ -122,22 +141,44 @@ def reconstruct(
     structure = None
     gt_samples = log.ground_truth()
     gt = _poses_from_samples(gt_samples) if gt_samples else None
+    aligned = (stamps, poses)
+    aligned_dr = (dr_stamps, dr_poses)
+    eval_points = points
+    if gt is not None and len(stamps):
+        # The map frame starts at the vehicle's first pose; express it in the scene frame
+        # through the true first pose only, so that drift is not aligned away.
+        i_gt = int(np.argmin(np.abs(gt[0] - stamps[0])))
+        T_align = gt[1][i_gt] @ invert(poses[0])
+        aligned = (stamps, T_align @ poses)
+        aligned_dr = (dr_stamps, T_align @ dr_poses)
+        eval_points = apply(T_align, points)
+        errors = evaluate(*aligned, *gt, align="none", max_dt=0.05)
+        metrics["ate_rmse_m"] = errors.ate_rmse_m
+        metrics["depth_rmse_m"] = errors.depth_rmse_m
+        if len(dr_stamps):
+            metrics["ate_dead_reckoning_m"] = evaluate(
+                *aligned_dr, *gt, align="none", max_dt=0.05
+            ).ate_rmse_m
     scene_dict = log.scene()
     if scene_dict is not None:
+        from mapper.eval.coverage import surface_seen_by_both
         from mapper.eval.surface import surface_metrics
         from mapper.sim.scenes import Scene
 
         scene = Scene.from_dict(scene_dict)
         structure = scene.structure_mesh()
-        metrics.update(surface_metrics(points, scene.sdf, radius=0.05))
-    if gt is not None and len(stamps):
-        errors = evaluate(stamps, poses, *gt, max_dt=0.05)
-        metrics["ate_rmse_m"] = errors.ate_rmse_m
-        metrics["depth_rmse_m"] = errors.depth_rmse_m
-        if len(dr_stamps):
-            metrics["ate_dead_reckoning_m"] = evaluate(
-                dr_stamps, dr_poses, *gt, max_dt=0.05
-            ).ate_rmse_m
+        reference = None
+        if gt is not None and len(stamps):
+            ig = np.searchsorted(gt[0], stamps).clip(0, len(gt[0]) - 1)
+            T_sonar = gt[1][ig[:: max(1, len(ig) // 200)]] @ rig.T_body_horizontal
+            reference = surface_seen_by_both(
+                scene.intersect,
+                T_sonar,
+                half_bearing=rig.vertical.vertical_aperture_rad / 2,
+                half_elevation=rig.horizontal.vertical_aperture_rad / 2,
+                max_range=rig.horizontal.range_m,
+            )
+        metrics.update(surface_metrics(eval_points, scene.sdf, reference, radius=0.05))
 
     dive_s = float(log.duration)
     stage_ms = pipeline.stage_ms()
@@ -154,9 +195,9 @@ def reconstruct(
     result.report = write_report(
         ReportData(
             title=f"Dive {Path(log_path).name}",
-            points=points,
-            trajectory=(stamps, poses),
-            dead_reckoning=(dr_stamps, dr_poses),
+            points=eval_points,
+            trajectory=aligned,
+            dead_reckoning=aligned_dr,
             ground_truth=gt,
             structure=structure,
             metrics=metrics,
