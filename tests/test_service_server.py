@@ -29,6 +29,7 @@ def server(tmp_path_factory):
         snapshot_interval=60.0,
         limits=ServiceLimits(max_points_per_query=20_000, max_box_voxels=200_000),
         grace=2.0,
+        ingest_process=True,  # the pipeline in a worker process, queries on its replica
     )
     srv = MapperServer(default_rig(), cfg)
     srv.start()

@@ -40,6 +40,12 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--max-points", type=int, default=None, help="max points per query")
     p.add_argument("--max-box-voxels", type=int, default=None, help="max voxels per grid query")
     p.add_argument("--max-message-mb", type=float, default=None, help="max gRPC message (MiB)")
+    p.add_argument(
+        "--ingest-process",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="run the pipeline in a worker process (default: yes)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     p.set_defaults(func=run)
     return p
@@ -127,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
         tls_cert=Path(args.tls_cert) if args.tls_cert else None,
         tls_key=Path(args.tls_key) if args.tls_key else None,
         grace=args.grace,
+        ingest_process=args.ingest_process,
     )
     server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
     stop = threading.Event()

@@ -46,7 +46,7 @@ from mapper.service.limits import (
 )
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
-from mapper.service.snapshots import MapStore, MapView, read_meta
+from mapper.service.snapshots import MapStore, MapView
 
 log = logging.getLogger("mapper.service")
 
@@ -131,6 +131,8 @@ class ServerConfig:
     tls_key: Path | None = None
     #: Seconds that in-flight calls get to finish on shutdown.
     grace: float = 10.0
+    #: Run the pipeline in a child process (queries then never wait behind fusion).
+    ingest_process: bool = False
 
 
 class MapperServicer(pb_grpc.MapperServiceServicer):
@@ -393,20 +395,15 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def Save(self, request, context):
         path = self._map_path(request.name)
-        view = self.store.view
-        self.store.save_view(path, view)
-        return pb.MapUpdateResponse(map_version=view.version, path=str(path))
+        meta = self.store.save(path, timeout=context.time_remaining())
+        return pb.MapUpdateResponse(map_version=int(meta["version"]), path=str(path))
 
     @_guard
     def Load(self, request, context):
-        from mapper.voxel import OccupancyMap
-
         path = self._map_path(request.name)
         if not path.exists():
             raise RequestError("name", f"no map file {path}", NOT_FOUND)
-        loaded = OccupancyMap.load(path)
-        counters = read_meta(path)
-        self._write(lambda p: self.store.replace_map(loaded, counters), context)
+        self._write(lambda p: self.store.replace_map(path), context)
         return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
 
     @_guard_stream
@@ -490,7 +487,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             while context.is_active():
                 if not first:
                     view = self.store.wait_for_change(since, epoch, timeout=1.0)
-                    if not context.is_active() or self.store._stopping.is_set():
+                    if not context.is_active() or self.store.stopping:
                         return
                 if view.version == since and view.epoch == epoch and not first:
                     continue
@@ -540,25 +537,29 @@ class MapperServer:
         pipeline_config: Any = None,
         map_file: str | Path | None = None,
     ) -> None:
-        from mapper.pipeline import DivePipeline
-        from mapper.voxel import OccupancyMap
-
         self.config = config or ServerConfig()
         self.rig = rig
         self.config.map_dir.mkdir(parents=True, exist_ok=True)
-        occupancy_map, counters = None, {}
-        if map_file is not None:
-            path = Path(map_file)
-            if not path.exists():
-                raise ServiceError(f"--map: no such file {path}")
-            occupancy_map = OccupancyMap.load(path)
-            counters = read_meta(path)
+        if map_file is not None and not Path(map_file).exists():
+            raise ServiceError(f"--map: no such file {map_file}")
+        if self.config.ingest_process:
+            from mapper.service.worker import PipelineWorker
+
+            def factory(path):
+                return PipelineWorker(rig, pipeline_config, path)
+        else:
+            from mapper.pipeline import DivePipeline
+            from mapper.voxel import OccupancyMap
+
+            def factory(path):
+                m = OccupancyMap.load(path) if path is not None else None
+                return DivePipeline(rig, pipeline_config, occupancy_map=m)
+
         self.store = MapStore(
-            lambda m: DivePipeline(rig, pipeline_config, occupancy_map=m),
-            occupancy_map,
+            factory,
+            map_file,
             snapshot_path=self.config.map_dir / self.config.snapshot_name,
             snapshot_interval=self.config.snapshot_interval,
-            counters=counters,
         )
         self.servicer = MapperServicer(self.store, rig, self.config)
         lim = self.config.limits

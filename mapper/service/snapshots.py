@@ -7,10 +7,15 @@ copy) and publishes it as an immutable :class:`MapView`; readers only ever touch
 published view, so a query sees exactly one map version and never a half-integrated frame.
 Swapping the view is one reference assignment.
 
-Crash safety: a saver thread writes the latest view to ``snapshot_path`` every
-``snapshot_interval`` seconds when the version changed (the map's ``save`` is atomic and
-checksummed) plus a small JSON sidecar with the pipeline counters. A ``kill -9`` therefore
-loses at most one interval; ``stop()`` drains the writer and saves a final snapshot.
+The pipeline is either a :class:`~mapper.pipeline.DivePipeline` in this process or a
+:class:`~mapper.service.worker.PipelineWorker` (the same pipeline in a child process, with a
+delta-fed replica for readers); the store treats both alike.
+
+Crash safety: every ``snapshot_interval`` seconds, when the version changed, the writer saves
+the live map to ``snapshot_path`` (the map's ``save`` is atomic and checksummed) plus a small
+JSON sidecar with the pipeline counters. A ``kill -9`` therefore loses at most one interval
+(plus the time of a save in progress); ``stop()`` drains the writer and saves a final
+snapshot.
 """
 
 from __future__ import annotations
@@ -82,36 +87,36 @@ class MapStore:
 
     def __init__(
         self,
-        pipeline_factory: Callable[[Any], Any],
-        occupancy_map: Any = None,
+        pipeline_factory: Callable[[Path | None], Any],
+        map_path: str | Path | None = None,
         *,
         snapshot_path: str | Path | None = None,
         snapshot_interval: float = 10.0,
-        counters: dict | None = None,
     ) -> None:
-        """``pipeline_factory(map_or_None) -> DivePipeline``; ``counters`` restores the
-        frames/keyframes/stamp of a resumed map (see :func:`read_meta`)."""
+        """``pipeline_factory(map_file_or_None)`` makes the pipeline (DivePipeline or
+        PipelineWorker) on a new map or on a saved one."""
         if snapshot_interval <= 0:
             raise ServiceError(f"snapshot_interval: must be > 0 s, got {snapshot_interval}")
         self._factory = pipeline_factory
-        self._pipeline = pipeline_factory(occupancy_map)
-        c = counters or {}
-        self._keyframes = int(c.get("keyframes", 0))
-        self._keyframe_ids: set[int] = set()
-        self.warm_distance = True
-        self._last_stamp = float(c.get("last_update_stamp", 0.0))
+        self._pipeline = pipeline_factory(Path(map_path) if map_path else None)
+        self._restore_counters(read_meta(Path(map_path)) if map_path else {})
         self._epoch = 0
         self.snapshot_path = Path(snapshot_path) if snapshot_path else None
         self.snapshot_interval = float(snapshot_interval)
+        self.warm_distance = True
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
-        self._save_lock = threading.Lock()
         self._saved_version: tuple[int, int] | None = None
         self._stopping = threading.Event()
         self._view = self._make_view()
         self._writer = threading.Thread(target=self._writer_loop, name="map-writer", daemon=True)
         self._saver = threading.Thread(target=self._saver_loop, name="map-saver", daemon=True)
         self._started = False
+
+    def _restore_counters(self, c: dict) -> None:
+        self._keyframes = int(c.get("keyframes", 0))
+        self._keyframe_ids: set[int] = set()
+        self._last_stamp = float(c.get("last_update_stamp", 0.0))
 
     # -- readers -------------------------------------------------------------------------
     @property
@@ -122,6 +127,10 @@ class MapStore:
     @property
     def pending(self) -> int:
         return self._jobs.qsize()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping.is_set()
 
     def wait_for_change(self, version: int, epoch: int, timeout: float) -> MapView:
         """Block until the published view differs from (version, epoch) or timeout."""
@@ -175,12 +184,9 @@ class MapStore:
             for fn, mutates, fut in batch:
                 try:
                     results.append((fut, True, fn(self._pipeline)))
-                    dirty |= mutates
-                except BaseException as e:  # a bad message must not kill the writer
-                    if not isinstance(e, Exception):
-                        raise
+                except Exception as e:  # a bad message must not kill the writer
                     results.append((fut, False, e))
-                    dirty |= mutates
+                dirty |= mutates
             if dirty:
                 try:
                     self._publish()
@@ -193,17 +199,24 @@ class MapStore:
                     fut.set_exception(value)
 
     def _make_view(self) -> MapView:
-        live = self._pipeline.map
-        version = int(live.version)
-        if int(live.stats().get("blocks", 1)) == 0:
-            # an empty map: a fresh empty map answers every query the same way (and Open3D
-            # cannot clone an empty hash map)
-            snap = type(live)(live.config)
+        p = self._pipeline
+        if hasattr(p, "replica"):
+            snap = p.replica()
+            frames = int(p.frames_integrated)
         else:
-            snap = live.snapshot()
+            live = p.map
+            if int(live.stats().get("blocks", 1)) == 0:
+                # an empty map: a fresh empty map answers every query the same way (and
+                # Open3D cannot clone an empty hash map)
+                snap = type(live)(live.config)
+                snap._version = live.version
+            else:
+                snap = live.snapshot()
+            frames = len(live.frame_ids())
         # Build the snapshot's lazy caches (voxel states, the distance index) here, on the
         # writer thread, so that no reader pays for them on its first query.
         stats = dict(snap.stats())
+        stats["frames"] = frames
         occ = snap.occupied_points()
         if len(occ):
             half = 0.5 * float(snap.config.resolution)
@@ -213,9 +226,9 @@ class MapStore:
             snap.distance(_ORIGIN, max_distance=1.0)
         return MapView(
             map=snap,
-            version=version,
+            version=int(snap.version),
             epoch=self._epoch,
-            frames_integrated=int(stats.get("frames", 0)),
+            frames_integrated=frames,
             keyframes=max(self._keyframes, len(self._keyframe_ids)),
             last_update_stamp=self._last_stamp,
             stats=stats,
@@ -234,33 +247,36 @@ class MapStore:
         if kid is not None and int(kid) >= 0:
             self._keyframe_ids.add(int(kid))
 
-    def replace_map(self, occupancy_map: Any, counters: dict | None = None) -> None:
-        """Writer-thread only: start a new pipeline on ``occupancy_map`` (load)."""
-        self._pipeline = self._factory(occupancy_map)
-        c = counters or {}
-        self._keyframes = int(c.get("keyframes", 0))
-        self._keyframe_ids = set()
-        self._last_stamp = float(c.get("last_update_stamp", 0.0))
+    def replace_map(self, path: str | Path) -> None:
+        """Writer-thread only: restart the pipeline on the saved map ``path`` (Load)."""
+        path = Path(path)
+        if hasattr(self._pipeline, "load"):
+            self._pipeline.load(path)
+        else:
+            self._pipeline = self._factory(path)
+        self._restore_counters(read_meta(path))
         self._epoch += 1
 
     # -- persistence -----------------------------------------------------------------------
-    def save_view(self, path: str | Path, view: MapView | None = None) -> Path:
-        """Write a view (default: the latest) atomically to ``path`` with its counters."""
-        view = view or self._view
-        path = Path(path)
-        with self._save_lock:
-            view.map.save(path)
-            _write_meta(
-                path,
-                {
-                    "frames_integrated": view.frames_integrated,
-                    "keyframes": view.keyframes,
-                    "last_update_stamp": view.last_update_stamp,
-                    "version": view.version,
-                    "saved_at_unix": time.time(),
-                },
-            )
-        return path
+    def _save_job(self, path: Path):
+        def job(p):
+            p.map.save(path)
+            frames = int(p.frames_integrated) if hasattr(p, "replica") else len(p.map.frame_ids())
+            meta = {
+                "frames_integrated": frames,
+                "keyframes": max(self._keyframes, len(self._keyframe_ids)),
+                "last_update_stamp": self._last_stamp,
+                "version": int(p.map.version),
+                "saved_at_unix": time.time(),
+            }
+            _write_meta(path, meta)
+            return meta
+
+        return job
+
+    def save(self, path: str | Path, timeout: float | None = None) -> dict:
+        """Save the live map (all integrated writes so far) atomically to ``path``."""
+        return self.submit(self._save_job(Path(path)), mutates=False).result(timeout=timeout)
 
     def _saver_loop(self) -> None:
         while not self._stopping.wait(self.snapshot_interval):
@@ -272,15 +288,21 @@ class MapStore:
         if self.snapshot_path is None or key == self._saved_version:
             return
         try:
-            self.save_view(self.snapshot_path, view)
+            self.save(self.snapshot_path)
             self._saved_version = key
             log.info("snapshot v%d saved to %s", view.version, self.snapshot_path)
         except Exception:
-            log.exception("periodic snapshot to %s failed", self.snapshot_path)
+            if not self._stopping.is_set():
+                log.exception("periodic snapshot to %s failed", self.snapshot_path)
 
-    def stop(self, save: bool = True, timeout: float = 60.0) -> None:
-        """Finish queued writes, stop the threads and (optionally) save a final snapshot."""
-        if self._started and not self._stopping.is_set():
+    def stop(self, save: bool = True, timeout: float = 120.0) -> None:
+        """Finish queued writes, save a final snapshot (optionally), stop the threads."""
+        if self._started and self._writer.is_alive():
+            if save and self.snapshot_path is not None:
+                try:
+                    self.save(self.snapshot_path, timeout=timeout)
+                except Exception:
+                    log.exception("final snapshot to %s failed", self.snapshot_path)
             self._jobs.put(_STOP)
             self._writer.join(timeout)
         self._stopping.set()
@@ -288,8 +310,6 @@ class MapStore:
             self._changed.notify_all()
         if self._saver.is_alive():
             self._saver.join(timeout)
-        if save:
-            self._save_snapshot()
         # fail whatever arrived after the stop marker
         while True:
             try:
@@ -298,3 +318,6 @@ class MapStore:
                 break
             if item is not _STOP:
                 item[2].set_exception(ServiceError("server is shutting down"))
+        close = getattr(self._pipeline, "close", None)
+        if close is not None:
+            close()

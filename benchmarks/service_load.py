@@ -1,0 +1,326 @@
+"""Load benchmark of the gRPC mapping service, loopback only, bounded, stops by itself.
+
+    python benchmarks/service_load.py --json benchmarks/results/service_load.json
+
+Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60), runs:
+
+* one Ingest stream of simulated sonar pairs at ``--rate`` frame pairs/s (10) with the
+  simulated IMU/DVL/depth samples interleaved in time order, paced in real time;
+* ``--clients`` (16) concurrent planner clients, each sending single-point
+  QueryDistance calls at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
+  ask for), measuring each call's latency.
+
+Then, with ingest finished, ``--batch-seconds`` (5) of back-to-back batch QueryDistance calls of
+``--batch`` (10 000) points gives ``batch_points_per_s``. The JSON holds ``errors``,
+``frames_ingested`` (frames the server acknowledged as integrated), ``frames_in_map`` (the
+server's count afterwards), ``query_p50_ms``, ``query_p99_ms``, ``batch_points_per_s``.
+
+The pairs are rendered by the simulator before the timed part: one render per
+``1/--render-hz`` s of the trajectory (2 Hz); the 10 Hz stream reuses the nearest render, so
+the images trail the navigation by at most 0.25 s of vehicle motion. Rendering 600 distinct
+pairs would take minutes on the two cores this runs on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _common import write_results  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def simulate(duration: float, rate: float, render_hz: float, seed: int = 0):
+    """Time-ordered ingest items (SonarPair and nav samples) of a pier-field dive."""
+    from mapper.pipeline import merge_streams
+    from mapper.rig import default_rig
+    from mapper.sim import nav_sensors, sonar_model
+    from mapper.sim.scenes import make_scene
+    from mapper.sim.trajectories import make_trajectory
+    from mapper.sonar import PolarImage, SonarPair
+
+    rig = default_rig()
+    rng = np.random.default_rng(seed)
+    scene = make_scene("pier")
+    total = duration + 1.0
+    traj = make_trajectory("pier", scene, total)
+    nav = sorted(
+        nav_sensors.simulate_imu(traj, rig, rng)
+        + nav_sensors.simulate_dvl(traj, rig, rng)
+        + nav_sensors.simulate_depth(traj, rig, rng),
+        key=lambda s: s.stamp,
+    )
+    render_t = np.arange(0.5, total, 1.0 / render_hz)
+    renders = []
+    t0 = time.perf_counter()
+    for t in render_t:
+        T = traj.pose(np.array([t]))[0]
+        h, _ = sonar_model.render(scene, T @ rig.T_body_horizontal, rig.horizontal, rng, stamp=t)
+        v, _ = sonar_model.render(scene, T @ rig.T_body_vertical, rig.vertical, rng, stamp=t)
+        renders.append((h, v))
+    print(f"rendered {len(renders)} pairs in {time.perf_counter() - t0:.1f} s", flush=True)
+    pairs = []
+    for t in np.arange(0.5, 0.5 + duration, 1.0 / rate):
+        h, v = renders[int(np.argmin(np.abs(render_t - t)))]
+        pairs.append(
+            SonarPair(
+                PolarImage(h.intensities, h.ranges, h.bearings, float(t), h.vertical_aperture),
+                PolarImage(v.intensities, v.ranges, v.bearings, float(t), v.vertical_aperture),
+            )
+        )
+    return list(merge_streams(pairs, [s for s in nav if s.stamp <= 0.5 + duration])), len(pairs)
+
+
+class Counter:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.errors = 0
+        self.messages: list[str] = []
+
+    def error(self, msg: str) -> None:
+        with self.lock:
+            self.errors += 1
+            if len(self.messages) < 10:
+                self.messages.append(msg)
+
+
+def ingest(target: str, items, stop: threading.Event, errors: Counter, out: dict) -> None:
+    from mapper.client import MapperClient, MapperRpcError
+    from mapper.sonar import SonarPair
+
+    t_wall0 = time.monotonic()
+    t_log0 = items[0].stamp
+
+    def paced():
+        for it in items:
+            delay = t_wall0 + (it.stamp - t_log0) - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            yield it
+            if stop.is_set():
+                return
+
+    frames = 0
+    lags = []
+    kinds = [isinstance(it, SonarPair) for it in items]
+    with MapperClient(target, timeout=600) as c:
+        try:
+            for ack in c.ingest(paced()):
+                if ack.status == "rejected":
+                    errors.error(f"ingest seq {ack.seq} rejected: {ack.error}")
+                elif ack.status == "integrated":
+                    frames += 1
+                    it = items[ack.seq]
+                    lags.append(time.monotonic() - (t_wall0 + it.stamp - t_log0))
+                elif kinds[ack.seq]:
+                    errors.error(f"ingest seq {ack.seq}: pair acked as {ack.status}")
+        except MapperRpcError as e:
+            errors.error(f"ingest stream: {e}")
+    out["frames_ingested"] = frames
+    out["ack_lag_ms"] = lags
+
+
+def planner(target: str, hz: float, stop: threading.Event, errors: Counter, lat: list, seed: int):
+    from mapper.client import MapperClient, MapperRpcError
+
+    rng = np.random.default_rng(seed)
+    period = 1.0 / hz
+    with MapperClient(target, timeout=5.0) as c:
+        next_t = time.monotonic() + rng.uniform(0, period)
+        while not stop.is_set():
+            now = time.monotonic()
+            if next_t > now:
+                time.sleep(next_t - now)
+            next_t += period
+            p = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0])[None, :]
+            t0 = time.perf_counter()
+            try:
+                c.distance(p, max_distance=2.0)
+                lat.append((time.perf_counter() - t0) * 1e3)
+            except MapperRpcError as e:
+                errors.error(f"planner: {e}")
+
+
+def batch_rate(target: str, n: int, seconds: float, errors: Counter) -> tuple[float, int]:
+    from mapper.client import MapperClient, MapperRpcError
+
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0], size=(n, 3))
+    done = 0
+    calls = 0
+    with MapperClient(target, timeout=30.0) as c:
+        c.distance(pts[:10], max_distance=2.0)
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            try:
+                d, g, _ = c.distance(pts, max_distance=2.0)
+                if len(d) != n or g.shape != (n, 3):
+                    errors.error("batch: wrong result length")
+                done += n
+                calls += 1
+            except MapperRpcError as e:
+                errors.error(f"batch: {e}")
+        elapsed = time.perf_counter() - t0
+    return done / elapsed, calls
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", default="benchmarks/results/service_load.json")
+    ap.add_argument("--duration", type=float, default=60.0, help="ingest + query phase (s)")
+    ap.add_argument("--rate", type=float, default=10.0, help="frame pairs per second")
+    ap.add_argument("--clients", type=int, default=16, help="concurrent planner clients")
+    ap.add_argument("--query-hz", type=float, default=50.0, help="calls/s per planner client")
+    ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
+    ap.add_argument("--batch-seconds", type=float, default=5.0)
+    ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
+    ap.add_argument("--serve-arg", action="append", default=[], help="extra mapper serve args")
+    args = ap.parse_args(argv)
+    if not (0 < args.duration <= 600):
+        ap.error("--duration: must be in (0, 600] s")
+
+    items, n_pairs = simulate(args.duration, args.rate, args.render_hz)
+    port = free_port()
+    target = f"127.0.0.1:{port}"
+    tmp = tempfile.mkdtemp(prefix="mapper-bench-")
+    cmd = [sys.executable, "-m", "mapper.cli", "serve", "--address", target, "--map-dir", tmp]
+    cmd += ["--log-level", "WARNING", *args.serve_arg]
+    log_path = Path(tmp) / "server.log"
+    server = subprocess.Popen(
+        cmd, stdout=open(log_path, "w"), stderr=subprocess.STDOUT, env=dict(os.environ)
+    )
+    errors = Counter()
+    result: dict = {}
+    try:
+        from mapper.client import MapperClient, MapperRpcError
+
+        with MapperClient(target, timeout=5) as c:
+            t0 = time.monotonic()
+            while True:
+                try:
+                    if c.health() == "SERVING":
+                        break
+                except MapperRpcError:
+                    pass
+                if server.poll() is not None or time.monotonic() - t0 > 120:
+                    raise SystemExit(f"server did not start: {log_path.read_text()}")
+                time.sleep(0.2)
+        stop = threading.Event()
+        lat: list[float] = []
+        ing_out: dict = {}
+        planners = [
+            threading.Thread(
+                target=planner, args=(target, args.query_hz, stop, errors, lat, i), daemon=True
+            )
+            for i in range(args.clients)
+        ]
+        ing = threading.Thread(
+            target=ingest, args=(target, items, threading.Event(), errors, ing_out), daemon=True
+        )
+        t_start = time.monotonic()
+        for t in planners:
+            t.start()
+        ing.start()
+        ing.join(args.duration * 3 + 60)  # bounded: pacing makes it ~duration
+        t_ingest = time.monotonic() - t_start
+        stop.set()
+        for t in planners:
+            t.join(10)
+        if ing.is_alive():
+            errors.error("ingest did not finish within 3x the duration")
+        with MapperClient(target, timeout=30) as c:
+            stats = c.stats()
+        rate, calls = batch_rate(target, args.batch, args.batch_seconds, errors)
+        lat_a = np.array(lat) if lat else np.array([np.nan])
+        lags = np.array(ing_out.get("ack_lag_ms", [np.nan])) * 1e3
+        result = {
+            "errors": errors.errors,
+            "frames_ingested": int(ing_out.get("frames_ingested", 0)),
+            "frames_in_map": int(stats["frames_integrated"]),
+            "query_p50_ms": float(np.percentile(lat_a, 50)),
+            "query_p99_ms": float(np.percentile(lat_a, 99)),
+            "batch_points_per_s": float(rate),
+            "frames_sent": n_pairs,
+            "queries": len(lat),
+            "query_max_ms": float(lat_a.max()),
+            "ingest_wall_s": t_ingest,
+            "ack_lag_p50_ms": float(np.nanpercentile(lags, 50)),
+            "ack_lag_p99_ms": float(np.nanpercentile(lags, 99)),
+            "batch_calls": calls,
+            "occupied_voxels": int(stats["occupied_voxels"]),
+            "map_version": int(stats["map_version"]),
+            "error_samples": errors.messages,
+            "settings": {
+                k: getattr(args, k)
+                for k in ("duration", "rate", "clients", "query_hz", "batch", "render_hz")
+            },
+        }
+    finally:
+        server.terminate()
+        try:
+            server.wait(60)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    targets = {
+        "errors": ("== 0", result.get("errors") == 0),
+        "frames_in_map": (
+            "== frames_ingested",
+            result.get("frames_in_map") == result.get("frames_ingested"),
+        ),
+        "query_p99_ms": ("<= 10", result.get("query_p99_ms", 1e9) <= 10.0),
+        "batch_points_per_s": (">= 500000", result.get("batch_points_per_s", 0) >= 5e5),
+    }
+    rows = []
+    for key in (
+        "errors",
+        "frames_ingested",
+        "frames_in_map",
+        "query_p50_ms",
+        "query_p99_ms",
+        "batch_points_per_s",
+        "queries",
+        "ack_lag_p50_ms",
+        "ack_lag_p99_ms",
+    ):
+        v = result.get(key)
+        tgt, ok = targets.get(key, ("", None))
+        rows.append(
+            [
+                key,
+                f"{v:.2f}" if isinstance(v, float) else v,
+                tgt,
+                "" if ok is None else ("met" if ok else "NOT met"),
+            ]
+        )
+    result["targets_met"] = {k: bool(v[1]) for k, v in targets.items()}
+    md = write_results(
+        args.json,
+        result,
+        rows,
+        ["metric", "value", "target", ""],
+        f"Service load: {args.clients} planners at {args.query_hz:g} Hz + ingest at "
+        f"{args.rate:g} pairs/s for {args.duration:g} s",
+    )
+    print(md.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
