@@ -11,7 +11,9 @@ the fusion. Per beam column:
    ``max_gap`` pixels bridged). Down the run the elevation follows the Lambertian generative
    model I = k cos(alpha), dr = r tan(alpha) dphi, range increasing monotonically as the
    elevation decreases: dphi = -dr / (r tan(alpha)), alpha = arccos(clip(I / k)). k is
-   estimated per image as the ``k_quantile`` of its surface-pixel intensities.
+   estimated per image as the ``k_quantile`` of its surface-pixel intensities. The model is
+   linear in echo power: for log-compressed images set ``db_per_count`` (the display's dB
+   per grey level) to undo the compression first.
 3. Points are (r, theta, phi) by Eq. 1 in the sonar frame, then the body frame.
 
 The method is only valid where its assumptions hold. Where they fail it says so per column:
@@ -53,6 +55,7 @@ class BaselineConfig:
     k_quantile: float = 0.99
     max_gap: int = 2
     min_cos: float = 0.05
+    db_per_count: float | None = None
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS or self.detector == "os":
@@ -63,6 +66,10 @@ class BaselineConfig:
             raise FusionError(f"BaselineConfig.k_quantile: must lie in (0, 1] ({self.k_quantile})")
         if not isinstance(self.max_gap, int) or self.max_gap < 0:
             raise FusionError(f"BaselineConfig.max_gap: integer >= 0 ({self.max_gap!r})")
+        if self.db_per_count is not None and not self.db_per_count > 0:
+            raise FusionError(
+                f"BaselineConfig.db_per_count: positive or None ({self.db_per_count})"
+            )
         if not 0.0 < self.min_cos < 1.0:
             raise FusionError(f"BaselineConfig.min_cos: must lie in (0, 1) ({self.min_cos})")
 
@@ -144,8 +151,9 @@ class WestmanKaessBaseline:
         extra = (det & (rows >= end[None, :])).any(axis=0)
 
         surf = seg & det
-        k = float(np.quantile(x[surf], c.k_quantile)) if surf.any() else float("nan")
-        cos_a = np.clip(x / k, c.min_cos, 1.0) if np.isfinite(k) and k > 0 else np.ones_like(x)
+        lin = x if c.db_per_count is None else 10.0 ** (x * (c.db_per_count / 10.0))
+        k = float(np.quantile(lin[surf], c.k_quantile)) if surf.any() else float("nan")
+        cos_a = np.clip(lin / k, c.min_cos, 1.0) if np.isfinite(k) and k > 0 else np.ones_like(x)
         tan_a = np.sqrt(1.0 - cos_a**2) / cos_a
         r = image.ranges[:, None]
         dr = image.range_resolution

@@ -131,6 +131,20 @@ def cfar_threshold(
 ) -> np.ndarray:
     """Per-pixel CFAR threshold beta = alpha * mu (paper Eq. 6); +inf where untestable."""
     x = _check_image(image)
+    _check_params(detector, window, train, guard, pfa)
+    t, g = int(train) // 2, int(guard) // 2
+    if x.size == 0:
+        return np.full(x.shape, np.inf, np.float32)
+    if detector == "os":
+        if window != "1d":
+            raise FusionError("window: OS-CFAR supports the 1-D window only")
+        return _os_threshold(x, t, g, pfa, os_rank)
+    if window == "1d":
+        return _threshold_1d(x, detector, t, g, pfa, exact)
+    return _threshold_2d(x, detector, t, g, pfa, exact)
+
+
+def _check_params(detector: str, window: str, train: int, guard: int, pfa: float) -> None:
     if detector not in DETECTORS:
         raise FusionError(f"detector: must be one of {list(DETECTORS)} (got {detector!r})")
     if window not in WINDOWS:
@@ -141,15 +155,9 @@ def cfar_threshold(
         raise FusionError(f"guard: must be an integer >= 0 (got {guard!r})")
     if not 0.0 < pfa < 1.0:
         raise FusionError(f"pfa: must lie in (0, 1) (got {pfa!r})")
-    t, g = int(train) // 2, int(guard) // 2
-    if x.size == 0:
-        return np.full(x.shape, np.inf, np.float32)
-    if detector == "os":
-        if window != "1d":
-            raise FusionError("window: OS-CFAR supports the 1-D window only")
-        return _os_threshold(x, t, g, pfa, os_rank)
-    if window == "1d":
-        return _threshold_1d(x, detector, t, g, pfa, exact)
+
+
+def _threshold_2d(x: np.ndarray, detector: str, t: int, g: int, pfa: float, exact: bool):
     sums, valid, n_per = _groups_2d(x, t, g)
     count = np.zeros(x.shape, np.intp)
     for v in valid:
@@ -256,8 +264,49 @@ def cfar_detect(
     cells (and ``min_intensity``, when given, in raw image units).
     """
     x = _check_image(image)
+    if min_intensity is not None and window == "1d" and detector in ("ca", "soca", "goca"):
+        # Only pixels above the gate can be detections: test just those (same result as
+        # the dense path, far less work when the gate removes most of the image).
+        _check_params(detector, window, train, guard, pfa)
+        return _detect_gated_1d(x, detector, int(train) // 2, int(guard) // 2, pfa, exact,
+                                float(min_intensity))  # fmt: skip
     beta = cfar_threshold(x, detector, train, guard, pfa, window, exact, os_rank)
     det = x > beta
     if min_intensity is not None:
         det &= x > min_intensity
+    return det
+
+
+def _detect_gated_1d(
+    x: np.ndarray, detector: str, t: int, g: int, pfa: float, exact: bool, gate: float
+) -> np.ndarray:
+    n_r = x.shape[0]
+    det = np.zeros(x.shape, bool)
+    flat = np.flatnonzero(x > gate)
+    if flat.size == 0:
+        return det
+    rows, cols = np.divmod(flat, x.shape[1])
+    S = np.zeros((n_r + 1,) + x.shape[1:], dtype=np.float32)
+    np.cumsum(x, axis=0, out=S[1:])
+    has_lead = rows - g - t >= 0
+    has_lag = rows + g + t + 1 <= n_r
+    i_lead0 = np.where(has_lead, rows - g - t, 0)
+    i_lead1 = np.where(has_lead, rows - g, 0)
+    i_lag0 = np.where(has_lag, rows + g + 1, 0)
+    i_lag1 = np.where(has_lag, rows + g + t + 1, 0)
+    lead = S[i_lead1, cols] - S[i_lead0, cols]
+    lag = S[i_lag1, cols] - S[i_lag0, cols]
+    a1 = _group_alpha(detector, 1, t, pfa, exact) / t
+    a2 = _group_alpha(detector, 2, t, pfa, exact) / (t if detector != "ca" else 2 * t)
+    both = has_lead & has_lag
+    if detector == "ca":
+        mu2 = lead + lag
+    elif detector == "soca":
+        mu2 = np.minimum(lead, lag)
+    else:
+        mu2 = np.maximum(lead, lag)
+    beta = np.where(both, a2 * mu2, a1 * np.where(has_lead, lead, lag))
+    beta = np.where(has_lead | has_lag, beta, np.inf)
+    hit = x[rows, cols] > beta
+    det[rows[hit], cols[hit]] = True
     return det

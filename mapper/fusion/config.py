@@ -81,6 +81,7 @@ class FusionConfig:
     mode: str = "fast"
     k: int = 10
     threshold: float = 0.1
+    range_scale: float | None = None
     refine_iterations: int = 3
 
     def __post_init__(self) -> None:
@@ -113,6 +114,8 @@ class FusionConfig:
             raise bad("eps", "must be a positive distance in metres")
         if not (self.threshold > 0):
             raise bad("threshold", "must be positive")
+        if self.range_scale is not None and not (0 < self.range_scale < math.inf):
+            raise bad("range_scale", "must be a positive distance in metres or None")
         if not (self.cluster_gate > 0):
             raise bad("cluster_gate", "must be positive (inf disables the gate)")
         for name in ("exact", "clustering"):
@@ -139,7 +142,11 @@ class FusionConfig:
                 and not isinstance(value, bool)
             ):
                 value = float(value)
-            if key == "min_intensity" and isinstance(value, int) and not isinstance(value, bool):
+            if (
+                key in ("min_intensity", "range_scale")
+                and isinstance(value, int)
+                and not isinstance(value, bool)
+            ):
                 value = float(value)
             kwargs[key] = value
         try:

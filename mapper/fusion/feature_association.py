@@ -32,12 +32,20 @@ def _minmax(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return (a - lo) / span if span > 0 else np.zeros_like(a, dtype=float)
 
 
-def normalised_descriptors(fh: Features, fv: Features, r_v: np.ndarray):
-    """(D_h (n_h, 4), D_v (n_v, 4)); ``r_v`` are vertical ranges in the horizontal frame."""
+def normalised_descriptors(
+    fh: Features, fv: Features, r_v: np.ndarray, range_scale: float | None = None
+):
+    """(D_h (n_h, 4), D_v (n_v, 4)); ``r_v`` are vertical ranges in the horizontal frame.
+
+    ``range_scale`` (m) replaces the shared min-max span of the range component by a fixed
+    scale (a range difference of ``range_scale`` costs 1); ``None`` keeps the min-max span.
+    """
     rr = np.concatenate([fh.r, r_v])
     if rr.size == 0:
         return np.zeros((0, 4)), np.zeros((0, 4))
     lo, hi = float(rr.min()), float(rr.max())
+    if range_scale is not None:
+        hi = lo + range_scale
 
     def image(f: Features, r: np.ndarray, swap: bool) -> np.ndarray:
         if f.size == 0:

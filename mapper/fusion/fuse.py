@@ -172,7 +172,7 @@ class OrthogonalFusion:
         t2 = time.perf_counter()
         timings["cluster"] = (t2 - t1) * 1e3
 
-        D_h, D_v = normalised_descriptors(fh, fv, r_v_al)
+        D_h, D_v = normalised_descriptors(fh, fv, r_v_al, c.range_scale)
         rng = np.random.default_rng([self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)])
         eh, ev, ec = candidate_edges(D_h, D_v, groups, c.mode, c.k, c.threshold, rng)
         mh, mv, mc = bijective_match(eh, ev, ec, fh.size, fv.size)
