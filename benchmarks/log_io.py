@@ -36,6 +36,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--no-background", action="store_true", help="write on the caller thread")
+    ap.add_argument(
+        "--work-ms", type=float, default=0.0, help="caller numpy work per pair (overlap test)"
+    )
     args = ap.parse_args()
     rig = default_rig()
     h, v = rig.horizontal, rig.vertical
@@ -45,9 +49,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "dive.bag"
         t0 = time.perf_counter()
-        with DiveLogWriter(path, rig) as w:
+        work = rng.normal(size=(256, 256))
+        t_work = 0.0
+        with DiveLogWriter(path, rig, background=not args.no_background) as w:
             for k in range(n):
                 t = k / 5
+                t1 = time.perf_counter()
+                while time.perf_counter() - t1 < args.work_ms / 1e3:
+                    work = np.tanh(work @ work.T / 256.0)
+                t_work += time.perf_counter() - t1
                 w.write_pair(
                     SonarPair(
                         PolarImage(imgs[k % 16], h.ranges, h.bearings, t),
@@ -74,7 +84,10 @@ def main() -> None:
         "nav_samples": n_nav,
         "image_shape": [h.n_ranges, h.n_beams],
         "bag_mb": size / 1e6,
+        "background": not args.no_background,
+        "caller_work_s": t_work,
         "write_wall_s": t_write,
+        "write_overhead_s": t_write - t_work,
         "read_pairs_wall_s": t_pairs,
         "read_all_wall_s": t_read,
     }

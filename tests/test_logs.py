@@ -47,10 +47,10 @@ def ping(sonar, stamp: float, rng, shape=None) -> PolarImage:
     return PolarImage(img, ranges, np.linspace(-half, half, n_b), stamp)
 
 
-def write_basic_log(path, rig, n=5, rng=None, compression="png"):
+def write_basic_log(path, rig, n=5, rng=None, compression="png", background=True):
     rng = rng or np.random.default_rng(1)
     pairs = []
-    with DiveLogWriter(path, rig, compression=compression) as w:
+    with DiveLogWriter(path, rig, compression=compression, background=background) as w:
         for k in range(n):
             pair = SonarPair(
                 ping(rig.horizontal, k / 5, rng), ping(rig.vertical, (10 * k + 1) / 50, rng)
@@ -114,10 +114,11 @@ def oculus_ping_msg(image: np.ndarray, stamp: float, *, num_ranges=None, num_bea
 # round trips
 
 
-def test_roundtrip_images_bit_exact(tmp_path):
+@pytest.mark.parametrize("background", [True, False])
+def test_roundtrip_images_bit_exact(tmp_path, background):
     rig = small_rig()
     path = tmp_path / "dive.bag"
-    written = write_basic_log(path, rig, n=6)
+    written = write_basic_log(path, rig, n=6, background=background)
     with DiveLog.open(path, rig) as log:
         got = list(log.pairs())
     assert len(got) == len(written)
@@ -988,3 +989,21 @@ def test_split_recording(tmp_path):
     assert nav == [0.1, 0.5]
     with pytest.raises(LogError, match="no such file"):
         DiveLog.open([paths[0], tmp_path / "dive_2.bag"], rig)
+
+
+def test_background_write_error_surfaces(tmp_path, monkeypatch):
+    import mapper.logs.writer as writer_mod
+
+    def broken(*a, **k):
+        raise RuntimeError("encoder exploded")
+
+    monkeypatch.setattr(writer_mod, "encode_image", broken)
+    rig = small_rig()
+    rng = np.random.default_rng(0)
+    w = DiveLogWriter(tmp_path / "err.bag", rig)
+    w.write_ping(ping(rig.horizontal, 0.0, rng), "horizontal")
+    with pytest.raises(RuntimeError, match="exploded"):
+        w.close()
+    assert (tmp_path / "err.bag").exists()  # closed with its index all the same
+    with pytest.raises(LogError, match="closed"):
+        w.write_imu(ImuSample(0.0, np.zeros(3), np.zeros(3)))

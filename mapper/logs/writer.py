@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
@@ -31,6 +33,7 @@ from mapper.sonar import PolarImage, SonarPair
 from mapper.transforms import quat_to_matrix
 
 Which = Literal["horizontal", "vertical"]
+_MAX_PENDING = 32  # queued messages before a write call blocks (bounds memory)
 _SALINITY_PPT = {"fresh": 0.0, "salt": 35.0}
 _SPEED_OF_SOUND = {"fresh": 1481.0, "salt": 1500.0}
 
@@ -66,7 +69,10 @@ class DiveLogWriter:
     The format follows the path: ``*.bag`` is a ROS 1 bag; a path without a suffix is a
     ROS 2 bag directory (``ros2_storage`` ``"mcap"`` or ``"sqlite3"``, CDR serialisation,
     definitions embedded), which :class:`~mapper.logs.reader.DiveLog` reads the same way.
-    ``chunk_compression`` (``"bz2"`` or ``"lz4"``, ROS 1 only) compresses the bag's chunks
+    With ``background`` (the default) image encoding, serialisation and file writes run on
+    one writer thread, in call order, overlapping the caller's work; arguments are still
+    checked in the call, and an error of a background write is raised by a later call or by
+    :meth:`close`. ``chunk_compression`` (``"bz2"`` or ``"lz4"``, ROS 1 only) compresses the bag's chunks
     as ``rosbag record --bz2/--lz4`` does. ``overwrite=True`` replaces an existing log;
     otherwise an existing path is an error.
     """
@@ -82,6 +88,7 @@ class DiveLogWriter:
         jpeg_quality: int = 80,
         ros2_storage: str = "mcap",
         chunk_compression: str | None = None,
+        background: bool = True,
     ) -> None:
         if compression not in ("png", "jpeg"):
             raise LogArgumentError(f"compression: must be 'png' or 'jpeg' (got {compression!r})")
@@ -110,6 +117,12 @@ class DiveLogWriter:
         self._t_min: int | None = None
         self._last_ns: dict[str, int] = {}
         self.counts: dict[str, int] = {}
+        self._pending: deque[Future] = deque()
+        self._pool = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="dive-log-writer")
+            if background
+            else None
+        )
         if self.path.exists():
             if not overwrite:
                 raise LogError(f"{self.path}: exists already; remove it or pass overwrite=True")
@@ -135,7 +148,9 @@ class DiveLogWriter:
                             f"chunk_compression: must be None, 'bz2' or 'lz4' (got {chunk_compression!r})"
                         )
                     self._writer.set_compression(fmt[chunk_compression])
-            self._writer.open()
+            # sqlite3 connections belong to the thread that opens them: open, write and
+            # close all happen on the writer thread.
+            self._call(self._writer.open)
         except (WriterError, WriterError2, OSError) as e:
             raise LogError(f"{self.path}: cannot create the bag ({e})") from None
         self._open = True
@@ -153,19 +168,61 @@ class DiveLogWriter:
         self.close()
 
     def close(self) -> None:
-        """Write the scene (if any), the index, and close the file. Idempotent."""
+        """Finish pending writes, write the scene (if any) and the index, close the file.
+        Idempotent. An error of a background write is raised here at the latest."""
         if not self._open:
             return
-        if self._scene is not None:
-            String = self._ts.types[schema.STRING]
-            conn = self._connection(self.topics.scene, schema.STRING, latching=1)
-            self._put(conn, self._t_min or 0, String(data=self._scene), count=False)
-            self.counts[self.topics.scene] = 1
-        self._open = False
-        self._writer.close()
+        try:
+            self._drain(0)
+            if self._scene is not None:
+                String = self._ts.types[schema.STRING]
+                self._call(
+                    self._write_now,
+                    self.topics.scene,
+                    schema.STRING,
+                    self._t_min or 0,
+                    String(data=self._scene),
+                    1,
+                )
+                self.counts[self.topics.scene] = 1
+        finally:
+            self._open = False
+            try:
+                self._call(self._writer.close)
+            finally:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=True, cancel_futures=True)
 
     # -- plumbing --------------------------------------------------------------------------
-    def _connection(self, topic: str, msgtype: str, latching: int | None = None):
+    def _put(self, topic: str, msgtype: str, ns: int, msg) -> None:
+        """Queue one message; ``msg`` may be a callable that builds it (run off-thread)."""
+        if not self._open:
+            raise LogError(f"{self.path}: the writer is closed")
+        if self._pool is None:
+            self._write_now(topic, msgtype, ns, msg)
+            return
+        self._drain(_MAX_PENDING)
+        self._pending.append(self._pool.submit(self._write_now, topic, msgtype, ns, msg))
+
+    def _call(self, fn, *args):
+        """Run ``fn`` on the writer thread (or inline without one) and wait for it."""
+        if self._pool is None:
+            return fn(*args)
+        return self._pool.submit(fn, *args).result()
+
+    def _drain(self, keep: int) -> None:
+        """Collect finished background writes (re-raising their errors); block until at
+        most ``keep`` are pending."""
+        while self._pending and (self._pending[0].done() or len(self._pending) > keep):
+            self._pending.popleft().result()
+
+    def _write_now(self, topic: str, msgtype: str, ns: int, msg, latching: int | None = None):
+        """Write ``msg`` (header stamp ``ns``). The bag record time is the stamp, held
+        non-decreasing per topic like the receive time ``rosbag record`` logs, so a reader
+        sees each topic in the order it was written even if its stamps go back. Runs on the
+        writer thread only (rosbags writers are not thread-safe)."""
+        if callable(msg):
+            msg = msg()
         conn = self._conns.get(topic)
         if conn is None:
             if self.ros2:
@@ -175,24 +232,16 @@ class DiveLogWriter:
                     topic, msgtype, typestore=self._ts, callerid="/mapper", latching=latching
                 )
             self._conns[topic] = conn
-        return conn
-
-    def _put(self, conn, ns: int, msg, count: bool = True) -> None:
-        """Write ``msg`` (header stamp ``ns``). The bag record time is the stamp, held
-        non-decreasing per topic like the receive time ``rosbag record`` logs, so a reader
-        sees each topic in the order it was written even if its stamps go back."""
-        if not self._open:
-            raise LogError(f"{self.path}: the writer is closed")
         if self.ros2:
-            data = self._ts.serialize_cdr(msg, conn.msgtype)
+            data = self._ts.serialize_cdr(msg, msgtype)
         else:
-            data = self._ts.serialize_ros1(msg, conn.msgtype)
-        bag_ns = max(ns, self._last_ns.get(conn.topic, 0))
-        self._last_ns[conn.topic] = bag_ns
+            data = self._ts.serialize_ros1(msg, msgtype)
+        bag_ns = max(ns, self._last_ns.get(topic, 0))
+        self._last_ns[topic] = bag_ns
         self._writer.write(conn, bag_ns, data)
         self._t_min = ns if self._t_min is None else min(self._t_min, ns)
-        if count:
-            self.counts[conn.topic] = self.counts.get(conn.topic, 0) + 1
+        if latching is None:
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
     # -- sonar -----------------------------------------------------------------------------
     def write_pair(self, pair: SonarPair, ping_id: int | None = None) -> None:
@@ -253,24 +302,27 @@ class DiveLogWriter:
             speed_of_sound=_SPEED_OF_SOUND.get(water, 1500.0),
             salinity=_SALINITY_PPT.get(water, 0.0),
         )
-        msg = Ping(
-            header=header,
-            fire_msg=fire,
-            ping_id=int(ping_id) % 2**32,
-            part_number=int(sonar.part_number),
-            start_time=(ns // 1_000_000) % 2**32,
-            bearings=np.ascontiguousarray(logged),
-            range_resolution=res,
-            num_ranges=n_r,
-            num_beams=n_b,
-            ping=Compressed(
+        img = np.array(img, dtype=np.uint8, order="C", copy=True)  # the caller may reuse it
+        compression, quality = self.compression, self.jpeg_quality
+
+        def build():  # on the writer thread: encoding releases the GIL
+            return Ping(
                 header=header,
-                format=self.compression,
-                data=encode_image(img, self.compression, self.jpeg_quality),
-            ),
-        )
+                fire_msg=fire,
+                ping_id=int(ping_id) % 2**32,
+                part_number=int(sonar.part_number),
+                start_time=(ns // 1_000_000) % 2**32,
+                bearings=np.ascontiguousarray(logged),
+                range_resolution=res,
+                num_ranges=n_r,
+                num_beams=n_b,
+                ping=Compressed(
+                    header=header, format=compression, data=encode_image(img, compression, quality)
+                ),
+            )
+
         topic = self.topics.horizontal if which == "horizontal" else self.topics.vertical
-        self._put(self._connection(topic, schema.OCULUS_PING), ns, msg)
+        self._put(topic, schema.OCULUS_PING, ns, build)
 
     # -- navigation ------------------------------------------------------------------------
     def write_imu(self, s: ImuSample) -> None:
@@ -304,7 +356,7 @@ class DiveLogWriter:
             linear_acceleration=V3(x=a[0], y=a[1], z=a[2]),
             linear_acceleration_covariance=acov,
         )
-        self._put(self._connection(self.topics.imu, schema.IMU), ns, msg)
+        self._put(self.topics.imu, schema.IMU, ns, msg)
 
     def write_dvl(self, s: DvlSample) -> None:
         """``rti_dvl/DVL``. An invalid sample (no bottom lock) is written as the RTI driver
@@ -327,7 +379,7 @@ class DiveLogWriter:
             altitude=alt,
             time=ns / 1e9,
         )
-        self._put(self._connection(self.topics.dvl, schema.RTI_DVL), ns, msg)
+        self._put(self.topics.dvl, schema.RTI_DVL, ns, msg)
 
     def write_depth(self, s: DepthSample) -> None:
         """``bar30_depth/Depth``: pressures in mbar as float32 (``pressure_diff`` relative to
@@ -350,7 +402,7 @@ class DiveLogWriter:
             temperature=np.float32(0.0),  # not simulated
             depth=np.float32(d),
         )
-        self._put(self._connection(self.topics.depth, schema.BAR30_DEPTH), ns, msg)
+        self._put(self.topics.depth, schema.BAR30_DEPTH, ns, msg)
 
     # -- ground truth ----------------------------------------------------------------------
     def write_ground_truth(self, s: PoseSample) -> None:
@@ -386,7 +438,7 @@ class DiveLogWriter:
                 covariance=tcov,
             ),
         )
-        self._put(self._connection(self.topics.ground_truth, schema.ODOMETRY), ns, msg)
+        self._put(self.topics.ground_truth, schema.ODOMETRY, ns, msg)
 
     def write_scene(self, scene: dict) -> None:
         """Record the simulated scene as JSON (``std_msgs/String``, latched). Written once,
