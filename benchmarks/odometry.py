@@ -35,7 +35,7 @@ def make_dive(duration_s: float, seed: int, rig):
         from mapper.sim.dive import simulate_dive
 
         d = simulate_dive("pier", duration_s=duration_s, seed=seed)
-        return d.rig, d.imu, d.dvl, d.depth, d.trajectory, d.scene
+        return d.rig, d.imu, d.dvl, d.depth, d.trajectory, d.scene, d.frame_stamps
     except ImportError:
         from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
         from mapper.sim.scenes import make_scene
@@ -47,7 +47,8 @@ def make_dive(duration_s: float, seed: int, rig):
         imu = simulate_imu(traj, rig, rng)
         dvl = simulate_dvl(traj, rig, rng)
         depth = simulate_depth(traj, rig, rng)
-        return rig, imu, dvl, depth, traj, scene
+        hz = 5.0
+        return rig, imu, dvl, depth, traj, scene, (np.arange(int(duration_s * hz)) + 0.5) / hz
 
 
 def overlap_cloud(scene, T_map_body, rig, rng, n_az=48, n_el=48, noise_m=0.02):
@@ -71,12 +72,11 @@ def run_dive(args, config: NavConfig) -> dict:
     rig = default_rig()
     if args.pitch_deg is not None:
         rig = rig.with_pitch(math.radians(args.pitch_deg))
-    rig, imu, dvl, depth, traj, scene = make_dive(args.duration, args.seed, rig)
+    rig, imu, dvl, depth, traj, scene, frame_t = make_dive(args.duration, args.seed, rig)
     if args.pitch_deg is not None:
         rig = rig.with_pitch(math.radians(args.pitch_deg))
     nav = sorted(imu + dvl + depth, key=lambda s: s.stamp)
     off = rig.nav_time_offset_s
-    frame_t = np.arange(0.0, traj.duration, 1.0 / args.sonar_hz)
     T_true = traj.pose(frame_t)
     rng = np.random.default_rng(args.seed + 1)
     navigator = Navigator(rig, config)
@@ -198,7 +198,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default="benchmarks/results/odometry.json")
     ap.add_argument("--duration", type=float, default=300.0, help="dive length (s)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sonar-hz", type=float, default=5.0)
     ap.add_argument("--pitch-deg", type=float, default=None, help="sonar pair pitch override")
     ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
     ap.add_argument("--between", default="dead_reckoning")

@@ -54,8 +54,10 @@ class NavConfig:
     icp_min_fitness: float = 0.6
     icp_max_rmse_m: float = 0.15
     icp_sequential: int = 3  # register against this many previous keyframes
-    icp_sigma_rot_rad: float = 0.01
+    # ICP information: (sum J^T J / N) * icp_effective_points / icp_sigma_trans_m^2, i.e. the
+    # cloud counts as this many independent points of this noise (see registration.register).
     icp_sigma_trans_m: float = 0.1
+    icp_effective_points: float = 25.0
     # Sequential ICP results that move the prior relative pose more than this are rejected.
     icp_max_correction_m: float = 0.5
     icp_max_correction_deg: float = 5.0
@@ -88,6 +90,8 @@ class NavConfig:
     # Gyro-integration tilt correction time constant (s) when the IMU has no orientation.
     tilt_correction_tau_s: float = 20.0
     use_imu_orientation: bool = True
+    # Complementary filter of the IMU's orientation output with its gyro (s; 0 = raw output).
+    attitude_smoothing_tau_s: float = 1.0
     # iSAM2.
     isam2_relinearize_threshold: float = 0.01
     isam2_relinearize_skip: int = 1

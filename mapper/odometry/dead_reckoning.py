@@ -1,8 +1,10 @@
 """Sensor-rate dead reckoning: IMU attitude, DVL body velocity and pressure depth in a filterpy EKF.
 
 The attitude comes from the IMU: its own orientation output when it publishes one (yaw made
-relative to the first sample, as the authors' sonar SLAM does with the VN100), otherwise gyro
-integration with an accelerometer tilt correction (a complementary filter). The position comes
+relative to the first sample, as the authors' sonar SLAM does with the VN100), smoothed by gyro
+propagation in a complementary filter (time constant ``attitude_smoothing_tau_s``) so that the
+AHRS output's white noise does not reach every frame; otherwise gyro integration with an
+accelerometer tilt correction. The position comes
 from an :class:`filterpy.kalman.ExtendedKalmanFilter` on ``x = [p_map (3), v_body (3)]`` that
 runs at DVL/depth rate: between its steps the IMU attitude history is summarised in
 ``M = sum(R_map_body dt)``, so the prediction ``p += M v_body`` is exact for a constant body
@@ -174,7 +176,19 @@ class DeadReckoner:
             self.stats["imu_gaps"] = self.stats.get("imu_gaps", 0) + 1
         R_prev = self.R
         if q is not None:
-            self.R = self._R_align @ quat_xyzw_to_matrix(q) @ self._R_imu_body
+            R_meas = self._R_align @ quat_xyzw_to_matrix(q) @ self._R_imu_body
+            tau = self.config.attitude_smoothing_tau_s
+            if tau > 0:  # gyro propagation, pulled towards the AHRS attitude (its white noise
+                # averages out; the gyro bias only lags it by ~bias * tau)
+                R = R_prev @ so3_exp(w_b * dt)
+                E = R.T @ R_meas
+                e = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+                if e @ e > 0.01:  # far off (> ~6 deg): take the measurement
+                    self.R = R_meas
+                else:
+                    self.R = R @ so3_exp(min(1.0, dt / tau) * e)
+            else:
+                self.R = R_meas
         else:
             R = R_prev @ so3_exp(w_b * dt)
             g = math.sqrt(f_b @ f_b)

@@ -249,15 +249,22 @@ class Navigator:
                 kernel=c.robust,
                 kernel_k=c.icp_max_correspondence_m / 3,
                 sigma_m=c.icp_sigma_trans_m,
+                effective_points=c.icp_effective_points,
             )
             d, a = relative_motion(guess, r.T_target_source)
-            if (
-                r.fitness < c.icp_min_fitness
-                or r.inlier_rmse > c.icp_max_rmse_m
-                or d > c.icp_max_correction_m
-                or math.degrees(a) > c.icp_max_correction_deg
-            ):
+            why = (
+                "fitness"
+                if r.fitness < c.icp_min_fitness
+                else "rmse"
+                if r.inlier_rmse > c.icp_max_rmse_m
+                else "correction"
+                if d > c.icp_max_correction_m or math.degrees(a) > c.icp_max_correction_deg
+                else None
+            )
+            if why is not None:
                 self.stats["icp_rejected"] += 1
+                key = f"icp_rejected_{why}"
+                self.stats[key] = self.stats.get(key, 0) + 1
                 continue
             noise = gtsam.noiseModel.Gaussian.Information(r.information)
             g.add_between(i, kf.id, r.T_target_source, _robust(noise, c))
@@ -301,6 +308,7 @@ class Navigator:
                 kernel_k=c.icp_max_correspondence_m / 3,
                 coarse_factor=4.0,
                 sigma_m=c.icp_sigma_trans_m,
+                effective_points=c.icp_effective_points,
             )
             if r.fitness < c.loop_min_fitness or r.inlier_rmse > c.icp_max_rmse_m:
                 self.stats["loop_rejected"] += 1

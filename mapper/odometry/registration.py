@@ -67,13 +67,15 @@ def register(
     kernel_k: float = 0.1,
     coarse_factor: float = 0.0,
     sigma_m: float = 0.1,
+    effective_points: float = 1.0,
 ) -> Registration:
     """ICP of ``source`` onto ``target`` (Open3D clouds) from ``T_init`` (target <- source).
 
     ``coarse_factor > 0`` runs a first pass with ``coarse_factor * max_correspondence_m``.
-    The information is ``(sum J^T J) / (N sigma_m^2)`` over the correspondences, i.e. as if the
-    cloud carried one independent point of noise ``sigma_m`` per geometric direction; it keeps
-    degenerate directions (a wall seen head-on) weak.
+    The information is ``(sum J^T J) * n_eff / (N sigma_m^2)`` over the N correspondences: the
+    cloud's points are treated as ``effective_points`` independent points of noise
+    ``sigma_m`` (neighbouring sonar returns are strongly correlated), so degenerate directions
+    (a single piling: yaw about it and sideways slide) stay weak.
     """
     if method == "point_to_plane":
         est = reg.TransformationEstimationPointToPlane(_kernel(kernel, kernel_k))
@@ -93,7 +95,7 @@ def register(
     info_left = np.array(
         reg.get_information_matrix_from_point_clouds(source, target, max_correspondence_m, T)
     )
-    info_left = info_left / (max(n, 1) * sigma_m**2) + 1e-6 * np.eye(6)
+    info_left = info_left * effective_points / (max(n, 1) * sigma_m**2) + 1e-6 * np.eye(6)
     Ad = gtsam.Pose3(T).AdjointMap()
     info = Ad.T @ info_left @ Ad
     return Registration(T, float(res.fitness), float(res.inlier_rmse), n, 0.5 * (info + info.T))
