@@ -33,6 +33,7 @@ from mapper.sonar import PolarImage, SonarPair
 from mapper.transforms import quat_to_matrix
 
 Which = Literal["horizontal", "vertical"]
+_CHUNK_COMPRESSION = {"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}
 _MAX_PENDING = 32  # queued messages before a write call blocks (bounds memory)
 _SALINITY_PPT = {"fresh": 0.0, "salt": 35.0}
 _SPEED_OF_SOUND = {"fresh": 1481.0, "salt": 1500.0}
@@ -72,9 +73,9 @@ class DiveLogWriter:
     With ``background`` (the default) image encoding, serialisation and file writes run on
     one writer thread, in call order, overlapping the caller's work; arguments are still
     checked in the call, and an error of a background write is raised by a later call or by
-    :meth:`close`. ``chunk_compression`` (``"bz2"`` or ``"lz4"``, ROS 1 only) compresses the bag's chunks
-    as ``rosbag record --bz2/--lz4`` does. ``overwrite=True`` replaces an existing log;
-    otherwise an existing path is an error.
+    :meth:`close`. ``chunk_compression`` (``"bz2"`` or ``"lz4"``, ROS 1 only) compresses
+    the bag's chunks as ``rosbag record --bz2/--lz4`` does. ``overwrite=True`` replaces an
+    existing log; otherwise an existing path is an error.
     """
 
     def __init__(
@@ -110,6 +111,13 @@ class DiveLogWriter:
                 f"path: {self.path.name!r}: name a ROS 1 bag '*.bag', or a ROS 2 bag directory "
                 "without a suffix"
             )
+        if chunk_compression is not None and (
+            self.ros2 or chunk_compression not in _CHUNK_COMPRESSION
+        ):
+            raise LogArgumentError(
+                f"chunk_compression: must be None, 'bz2' or 'lz4', for ROS 1 bags only "
+                f"(got {chunk_compression!r})"
+            )
         self._ts = schema.typestore(ros2=self.ros2)
         self._conns: dict[str, object] = {}
         self._ping_ids = {"horizontal": 0, "vertical": 0}
@@ -142,16 +150,13 @@ class DiveLogWriter:
             else:
                 self._writer = Writer(self.path)
                 if chunk_compression is not None:
-                    fmt = {"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}
-                    if chunk_compression not in fmt:
-                        raise LogArgumentError(
-                            f"chunk_compression: must be None, 'bz2' or 'lz4' (got {chunk_compression!r})"
-                        )
-                    self._writer.set_compression(fmt[chunk_compression])
+                    self._writer.set_compression(_CHUNK_COMPRESSION[chunk_compression])
             # sqlite3 connections belong to the thread that opens them: open, write and
             # close all happen on the writer thread.
             self._call(self._writer.open)
         except (WriterError, WriterError2, OSError) as e:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False)
             raise LogError(f"{self.path}: cannot create the bag ({e})") from None
         self._open = True
 
