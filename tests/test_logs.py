@@ -1007,3 +1007,36 @@ def test_background_write_error_surfaces(tmp_path, monkeypatch):
     assert (tmp_path / "err.bag").exists()  # closed with its index all the same
     with pytest.raises(LogError, match="closed"):
         w.write_imu(ImuSample(0.0, np.zeros(3), np.zeros(3)))
+
+
+def test_message_too_short_to_deserialise(tmp_path):
+    rig = small_rig()
+    path = tmp_path / "short.bag"
+    img = np.zeros((50, 64), np.uint8)
+    raw_bag(
+        path,
+        [
+            (rig.horizontal.topic, schema.OCULUS_PING, 0, oculus_ping_msg(img, 0.0)),
+            (rig.vertical.topic, schema.OCULUS_PING, 0, b"\x01\x00\x00"),
+        ],
+    )
+    with DiveLog.open(path, rig) as log, pytest.raises(LogError) as e:
+        list(log.pairs())
+    assert rig.vertical.topic in str(e.value) and "message 0" in str(e.value)
+
+
+def test_corrupt_record_inside_chunk(tmp_path):
+    rig = small_rig()
+    path = tmp_path / "chunk.bag"
+    write_basic_log(path, rig, n=3)
+    data = bytearray(path.read_bytes())
+    # the first message record header: 'op=\x02' marks message data; break its field sizes
+    at = data.find(b"op=\x02")
+    assert at > 0
+    data[at - 8 : at + 4] = b"\xff" * 12
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogError) as e:
+        with DiveLog.open(path, rig) as log:
+            list(log.pairs())
+            list(log.nav())
+    assert "corrupt" in str(e.value)

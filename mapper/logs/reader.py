@@ -264,8 +264,8 @@ class DiveLog:
             if info is None or info.msgcount == 0:
                 raise LogError(
                     f"{self.path}: no messages on the {role} sonar topic {topic}; the log has "
-                    f"{listing or 'no topics'}. Pass other topics (Topics / --{role}-topic) "
-                    "if the sonar was recorded under another name"
+                    f"{listing or 'no topics'}. If the sonar was recorded under another name, pass "
+                    f"Topics(...) to DiveLog.open (mapper inspect: --{role}-topic)"
                 )
         fielddefs = self._reader.typestore.fielddefs
         roles = self.topics.roles()
