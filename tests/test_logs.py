@@ -1040,3 +1040,15 @@ def test_corrupt_record_inside_chunk(tmp_path):
             list(log.pairs())
             list(log.nav())
     assert "corrupt" in str(e.value)
+
+
+def test_counts_include_pending_writes(tmp_path):
+    rig = small_rig()
+    rng = np.random.default_rng(0)
+    with DiveLogWriter(tmp_path / "c.bag", rig) as w:
+        w.write_scene({"name": "piling"})
+        for k in range(40):  # more than the writer thread's queue
+            w.write_ping(ping(rig.horizontal, k / 5, rng), "horizontal")
+        counts = w.counts
+    assert counts == {rig.horizontal.topic: 40, rig.ground_truth.scene_topic: 1}
+    assert w.counts == counts

@@ -124,7 +124,7 @@ class DiveLogWriter:
         self._scene: str | None = None
         self._t_min: int | None = None
         self._last_ns: dict[str, int] = {}
-        self.counts: dict[str, int] = {}
+        self._counts: dict[str, int] = {}
         self._pending: deque[Future] = deque()
         self._pool = (
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="dive-log-writer")
@@ -189,7 +189,7 @@ class DiveLogWriter:
                     String(data=self._scene),
                     1,
                 )
-                self.counts[self.topics.scene] = 1
+                self._counts[self.topics.scene] = 1
         finally:
             self._open = False
             try:
@@ -197,6 +197,17 @@ class DiveLogWriter:
             finally:
                 if self._pool is not None:
                     self._pool.shutdown(wait=True, cancel_futures=True)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages per topic written so far (waits for pending background writes); the
+        scene counts once :meth:`write_scene` was called."""
+        if self._open:
+            self._drain(0)
+        counts = dict(self._counts)
+        if self._scene is not None:
+            counts[self.topics.scene] = 1
+        return counts
 
     # -- plumbing --------------------------------------------------------------------------
     def _put(self, topic: str, msgtype: str, ns: int, msg) -> None:
@@ -246,7 +257,7 @@ class DiveLogWriter:
         self._writer.write(conn, bag_ns, data)
         self._t_min = ns if self._t_min is None else min(self._t_min, ns)
         if latching is None:
-            self.counts[topic] = self.counts.get(topic, 0) + 1
+            self._counts[topic] = self._counts.get(topic, 0) + 1
 
     # -- sonar -----------------------------------------------------------------------------
     def write_pair(self, pair: SonarPair, ping_id: int | None = None) -> None:
