@@ -16,7 +16,10 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
+import multiprocessing as mp
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,13 +84,14 @@ DIVES: dict[str, DiveSpec] = {
 @dataclass
 class SimFrame:
     """One simulated sonar pair with its truth. ``stamp`` is the horizontal ping time (s);
-    the poses are the true ``T_map_body`` at each sonar's own ping time."""
+    the poses are the true ``T_map_body`` at each sonar's own ping time. The truths are
+    None when the frame was generated with ``truth=False``."""
 
     index: int
     stamp: float
     pair: SonarPair
-    truth_h: PixelTruth
-    truth_v: PixelTruth
+    truth_h: PixelTruth | None
+    truth_v: PixelTruth | None
     T_map_body_h: np.ndarray
     T_map_body_v: np.ndarray
 
@@ -128,8 +132,9 @@ class SimulatedDive:
     def n_frames(self) -> int:
         return len(self.frame_stamps)
 
-    def frame(self, index: int) -> SimFrame:
-        """Frame ``index`` alone (deterministic, independent of any other frame)."""
+    def frame(self, index: int, truth: bool = True) -> SimFrame:
+        """Frame ``index`` alone (deterministic, independent of any other frame).
+        ``truth=False`` skips the per-pixel truth (faster; the images are the same)."""
         stamps = self.frame_stamps
         if not 0 <= index < len(stamps):
             raise SimError(f"index: must be in [0, {len(stamps)}) (got {index})")
@@ -144,6 +149,7 @@ class SimulatedDive:
             np.random.default_rng([seed, _STREAM_HORIZONTAL, index]),
             stamp=t_h,
             model=self.image_model,
+            truth=truth,
         )
         img_v, truth_v = render(
             self.scene,
@@ -152,22 +158,64 @@ class SimulatedDive:
             np.random.default_rng([seed, _STREAM_VERTICAL, index]),
             stamp=t_v,
             model=self.image_model,
+            truth=truth,
         )
         return SimFrame(index, t_h, SonarPair(img_h, img_v), truth_h, truth_v, T_h, T_v)
 
-    def frames(self, progress: bool = False) -> Iterator[SimFrame]:
-        """All frames in time order, generated lazily (never all images in memory)."""
-        indices = range(self.n_frames)
+    def frames(
+        self, progress: bool = False, workers: int = 1, truth: bool = True
+    ) -> Iterator[SimFrame]:
+        """All frames in time order, generated lazily (never all images in memory).
+
+        ``workers > 1`` renders frames in that many forked processes (Linux/macOS), at most
+        ``2 * workers`` frames ahead of the consumer; the frames are identical to the
+        sequential ones, since each frame has its own generator."""
+        n = self.n_frames
+        bar = None
         if progress:
             from tqdm import tqdm
 
-            indices = tqdm(indices, desc=f"simulating {self.spec.scene}", unit="frame")
-        for k in indices:
-            yield self.frame(k)
+            bar = tqdm(total=n, desc=f"simulating {self.spec.scene}", unit="frame")
+        try:
+            if workers <= 1 or n < 2 or "fork" not in mp.get_all_start_methods():
+                for k in range(n):
+                    yield self.frame(k, truth)
+                    if bar is not None:
+                        bar.update(1)
+                return
+            ctx = mp.get_context("fork")
+            with ProcessPoolExecutor(
+                int(workers), mp_context=ctx, initializer=_set_worker_dive, initargs=(self,)
+            ) as pool:
+                pending: deque = deque()
+                next_k = 0
+                while next_k < n or pending:
+                    while next_k < n and len(pending) < 2 * int(workers):
+                        pending.append(pool.submit(_worker_frame, next_k, truth))
+                        next_k += 1
+                    yield pending.popleft().result()
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
 
     def nav_samples(self) -> Iterator[ImuSample | DvlSample | DepthSample]:
         """IMU, DVL and depth samples merged in stamp order."""
         return heapq.merge(self.imu, self.dvl, self.depth, key=lambda s: s.stamp)
+
+
+_WORKER_DIVE: SimulatedDive | None = None
+
+
+def _set_worker_dive(dive: SimulatedDive) -> None:
+    global _WORKER_DIVE
+    _WORKER_DIVE = dive
+
+
+def _worker_frame(index: int, truth: bool) -> SimFrame:
+    assert _WORKER_DIVE is not None
+    return _WORKER_DIVE.frame(index, truth)
 
 
 def simulate_dive(

@@ -61,20 +61,20 @@ class Cylinder:
         outside = np.hypot(np.maximum(dxy, 0.0), np.maximum(dz, 0.0))
         return outside + np.minimum(np.maximum(dxy, dz), 0.0)
 
-    def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Entry distance t (N,) of rays o + t d (inf where they miss)."""
         n = o.shape[0]
         t_out = np.full(n, np.inf)
-        n_out = np.zeros((n, 3))
         ox, oy = o[:, 0] - self.center_xy[0], o[:, 1] - self.center_xy[1]
         a = d[:, 0] ** 2 + d[:, 1] ** 2
         b = 2.0 * (ox * d[:, 0] + oy * d[:, 1])
         c = ox * ox + oy * oy - self.radius**2
         disc = b * b - 4.0 * a * c
         # A ray that meets the solid (side or caps) passes within the radius in plan view,
-        # or starts above/below the disc and runs vertically: cull all the others first.
+        # or runs vertically: cull all the others first.
         idx = np.flatnonzero((disc >= 0) | (a <= _EPS))
         if idx.size == 0:
-            return t_out, n_out
+            return t_out
         o, d, ox, oy = o[idx], d[idx], ox[idx], oy[idx]
         a, b, disc = a[idx], b[idx], disc[idx]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -83,22 +83,33 @@ class Cylinder:
         ok = (disc >= 0) & (a > _EPS) & (t_side > _EPS)
         ok &= (z_side >= self.z_min) & (z_side <= self.z_max)
         t = np.where(ok, t_side, np.inf)
-        normals = np.zeros((idx.size, 3))
-        with np.errstate(invalid="ignore"):
-            normals[:, 0] = (ox + t_side * d[:, 0]) / self.radius
-            normals[:, 1] = (oy + t_side * d[:, 1]) / self.radius
         # Caps: the top is entered going down, the bottom going up.
         for z_cap, sign in ((self.z_max, 1.0), (self.z_min, -1.0)):
             with np.errstate(invalid="ignore", divide="ignore"):
                 tc = (z_cap - o[:, 2]) / d[:, 2]
                 xc, yc = ox + tc * d[:, 0], oy + tc * d[:, 1]
             okc = (sign * d[:, 2] < 0) & (tc > _EPS) & (xc * xc + yc * yc <= self.radius**2)
-            better = okc & (tc < t)
-            t = np.where(better, tc, t)
-            normals[better] = (0.0, 0.0, sign)
+            t = np.where(okc & (tc < t), tc, t)
         t_out[idx] = t
-        n_out[idx] = normals
-        return t_out, n_out
+        return t_out
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        """Outward unit normal (N, 3) at surface points p."""
+        dx, dy = p[:, 0] - self.center_xy[0], p[:, 1] - self.center_xy[1]
+        side = np.sqrt(dx * dx + dy * dy) - self.radius
+        top, bottom = p[:, 2] - self.z_max, self.z_min - p[:, 2]
+        n = np.zeros_like(p)
+        n[:, 0], n[:, 1] = dx / self.radius, dy / self.radius
+        cap_top = (top > side) & (top >= bottom)
+        cap_bottom = (bottom > side) & (bottom > top)
+        n[cap_top] = (0.0, 0.0, 1.0)
+        n[cap_bottom] = (0.0, 0.0, -1.0)
+        return n
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounding box (lo, hi), m."""
+        cx, cy, r = self.center_xy[0], self.center_xy[1], self.radius
+        return np.array([cx - r, cy - r, self.z_min]), np.array([cx + r, cy + r, self.z_max])
 
     def mesh(self, resolution: int = 64) -> tuple[np.ndarray, np.ndarray]:
         from mapper._open3d import o3d
@@ -123,7 +134,8 @@ class Box:
         outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
         return outside + np.minimum(q.max(axis=1), 0.0)
 
-    def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Entry distance t (N,) of rays o + t d (inf where they miss)."""
         lo = np.asarray(self.center) - 0.5 * np.asarray(self.size)
         hi = np.asarray(self.center) + 0.5 * np.asarray(self.size)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -133,18 +145,28 @@ class Box:
         tmax = np.fmax(t1, t2)
         # A ray parallel to a slab: inside it the slab imposes nothing, outside it misses.
         par = np.abs(d) < _EPS
-        inside = (o >= lo) & (o <= hi)
-        tmin = np.where(par, np.where(inside, -np.inf, np.inf), tmin)
-        tmax = np.where(par, np.where(inside, np.inf, -np.inf), tmax)
-        axis = np.argmax(tmin, axis=1)
+        if par.any():
+            inside = (o >= lo) & (o <= hi)
+            tmin = np.where(par, np.where(inside, -np.inf, np.inf), tmin)
+            tmax = np.where(par, np.where(inside, np.inf, -np.inf), tmax)
         t_near = tmin.max(axis=1)
         t_far = tmax.min(axis=1)
         ok = (t_near <= t_far) & (t_near > _EPS)
-        t = np.where(ok, t_near, np.inf)
-        normals = np.zeros_like(o)
-        rows = np.arange(o.shape[0])
-        normals[rows, axis] = -np.sign(d[rows, axis])
-        return t, normals
+        return np.where(ok, t_near, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        """Outward unit normal (N, 3) at surface points p: the face nearest each point."""
+        q = (p - np.asarray(self.center)) / (0.5 * np.asarray(self.size))
+        axis = np.argmax(np.abs(q), axis=1)
+        n = np.zeros_like(p)
+        rows = np.arange(len(p))
+        n[rows, axis] = np.sign(q[rows, axis])
+        return n
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounding box (lo, hi), m."""
+        c, h = np.asarray(self.center, float), 0.5 * np.asarray(self.size, float)
+        return c - h, c + h
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:
         from mapper._open3d import o3d
@@ -170,13 +192,17 @@ class HalfSpace:
     def sdf(self, p: np.ndarray) -> np.ndarray:
         return p @ np.asarray(self.normal) - self.offset
 
-    def intersect(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Entry distance t (N,) of rays o + t d (inf where they miss)."""
         nrm = np.asarray(self.normal)
         dn = d @ nrm
         with np.errstate(invalid="ignore", divide="ignore"):
             t = (self.offset - o @ nrm) / dn
         ok = (dn < -_EPS) & (t > _EPS)
-        return np.where(ok, t, np.inf), np.broadcast_to(nrm, o.shape).copy()
+        return np.where(ok, t, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.normal, dtype=float), p.shape).copy()
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """The part of the boundary plane inside ``extent``, as two triangles."""
@@ -251,15 +277,15 @@ class Scene:
         if o.shape != d.shape:
             raise SceneError(f"directions: shape {d.shape} does not match origins {o.shape}")
         n = o.shape[0]
-        t = np.full(n, np.inf)
+        ts = np.stack([prim.intersect(o, d) for prim in self.primitives])
+        ids = np.argmin(ts, axis=0)
+        t = ts[ids, np.arange(n)]
+        ids = np.where(np.isfinite(t), ids, -1)
         normals = np.zeros((n, 3))
-        ids = np.full(n, -1, dtype=np.int64)
         for i, prim in enumerate(self.primitives):
-            ti, ni = prim.intersect(o, d)
-            better = ti < t
-            t = np.where(better, ti, t)
-            normals[better] = ni[better]
-            ids[better] = i
+            sel = np.flatnonzero(ids == i)
+            if sel.size:
+                normals[sel] = prim.normal_at(o[sel] + t[sel, None] * d[sel])
         return t, normals, ids
 
     def _mesh(self, keep) -> tuple[np.ndarray, np.ndarray]:
@@ -325,11 +351,13 @@ SCENE_NAMES = ("piling", "bop", "pier")
 
 
 def structure_center(scene: Scene) -> np.ndarray:
-    """Centre (x, y) and mid-height z of the scene's structure (m, map frame)."""
-    v, _ = scene.structure_mesh()
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    c = 0.5 * (lo + hi)
-    return c
+    """Centre of the bounding box of the scene's structure (m, map frame)."""
+    boxes = [p.bounds() for p in scene.primitives if p.structure]
+    if not boxes:
+        raise SceneError(f"scene {scene.name!r}: has no structure (only floor and walls)")
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    return 0.5 * (lo + hi)
 
 
 def make_scene(name: str, floor: bool = True, walls: bool = False) -> Scene:

@@ -117,27 +117,36 @@ def elevation_angles(sonar: SonarConfig, model: ImageModel) -> np.ndarray:
     return np.linspace(-half, half, model.n_elevation_rays)
 
 
+_TEXTURE_N = 10
 _TEXTURE_RNG = np.random.default_rng(20200401)
-_TEXTURE_K = _TEXTURE_RNG.normal(size=(16, 3))
+_TEXTURE_K = _TEXTURE_RNG.normal(size=(_TEXTURE_N, 3))
 _TEXTURE_K *= (
-    2 * np.pi / np.geomspace(0.25, 4.0, 16)[:, None] / np.linalg.norm(_TEXTURE_K, axis=1)[:, None]
+    2
+    * np.pi
+    / np.geomspace(0.25, 4.0, _TEXTURE_N)[:, None]
+    / np.linalg.norm(_TEXTURE_K, axis=1)[:, None]
 )
-_TEXTURE_PHASE = _TEXTURE_RNG.uniform(0, 2 * np.pi, 16)
+_TEXTURE_PHASE = _TEXTURE_RNG.uniform(0, 2 * np.pi, _TEXTURE_N)
 
 
 def surface_texture(points: np.ndarray, sigma: float) -> np.ndarray:
     """Fixed, smooth reflectivity texture of sediment (floors, walls) at map points (N, 3):
     log-normal with log-amplitude ``sigma`` and unit mean, features 0.25-4 m across. The
     same place always looks the same, from any pose."""
-    g = np.sin(points @ _TEXTURE_K.T + _TEXTURE_PHASE).sum(axis=1) * np.sqrt(2.0 / 16)
+    arg = (points @ _TEXTURE_K.T + _TEXTURE_PHASE).astype(np.float32)
+    g = np.sin(arg).sum(axis=1, dtype=np.float64) * np.sqrt(2.0 / _TEXTURE_N)
     return np.exp(sigma * g - 0.5 * sigma**2)
 
 
 def clean_energy(
-    scene, T_map_sonar: np.ndarray, sonar: SonarConfig, model: ImageModel = ImageModel()
-) -> tuple[np.ndarray, PixelTruth]:
+    scene,
+    T_map_sonar: np.ndarray,
+    sonar: SonarConfig,
+    model: ImageModel = ImageModel(),
+    truth: bool = True,
+) -> tuple[np.ndarray, PixelTruth | None]:
     """Noise-free energy image (n_ranges, n_beams) float64 (1 = the 0 dB reference) and the
-    per-pixel truth: steps 1-3 of the module docstring."""
+    per-pixel truth (None if ``truth`` is False): steps 1-3 of the module docstring."""
     T = _check_pose(T_map_sonar)
     theta = sonar.bearings
     phi = elevation_angles(sonar, model)
@@ -234,6 +243,8 @@ def clean_energy(
     ec = energy[rep] * frac
     cell = b * n_b + beam[rep]
     img = np.bincount(cell, weights=ec, minlength=n_r * n_b).reshape(n_r, n_b)
+    if not truth:
+        return img, None
     # Truth: the strongest contribution per cell.
     best = np.zeros(n_r * n_b)
     np.maximum.at(best, cell, ec)
@@ -243,8 +254,7 @@ def clean_energy(
     ph = ph_lo[rep] + s * (ph_hi[rep] - ph_lo[rep])
     elev[cell[win]] = ph[win]
     sids[cell[win]] = sid[rep][win]
-    truth = PixelTruth(elev.reshape(n_r, n_b), sids.reshape(n_r, n_b))
-    return img, truth
+    return img, PixelTruth(elev.reshape(n_r, n_b), sids.reshape(n_r, n_b))
 
 
 def _amplitude_kernel(sigma_intensity: float) -> np.ndarray:
@@ -277,15 +287,17 @@ def render(
     rng: np.random.Generator,
     stamp: float = 0.0,
     model: ImageModel = ImageModel(),
-) -> tuple[PolarImage, PixelTruth]:
+    truth: bool = True,
+) -> tuple[PolarImage, PixelTruth | None]:
     """Simulate one ping of ``sonar`` at ``T_map_sonar`` (4x4, map <- sonar) in ``scene``.
 
     Returns a uint8 :class:`~mapper.sonar.PolarImage` on the sonar's grid (bearings
-    increasing, REP 103) and its :class:`PixelTruth`. Deterministic given ``rng``.
+    increasing, REP 103) and its :class:`PixelTruth` (None if ``truth`` is False; the image
+    is the same either way). Deterministic given ``rng``.
     """
     if not isinstance(rng, np.random.Generator):
         raise SimError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
-    img, truth = clean_energy(scene, T_map_sonar, sonar, model)
+    img, pixel_truth = clean_energy(scene, T_map_sonar, sonar, model, truth)
     res = sonar.range_resolution_m
     if model.ghost_probability > 0 and rng.random() < model.ghost_probability:
         _ghost(img, res, model, rng)
@@ -324,4 +336,4 @@ def render(
         stamp=float(stamp),
         vertical_aperture=sonar.vertical_aperture_rad,
     )
-    return image, truth
+    return image, pixel_truth
