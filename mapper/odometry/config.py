@@ -57,7 +57,7 @@ class NavConfig:
     # ICP information: (sum J^T J / N) * icp_effective_points / icp_sigma_trans_m^2, i.e. the
     # cloud counts as this many independent points of this noise (see registration.register).
     icp_sigma_trans_m: float = 0.1
-    icp_effective_points: float = 25.0
+    icp_effective_points: float = 100.0
     # Sequential ICP results that move the prior relative pose more than this are rejected.
     icp_max_correction_m: float = 0.5
     icp_max_correction_deg: float = 5.0

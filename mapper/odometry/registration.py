@@ -72,7 +72,8 @@ def register(
     """ICP of ``source`` onto ``target`` (Open3D clouds) from ``T_init`` (target <- source).
 
     ``coarse_factor > 0`` runs a first pass with ``coarse_factor * max_correspondence_m``.
-    The information is ``(sum J^T J) * n_eff / (N sigma_m^2)`` over the N correspondences: the
+    The information is ``(sum J^T J) * n_eff / (N sigma_m^2)`` over the N correspondences (J of
+    the point-to-plane residual, or Open3D's point-to-point information matrix): the
     cloud's points are treated as ``effective_points`` independent points of noise
     ``sigma_m`` (neighbouring sonar returns are strongly correlated), so degenerate directions
     (a single piling: yaw about it and sideways slide) stay weak.
@@ -91,10 +92,18 @@ def register(
         ).transformation
     res = reg.registration_icp(source, target, max_correspondence_m, T, est, crit)
     T = np.array(res.transformation)
-    n = len(np.asarray(res.correspondence_set))
-    info_left = np.array(
-        reg.get_information_matrix_from_point_clouds(source, target, max_correspondence_m, T)
-    )
+    corr = np.asarray(res.correspondence_set)
+    n = len(corr)
+    if method == "point_to_plane" and n:
+        # residual n.(T p - q), left perturbation (w, v) in the target frame: J = [p x n, n]
+        p = np.asarray(source.points)[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
+        nrm = np.asarray(target.normals)[corr[:, 1]]
+        J = np.hstack([np.cross(p, nrm), nrm])
+        info_left = J.T @ J
+    else:
+        info_left = np.array(
+            reg.get_information_matrix_from_point_clouds(source, target, max_correspondence_m, T)
+        )
     info_left = info_left * effective_points / (max(n, 1) * sigma_m**2) + 1e-6 * np.eye(6)
     Ad = gtsam.Pose3(T).AdjointMap()
     info = Ad.T @ info_left @ Ad
