@@ -278,3 +278,40 @@ def test_snapshot_is_independent():
     assert m.stats()["occupied"] == 0
     np.testing.assert_array_equal(snap.occupied_points(), before)
     assert snap.version < m.version
+
+
+def test_carving_matches_brute_force_definition():
+    """Block-pruned vectorised carving equals the per-voxel definition on the whole box."""
+    from mapper.voxel.carving import carve_fan, fan_bounds
+    from mapper.voxel.store import _LOCAL
+
+    rng = np.random.default_rng(4)
+    bearings = np.linspace(np.deg2rad(-65), np.deg2rad(65), 96)
+    first = rng.uniform(1.0, 6.0, len(bearings))
+    first[::5] = np.inf
+    mount = make_transform(np.array([0.3, 0.0, 0.05]), rpy_to_matrix(np.pi / 2, 0.2, 0.0))
+    fan = SonarFan(mount, bearings, first, np.deg2rad(20), 0.3, 6.0)
+    T = make_transform(np.array([1.0, -2.0, -0.5]), rpy_to_matrix(0.1, 0.3, 0.7))
+    margin = RES
+    got = carve_fan(fan, T, RES, margin)
+    vk = (got.bkeys[:, None, :] << 3) + _LOCAL[None]
+    mine = {tuple(k) for k in vk[got.mask].tolist()}
+    # reference: every voxel of the bounding box, float64, no pruning
+    Tms = T @ fan.T_body_sonar
+    lo, hi = fan_bounds(fan, Tms, 6.0)
+    k0, k1 = np.floor(lo / RES).astype(int), np.floor(hi / RES).astype(int)
+    g = np.stack(
+        np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(k0, k1, strict=True)], indexing="ij"), -1
+    ).reshape(-1, 3)
+    p = ((g + 0.5) * RES - Tms[:3, 3]) @ Tms[:3, :3]
+    r = np.linalg.norm(p, axis=1)
+    th = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arcsin(p[:, 2] / r)
+    hb = 0.5 * np.diff(bearings).mean()
+    beam = np.clip(np.round((th - bearings[0]) / (2 * hb)).astype(int), 0, len(bearings) - 1)
+    lim = np.minimum(first, 6.0)[beam] - margin
+    free = (r >= 0.3) & (r < lim) & (np.abs(el) <= np.deg2rad(10))
+    free &= (th >= bearings[0] - hb) & (th <= bearings[-1] + hb)
+    ref = {tuple(k) for k in g[free].tolist()}
+    assert len(ref) > 1000
+    assert len(mine ^ ref) <= 1e-3 * len(ref)  # float32 ties on the region's boundary

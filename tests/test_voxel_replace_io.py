@@ -65,10 +65,12 @@ def test_distance_matches_brute_force():
     d_all = np.linalg.norm(q[:, None, :] - occ[None], axis=2)
     bf = d_all.min(axis=1)
     capped = bf > 2.0
-    np.testing.assert_allclose(dist[~capped], bf[~capped], atol=1e-9)
+    np.testing.assert_allclose(dist[~capped], bf[~capped], atol=1e-5)
     assert (dist[capped] == 2.0).all() and (grad[capped] == 0).all()
     assert np.isnan(nearest[capped]).all()
-    np.testing.assert_allclose(np.linalg.norm(q[~capped] - nearest[~capped], axis=1), bf[~capped])
+    np.testing.assert_allclose(
+        np.linalg.norm(q[~capped] - nearest[~capped], axis=1), bf[~capped], atol=1e-5
+    )
     g = grad[~capped]
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-9)
     np.testing.assert_allclose(g, (q[~capped] - nearest[~capped]) / dist[~capped, None])
@@ -97,7 +99,7 @@ def test_distance_unknown_as_occupied_bound():
     from scipy.spatial import cKDTree
 
     bf = np.minimum(cKDTree(obst).query(q)[0], 1.0)
-    assert (d_unk >= bf - 1e-9).all()
+    assert (d_unk >= bf - 1e-5).all()
     assert (d_unk <= bf + np.sqrt(3) / 2 * RES + 1e-9).all()
     inside_unknown = m.distance(np.array([[100.0, 0, 0]]), 1.0, unknown_as_occupied=True)[0]
     assert inside_unknown[0] == 0.0

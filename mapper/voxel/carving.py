@@ -20,9 +20,9 @@ from __future__ import annotations
 import numpy as np
 
 from mapper.voxel.config import SonarFan
-from mapper.voxel.store import BLOCK, BLOCK_VOXELS, BlockMasks
+from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS, BlockMasks
 
-_CHUNK_VOXELS = 4_000_000
+_CHUNK_VOXELS = 2_000_000
 
 
 def fan_bounds(
@@ -47,63 +47,69 @@ def fan_bounds(
 def carve_fan(
     fan: SonarFan, T_map_body: np.ndarray, resolution: float, margin: float
 ) -> BlockMasks:
-    """Voxels made free by one sonar fan at body pose ``T_map_body`` (map frame)."""
+    """Voxels made free by one sonar fan at body pose ``T_map_body`` (map frame).
+
+    Two levels: the 8^3 blocks of the fan's bounding box are first tested with their
+    bounding sphere against the range, elevation and bearing limits (conservatively),
+    then every voxel of the surviving blocks is tested exactly."""
     T = T_map_body @ fan.T_body_sonar
     limit = np.minimum(fan.first_return, fan.max_range) - margin
     limit = np.where(limit > fan.min_range, limit, -1.0)
     reach = float(limit.max())
     if reach <= fan.min_range:
         return BlockMasks.empty()
+    R = T[:3, :3]
+    t = T[:3, 3]
     lo, hi = fan_bounds(fan, T, reach)
     blo = np.floor(lo / resolution).astype(np.int64) >> 3
     bhi = np.floor(hi / resolution).astype(np.int64) >> 3
-    nb = bhi - blo + 1
-    # Split along the axis with most blocks so that each chunk stays bounded.
-    axis = int(np.argmax(nb))
-    per_slab = int(np.prod(nb)) // nb[axis] * BLOCK_VOXELS
-    slabs = max(1, _CHUNK_VOXELS // max(per_slab, 1))
-    out_keys, out_masks = [], []
-    for s in range(0, int(nb[axis]), slabs):
-        b0 = blo.copy()
-        n = nb.copy()
-        b0[axis] = blo[axis] + s
-        n[axis] = min(slabs, int(nb[axis]) - s)
-        keys, masks = _carve_box(fan, T, limit, reach, resolution, b0, n)
-        if len(keys):
-            out_keys.append(keys)
-            out_masks.append(masks)
-    if not out_keys:
+    axes = [np.arange(a, b + 1) for a, b in zip(blo, bhi, strict=True)]
+    bk = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    # block centres in the sonar frame and the blocks' bounding radius
+    pc = ((bk * BLOCK + BLOCK / 2) * resolution - t) @ R
+    rho = np.sqrt(3.0) * BLOCK / 2 * resolution
+    rc = np.sqrt((pc * pc).sum(axis=1))
+    rxy = np.hypot(pc[:, 0], pc[:, 1])
+    b = fan.bearings
+    half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
+    half_ap = fan.vertical_aperture / 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ang = np.arcsin(np.minimum(1.0, rho / rc))
+        ang_xy = np.arcsin(np.minimum(1.0, rho / rxy))
+        elev = np.arcsin(np.clip(pc[:, 2] / rc, -1, 1))
+    theta = np.arctan2(pc[:, 1], pc[:, 0])
+    keep = (rc - rho < reach) & (rc + rho >= fan.min_range)
+    keep &= (rc <= rho) | (np.abs(elev) - ang <= half_ap)
+    keep &= (rxy <= rho) | (
+        (theta + ang_xy >= b[0] - half_bw) & (theta - ang_xy <= b[-1] + half_bw)
+    )
+    bk = bk[keep]
+    if len(bk) == 0:
         return BlockMasks.empty()
+    out_keys, out_masks = [], []
+    per = max(1, _CHUNK_VOXELS // BLOCK_VOXELS)
+    for s0 in range(0, len(bk), per):
+        keys, masks = _carve_blocks(fan, R, t, limit, reach, resolution, bk[s0 : s0 + per])
+        out_keys.append(keys)
+        out_masks.append(masks)
     return BlockMasks(np.concatenate(out_keys), np.concatenate(out_masks))
 
 
-def _carve_box(
+def _carve_blocks(
     fan: SonarFan,
-    T: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
     limit: np.ndarray,
     reach: float,
     res: float,
-    b0: np.ndarray,
-    nb: np.ndarray,
+    bk: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    R = T[:3, :3]
-    t = T[:3, 3]
-    nx, ny, nz = (nb * BLOCK).tolist()
-    origin = (b0 * BLOCK + 0.5) * res  # centre of the first voxel, map frame
-    base = R.T @ (origin - t)  # that centre in the sonar frame
-    # p_sonar(ix, iy, iz) = base + res * (R^T e_x ix + R^T e_y iy + R^T e_z iz)
-    ix = np.arange(nx, dtype=np.float32) * np.float32(res)
-    iy = np.arange(ny, dtype=np.float32) * np.float32(res)
-    iz = np.arange(nz, dtype=np.float32) * np.float32(res)
-    coords = []
-    for i in range(3):
-        c = (
-            (np.float32(base[i]) + np.float32(R[0, i]) * ix)[:, None, None]
-            + (np.float32(R[1, i]) * iy)[None, :, None]
-            + (np.float32(R[2, i]) * iz)[None, None, :]
-        )
-        coords.append(c)
-    X, Y, Z = coords
+    # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
+    base = (((bk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
+    lr = ((_LOCAL * res) @ R).astype(np.float32)
+    X = base[:, 0, None] + lr[None, :, 0]
+    Y = base[:, 1, None] + lr[None, :, 1]
+    Z = base[:, 2, None] + lr[None, :, 2]
     r2 = X * X
     r2 += Y * Y
     z2 = Z * Z
@@ -114,23 +120,16 @@ def _carve_box(
         cand &= r2 >= np.float32(fan.min_range**2)
     cand &= z2 <= np.float32(s * s) * r2
     idx = np.flatnonzero(cand)
-    if len(idx) == 0:
-        return np.zeros((0, 3), np.int32), np.zeros((0, BLOCK_VOXELS), bool)
-    theta = np.arctan2(Y.ravel()[idx], X.ravel()[idx])
-    b = fan.bearings
-    half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
-    inside = (theta >= b[0] - half_bw) & (theta <= b[-1] + half_bw)
-    edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
-    beam = np.searchsorted(edges, theta)
-    lim2 = np.where(limit > 0, limit * limit, -1.0).astype(np.float32)
-    free = inside & (r2.ravel()[idx] < lim2[beam])
-    mask = np.zeros(nx * ny * nz, bool)
-    mask[idx[free]] = True
-    blocks = (
-        mask.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK)
-        .transpose(0, 2, 4, 1, 3, 5)
-        .reshape(-1, BLOCK_VOXELS)
-    )
-    touched = np.flatnonzero(blocks.any(axis=1))
-    rel = np.stack(np.unravel_index(touched, tuple(nb)), axis=1)
-    return (rel + b0).astype(np.int32), blocks[touched]
+    mask = np.zeros(cand.shape, bool)
+    if len(idx):
+        theta = np.arctan2(Y.ravel()[idx], X.ravel()[idx])
+        b = fan.bearings
+        half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
+        inside = (theta >= b[0] - half_bw) & (theta <= b[-1] + half_bw)
+        edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
+        beam = np.searchsorted(edges, theta)
+        lim2 = np.where(limit > 0, limit * limit, -1.0).astype(np.float32)
+        free = inside & (r2.ravel()[idx] < lim2[beam])
+        mask.ravel()[idx[free]] = True
+    touched = mask.any(axis=1)
+    return bk[touched].astype(np.int32), mask[touched]

@@ -20,6 +20,7 @@ from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
 
 _CHUNK_CROSSINGS = 3_000_000
 _SCRATCH_VOXELS = 96_000_000
+_RAYS_PER_TILE = 2048
 
 
 def _floor_keys(p: np.ndarray, res: float) -> np.ndarray:
@@ -67,9 +68,52 @@ def traverse(
 
 
 def _lut(n_blocks_after: int, length: int, stride_blocks: int, local_weight: int) -> np.ndarray:
-    """Block-major flat-index contribution of one axis' relative voxel index."""
-    k = np.arange(length, dtype=np.int64)
-    return ((k >> 3) * stride_blocks * BLOCK_VOXELS + (k & 7) * local_weight).astype(np.int64)
+    """Block-major flat-index contribution of one axis' relative voxel index. Two guard
+    entries repeat the last voxel so float32 round-up at the box edge stays in bounds."""
+    k = np.minimum(np.arange(length + 2, dtype=np.int64), length - 1)
+    return ((k >> 3) * stride_blocks * BLOCK_VOXELS + (k & 7) * local_weight).astype(np.int32)
+
+
+def _mark_axis(
+    free: np.ndarray,
+    luts: list[np.ndarray],
+    a: int,
+    k0r: np.ndarray,
+    Orel: np.ndarray,
+    D: np.ndarray,
+    n: np.ndarray,
+    end_flat: np.ndarray | None,
+    start_flat: int,
+) -> None:
+    """Mark the voxels entered when rays (rows of ``D``, voxel units, from ``Orel``) cross
+    the boundary planes of axis ``a``: crossing c (0..n-1) enters voxel ``k0 + s (c + 1)``
+    along ``a`` at t = t0 + c dt, and the other axes follow as arithmetic progressions.
+    The tile is (rays, max n) with columns past a ray's n clamped to its last crossing
+    (marking is idempotent). ``end_flat`` (rays cut at max_range) unmarks the own end voxel.
+    """
+    Da = D[:, a]
+    s = np.where(Da > 0, 1, -1)
+    first_plane = np.where(s > 0, k0r[a] + 1, k0r[a])
+    t0 = (first_plane - Orel[a]) / Da
+    dt = 1.0 / np.abs(Da)
+    c = np.minimum(
+        np.arange(int(n[-1]), dtype=np.int32)[None, :], (n - 1).astype(np.int32)[:, None]
+    )
+    ka = c * s.astype(np.int32)[:, None]
+    ka += (k0r[a] + s).astype(np.int32)[:, None]
+    flat = luts[a][ka]
+    cf = c.astype(np.float32)
+    for b in range(3):
+        if b == a:
+            continue
+        A = (Orel[b] + D[:, b] * t0).astype(np.float32)
+        B = (D[:, b] * dt).astype(np.float32)
+        q = cf * B[:, None]
+        q += A[:, None]
+        flat += luts[b][q.astype(np.int32)]
+    if end_flat is not None:
+        flat[flat == end_flat[:, None]] = start_flat
+    free[flat] = True
 
 
 def scan_blocks(
@@ -117,7 +161,8 @@ def scan_blocks(
     D = Erel - Orel
     n_box = int(np.prod(nb)) * BLOCK_VOXELS
     free = np.zeros(n_box, bool)
-    free[luts[0][k0r[0]] + luts[1][k0r[1]] + luts[2][k0r[2]]] = True
+    start_flat = luts[0][k0r[0]] + luts[1][k0r[1]] + luts[2][k0r[2]]
+    free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
     groups = [np.flatnonzero(~far), np.flatnonzero(far)]
@@ -125,38 +170,26 @@ def scan_blocks(
         if len(rows) == 0:
             continue
         Dg, k1g = D[rows], k1r[rows]
-        if gi == 1:
-            end_flat = luts[0][k1g[:, 0]] + luts[1][k1g[:, 1]] + luts[2][k1g[:, 2]]
+        end_flat = luts[0][k1g[:, 0]] + luts[1][k1g[:, 1]] + luts[2][k1g[:, 2]]
         for a in range(3):
             n = np.abs(k1g[:, a] - k0r[a])
             sel = np.flatnonzero(n)
             if len(sel) == 0:
                 continue
-            n = n[sel]
-            Da = Dg[sel, a]
-            s = np.sign(Da).astype(np.int64)
-            first_plane = np.where(s > 0, k0r[a] + 1, k0r[a])
-            t0 = (first_plane - Orel[a]) / Da
-            dt = 1.0 / np.abs(Da)
-            total = int(n.sum())
-            c = np.arange(total, dtype=np.int32)
-            c -= np.repeat((np.cumsum(n) - n).astype(np.int32), n)
-            ka = np.repeat(k0r[a] + s, n).astype(np.int32)
-            ka += c * np.repeat(s.astype(np.int32), n)
-            flat = luts[a][ka]
-            cf = c.astype(np.float32)
-            for b in range(3):
-                if b == a:
-                    continue
-                A = (Orel[b] + Dg[sel, b] * t0).astype(np.float32)
-                B = (Dg[sel, b] * dt).astype(np.float32)
-                q = np.repeat(A, n)
-                q += cf * np.repeat(B, n)
-                np.clip(q, 0, length[b] - 1, out=q)
-                flat += luts[b][q.astype(np.int32)]
-            if gi == 1:
-                flat = flat[flat != np.repeat(end_flat[sel], n)]
-            free[flat] = True
+            sel = sel[np.argsort(n[sel], kind="stable")]
+            for c0 in range(0, len(sel), _RAYS_PER_TILE):
+                part = sel[c0 : c0 + _RAYS_PER_TILE]
+                _mark_axis(
+                    free,
+                    luts,
+                    a,
+                    k0r,
+                    Orel,
+                    Dg[part],
+                    n[part],
+                    end_flat[part] if gi == 1 else None,
+                    start_flat,
+                )
     hit = np.zeros(n_box, bool)
     kh = k1r[~far]
     hit[luts[0][kh[:, 0]] + luts[1][kh[:, 1]] + luts[2][kh[:, 2]]] = True

@@ -177,17 +177,27 @@ class VoxelStore:
         return buf.numpy().astype(np.int64), found.numpy().copy()
 
     def ensure(self, bkeys: np.ndarray) -> np.ndarray:
-        """Buffer indices of block keys (T, 3) (unique), creating zeroed blocks as needed."""
+        """Buffer indices of block keys (T, 3) (unique), creating zeroed blocks as needed.
+
+        Only the missing keys are activated: Open3D sizes a rehash by the number of keys
+        passed to ``activate``, so passing existing keys would inflate the capacity."""
         if len(bkeys) == 0:
             return np.zeros(0, np.int64)
-        t = o3d.core.Tensor.from_numpy(np.ascontiguousarray(bkeys, dtype=np.int32))
-        buf, new = self._hm.activate(t)
-        new_buf = buf.numpy()[new.numpy()].astype(np.int64)
-        if len(new_buf):
-            self.counts_view()[new_buf] = 0
-            self.stamps_view()[new_buf] = 0
-        buf, found = self._hm.find(t)
-        return buf.numpy().astype(np.int64)
+        bkeys = np.ascontiguousarray(bkeys, dtype=np.int32)
+        buf, found = self.find(bkeys)
+        if found.all():
+            return buf
+        missing = np.ascontiguousarray(bkeys[~found])
+        t = o3d.core.Tensor.from_numpy(missing)
+        if self._hm.size() + len(missing) > self._hm.capacity():
+            self._hm.reserve(max(2 * int(self._hm.capacity()), int(self._hm.size()) + len(missing)))
+        new_buf, new = self._hm.activate(t)
+        new_buf = new_buf.numpy()[new.numpy()].astype(np.int64)
+        counts, stamps = self.counts_view(), self.stamps_view()
+        counts[new_buf] = 0
+        stamps[new_buf] = 0
+        buf, found = self.find(bkeys)  # a rehash moves every block
+        return buf
 
     # ----------------------------------------------------------------- updates
     def add(

@@ -1,0 +1,285 @@
+"""Benchmark of the voxel occupancy map against OctoMap (pyoctomap), side by side.
+
+Synthetic scene (Open3D RaycastingScene): a gently sloped seabed with cylindrical pilings.
+A sensor moves along a lawnmower leg 1.5 m above the seabed and casts a fan of rays each
+frame; the hits (and misses beyond ``max_range``) are the frames, inserted into our map and
+into an OctoMap ``OcTree`` with the same resolution and max range.
+
+Measured (medians over frames/batches):
+  insert_points_per_s, octomap_points_per_s, ratio_vs_octomap,
+  jaccard_vs_octomap (occupied voxel sets), bytes_per_voxel, octomap_bytes_per_voxel,
+  carve_ms_median_10cm / _5cm (one horizontal + vertical sonar fan pair, 512 beams,
+  130 x 20 deg, 10 m, into a map already holding earlier frames),
+  distance_queries_per_s (map of >= 1 M occupied voxels, batches of 100 k).
+
+Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mapper._open3d import o3d  # noqa: E402
+from mapper.rig import default_rig  # noqa: E402
+from mapper.transforms import make_transform, rpy_to_matrix  # noqa: E402
+from mapper.voxel import MapConfig, OccupancyMap, SonarFan  # noqa: E402
+
+
+def build_scene() -> o3d.t.geometry.RaycastingScene:
+    """Seabed (sloped box top at z ~ -2 m) and five pilings (radius 0.3-0.6 m)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    floor = o3d.geometry.TriangleMesh.create_box(120.0, 120.0, 1.0)
+    floor.translate((-60.0, -60.0, -3.0))
+    floor.rotate(rpy_to_matrix(0.02, -0.03, 0.0), center=(0, 0, -2.0))
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(floor))
+    for x, y, r in [(4, 2, 0.4), (9, -3, 0.6), (15, 1, 0.3), (21, -2, 0.5), (27, 3, 0.45)]:
+        cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=r, height=6.0, resolution=48)
+        cyl.translate((x, y, 0.0))
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(cyl))
+    return scene
+
+
+def cast(scene, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    rays = np.hstack([origins, dirs]).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    return ans["t_hit"].numpy().astype(np.float64)
+
+
+def lidar_frames(scene, n_frames: int, n_az: int, n_el: int, far: float = 25.0):
+    """Frames of (points (N, 3), origin (3,)) along x; rays spanning 160 x 60 deg ahead."""
+    az = np.deg2rad(np.linspace(-80, 80, n_az))
+    el = np.deg2rad(np.linspace(-45, 15, n_el))
+    A, E = np.meshgrid(az, el, indexing="ij")
+    frames = []
+    for i in range(n_frames):
+        yaw = 0.15 * np.sin(i * 0.7)
+        R = rpy_to_matrix(0.0, 0.0, yaw)
+        d_body = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(
+            -1, 3
+        )
+        dirs = d_body @ R.T
+        origin = np.array([0.4 * i, 0.3 * np.sin(i * 0.4), -0.5])
+        t = cast(scene, np.broadcast_to(origin, dirs.shape), dirs)
+        t = np.where(np.isfinite(t), t, far)  # open water: a far point, truncated by max_range
+        frames.append((origin + dirs * t[:, None], origin))
+    return frames
+
+
+def octomap_occupied_keys(tree, res: float) -> np.ndarray:
+    keys = []
+    for it in tree.begin_leafs():
+        if not tree.isNodeOccupied(it):
+            continue
+        size = it.getSize()
+        c = np.asarray(it.getCoordinate(), float)
+        n = max(1, int(round(size / res)))
+        if n == 1:
+            keys.append(np.floor(c / res).astype(np.int64)[None])
+        else:  # a pruned node covers n^3 voxels
+            lo = np.floor((c - size / 2) / res + 0.5).astype(np.int64)
+            g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+            keys.append(lo + g)
+    return np.concatenate(keys) if keys else np.zeros((0, 3), np.int64)
+
+
+def bench_insert(scene, res: float, max_range: float, n_frames: int, quick: bool) -> dict:
+    import pyoctomap
+
+    frames = lidar_frames(scene, n_frames, 160 if quick else 320, 40 if quick else 80)
+    ours = OccupancyMap(MapConfig(resolution=res, max_range=max_range))
+    tree = pyoctomap.OcTree(res)
+    t_ours, t_oct = [], []
+    for pts, origin in frames:
+        a = time.perf_counter()
+        ours.insert_pointcloud(pts, origin, max_range)
+        t_ours.append(time.perf_counter() - a)
+        a = time.perf_counter()
+        tree.insertPointCloud(pts, origin, max_range)
+        t_oct.append(time.perf_counter() - a)
+    n_pts = len(frames[0][0])
+    occ_ours = np.floor(ours.occupied_points() / res).astype(np.int64)
+    occ_oct = octomap_occupied_keys(tree, res)
+    a = {tuple(k) for k in occ_ours.tolist()}
+    b = {tuple(k) for k in occ_oct.tolist()}
+    st = ours.stats()
+    n_nodes = tree.calcNumNodes()
+    blocks_bytes = st["blocks"] * (12 + 8 + 2 * 512 * 4)
+    return {
+        "insert_frames": n_frames,
+        "insert_points_per_frame": n_pts,
+        "insert_ms_median": 1e3 * float(np.median(t_ours)),
+        "octomap_ms_median": 1e3 * float(np.median(t_oct)),
+        "insert_points_per_s": n_pts / float(np.median(t_ours)),
+        "octomap_points_per_s": n_pts / float(np.median(t_oct)),
+        "ratio_vs_octomap": float(np.median(t_oct)) / float(np.median(t_ours)),
+        "jaccard_vs_octomap": len(a & b) / max(len(a | b), 1),
+        "occupied_voxels": len(a),
+        "octomap_occupied_voxels": len(b),
+        "known_voxels": st["voxels"],
+        "octomap_leaf_nodes": tree.getNumLeafNodes(),
+        "bytes_per_voxel": st["store_bytes"] / max(st["voxels"], 1),
+        "bytes_per_voxel_active_blocks": blocks_bytes / max(st["voxels"], 1),
+        "octomap_bytes_per_voxel": tree.memoryUsage() / max(n_nodes, 1),
+        "octomap_bytes_per_leaf": tree.memoryUsage() / max(tree.getNumLeafNodes(), 1),
+    }
+
+
+def sonar_fans(scene, T_map_body: np.ndarray, rig, n_elev: int = 16) -> list[SonarFan]:
+    """Horizontal + vertical fans with each beam's first return from the scene."""
+    fans = []
+    for cfg, T_bs in ((rig.horizontal, rig.T_body_horizontal), (rig.vertical, rig.T_body_vertical)):
+        T = T_map_body @ T_bs
+        b = cfg.bearings
+        ap = cfg.vertical_aperture_rad
+        el = np.linspace(-ap / 2, ap / 2, n_elev)
+        B, E = np.meshgrid(b, el, indexing="ij")
+        d = np.stack([np.cos(E) * np.cos(B), np.cos(E) * np.sin(B), np.sin(E)], -1).reshape(-1, 3)
+        dm = d @ T[:3, :3].T
+        t = cast(scene, np.broadcast_to(T[:3, 3], dm.shape), dm).reshape(len(b), n_elev).min(axis=1)
+        r0, r1 = float(cfg.ranges[0]), float(cfg.ranges[-1])
+        fr = np.where(t <= r1, t, np.inf)
+        fans.append(SonarFan(T_bs, b, fr, ap, r0, r1))
+    return fans
+
+
+def bench_carve(scene, res: float, n_frames: int) -> dict:
+    rig = default_rig()
+    m = OccupancyMap(MapConfig(resolution=res))
+    times, voxels = [], []
+    from mapper.voxel.carving import carve_fan
+
+    geo = []
+    for i in range(n_frames):
+        T = make_transform(
+            np.array([0.5 * i, 0.2 * np.sin(i), -0.5]),
+            rpy_to_matrix(0, 0.25, 0.1 * np.sin(0.5 * i)),
+        )
+        fans = sonar_fans(scene, T, rig)
+        a = time.perf_counter()
+        st = m.integrate_frame(i, T, np.zeros((0, 3)), fans)
+        times.append(time.perf_counter() - a)
+        voxels.append(st.free_updates)
+        a = time.perf_counter()
+        for f in fans:
+            carve_fan(f, T, res, m.config.margin)
+        geo.append(time.perf_counter() - a)
+    return {
+        "ms_median": 1e3 * float(np.median(times)),
+        "geometry_ms_median": 1e3 * float(np.median(geo)),
+        "free_voxels_median": int(np.median(voxels)),
+    }
+
+
+def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int) -> dict:
+    rng = np.random.default_rng(0)
+    side = np.sqrt(target_occupied * 1.1) * res  # one occupied voxel per column of a terrain
+    g = np.arange(-side / 2, side / 2, res / 2)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    Z = -2.0 + 0.5 * np.sin(X / 7.0) * np.cos(Y / 5.0)
+    pts = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    m = OccupancyMap(MapConfig(resolution=res))
+    m.integrate_frame(0, np.eye(4), pts)
+    n_occ = m.stats()["occupied"]
+    a = time.perf_counter()
+    q0 = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
+    m.distance(q0)
+    build = time.perf_counter() - a
+    rates = []
+    for _ in range(n_batches):
+        q = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
+        a = time.perf_counter()
+        m.distance(q, max_distance=5.0)
+        rates.append(batch / (time.perf_counter() - a))
+    return {
+        "distance_map_occupied_voxels": n_occ,
+        "distance_batch": batch,
+        "distance_index_build_s": build,
+        "distance_queries_per_s": float(np.median(rates)),
+    }
+
+
+def machine() -> dict:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
+    ).stdout.strip()
+    return {
+        "date_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M"),
+        "cpus": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
+        "python": platform.python_version(),
+        "commit": commit,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=Path("benchmarks/results/voxel_map.json"))
+    ap.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
+    args = ap.parse_args(argv)
+    quick = args.quick
+    scene = build_scene()
+    out: dict = {"resolution_insert_m": 0.10, "max_range_m": 10.0}
+    out.update(bench_insert(scene, 0.10, 10.0, 4 if quick else 12, quick))
+    c10 = bench_carve(scene, 0.10, 4 if quick else 12)
+    c5 = bench_carve(scene, 0.05, 3 if quick else 8)
+    out["carve_ms_median_10cm"] = c10["ms_median"]
+    out["carve_geometry_ms_median_10cm"] = c10["geometry_ms_median"]
+    out["carve_free_voxels_10cm"] = c10["free_voxels_median"]
+    out["carve_ms_median_5cm"] = c5["ms_median"]
+    out["carve_geometry_ms_median_5cm"] = c5["geometry_ms_median"]
+    out["carve_free_voxels_5cm"] = c5["free_voxels_median"]
+    out.update(bench_distance(0.10, 200_000 if quick else 1_100_000, 3 if quick else 10, 100_000))
+    out["machine"] = machine()
+    targets = {
+        "ratio_vs_octomap": (">=", 5.0),
+        "jaccard_vs_octomap": (">=", 0.9),
+        "carve_ms_median_10cm": ("<=", 50.0),
+        "distance_queries_per_s": (">=", 1_000_000.0),
+    }
+    rows = []
+    for k, v in out.items():
+        if k == "machine":
+            continue
+        t = targets.get(k)
+        verdict = ""
+        if t:
+            ok = v >= t[1] if t[0] == ">=" else v <= t[1]
+            verdict = f"{t[0]} {t[1]:g}: {'met' if ok else 'NOT met'}"
+        rows.append(
+            f"| {k} | {v:.4g} | {verdict} |"
+            if isinstance(v, float)
+            else f"| {k} | {v} | {verdict} |"
+        )
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2) + "\n")
+    mc = out["machine"]
+    md = [
+        "# Voxel occupancy map vs OctoMap",
+        "",
+        "| metric | value | target |",
+        "|---|---|---|",
+        *rows,
+        "",
+        f"Measured {mc['date_utc']} UTC, {mc['cpus']} CPUs (1-min load {mc['load_avg_1min']:.1f}), "
+        f"Python {mc['python']}, commit {mc['commit']}. Command: `python benchmarks/voxel_map.py "
+        f"--json {args.json}{' --quick' if quick else ''}`.",
+    ]
+    args.json.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
