@@ -111,7 +111,7 @@ def test_scene_dict_round_trip_and_structure_mesh(name):
 
 
 def test_scene_dimensions_follow_the_paper():
-    bop = make_scene("bop", floor=False)
+    bop = make_scene("bop", floor=False, surface=False)
     pipe, box = bop.primitives
     assert pipe.radius * 2 == pytest.approx(0.09)
     assert box.size == (0.82, 0.82, 0.45)

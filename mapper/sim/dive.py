@@ -53,6 +53,7 @@ class DiveSpec:
     seed: int = 0
     floor: bool = True
     walls: bool = False
+    surface: bool = True
     ground_truth_rate_hz: float = 50.0
 
     def __post_init__(self) -> None:
@@ -105,7 +106,9 @@ class SimulatedDive:
         self.spec = spec
         self.rig = rig.with_preset(spec.preset).with_pitch(math.radians(spec.pitch_deg))
         self.image_model = image_model or ImageModel()
-        self.scene: Scene = make_scene(spec.scene, floor=spec.floor, walls=spec.walls)
+        self.scene: Scene = make_scene(
+            spec.scene, floor=spec.floor, walls=spec.walls, surface=spec.surface
+        )
         self.trajectory: Trajectory = make_trajectory(spec.trajectory, self.scene, spec.duration_s)
         seed = int(spec.seed)
         self.imu: list[ImuSample] = simulate_imu(

@@ -340,13 +340,14 @@ class Scene:
 PIPE_OD_M = 0.09
 TANK_FLOOR_Z = -3.0
 TANK_HALF_SIZE = (4.0, 4.0)  # tank walls at x, y = +-4 m around the structure
-PIER_SEABED_Z = -6.0
+PIER_SEABED_Z = -5.0
 PIER_PILING_OD_M = 0.35
 # The junction of two piers: three pilings along each pier, sharing the corner row.
 PIER_PILINGS_XY = ((0.0, 0.0), (2.5, 0.0), (5.0, 0.0), (0.0, 2.5), (0.0, 5.0), (2.5, 2.5))
 REFLECTIVITY_STRUCTURE = 1.0
 REFLECTIVITY_FLOOR = 0.35
 REFLECTIVITY_WALL = 0.6
+REFLECTIVITY_SURFACE = 0.3  # the water surface seen from below
 SCENE_NAMES = ("piling", "bop", "pier")
 
 
@@ -360,9 +361,10 @@ def structure_center(scene: Scene) -> np.ndarray:
     return 0.5 * (lo + hi)
 
 
-def make_scene(name: str, floor: bool = True, walls: bool = False) -> Scene:
-    """A built-in scene: ``"piling"``, ``"bop"`` or ``"pier"``, with optional floor (seabed)
-    and walls (tank walls, or a quay wall behind the pier field)."""
+def make_scene(name: str, floor: bool = True, walls: bool = False, surface: bool = True) -> Scene:
+    """A built-in scene: ``"piling"``, ``"bop"`` or ``"pier"``, with optional floor (seabed),
+    walls (tank walls, or a quay wall behind the pier field) and water surface (z = 0, the
+    air above it a solid for sound: the vertical sonar sees it, and it bounds the water)."""
     prims: list[Primitive] = []
     refl: list[float] = []
     if name == "piling":
@@ -387,6 +389,9 @@ def make_scene(name: str, floor: bool = True, walls: bool = False) -> Scene:
     if floor:
         prims.append(HalfSpace((0.0, 0.0, 1.0), floor_z, ext, "floor"))
         refl.append(REFLECTIVITY_FLOOR)
+    if surface:
+        prims.append(HalfSpace((0.0, 0.0, -1.0), 0.0, ext, "surface"))
+        refl.append(REFLECTIVITY_SURFACE)
     if walls:
         if name == "pier":
             # The quay wall the two piers run out from, behind the pier field.

@@ -75,13 +75,13 @@ class ImageModel:
     sidelobe_width_rad: float = float(np.deg2rad(3.0))  # their sigma
     speckle_looks: int = 1  # independent coherent looks averaged: Gamma(L, 1/L) speckle
     floor_texture: float = 0.6  # log-amplitude of the fixed reflectivity texture of floors
-    noise_floor: float = 10 ** (-45 / 10)  # mean power of receiver noise (Rayleigh amplitude)
+    noise_floor: float = 10 ** (-58 / 10)  # mean power of receiver noise (Rayleigh amplitude)
     ghost_probability: float = 0.1  # chance per ping of a multipath ghost
     ghost_gain: tuple[float, float] = (0.05, 0.25)  # its energy relative to the direct path
     ghost_extra_path_m: tuple[float, float] = (0.4, 2.0)  # its extra range
     ghost_sector: tuple[float, float] = (0.15, 0.5)  # fraction of the beams it covers
-    db_min: float = -50.0  # dB mapped to 0
-    db_max: float = 3.0  # dB mapped to 255
+    db_min: float = -62.0  # dB mapped to 0
+    db_max: float = 0.0  # dB mapped to 255
 
     def __post_init__(self) -> None:
         if self.n_elevation_rays < 2:

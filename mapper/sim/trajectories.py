@@ -166,8 +166,9 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
       structure, default 180 i.e. the vehicle sits at -x looking +x);
       orbit_depths also ``depth_range`` ((shallow, deep) m, default (1.0, 2.4)) and
       ``depth_period_s`` (default 90).
-    * pier: ``standoff`` (m from the field centre, default 8.5), ``depth`` (default 2.0),
-      ``speed`` (m/s along the loop, default 0.3), ``arc_deg`` (default 360: full loops).
+    * pier: ``standoff`` (m from the field centre, default 8.5), ``depth`` (default 3.7,
+      about 1.2 m above the 5 m seabed, so that level sonars see the seabed and the
+      pilings' shadows beyond ~7 m) and ``speed`` (m/s along the loop, default 0.3).
     * all: ``attitude_wobble`` (default True): small roll/pitch oscillations.
     """
     from mapper.sim.scenes import structure_center
@@ -204,7 +205,7 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
         return Trajectory(traj.kind, traj.duration, traj.position, traj.rpy, scene)
     if kind == "pier":
         standoff = float(kw.pop("standoff", 8.5))
-        d0 = float(kw.pop("depth", 2.0))
+        d0 = float(kw.pop("depth", 3.7))
         speed = float(kw.pop("speed", 0.3))
         if kw:
             raise TrajectoryError(f"{sorted(kw)[0]}: unknown keyword for trajectory {kind!r}")
