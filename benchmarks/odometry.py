@@ -35,7 +35,7 @@ def make_dive(duration_s: float, seed: int, rig):
         from mapper.sim.dive import simulate_dive
 
         d = simulate_dive("pier", duration_s=duration_s, seed=seed)
-        return d.rig, d.imu, d.dvl, d.depth, d.trajectory, d.scene, d.frame_stamps
+        return d.rig, d.imu, d.dvl, d.depth, d.trajectory, d.scene, d.frame_stamps, d
     except ImportError:
         from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
         from mapper.sim.scenes import make_scene
@@ -48,7 +48,7 @@ def make_dive(duration_s: float, seed: int, rig):
         dvl = simulate_dvl(traj, rig, rng)
         depth = simulate_depth(traj, rig, rng)
         hz = 5.0
-        return rig, imu, dvl, depth, traj, scene, (np.arange(int(duration_s * hz)) + 0.5) / hz
+        return rig, imu, dvl, depth, traj, scene, (np.arange(int(duration_s * hz)) + 0.5) / hz, None
 
 
 def overlap_cloud(scene, T_map_body, rig, rng, n_az=48, n_el=48, noise_m=0.02):
@@ -72,7 +72,14 @@ def run_dive(args, config: NavConfig) -> dict:
     rig = default_rig()
     if args.pitch_deg is not None:
         rig = rig.with_pitch(math.radians(args.pitch_deg))
-    rig, imu, dvl, depth, traj, scene, frame_t = make_dive(args.duration, args.seed, rig)
+    rig, imu, dvl, depth, traj, scene, frame_t, dive = make_dive(args.duration, args.seed, rig)
+    fusion = None
+    if args.clouds == "fused":
+        if dive is None:
+            raise SystemExit("--clouds fused needs mapper.sim.dive")
+        from mapper.fusion import OrthogonalFusion
+
+        fusion = OrthogonalFusion(rig)
     if args.pitch_deg is not None:
         rig = rig.with_pitch(math.radians(args.pitch_deg))
     nav = sorted(imu + dvl + depth, key=lambda s: s.stamp)
@@ -88,7 +95,13 @@ def run_dive(args, config: NavConfig) -> dict:
             navigator.add_nav(nav[i])
             i += 1
         c0 = time.perf_counter()
-        cloud = overlap_cloud(scene, T_true[k], rig, rng) if config.icp else None
+        cloud = None
+        if config.icp and fusion is not None:
+            # only keyframes use clouds: render and fuse just those (rendering is slow)
+            if navigator.is_keyframe_due(float(t)):
+                cloud = fusion.process(dive.frame(k).pair).points
+        elif config.icp:
+            cloud = overlap_cloud(scene, T_true[k], rig, rng)
         t_cloud += time.perf_counter() - c0
         placements.append(navigator.add_frame(float(t), cloud))
     navigator.finish()
@@ -202,6 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
     ap.add_argument("--between", default="dead_reckoning")
     ap.add_argument("--no-icp", action="store_true")
+    ap.add_argument(
+        "--clouds",
+        choices=["truth", "fused"],
+        default="truth",
+        help="sonar clouds: ray-cast overlap cone (truth) or simulated images fused by "
+        "mapper.fusion (fused; keyframes only, slow)",
+    )
     args = ap.parse_args(argv)
     config = NavConfig(between=args.between, icp=not args.no_icp, loop_closures=not args.no_icp)
     res = run_dive(args, config)
@@ -238,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     cmd = "python benchmarks/odometry.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md.append("")
     md.append(
-        f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}. `{cmd}`"
+        f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}, "
+        f"clouds={args.clouds}. `{cmd}`"
     )
     path.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

@@ -161,6 +161,14 @@ class Navigator:
             is_keyframe=is_kf,
         )
 
+    def is_keyframe_due(self, stamp: float) -> bool:
+        """Whether a frame at ``stamp`` (after the nav samples up to it) would become a
+        keyframe, so a caller can skip computing clouds that only keyframes use."""
+        if not self.dr.has_imu:
+            return False
+        last = self._kfs[-1] if self._kfs else None
+        return self.policy.is_keyframe(last, float(stamp), self.dr.pose_at(float(stamp)))
+
     # ------------------------------------------------------------------ keyframes
     def _dr_noise(self, dt: float, dist: float) -> gtsam.noiseModel.Base:
         c = self.config
