@@ -6,7 +6,8 @@ Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60),
 
 * one Ingest stream of simulated sonar pairs at ``--rate`` frame pairs/s (10) with the
   simulated IMU/DVL/depth samples interleaved in time order, paced in real time;
-* ``--clients`` (16) concurrent planner clients, each sending single-point
+* ``--clients`` (16) concurrent planner clients (threads spread over ``--procs`` (4)
+  processes, as planners are separate programs), each sending single-point
   QueryDistance calls at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
   ask for), measuring each call's latency.
 
@@ -158,6 +159,24 @@ def planner(target: str, hz: float, stop: threading.Event, errors: Counter, lat:
                 errors.error(f"planner: {e}")
 
 
+def planner_process(target, hz, n_threads, seed, duration_event_timeout, conn):
+    """One planner process with ``n_threads`` clients; sends back (latencies, errors)."""
+    stop = threading.Event()
+    errors = Counter()
+    lat: list[float] = []
+    threads = [
+        threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i))
+        for i in range(n_threads)
+    ]
+    for t in threads:
+        t.start()
+    conn.recv()  # the parent says stop
+    stop.set()
+    for t in threads:
+        t.join(10)
+    conn.send((lat, errors.errors, errors.messages))
+
+
 def batch_rate(target: str, n: int, seconds: float, errors: Counter) -> tuple[float, int]:
     from mapper.client import MapperClient, MapperRpcError
 
@@ -185,9 +204,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", default="benchmarks/results/service_load.json")
     ap.add_argument("--duration", type=float, default=60.0, help="ingest + query phase (s)")
-    ap.add_argument("--rate", type=float, default=10.0, help="frame pairs per second")
+    ap.add_argument(
+        "--rate", type=float, default=10.0, help="frame pairs per second (0: no ingest)"
+    )
     ap.add_argument("--clients", type=int, default=16, help="concurrent planner clients")
     ap.add_argument("--query-hz", type=float, default=50.0, help="calls/s per planner client")
+    ap.add_argument("--procs", type=int, default=4, help="planner processes (clients split)")
     ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
     ap.add_argument("--batch-seconds", type=float, default=5.0)
     ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
@@ -196,7 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (0 < args.duration <= 600):
         ap.error("--duration: must be in (0, 600] s")
 
-    items, n_pairs = simulate(args.duration, args.rate, args.render_hz)
+    items, n_pairs = (
+        simulate(args.duration, args.rate, args.render_hz) if args.rate > 0 else ([], 0)
+    )
     port = free_port()
     target = f"127.0.0.1:{port}"
     tmp = tempfile.mkdtemp(prefix="mapper-bench-")
@@ -225,11 +249,19 @@ def main(argv: list[str] | None = None) -> int:
         stop = threading.Event()
         lat: list[float] = []
         ing_out: dict = {}
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        n_proc = max(1, min(args.procs, args.clients))
+        per = [args.clients // n_proc + (i < args.clients % n_proc) for i in range(n_proc)]
+        pipes = [ctx.Pipe() for _ in range(n_proc)]
         planners = [
-            threading.Thread(
-                target=planner, args=(target, args.query_hz, stop, errors, lat, i), daemon=True
+            ctx.Process(
+                target=planner_process,
+                args=(target, args.query_hz, per[i], 100 * i, None, pipes[i][1]),
+                daemon=True,
             )
-            for i in range(args.clients)
+            for i in range(n_proc)
         ]
         ing = threading.Thread(
             target=ingest, args=(target, items, threading.Event(), errors, ing_out), daemon=True
@@ -237,12 +269,25 @@ def main(argv: list[str] | None = None) -> int:
         t_start = time.monotonic()
         for t in planners:
             t.start()
-        ing.start()
-        ing.join(args.duration * 3 + 60)  # bounded: pacing makes it ~duration
+        if args.rate > 0:
+            ing.start()
+            ing.join(args.duration * 3 + 60)  # bounded: pacing makes it ~duration
+        else:  # planners only: the latency floor of this machine
+            time.sleep(args.duration)
         t_ingest = time.monotonic() - t_start
         stop.set()
-        for t in planners:
-            t.join(10)
+        for parent, _ in pipes:
+            parent.send("stop")
+        for (parent, _), proc in zip(pipes, planners, strict=True):
+            if parent.poll(30):
+                p_lat, p_err, p_msgs = parent.recv()
+                lat.extend(p_lat)
+                for m in p_msgs[: max(0, p_err)]:
+                    errors.error(m)
+                errors.errors += max(0, p_err - len(p_msgs))
+            else:
+                errors.error("a planner process did not report")
+            proc.join(10)
         if ing.is_alive():
             errors.error("ingest did not finish within 3x the duration")
         with MapperClient(target, timeout=30) as c:

@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=True,
         help="run the pipeline in a worker process (default: yes)",
     )
+    p.add_argument(
+        "--publish-interval",
+        type=float,
+        default=0.2,
+        help="shortest time between published map versions, s (default %(default)s)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     p.set_defaults(func=run)
     return p
@@ -134,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         tls_key=Path(args.tls_key) if args.tls_key else None,
         grace=args.grace,
         ingest_process=args.ingest_process,
+        publish_interval=args.publish_interval,
     )
     server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
     stop = threading.Event()

@@ -25,14 +25,24 @@ def finite_scalar(value: float, field: str, *, positive: bool = False) -> float:
     return v
 
 
-def array_from_repeated(values, field: str, length: int | None = None) -> np.ndarray:
-    """A repeated double field as a finite float64 array (optionally of an exact length)."""
+#: Largest accepted map/body coordinate magnitude (m): 100 km around the map origin.
+MAX_COORDINATE_M = 1.0e5
+
+
+def array_from_repeated(
+    values, field: str, length: int | None = None, bound: float | None = None
+) -> np.ndarray:
+    """A repeated double field as a finite float64 array (optionally of an exact length and
+    with every |value| <= ``bound``)."""
     a = np.asarray(values, dtype=np.float64)
     if length is not None and a.shape[0] != length:
         raise RequestError(field, f"expected {length} values, got {a.shape[0]}")
     if not np.isfinite(a).all():
         bad = int(np.flatnonzero(~np.isfinite(a))[0])
         raise RequestError(field, f"contains NaN or inf (first at index {bad})")
+    if bound is not None and a.size and np.abs(a).max() > bound:
+        bad = int(np.argmax(np.abs(a)))
+        raise RequestError(field, f"value {a[bad]:g} at index {bad} is beyond +-{bound:g} m")
     return a
 
 
@@ -51,7 +61,7 @@ def points_from_proto(
         )
     if not n_values and not allow_empty:
         raise RequestError(f"{field}.xyz", "is empty")
-    return array_from_repeated(msg.xyz, f"{field}.xyz").reshape(-1, 3)
+    return array_from_repeated(msg.xyz, f"{field}.xyz", bound=MAX_COORDINATE_M).reshape(-1, 3)
 
 
 def points_to_proto(points: np.ndarray) -> pb.Points:
@@ -62,8 +72,8 @@ def points_to_proto(points: np.ndarray) -> pb.Points:
 
 
 def box_from_proto(box_min, box_max, field: str) -> tuple[np.ndarray, np.ndarray]:
-    lo = array_from_repeated(box_min, f"{field}.box_min" if field else "box_min", 3)
-    hi = array_from_repeated(box_max, f"{field}.box_max" if field else "box_max", 3)
+    lo = array_from_repeated(box_min, "box_min", 3, MAX_COORDINATE_M)
+    hi = array_from_repeated(box_max, "box_max", 3, MAX_COORDINATE_M)
     if not (hi > lo).all():
         raise RequestError("box_max", f"must exceed box_min on every axis ({lo} vs {hi})")
     return lo, hi
@@ -71,7 +81,7 @@ def box_from_proto(box_min, box_max, field: str) -> tuple[np.ndarray, np.ndarray
 
 def pose_from_proto(msg: pb.Pose, field: str) -> np.ndarray:
     """``Pose`` -> 4x4 ``T_map_body``."""
-    t = array_from_repeated(msg.position, f"{field}.position", 3)
+    t = array_from_repeated(msg.position, f"{field}.position", 3, MAX_COORDINATE_M)
     q = array_from_repeated(msg.orientation_xyzw, f"{field}.orientation_xyzw", 4)
     norm = float(np.linalg.norm(q))
     if norm < 1e-9:

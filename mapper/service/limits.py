@@ -53,7 +53,7 @@ class ServiceLimits:
     #: Largest export chunk (bytes).
     max_chunk_bytes: int = 4 * 1024 * 1024
     #: Ingest messages buffered per stream before the server stops reading (back-pressure).
-    max_ingest_in_flight: int = 32
+    max_ingest_in_flight: int = 256
     #: Concurrent RPCs; more get RESOURCE_EXHAUSTED from gRPC.
     max_concurrent_rpcs: int = 256
     #: Open WatchUpdates streams.

@@ -131,6 +131,9 @@ class ServerConfig:
     tls_key: Path | None = None
     #: Seconds that in-flight calls get to finish on shutdown.
     grace: float = 10.0
+    #: Shortest time between two published map versions (s): frames integrated in between
+    #: become visible (and are acknowledged) together.
+    publish_interval: float = 0.2
     #: Run the pipeline in a child process (queries then never wait behind fusion).
     ingest_process: bool = False
 
@@ -373,7 +376,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     @_guard
     def ClearSphere(self, request, context):
-        c = convert.array_from_repeated(request.center, "center", 3)
+        c = convert.array_from_repeated(request.center, "center", 3, convert.MAX_COORDINATE_M)
         r = convert.finite_scalar(request.radius, "radius", positive=True)
         self._write(lambda p: p.map.clear_sphere(c, r), context)
         return pb.MapUpdateResponse(map_version=self.store.view.version)
@@ -560,6 +563,7 @@ class MapperServer:
             map_file,
             snapshot_path=self.config.map_dir / self.config.snapshot_name,
             snapshot_interval=self.config.snapshot_interval,
+            publish_interval=self.config.publish_interval,
         )
         self.servicer = MapperServicer(self.store, rig, self.config)
         lim = self.config.limits

@@ -92,6 +92,7 @@ class MapStore:
         *,
         snapshot_path: str | Path | None = None,
         snapshot_interval: float = 10.0,
+        publish_interval: float = 0.0,
     ) -> None:
         """``pipeline_factory(map_file_or_None)`` makes the pipeline (DivePipeline or
         PipelineWorker) on a new map or on a saved one."""
@@ -103,6 +104,7 @@ class MapStore:
         self._epoch = 0
         self.snapshot_path = Path(snapshot_path) if snapshot_path else None
         self.snapshot_interval = float(snapshot_interval)
+        self.publish_interval = float(publish_interval)
         self.warm_distance = True
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
@@ -164,39 +166,54 @@ class MapStore:
         return fut
 
     def _writer_loop(self) -> None:
+        # Jobs run as soon as they arrive; their results are held until the next publish,
+        # which happens at most every ``publish_interval`` s (each publish builds the
+        # readers' caches, so under a heavy stream it is coalesced over many frames).
+        held: list = []
+        dirty = False
+        last_publish = 0.0
         while True:
-            item = self._jobs.get()
-            if item is _STOP:
-                return
-            batch = [item]
-            # coalesce whatever is already queued: one snapshot for the whole batch
-            while len(batch) < 64:
-                try:
-                    nxt = self._jobs.get_nowait()
-                except queue.Empty:
-                    break
-                if nxt is _STOP:
-                    self._jobs.put(_STOP)
-                    break
-                batch.append(nxt)
-            results = []
-            dirty = False
+            timeout = None
+            if held:
+                timeout = max(0.0, last_publish + self.publish_interval - time.monotonic())
+            try:
+                item = self._jobs.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            batch = []
+            if item is not None and item is not _STOP:
+                batch.append(item)
+                while len(batch) < 1024:
+                    try:
+                        nxt = self._jobs.get_nowait()
+                    except queue.Empty:
+                        break
+                    if nxt is _STOP:
+                        item = _STOP
+                        break
+                    batch.append(nxt)
             for fn, mutates, fut in batch:
                 try:
-                    results.append((fut, True, fn(self._pipeline)))
+                    held.append((fut, True, fn(self._pipeline)))
                 except Exception as e:  # a bad message must not kill the writer
-                    results.append((fut, False, e))
+                    held.append((fut, False, e))
                 dirty |= mutates
-            if dirty:
-                try:
-                    self._publish()
-                except Exception:
-                    log.exception("publishing a map snapshot failed")
-            for fut, ok, value in results:
-                if ok:
-                    fut.set_result(value)
-                else:
-                    fut.set_exception(value)
+            due = time.monotonic() >= last_publish + self.publish_interval
+            if held and (due or not dirty or item is _STOP):
+                if dirty:
+                    try:
+                        self._publish()
+                    except Exception:
+                        log.exception("publishing a map snapshot failed")
+                    last_publish = time.monotonic()
+                for fut, ok, value in held:
+                    if ok:
+                        fut.set_result(value)
+                    else:
+                        fut.set_exception(value)
+                held, dirty = [], False
+            if item is _STOP:
+                return
 
     def _make_view(self) -> MapView:
         p = self._pipeline
