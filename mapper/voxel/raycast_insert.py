@@ -67,16 +67,9 @@ def traverse(
     return np.concatenate(rays), np.concatenate(keys), np.concatenate(ts)
 
 
-def _lut(n_blocks_after: int, length: int, stride_blocks: int, local_weight: int) -> np.ndarray:
-    """Block-major flat-index contribution of one axis' relative voxel index. Two guard
-    entries repeat the last voxel so float32 round-up at the box edge stays in bounds."""
-    k = np.minimum(np.arange(length + 2, dtype=np.int64), length - 1)
-    return ((k >> 3) * stride_blocks * BLOCK_VOXELS + (k & 7) * local_weight).astype(np.int32)
-
-
 def _mark_axis(
     free: np.ndarray,
-    luts: list[np.ndarray],
+    strides: np.ndarray,
     a: int,
     k0r: np.ndarray,
     Orel: np.ndarray,
@@ -99,9 +92,8 @@ def _mark_axis(
     c = np.minimum(
         np.arange(int(n[-1]), dtype=np.int32)[None, :], (n - 1).astype(np.int32)[:, None]
     )
-    ka = c * s.astype(np.int32)[:, None]
-    ka += (k0r[a] + s).astype(np.int32)[:, None]
-    flat = luts[a][ka]
+    flat = c * (s * strides[a]).astype(np.int32)[:, None]
+    flat += ((k0r[a] + s) * strides[a]).astype(np.int32)[:, None]
     cf = c.astype(np.float32)
     for b in range(3):
         if b == a:
@@ -110,7 +102,10 @@ def _mark_axis(
         B = (D[:, b] * dt).astype(np.float32)
         q = cf * B[:, None]
         q += A[:, None]
-        flat += luts[b][q.astype(np.int32)]
+        qi = q.astype(np.int32)  # truncation == floor: coordinates are >= 0 in the box
+        if strides[b] != 1:
+            qi *= np.int32(strides[b])
+        flat += qi
     if end_flat is not None:
         flat[flat == end_flat[:, None]] = start_flat
     free[flat] = True
@@ -123,11 +118,12 @@ def scan_blocks(
     keys (T, 3), hit masks and free masks (T, 512) (free excludes hits), and the number of
     points beyond ``max_range``.
 
-    The scan's bounding box (block aligned) gets a dense block-major bool scratch array;
-    each axis' crossings of all rays are enumerated with ``np.repeat`` as arithmetic
-    progressions in voxel units, and their block-major indices come from three per-axis
-    lookup tables, so each visit costs a handful of int32/float32 operations and one
-    scatter. Scans whose box exceeds the scratch limit fall back to :func:`scan_keys`.
+    The scan's bounding box (block aligned, with at least one voxel of slack so float32
+    round-up stays inside) gets a dense bool scratch array; each axis' crossings of all
+    rays are enumerated as (rays x crossings) tiles of arithmetic progressions in voxel
+    units, so a visit costs a few int32/float32 operations and one scatter. The scratch is
+    then regrouped into 8^3 blocks. Scans whose box exceeds the scratch limit fall back
+    to :func:`scan_keys`.
     """
     d = points - origin
     dist = np.sqrt((d * d).sum(axis=1))
@@ -142,26 +138,21 @@ def scan_blocks(
     k1 = np.floor(ve).astype(np.int64)
     lo = (np.minimum(k0, k1.min(axis=0, initial=k0.min())) >> 3) << 3
     hi = np.maximum(k0, k1.max(axis=0, initial=k0.max()))
-    nb = ((hi - lo) >> 3) + 1
-    if int(np.prod(nb)) * BLOCK_VOXELS > _SCRATCH_VOXELS:
+    nb = ((hi - lo + 1) >> 3) + 1
+    n_box = int(np.prod(nb)) * BLOCK_VOXELS
+    if n_box > _SCRATCH_VOXELS:
         hits, free, n_far = scan_keys(points, origin, res, max_range)
         bkeys, (hm, fm) = keys_to_blocks(hits, free)
         fm &= ~hm
         return bkeys, hm, fm, n_far
-    length = nb * BLOCK
-    luts = [
-        _lut(nb[0], length[0], nb[1] * nb[2], 64),
-        _lut(nb[1], length[1], nb[2], 8),
-        _lut(nb[2], length[2], 1, 1),
-    ]
+    L = nb * BLOCK
+    strides = np.array([L[1] * L[2], L[2], 1], np.int64)
     Orel = vo - lo
-    Erel = ve - lo
     k0r = k0 - lo
     k1r = k1 - lo
-    D = Erel - Orel
-    n_box = int(np.prod(nb)) * BLOCK_VOXELS
+    D = (ve - lo) - Orel
     free = np.zeros(n_box, bool)
-    start_flat = luts[0][k0r[0]] + luts[1][k0r[1]] + luts[2][k0r[2]]
+    start_flat = int(k0r @ strides)
     free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
@@ -170,7 +161,7 @@ def scan_blocks(
         if len(rows) == 0:
             continue
         Dg, k1g = D[rows], k1r[rows]
-        end_flat = luts[0][k1g[:, 0]] + luts[1][k1g[:, 1]] + luts[2][k1g[:, 2]]
+        end_flat = (k1g @ strides).astype(np.int32)
         for a in range(3):
             n = np.abs(k1g[:, a] - k0r[a])
             sel = np.flatnonzero(n)
@@ -181,7 +172,7 @@ def scan_blocks(
                 part = sel[c0 : c0 + _RAYS_PER_TILE]
                 _mark_axis(
                     free,
-                    luts,
+                    strides,
                     a,
                     k0r,
                     Orel,
@@ -191,11 +182,14 @@ def scan_blocks(
                     start_flat,
                 )
     hit = np.zeros(n_box, bool)
-    kh = k1r[~far]
-    hit[luts[0][kh[:, 0]] + luts[1][kh[:, 1]] + luts[2][kh[:, 2]]] = True
+    hit[k1r[~far] @ strides] = True
     free &= ~hit
-    free2 = free.reshape(-1, BLOCK_VOXELS)
-    hit2 = hit.reshape(-1, BLOCK_VOXELS)
+
+    def blocks(x: np.ndarray) -> np.ndarray:
+        v = x.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).transpose(0, 2, 4, 1, 3, 5)
+        return v.reshape(-1, BLOCK_VOXELS)
+
+    free2, hit2 = blocks(free), blocks(hit)
     touched = np.flatnonzero(free2.any(axis=1) | hit2.any(axis=1))
     rel = np.stack(np.unravel_index(touched, tuple(nb)), axis=1)
     bkeys = (rel + (lo >> 3)).astype(np.int32)
