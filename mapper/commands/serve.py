@@ -119,8 +119,16 @@ def run(args: argparse.Namespace) -> int:
         pipeline_config = PipelineConfig.from_toml(args.config)
     if args.speed < 0:
         raise ServiceError(f"--speed: must be >= 0, got {args.speed}")
-    if args.replay and not Path(args.replay).exists():
-        raise ServiceError(f"--replay: no such file {args.replay}")
+    if args.replay:
+        if not Path(args.replay).exists():
+            raise ServiceError(f"--replay: no such file {args.replay}")
+        if not args.rig and not args.preset:
+            # a simulated log records its range preset and pitch: map with that rig, as
+            # `mapper reconstruct` does
+            from mapper.logs import DiveLog
+            from mapper.reconstruct import recorded_rig
+
+            rig = recorded_rig(DiveLog.open(args.replay, rig))
     limits = ServiceLimits()
     changes = {}
     if args.max_points:
