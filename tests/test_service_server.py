@@ -6,6 +6,7 @@ requests get documented codes naming the field; bearer-token auth.
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import grpc
@@ -285,3 +286,35 @@ def test_restart_with_map_gives_same_answers(tmp_path):
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
+
+
+def test_tls_server_certificate(tmp_path):
+    """Optional TLS: a client trusting the server's certificate gets answers; a plaintext
+    client does not."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl CLI not available to make a test certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    r = subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1"]
+        + ["-keyout", str(key), "-out", str(cert), "-subj", "/CN=localhost"]
+        + ["-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    cfg = ServerConfig(
+        address="127.0.0.1:0", map_dir=tmp_path, tls_cert=cert, tls_key=key, token="t", grace=0.5
+    )
+    srv = MapperServer(default_rig(), cfg)
+    srv.start()
+    try:
+        with MapperClient(srv.address, root_certificates=cert, token="t", timeout=10) as c:
+            assert c.stats()["frames_integrated"] == 0
+        with MapperClient(srv.address, token="t", timeout=1) as c:
+            with pytest.raises(MapperRpcError) as e:
+                c.stats()
+            assert e.value.code == grpc.StatusCode.UNAVAILABLE
+    finally:
+        srv.stop(grace=0.5)
