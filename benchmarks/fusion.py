@@ -16,7 +16,8 @@ more than ``FLOOR_MARGIN_M`` above the floor), never by the error itself. ``mae_
 simulator's per-pixel truth) with a segmented point within 5 cm. ``points_per_frame``
 counts all points, ``object_points_per_frame`` the segmented ones. ``ms_per_frame`` is the
 median wall-clock time of one ``process`` call (both CFARs, clustering, association,
-fusion) on 512 beams x 500 bins.
+fusion) on 512 beams x 500 bins; ``cpu_ms_per_frame`` the median CPU time of the calling
+thread, which is what the code costs when other jobs share the machine's cores.
 """
 
 from __future__ import annotations
@@ -121,12 +122,13 @@ def run_scene(
         algos = {"westman": WestmanKaessBaseline(rig, BaselineConfig.from_dict(base)), **algos}
     rows = []
     for cname, algo in algos.items():
-        pts, ms, counts = [], [], []
+        pts, ms, cpu, counts = [], [], [], []
         for f in frames:
             arg = f.pair.horizontal if cname == "westman" else f.pair
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             cloud = algo.process(arg)
             ms.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.thread_time() - c0) * 1e3)
             pts.append(apply(f.T_map_body_h, cloud.points))
             counts.append(cloud.points.shape[0])
         P = np.vstack(pts)
@@ -144,6 +146,7 @@ def run_scene(
                 "points_per_frame": float(np.mean(counts)),
                 "object_points_per_frame": float(inside.sum() / len(frames)),
                 "ms_per_frame": float(np.median(ms)),
+                "cpu_ms_per_frame": float(np.median(cpu)),
                 "frames": len(frames),
             }
         )
@@ -152,7 +155,7 @@ def run_scene(
             f"{name:7s} {cname:16s} MAE {r['mae_cm']:6.2f} RMSE {r['rmse_cm']:6.2f} "
             f"compl {r['completeness']:.3f} all {r['mae_all_cm']:6.2f} "
             f"pts/frame {r['points_per_frame']:6.1f} obj {r['object_points_per_frame']:6.1f} "
-            f"ms {r['ms_per_frame']:6.1f}",
+            f"ms {r['ms_per_frame']:6.1f} cpu {r['cpu_ms_per_frame']:6.1f}",
             flush=True,
         )
     return rows
@@ -198,11 +201,12 @@ def main(argv: list[str] | None = None) -> int:
             [r["scene"], r["config"], f"{r['mae_cm']:.2f}", f"{r['rmse_cm']:.2f}",
              f"{p[0]:.2f}", f"{p[1]:.2f}", f"{r['completeness']:.3f}",
              f"{r['mae_all_cm']:.2f}", f"{r['points_per_frame']:.0f}",
-             f"{r['object_points_per_frame']:.0f}", f"{r['ms_per_frame']:.1f}"]
+             f"{r['object_points_per_frame']:.0f}", f"{r['ms_per_frame']:.1f}",
+             f"{r['cpu_ms_per_frame']:.1f}"]
         )  # fmt: skip
     header = ["scene", "config", "MAE cm", "RMSE cm", "paper MAE", "paper RMSE",
               "completeness", "MAE all cm", "points/frame", "object points/frame",
-              "ms/frame (median)"]  # fmt: skip
+              "ms/frame (median wall)", "ms/frame (median CPU)"]  # fmt: skip
     payload = {"rows": rows, "frames_per_scene": args.frames, "seed": args.seed,
                "overrides": overrides, "fusion_defaults": vars(FusionConfig())}  # fmt: skip
     md = write_results(args.json, payload, table, header, "Fusion: paper Tables I and II replica")

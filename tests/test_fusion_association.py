@@ -44,8 +44,12 @@ def test_matching_is_bijective_and_greedy(n_h, n_v, n_e, seed):
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.sampled_from(["brute", "fast"]))
-def test_candidates_never_cross_unmatched_clusters(seed, mode):
+@given(
+    st.integers(0, 2**31 - 1),
+    st.sampled_from([("brute", "window"), ("fast", "window"), ("fast", "group")]),
+)
+def test_candidates_never_cross_unmatched_clusters(seed, how):
+    mode, sampling = how
     rng = np.random.default_rng(seed)
     n_h, n_v = 60, 50
     lab_h = rng.integers(-1, 4, n_h)
@@ -54,7 +58,7 @@ def test_candidates_never_cross_unmatched_clusters(seed, mode):
     D_v = rng.random((n_v, 4)) * 0.1
     pairs = {(0, 1), (2, 2), (3, 1)}  # associated clusters (h label, v label)
     groups = [(np.flatnonzero(lab_h == a), np.flatnonzero(lab_v == b)) for a, b in pairs]
-    eh, ev, c = candidate_edges(D_h, D_v, groups, mode, 3, 0.5, rng)
+    eh, ev, c = candidate_edges(D_h, D_v, groups, mode, 3, 0.5, rng, sampling)
     mh, mv, _ = bijective_match(eh, ev, c, n_h, n_v)
     for a, b in zip(lab_h[eh], lab_v[ev], strict=True):
         assert (int(a), int(b)) in pairs
@@ -87,3 +91,20 @@ def test_cluster_descriptors_and_association():
     assert len(set(iv.tolist())) == len(iv)  # one-to-one
     ih, iv, c = associate_clusters(d, dv[:1], "greedy", gate=0.5)
     assert ih.tolist() == [1] and (c <= 0.5).all()  # the far pair is gated out
+
+
+def test_fast_window_sampling_draws_only_candidates_that_can_pass():
+    rng = np.random.default_rng(2)
+    D_h = np.zeros((200, 4))
+    D_h[:, 0] = rng.random(200)
+    D_v = np.zeros((400, 4))
+    D_v[:, 0] = rng.random(400)
+    g = [(np.arange(200), np.arange(400))]
+    brute = candidate_edges(D_h, D_v, g, "brute", 10, 0.01, rng)
+    win = candidate_edges(D_h, D_v, g, "fast", 10, 0.01, rng, "window")
+    grp = candidate_edges(D_h, D_v, g, "fast", 10, 0.01, rng, "group")
+    pairs = set(zip(brute[0].tolist(), brute[1].tolist(), strict=True))
+    assert set(zip(win[0].tolist(), win[1].tolist(), strict=True)) <= pairs
+    assert set(zip(grp[0].tolist(), grp[1].tolist(), strict=True)) <= pairs
+    # 10 random draws among 400 rarely land within 0.01 in range; within the window they do.
+    assert len(win[0]) > 5 * max(1, len(grp[0]))

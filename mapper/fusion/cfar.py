@@ -310,3 +310,85 @@ def _detect_gated_1d(
     hit = x[rows, cols] > beta
     det[rows[hit], cols[hit]] = True
     return det
+
+
+def cfar_test_pixels(
+    x: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    detector: str = "soca",
+    train: int = 20,
+    guard: int = 10,
+    pfa: float = 0.2,
+    exact: bool = False,
+) -> np.ndarray:
+    """1-D CFAR decision (bool, one per pixel) at the pixels ``(rows, cols)`` of ``x`` only.
+
+    The training sums are gathered directly (``train`` cells per pixel), so testing a few
+    thousand candidate pixels costs far less than a pass over the whole image. Same
+    decision as :func:`cfar_detect` with ``window="1d"`` at those pixels.
+    """
+    _check_params(detector, "1d", train, guard, pfa)
+    if detector == "os":
+        raise FusionError("detector: cfar_test_pixels supports ca, soca and goca")
+    t, g = int(train) // 2, int(guard) // 2
+    n_r = x.shape[0]
+    rows = np.asarray(rows, np.intp)
+    cols = np.asarray(cols, np.intp)
+    if rows.size == 0:
+        return np.zeros(0, bool)
+    has_lead = rows - g - t >= 0
+    has_lag = rows + g + t + 1 <= n_r
+    off = np.arange(1, t + 1)
+    lead_r = np.clip(rows[:, None] - g - off[None, :], 0, n_r - 1)
+    lag_r = np.clip(rows[:, None] + g + off[None, :], 0, n_r - 1)
+    c2 = cols[:, None]
+    lead = x[lead_r, c2].sum(axis=1, dtype=np.float32)
+    lag = x[lag_r, c2].sum(axis=1, dtype=np.float32)
+    a1 = _group_alpha(detector, 1, t, pfa, exact) / t
+    a2 = _group_alpha(detector, 2, t, pfa, exact) / (t if detector != "ca" else 2 * t)
+    if detector == "ca":
+        mu2 = lead + lag
+    elif detector == "soca":
+        mu2 = np.minimum(lead, lag)
+    else:
+        mu2 = np.maximum(lead, lag)
+    beta = np.where(has_lead & has_lag, a2 * mu2, a1 * np.where(has_lead, lead, lag))
+    beta = np.where(has_lead | has_lag, beta, np.inf)
+    return x[rows, cols] > beta
+
+
+def first_detections(
+    x: np.ndarray,
+    gate: float,
+    detector: str = "soca",
+    train: int = 20,
+    guard: int = 10,
+    pfa: float = 0.2,
+    exact: bool = False,
+) -> np.ndarray:
+    """(n_beams,) row of each beam's first gated 1-D CFAR detection; -1 where none.
+
+    Tests each beam's candidates (pixels above ``gate``) nearest first, all beams at once,
+    moving a beam to its next candidate only when the current one fails: the same answer
+    as the first True of :func:`cfar_detect` per column, without testing every pixel.
+    """
+    n_r, n_b = x.shape
+    out = np.full(n_b, -1, np.intp)
+    cand = x > gate
+    if n_r == 0 or not cand.any():
+        return out
+    # Candidates column by column, nearest first.
+    cols, rows = np.nonzero(cand.T)
+    start = np.searchsorted(cols, np.arange(n_b))
+    stop = np.searchsorted(cols, np.arange(n_b), side="right")
+    ptr = start.copy()
+    active = np.flatnonzero(ptr < stop)
+    while active.size:
+        k = ptr[active]
+        ok = cfar_test_pixels(x, rows[k], cols[k], detector, train, guard, pfa, exact)
+        out[active[ok]] = rows[k[ok]]
+        ptr[active] += 1
+        active = active[~ok]
+        active = active[ptr[active] < stop[active]]
+    return out

@@ -26,6 +26,8 @@ DETECTORS = ("ca", "soca", "goca", "os")
 WINDOWS = ("1d", "2d")
 MODES = ("fast", "brute")
 CLUSTER_ASSIGNMENTS = ("greedy", "hungarian")
+RANGE_NORMS = ("shared", "per_image")
+FAST_SAMPLINGS = ("window", "group")
 
 #: The four configurations of the paper's Tables I and II.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -80,8 +82,10 @@ class FusionConfig:
     cluster_gate: float = math.inf
     mode: str = "fast"
     k: int = 10
+    fast_sampling: str = "window"
     threshold: float = 0.1
     range_scale: float | None = None
+    range_norm: str = "shared"
     refine_iterations: int = 3
 
     def __post_init__(self) -> None:
@@ -93,6 +97,8 @@ class FusionConfig:
             ("window", WINDOWS),
             ("mode", MODES),
             ("cluster_assignment", CLUSTER_ASSIGNMENTS),
+            ("range_norm", RANGE_NORMS),
+            ("fast_sampling", FAST_SAMPLINGS),
         ):
             if getattr(self, name) not in allowed:
                 raise bad(name, f"must be one of {list(allowed)}")

@@ -7,9 +7,8 @@ two sonars' different gains; the range component of both images is scaled by one
 min-max (the union of the two feature sets), so that equal ranges stay equal.
 
 Candidates: within every associated cluster pair (or, without clustering, the whole
-overlap), ``brute`` tests every vertical feature, ``fast`` ``k`` random ones (with
-replacement, seeded; a group of <= k features is tested whole). Only pairs below the
-threshold are kept.
+overlap), ``brute`` tests every vertical feature that can pass the threshold, ``fast``
+``k`` random ones (see :func:`candidate_edges`). Only pairs below the threshold are kept.
 
 Bijective matching: the locally-dominant rule. A pair is taken when it is the cheapest
 remaining pair of both its features; taken features leave; repeat. For distinct costs this
@@ -20,7 +19,6 @@ feature used twice, and it is order-independent and vectorised (a few rounds).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.distance import cdist
 
 from mapper.fusion.features import Features
 
@@ -33,12 +31,19 @@ def _minmax(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def normalised_descriptors(
-    fh: Features, fv: Features, r_v: np.ndarray, range_scale: float | None = None
+    fh: Features,
+    fv: Features,
+    r_v: np.ndarray,
+    range_scale: float | None = None,
+    range_norm: str = "shared",
 ):
     """(D_h (n_h, 4), D_v (n_v, 4)); ``r_v`` are vertical ranges in the horizontal frame.
 
-    ``range_scale`` (m) replaces the shared min-max span of the range component by a fixed
-    scale (a range difference of ``range_scale`` costs 1); ``None`` keeps the min-max span.
+    Range component: ``range_norm="shared"`` scales both images by one min-max over the
+    union of their features; ``"per_image"`` by each image's own min-max (the most literal
+    reading of the paper, which shifts equal ranges apart when the two images' feature
+    spans differ); a ``range_scale`` (m) instead fixes the scale (a range difference of
+    ``range_scale`` costs 1), offset at the shared minimum.
     """
     rr = np.concatenate([fh.r, r_v])
     if rr.size == 0:
@@ -53,7 +58,11 @@ def normalised_descriptors(
         inten = np.concatenate([f.gamma, f.mu_x, f.mu_y])
         ilo, ihi = float(inten.min()), float(inten.max())
         mx, my = _minmax(f.mu_x, ilo, ihi), _minmax(f.mu_y, ilo, ihi)
-        cols = [_minmax(r, lo, hi), _minmax(f.gamma, ilo, ihi)]
+        if range_norm == "per_image" and range_scale is None:
+            rn = _minmax(r, float(r.min()), float(r.max()))
+        else:
+            rn = _minmax(r, lo, hi)
+        cols = [rn, _minmax(f.gamma, ilo, ihi)]
         cols += [my, mx] if swap else [mx, my]
         return np.column_stack(cols)
 
@@ -68,28 +77,64 @@ def candidate_edges(
     k: int,
     threshold: float,
     rng: np.random.Generator,
+    sampling: str = "window",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Candidate pairs (h index, v index, cost) below ``threshold`` within the groups."""
+    """Candidate pairs (h index, v index, cost) below ``threshold`` within the groups.
+
+    The L2 cost is at least the range difference (component 0), so only vertical features
+    within ``threshold`` in normalised range can pass: each horizontal feature's range
+    window is found by binary search in the group's range-sorted vertical features.
+    ``brute`` tests the whole window (exactly the pairs a full cost matrix would keep).
+    ``fast`` draws ``k`` random candidates (with replacement, seeded): with
+    ``sampling="window"`` among the window (a window of <= k is tested whole), with
+    ``sampling="group"`` among the whole group as the paper words it, most of which then
+    fail the threshold on range alone.
+    """
     hs, vs, cs = [], [], []
     for hi, vi in groups:
         if hi.size == 0 or vi.size == 0:
             continue
-        if mode == "brute" or vi.size <= k:
-            step = max(1, _CHUNK // vi.size)
-            for s in range(0, hi.size, step):
-                h_blk = hi[s : s + step]
-                c = cdist(D_h[h_blk], D_v[vi])
+        if mode == "fast" and sampling == "group":
+            pick = vi[rng.integers(0, vi.size, size=(hi.size, k))] if vi.size > k else None
+            if pick is not None:
+                c = np.linalg.norm(D_h[hi][:, None, :] - D_v[pick], axis=2)
                 a, b = np.nonzero(c < threshold)
-                hs.append(h_blk[a])
-                vs.append(vi[b])
+                hs.append(hi[a])
+                vs.append(pick[a, b])
                 cs.append(c[a, b])
-        else:
-            pick = vi[rng.integers(0, vi.size, size=(hi.size, k))]
-            c = np.linalg.norm(D_h[hi][:, None, :] - D_v[pick], axis=2)
-            a, b = np.nonzero(c < threshold)
-            hs.append(hi[a])
-            vs.append(pick[a, b])
-            cs.append(c[a, b])
+                continue
+        order = np.argsort(D_v[vi, 0], kind="stable")
+        v_sorted = vi[order]
+        r_v = D_v[v_sorted, 0]
+        r_h = D_h[hi, 0]
+        lo = np.searchsorted(r_v, r_h - threshold, side="left")
+        n = np.searchsorted(r_v, r_h + threshold, side="right") - lo
+        take = n if mode == "brute" else np.minimum(n, k)
+        if mode == "fast" and sampling == "group":
+            take = n  # the group is no larger than k: test it whole
+        total = int(take.sum())
+        if total == 0:
+            continue
+        # Blocks of horizontal features so that no block holds more than _CHUNK pairs.
+        ends = np.cumsum(take)
+        cuts = np.searchsorted(ends, np.arange(_CHUNK, total, _CHUNK), side="left") + 1
+        for s, e in zip(np.r_[0, cuts], np.r_[cuts, hi.size], strict=True):
+            tk = take[s:e]
+            if tk.sum() == 0:
+                continue
+            rep = np.repeat(np.arange(s, e), tk)
+            start = np.cumsum(tk) - tk
+            off = np.arange(rep.size) - np.repeat(start, tk)
+            if mode == "fast":
+                rnd = n[rep] > k
+                off = np.where(rnd, rng.integers(0, np.maximum(n[rep], 1)), off)
+            vv = v_sorted[lo[rep] + off]
+            hh = hi[rep]
+            c = np.sqrt(((D_h[hh] - D_v[vv]) ** 2).sum(axis=1))
+            ok = c < threshold
+            hs.append(hh[ok])
+            vs.append(vv[ok])
+            cs.append(c[ok])
     if not hs:
         e = np.zeros(0, np.intp)
         return e, e, np.zeros(0)

@@ -36,10 +36,17 @@ class Features:
 
 
 def extract_features(
-    x: np.ndarray, mask: np.ndarray, ranges: np.ndarray, angles: np.ndarray, kernel: int
+    x: np.ndarray,
+    pixels: np.ndarray | tuple[np.ndarray, np.ndarray],
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    kernel: int,
 ) -> Features:
-    """Features at the ``True`` pixels of ``mask`` of the float image ``x``."""
-    row, col = np.nonzero(mask)
+    """Features at ``pixels`` of the float image ``x``: a bool mask or (rows, cols)."""
+    if isinstance(pixels, tuple):
+        row, col = (np.asarray(a, np.intp) for a in pixels)
+    else:
+        row, col = np.nonzero(pixels)
     n_r, n_b = x.shape
     offs = np.arange(1, kernel + 1)
     cl = np.clip(col[:, None] + np.concatenate([-offs, offs])[None, :], 0, n_b - 1)

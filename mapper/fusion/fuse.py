@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapper.fusion.cfar import cfar_detect
+from mapper.fusion.cfar import cfar_detect, cfar_test_pixels, first_detections
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_features
 from mapper.fusion.config import FusionConfig, FusionError
@@ -122,11 +122,24 @@ class OrthogonalFusion:
             self._geom_key = key
         return self._geom
 
-    def _detect(self, x: np.ndarray) -> np.ndarray:
+    def _detect(self, x: np.ndarray, mask: np.ndarray, ranges: np.ndarray):
+        """Detections inside ``mask`` as (rows, cols), and each beam's first return (m).
+
+        With the intensity gate and the 1-D window only the gated candidates are tested
+        (the overlap's, and each beam's nearest ones until one passes for the first
+        return); otherwise the whole image goes through :func:`cfar_detect`. Both give
+        the same detections.
+        """
         c = self.config
-        return cfar_detect(
-            x, c.detector, c.train, c.guard, c.pfa, c.min_intensity, c.window, c.exact, c.os_rank
-        )
+        args = (c.detector, c.train, c.guard, c.pfa)
+        if c.min_intensity is not None and c.window == "1d" and c.detector != "os":
+            rows, cols = np.nonzero(mask & (x > c.min_intensity))
+            ok = cfar_test_pixels(x, rows, cols, *args, c.exact)
+            first = first_detections(x, c.min_intensity, *args, c.exact)
+            fr = np.where(first >= 0, ranges[np.maximum(first, 0)], np.inf)
+            return (rows[ok], cols[ok]), fr
+        det = cfar_detect(x, *args, c.min_intensity, c.window, c.exact, c.os_rank)
+        return np.nonzero(det & mask), first_returns(det, ranges)
 
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
@@ -143,10 +156,10 @@ class OrthogonalFusion:
         geom = self.geometry(pair)
         check_overlap(geom)
 
-        det_h, det_v = self._detect(xh), self._detect(xv)
-        fr_h, fr_v = first_returns(det_h, h.ranges), first_returns(det_v, v.ranges)
-        fh = extract_features(xh, det_h & geom.h.mask, h.ranges, h.bearings, c.kernel)
-        fv = extract_features(xv, det_v & geom.v.mask, v.ranges, v.bearings, c.kernel)
+        px_h, fr_h = self._detect(xh, geom.h.mask, h.ranges)
+        px_v, fr_v = self._detect(xv, geom.v.mask, v.ranges)
+        fh = extract_features(xh, px_h, h.ranges, h.bearings, c.kernel)
+        fv = extract_features(xv, px_v, v.ranges, v.bearings, c.kernel)
         t1 = time.perf_counter()
         timings["cfar"] = (t1 - t0) * 1e3
         if fh.size == 0 or fv.size == 0:
@@ -172,9 +185,11 @@ class OrthogonalFusion:
         t2 = time.perf_counter()
         timings["cluster"] = (t2 - t1) * 1e3
 
-        D_h, D_v = normalised_descriptors(fh, fv, r_v_al, c.range_scale)
+        D_h, D_v = normalised_descriptors(fh, fv, r_v_al, c.range_scale, c.range_norm)
         rng = np.random.default_rng([self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)])
-        eh, ev, ec = candidate_edges(D_h, D_v, groups, c.mode, c.k, c.threshold, rng)
+        eh, ev, ec = candidate_edges(
+            D_h, D_v, groups, c.mode, c.k, c.threshold, rng, c.fast_sampling
+        )
         mh, mv, mc = bijective_match(eh, ev, ec, fh.size, fv.size)
         t3 = time.perf_counter()
         timings["associate"] = (t3 - t2) * 1e3
