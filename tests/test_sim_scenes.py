@@ -174,3 +174,14 @@ def test_trajectory_errors():
         make_trajectory("orbit", scene, -1.0)
     with pytest.raises(TrajectoryError, match="radius_m"):
         make_trajectory("orbit", scene, 10.0, radius_m=2.0)
+
+
+def test_water_surface_bounds_the_water():
+    scene = make_scene("piling", surface=True)
+    roles = [getattr(p, "role", None) for p in scene.primitives]
+    assert "surface" in roles
+    assert scene.sdf(np.array([[1.0, 1.0, 0.5]]))[0] < 0  # air counts as solid for sound
+    assert scene.sdf(np.array([[1.0, 1.0, -0.5]]))[0] == pytest.approx(0.5)
+    t, _, ids = scene.intersect(np.array([[1.0, 1.0, -0.5]]), np.array([[0.0, 0.0, 1.0]]))
+    assert t[0] == pytest.approx(0.5) and roles[ids[0]] == "surface"
+    assert len(make_scene("piling", surface=False).primitives) == len(scene.primitives) - 1

@@ -97,8 +97,15 @@ class ImageModel:
 @dataclass(frozen=True)
 class PixelTruth:
     """Per-pixel ground truth of one image: ``elevation`` (n_ranges, n_beams) float32 rad in
-    the sonar frame (NaN where no surface returns) and ``surface_id`` int16 (-1 where none),
-    from the strongest noise-free contribution to each cell."""
+    the imaging sonar's own frame (towards its +z; NaN where no surface returns) and
+    ``surface_id`` int16 (the scene primitive; -1 where none), from the strongest
+    noise-free contribution to each cell.
+
+    For the horizontal sonar this is the unmeasured elevation (up positive). For the
+    vertical sonar (rolled +90 deg about x, so its +z is the body's -y) it is the angle
+    out of its fan towards starboard, i.e. about minus the horizontal sonar's bearing.
+    ``spherical_to_cartesian(ranges[i], bearings[j], elevation[i, j])`` is the surface
+    point in that sonar's frame."""
 
     elevation: np.ndarray
     surface_id: np.ndarray
@@ -133,7 +140,9 @@ def surface_texture(points: np.ndarray, sigma: float) -> np.ndarray:
     """Fixed, smooth reflectivity texture of sediment (floors, walls) at map points (N, 3):
     log-normal with log-amplitude ``sigma`` and unit mean, features 0.25-4 m across. The
     same place always looks the same, from any pose."""
-    arg = (points @ _TEXTURE_K.T + _TEXTURE_PHASE).astype(np.float32)
+    # float32 and no BLAS call (BLAS threads stall on a busy machine); phase error < 1e-4.
+    arg = np.einsum("ni,ki->nk", points.astype(np.float32), _TEXTURE_K.astype(np.float32))
+    arg += _TEXTURE_PHASE.astype(np.float32)
     g = np.sin(arg).sum(axis=1, dtype=np.float64) * np.sqrt(2.0 / _TEXTURE_N)
     return np.exp(sigma * g - 0.5 * sigma**2)
 
