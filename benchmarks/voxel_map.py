@@ -202,7 +202,16 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
         a = time.perf_counter()
         m.distance(q, max_distance=5.0)
         rates.append(batch / (time.perf_counter() - a))
+    near = []
+    for _ in range(n_batches):
+        xy = rng.uniform(-side / 2, side / 2, (batch, 2))
+        zt = -2.0 + 0.5 * np.sin(xy[:, 0] / 7.0) * np.cos(xy[:, 1] / 5.0)
+        q = np.c_[xy, zt + rng.uniform(0.0, 1.0, batch)]
+        a = time.perf_counter()
+        m.distance(q, max_distance=5.0)
+        near.append(batch / (time.perf_counter() - a))
     return {
+        "distance_queries_per_s_within_1m": float(np.median(near)),
         "distance_map_occupied_voxels": n_occ,
         "distance_batch": batch,
         "distance_index_build_s": build,

@@ -315,3 +315,13 @@ def test_carving_matches_brute_force_definition():
     ref = {tuple(k) for k in g[free].tolist()}
     assert len(ref) > 1000
     assert len(mine ^ ref) <= 1e-3 * len(ref)  # float32 ties on the region's boundary
+
+
+def test_empty_inputs_change_nothing_but_version():
+    m = OccupancyMap(MapConfig(resolution=RES))
+    st = m.insert_pointcloud(np.zeros((0, 3)), np.zeros(3))
+    assert st.free_updates == 0 and st.occupied_updates == 0 and m.stats()["voxels"] == 0
+    assert m.occupancy(np.zeros((0, 3))).shape == (0,)
+    d, g, n = m.distance(np.ones((2, 3)))
+    assert (d == 5.0).all() and (g == 0).all()
+    assert len(m.extract_mesh().triangles) == 0

@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapper.voxel.config import SonarFan
+from mapper.voxel.config import MapError, SonarFan
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS, BlockMasks
 
 _CHUNK_VOXELS = 2_000_000
+_MAX_BOX_BLOCKS = 8_000_000
 
 
 def fan_bounds(
@@ -63,6 +64,12 @@ def carve_fan(
     lo, hi = fan_bounds(fan, T, reach)
     blo = np.floor(lo / resolution).astype(np.int64) >> 3
     bhi = np.floor(hi / resolution).astype(np.int64) >> 3
+    n_blocks = int(np.prod(bhi - blo + 1))
+    if n_blocks > _MAX_BOX_BLOCKS:
+        raise MapError(
+            f"fans: a fan reaching {reach:.1f} m spans {n_blocks} blocks at resolution "
+            f"{resolution} m (limit {_MAX_BOX_BLOCKS}); lower max_range or coarsen the map"
+        )
     axes = [np.arange(a, b + 1) for a, b in zip(blo, bhi, strict=True)]
     bk = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     # block centres in the sonar frame and the blocks' bounding radius
@@ -83,16 +90,52 @@ def carve_fan(
     keep &= (rxy <= rho) | (
         (theta + ang_xy >= b[0] - half_bw) & (theta - ang_xy <= b[-1] + half_bw)
     )
-    bk = bk[keep]
-    if len(bk) == 0:
-        return BlockMasks.empty()
-    out_keys, out_masks = [], []
+    # Beams a block can reach: nearest beams of its azimuth interval (whole fan if the
+    # block straddles the sonar's z axis); range-min/max over them by sparse tables.
+    edges = (b[1:] + b[:-1]) / 2
+    wide = rxy <= rho
+    j0 = np.where(wide, 0, np.searchsorted(edges, theta - ang_xy))
+    j1 = np.where(wide, len(b) - 1, np.searchsorted(edges, theta + ang_xy))
+    lim_min, lim_max = _range_min_max(limit, j0, j1)
+    keep &= rc - rho < lim_max
+    full = keep & ~wide & (rc > rho)
+    full &= rc - rho >= fan.min_range
+    full &= np.abs(elev) + ang <= half_ap
+    full &= (theta - ang_xy >= b[0] - half_bw) & (theta + ang_xy <= b[-1] + half_bw)
+    full &= rc + rho < lim_min
+    part = keep & ~full
+    out_keys = [bk[full].astype(np.int32)]
+    out_masks = [np.ones((int(full.sum()), BLOCK_VOXELS), bool)]
+    bk = bk[part]
     per = max(1, _CHUNK_VOXELS // BLOCK_VOXELS)
     for s0 in range(0, len(bk), per):
         keys, masks = _carve_blocks(fan, R, t, limit, reach, resolution, bk[s0 : s0 + per])
         out_keys.append(keys)
         out_masks.append(masks)
     return BlockMasks(np.concatenate(out_keys), np.concatenate(out_masks))
+
+
+def _range_min_max(
+    values: np.ndarray, j0: np.ndarray, j1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """min and max of ``values[j0 : j1 + 1]`` for every pair (sparse tables, O(1) each)."""
+    mins, maxs = [values], [values]
+    k = 1
+    while 2 * k <= len(values):
+        mins.append(np.minimum(mins[-1][:-k], mins[-1][k:]))
+        maxs.append(np.maximum(maxs[-1][:-k], maxs[-1][k:]))
+        k *= 2
+    span = np.maximum(j1 - j0 + 1, 1)
+    level = np.floor(np.log2(span)).astype(int)
+    lo = np.empty(len(j0))
+    hi = np.empty(len(j0))
+    for lv in np.unique(level):
+        sel = level == lv
+        w = 1 << lv
+        a, c = j0[sel], j1[sel] - w + 1
+        lo[sel] = np.minimum(mins[lv][a], mins[lv][c])
+        hi[sel] = np.maximum(maxs[lv][a], maxs[lv][c])
+    return lo, hi
 
 
 def _carve_blocks(

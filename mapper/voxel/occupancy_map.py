@@ -38,7 +38,7 @@ from mapper.voxel.queries import (
 from mapper.voxel.raycast_insert import scan_blocks
 from mapper.voxel.store import VoxelStore
 
-_KEY_LIMIT = float(2**30)
+_KEY_LIMIT = float(2**22)  # voxel keys; block keys are packed in 21 bits in places
 
 
 def _check_points(points: object, name: str, allow_nonfinite: bool) -> tuple[np.ndarray, int]:

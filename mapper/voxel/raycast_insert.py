@@ -153,7 +153,8 @@ def scan_blocks(
     D = (ve - lo) - Orel
     free = np.zeros(n_box, bool)
     start_flat = int(k0r @ strides)
-    free[start_flat] = True
+    if (k1r != k0r).any():  # OctoMap: a ray ending in the origin voxel clears nothing
+        free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
     groups = [np.flatnonzero(~far), np.flatnonzero(far)]

@@ -222,9 +222,12 @@ class VoxelStore:
                 return
         counts = self.counts_view()
         block = counts[buf]
-        block[:, 0] += hit.astype(np.int32) * sign
-        block[:, 1] += miss.astype(np.int32) * sign
-        if sign < 0:
+        if sign > 0:
+            block[:, 0] += hit.view(np.int8)
+            block[:, 1] += miss.view(np.int8)
+        else:
+            block[:, 0] -= hit.view(np.int8)
+            block[:, 1] -= miss.view(np.int8)
             np.maximum(block, 0, out=block)
         counts[buf] = block
         self.stamps_view()[buf, 0] = stamp
