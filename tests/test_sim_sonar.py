@@ -188,3 +188,24 @@ def test_dive_frames_are_deterministic_and_paired():
         simulate_dive("piling", duraton_s=3)
     with pytest.raises(SimError, match="spec"):
         simulate_dive("reef")
+
+
+def test_speckle_is_fully_developed_with_resolution_cell_grains():
+    from mapper.sim.sonar_model import detected_power, quantise
+
+    sonar = _sonar("field", 512)
+    model = ImageModel(sidelobe_level=0.0)
+    E = np.full((sonar.n_ranges, sonar.n_beams), 1e-2)
+    p = detected_power(E, sonar, model, np.random.default_rng(0)).astype(float)
+    core = p[20:-20, 20:-20]
+    # exponential intensity: mean = energy + noise, std = mean (speckle contrast 1)
+    assert core.mean() == pytest.approx(1e-2 + model.noise_floor, rel=0.03)
+    assert core.std() / core.mean() == pytest.approx(1.0, abs=0.05)
+    # grains span neighbouring beams (the 1 deg beam is ~4 beam spacings wide)
+    c = np.corrcoef(core[:, :-1].ravel(), core[:, 1:].ravel())[0, 1]
+    far = np.corrcoef(core[:, :-12].ravel(), core[:, 12:].ravel())[0, 1]
+    assert c > 0.5 and abs(far) < 0.05
+    # noise alone sits near the bottom of the 8-bit scale, a 0 dB return near the top
+    q0 = quantise(detected_power(np.zeros_like(E), sonar, model, np.random.default_rng(1)), model)
+    assert np.median(q0) < 20
+    assert quantise(np.array([[1.0]], np.float32), model)[0, 0] == 255

@@ -289,6 +289,56 @@ def _ghost(img: np.ndarray, res: float, model: ImageModel, rng: np.random.Genera
         img[shift:, start : start + width] += gain * img[:-shift, start : start + width]
 
 
+def detected_power(
+    energy: np.ndarray, sonar: SonarConfig, model: ImageModel, rng: np.random.Generator
+) -> np.ndarray:
+    """Step 5: the square-law detected power (float32) of a noise-free energy image
+    (n_ranges, n_beams): coherent speckle and point-spread blur, receiver noise, sidelobes.
+    Its mean is ``energy`` blurred by the PSF plus ``noise_floor``."""
+    img = np.asarray(energy, dtype=np.float32)
+    res = sonar.range_resolution_m
+    w_r = _amplitude_kernel(model.range_blur_m / res)
+    dtheta = float(sonar.bearings[1] - sonar.bearings[0])
+    bw = model.beamwidth_rad * model.reference_frequency_hz / sonar.frequency_hz
+    w_b = _amplitude_kernel(bw / 2.3548 / dtheta)
+    # Receiver noise enters with the echoes and passes the same beamformer and matched
+    # filter; the kernels keep its mean power.
+    amp = np.sqrt(
+        img * np.float32(0.5 * (1.0 - model.sidelobe_level)) + np.float32(model.noise_floor / 2)
+    )
+    amp *= np.float32(np.sqrt(2.0))
+    power = np.zeros_like(img)
+    for _ in range(model.speckle_looks):
+        # Complex Gaussian scatterer amplitudes per cell (Rayleigh modulus, uniform phase),
+        # spread by the amplitude point-spread function.
+        mod = rng.standard_exponential(img.shape, dtype=np.float32)
+        np.sqrt(mod, out=mod)
+        mod *= amp
+        ph = rng.random(img.shape, dtype=np.float32)
+        ph *= np.float32(2 * np.pi)
+        f = np.empty((2, *img.shape), dtype=np.float32)
+        np.cos(ph, out=f[0])
+        np.sin(ph, out=f[1])
+        f *= mod
+        f = ndimage.correlate1d(f, w_r, axis=1, mode="constant")
+        f = ndimage.correlate1d(f, w_b, axis=2, mode="constant")
+        power += f[0] * f[0] + f[1] * f[1]
+    power /= np.float32(model.speckle_looks)
+    if model.sidelobe_level > 0:
+        n = max(1, int(round(model.sidelobe_width_rad / dtheta * np.sqrt(3.0))))
+        wide = ndimage.uniform_filter1d(img, n, axis=1, mode="constant")
+        wide = ndimage.uniform_filter1d(wide, n, axis=1, mode="constant")
+        power += np.float32(model.sidelobe_level) * wide
+    return power
+
+
+def quantise(power: np.ndarray, model: ImageModel) -> np.ndarray:
+    """Step 6: log-compress power to dB and map ``[db_min, db_max]`` onto uint8."""
+    db = 10.0 * np.log10(np.maximum(power, np.float32(1e-30)))
+    q = (db - np.float32(model.db_min)) * np.float32(255.0 / (model.db_max - model.db_min))
+    return np.clip(q, 0, 255).astype(np.uint8)
+
+
 def render(
     scene,
     T_map_sonar: np.ndarray,
@@ -310,34 +360,7 @@ def render(
     res = sonar.range_resolution_m
     if model.ghost_probability > 0 and rng.random() < model.ghost_probability:
         _ghost(img, res, model, rng)
-    img = img.astype(np.float32)
-    w_r = _amplitude_kernel(model.range_blur_m / res)
-    dtheta = float(sonar.bearings[1] - sonar.bearings[0])
-    bw = model.beamwidth_rad * model.reference_frequency_hz / sonar.frequency_hz
-    w_b = _amplitude_kernel(bw / 2.3548 / dtheta)
-    # Receiver noise enters with the echoes and passes the same beamformer and matched
-    # filter; the kernels keep its mean power.
-    amp = np.sqrt(
-        img * np.float32(0.5 * (1.0 - model.sidelobe_level)) + np.float32(model.noise_floor / 2)
-    )
-    power = np.zeros_like(img)
-    for _ in range(model.speckle_looks):
-        # Complex Gaussian scatterer amplitudes per cell, spread by the amplitude PSF.
-        f = rng.standard_normal((2, *img.shape), dtype=np.float32)
-        f *= amp
-        f = ndimage.correlate1d(f, w_r, axis=1, mode="constant")
-        f = ndimage.correlate1d(f, w_b, axis=2, mode="constant")
-        power += f[0] * f[0] + f[1] * f[1]
-    img_out = power / np.float32(model.speckle_looks)
-    if model.sidelobe_level > 0:
-        n = max(1, int(round(model.sidelobe_width_rad / dtheta * np.sqrt(3.0))))
-        wide = ndimage.uniform_filter1d(img, n, axis=1, mode="constant")
-        wide = ndimage.uniform_filter1d(wide, n, axis=1, mode="constant")
-        img_out += np.float32(model.sidelobe_level) * wide
-    img = img_out
-    db = 10.0 * np.log10(np.maximum(img, 1e-30))
-    q = (db - model.db_min) * (255.0 / (model.db_max - model.db_min))
-    out = np.clip(q, 0, 255).astype(np.uint8)
+    out = quantise(detected_power(img, sonar, model, rng), model)
     image = PolarImage(
         out,
         sonar.ranges,
