@@ -210,3 +210,24 @@ def test_mesh_colour_and_points_export(tmp_path):
         m.export_mesh(tmp_path / "mesh.xyz")
     with pytest.raises(MapError, match="no occupied"):
         OccupancyMap().export_mesh(tmp_path / "empty.ply")
+
+
+def test_export_apply_changes_keeps_a_replica_identical():
+    m, frames = scene_map(n_frames=2)
+    replica = OccupancyMap(MapConfig(resolution=RES))
+    replica.apply_changes(m.export_changes(0))
+    assert canonical(replica) == canonical(m) and replica.version == m.version
+    v = m.version
+    m.move_frames({0: make_transform(np.array([0.4, 0.0, 0.0]), np.eye(3))})
+    m.clear_sphere(np.array([4.0, 0.0, -1.0]), 0.5)
+    ch = m.export_changes(v)
+    assert 0 < len(ch["keys"]) < m.stats()["blocks"] + 1
+    replica.apply_changes(ch)
+    assert canonical(replica) == canonical(m)
+    np.testing.assert_array_equal(replica.occupied_points(), m.occupied_points())
+    m.reset()
+    m.integrate_frame(9, *frames[0][1:])
+    replica.apply_changes(m.export_changes(0))
+    assert canonical(replica) == canonical(m)
+    with pytest.raises(MapError, match="changes"):
+        replica.apply_changes({"keys": np.zeros((1, 3))})

@@ -434,6 +434,55 @@ class OccupancyMap:
         vk = (keys[:, None, :] << 3) + _local_offsets()[None]
         return self._centres(vk.reshape(-1, 3)), st.reshape(-1)
 
+    def export_changes(self, since: int = 0) -> dict:
+        """Raw evidence of the blocks changed after version ``since`` (0: every block), for
+        replicas in another process: ``keys`` (T, 3) int32 block keys, ``counts`` (T, 2,
+        512) int32 hits/misses, ``stamps`` (T,) int64, plus ``version``, ``reset_version``,
+        ``frames``, ``dropped`` and ``config``. A replica whose reset version differs
+        must ask again with ``since=0``."""
+        if not isinstance(since, (int, np.integer)) or since < 0:
+            raise MapError(f"since: expected a non-negative int, got {since!r}")
+        buf, keys = self._store.active()
+        stamps = self._store.stamps_view()[buf, 0]
+        changed = stamps > since
+        return {
+            "version": self._version,
+            "reset_version": self._reset_version,
+            "keys": keys[changed].copy(),
+            "counts": self._store.counts_view()[buf[changed]].copy(),
+            "stamps": stamps[changed].copy(),
+            "frames": len(self._frames),
+            "dropped": self._dropped,
+            "config": self.config,
+        }
+
+    def apply_changes(self, changes: dict) -> None:
+        """Bring a replica up to date with :meth:`export_changes` of the writer: changed
+        blocks are overwritten; a different ``reset_version`` (or ``since=0`` export
+        applied to an empty replica) rebuilds the store. Replicas hold no frames."""
+        try:
+            keys = np.ascontiguousarray(changes["keys"], dtype=np.int32)
+            counts = np.asarray(changes["counts"], dtype=np.int32)
+            stamps = np.asarray(changes["stamps"], dtype=np.int64)
+            version, reset = int(changes["version"]), int(changes["reset_version"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise MapError(f"changes: not an export_changes() result ({e})") from e
+        if keys.ndim != 2 or keys.shape[1] != 3 or counts.shape != (len(keys), 2, 512):
+            raise MapError(f"changes: inconsistent shapes {keys.shape}, {counts.shape}")
+        if changes.get("config", self.config) != self.config:
+            raise MapError("changes: exported by a map with a different config")
+        if reset != self._reset_version:
+            self._store = VoxelStore(capacity=max(256, 2 * len(keys)))
+        if len(keys):
+            buf = self._store.ensure(keys)
+            self._store.counts_view()[buf] = counts
+            self._store.stamps_view()[buf, 0] = stamps
+        self._version = version
+        self._reset_version = reset
+        self._dropped = int(changes.get("dropped", self._dropped))
+        self._last_update_stamp = time.time()
+        self._cache.clear()
+
     def stats(self) -> dict:
         """Voxel counts (known total / occupied / free), frames, bytes, version, stamp."""
         _, st = self._all_states()
