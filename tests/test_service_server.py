@@ -318,3 +318,20 @@ def test_tls_server_certificate(tmp_path):
             assert e.value.code == grpc.StatusCode.UNAVAILABLE
     finally:
         srv.stop(grace=0.5)
+
+
+def test_message_size_limit(tmp_path):
+    """A request above the server's message limit gets RESOURCE_EXHAUSTED; the server lives."""
+    lim = ServiceLimits(max_message_bytes=1024 * 1024)
+    cfg = ServerConfig(address="127.0.0.1:0", map_dir=tmp_path, limits=lim, grace=0.5)
+    srv = MapperServer(default_rig(), cfg)
+    srv.start()
+    try:
+        with MapperClient(srv.address, timeout=10) as c:  # the client allows 64 MiB
+            with pytest.raises(MapperRpcError) as e:
+                c.occupancy(np.zeros((100_000, 3)))  # 2.4 MB
+            assert e.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+            states, _ = c.occupancy(np.zeros((1000, 3)))
+            assert (states == -1).all()
+    finally:
+        srv.stop(grace=0.5)

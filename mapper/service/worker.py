@@ -65,8 +65,16 @@ def _changes(m, since: int) -> dict:
     }
 
 
-def _worker_main(conn, rig, pipeline_config, map_path) -> None:
+def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> None:
+    import os
     import warnings
+
+    if niceness:
+        # Planner queries come first: when CPU is short the pipeline, not the server, waits.
+        try:
+            os.nice(niceness)
+        except OSError:
+            pass
 
     from mapper.pipeline import DivePipeline
     from mapper.voxel import OccupancyMap
@@ -146,12 +154,18 @@ class _RemoteMap:
 class PipelineWorker:
     """A DivePipeline in a child process; call only from the MapStore writer thread."""
 
-    def __init__(self, rig: Any, pipeline_config: Any = None, map_path: str | Path | None = None):
+    def __init__(
+        self,
+        rig: Any,
+        pipeline_config: Any = None,
+        map_path: str | Path | None = None,
+        niceness: int = 10,
+    ):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_worker_main,
-            args=(child, rig, pipeline_config, str(map_path) if map_path else None),
+            args=(child, rig, pipeline_config, str(map_path) if map_path else None, niceness),
             name="mapper-pipeline",
             daemon=True,
         )
