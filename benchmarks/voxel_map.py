@@ -100,14 +100,16 @@ def bench_insert(scene, res: float, max_range: float, n_frames: int, quick: bool
     frames = lidar_frames(scene, n_frames, 160 if quick else 320, 40 if quick else 80)
     ours = OccupancyMap(MapConfig(resolution=res, max_range=max_range))
     tree = pyoctomap.OcTree(res)
-    t_ours, t_oct = [], []
+    t_ours, t_oct, c_ours, c_oct = [], [], [], []
     for pts, origin in frames:
-        a = time.perf_counter()
+        a, b = time.perf_counter(), time.process_time()
         ours.insert_pointcloud(pts, origin, max_range)
         t_ours.append(time.perf_counter() - a)
-        a = time.perf_counter()
+        c_ours.append(time.process_time() - b)
+        a, b = time.perf_counter(), time.process_time()
         tree.insertPointCloud(pts, origin, max_range)
         t_oct.append(time.perf_counter() - a)
+        c_oct.append(time.process_time() - b)
     n_pts = len(frames[0][0])
     occ_ours = np.floor(ours.occupied_points() / res).astype(np.int64)
     occ_oct = octomap_occupied_keys(tree, res)
@@ -124,6 +126,7 @@ def bench_insert(scene, res: float, max_range: float, n_frames: int, quick: bool
         "insert_points_per_s": n_pts / float(np.median(t_ours)),
         "octomap_points_per_s": n_pts / float(np.median(t_oct)),
         "ratio_vs_octomap": float(np.median(t_oct)) / float(np.median(t_ours)),
+        "ratio_vs_octomap_cpu_time": float(np.median(c_oct)) / float(np.median(c_ours)),
         "jaccard_vs_octomap": len(a & b) / max(len(a | b), 1),
         "occupied_voxels": len(a),
         "octomap_occupied_voxels": len(b),
@@ -196,12 +199,13 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
     q0 = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
     m.distance(q0)
     build = time.perf_counter() - a
-    rates = []
+    rates, cpu = [], []
     for _ in range(n_batches):
         q = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
-        a = time.perf_counter()
+        a, b = time.perf_counter(), time.process_time()
         m.distance(q, max_distance=5.0)
         rates.append(batch / (time.perf_counter() - a))
+        cpu.append(batch / (time.process_time() - b))
     near = []
     for _ in range(n_batches):
         xy = rng.uniform(-side / 2, side / 2, (batch, 2))
@@ -216,6 +220,7 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
         "distance_batch": batch,
         "distance_index_build_s": build,
         "distance_queries_per_s": float(np.median(rates)),
+        "distance_queries_per_cpu_s": float(np.median(cpu)),
     }
 
 

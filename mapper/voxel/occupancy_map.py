@@ -150,7 +150,7 @@ class OccupancyMap:
         self._keys(pts @ T[:3, :3].T + T[:3, 3])  # range check before any mutation
         if frame_id in self._frames:
             self._remove(self._frames.pop(frame_id))
-        rec = FrameRecord(frame_id, T, np.ascontiguousarray(pts), fans)
+        rec = FrameRecord(frame_id, T, np.array(pts, dtype=np.float64, order="C"), fans)
         bkeys, hit, miss = self._contribution(rec, T)
         self._bump()
         self._apply(bkeys, hit, miss, +1)
