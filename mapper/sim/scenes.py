@@ -13,6 +13,11 @@ Wide-aperture Sonar Images for Dense Underwater 3D Reconstruction" (IROS 2020):
 * ``bop``: the blowout-preventer mock-up, a 9 cm OD pipe through an 82 x 82 x 45 cm box
   whose centre is 1.2 m above the pipe's bottom;
 * ``pier``: six pier pilings at the junction of two piers, on a river bed.
+
+Pilings stand on the floor and end at the water surface: the part above water is invisible
+to sonar, so the structure mesh (the ground truth for evaluation) is the submerged part.
+The optional water surface (z = 0) is a half space of air, which reflects sound: the
+vertical sonar sees it.
 """
 
 from __future__ import annotations
@@ -368,7 +373,7 @@ def make_scene(name: str, floor: bool = True, walls: bool = False, surface: bool
     prims: list[Primitive] = []
     refl: list[float] = []
     if name == "piling":
-        prims.append(Cylinder((0.0, 0.0), PIPE_OD_M / 2, TANK_FLOOR_Z, 0.5))
+        prims.append(Cylinder((0.0, 0.0), PIPE_OD_M / 2, TANK_FLOOR_Z, 0.0))
         refl.append(REFLECTIVITY_STRUCTURE)
         floor_z, (hx, hy), center = TANK_FLOOR_Z, TANK_HALF_SIZE, (0.0, 0.0)
     elif name == "bop":
@@ -379,7 +384,7 @@ def make_scene(name: str, floor: bool = True, walls: bool = False, surface: bool
         floor_z, (hx, hy), center = TANK_FLOOR_Z, TANK_HALF_SIZE, (0.0, 0.0)
     elif name == "pier":
         for xy in PIER_PILINGS_XY:
-            prims.append(Cylinder(xy, PIER_PILING_OD_M / 2, PIER_SEABED_Z, 1.0))
+            prims.append(Cylinder(xy, PIER_PILING_OD_M / 2, PIER_SEABED_Z, 0.0))
             refl.append(REFLECTIVITY_STRUCTURE)
         floor_z, (hx, hy), center = PIER_SEABED_Z, (15.0, 15.0), (2.5, 2.5)
     else:
