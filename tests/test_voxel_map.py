@@ -255,11 +255,14 @@ def test_clear_reset_version_and_changed_since():
     v1 = m.version
     c, s = m.changed_since(v0)
     assert len(c) == len(s) and (s == OCCUPIED).sum() == m.stats()["occupied"]
+    assert (s != UNKNOWN).all() and len(s) == m.stats()["voxels"]  # full fetch: known only
+    np.testing.assert_array_equal(m.occupancy(c), s)
     assert len(m.changed_since(v1)[0]) == 0
     n = m.clear_box(np.array([4.5, -3, -2]), np.array([6, 3, 2]))
     assert n > 0 and m.stats()["occupied"] == 0
     c, s = m.changed_since(v1)
-    assert len(c) and (s != OCCUPIED).all()
+    assert len(c) and (s != OCCUPIED).all() and (s == UNKNOWN).any()
+    np.testing.assert_array_equal(m.occupancy(c), s)
     n2 = m.clear_sphere(np.array([2.0, 0, 0]), 0.5)
     assert n2 > 0 and m.occupancy(np.array([[2.05, 0.05, 0.05]]))[0] == UNKNOWN
     m.reset()

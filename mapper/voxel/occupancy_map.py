@@ -376,6 +376,8 @@ class OccupancyMap:
         but their subtraction inside the cleared region floors at zero."""
         kmin, kmax, _ = self._box(box_min, box_max)
         buf, keys = self._store.active()
+        near = ((keys >= kmin >> 3) & (keys <= kmax >> 3)).all(axis=1)
+        buf, keys = buf[near], keys[near]
         if len(buf) == 0:
             return 0
         vk = (keys[:, None, :] << 3) + _local_offsets()[None]
@@ -416,11 +418,13 @@ class OccupancyMap:
     # ------------------------------------------------------------------ streaming, stats
     def changed_since(self, version: int) -> tuple[np.ndarray, np.ndarray]:
         """Voxels of every 8^3 block changed after ``version``: centres (M, 3) and int8
-        states (M,), UNKNOWN included, so a client copy can overwrite those blocks. A
-        version before the last ``reset`` raises :class:`MapError` (re-fetch the map)."""
+        states (M,), UNKNOWN included, so a client copy can overwrite those blocks.
+        ``version=0`` is a full fetch and returns the known voxels only (a fresh client
+        starts all-unknown). A version before the last ``reset`` raises
+        :class:`MapError` (fetch the whole map again with 0)."""
         if not isinstance(version, (int, np.integer)) or version < 0 or version > self._version:
             raise MapError(f"version: expected an int in [0, {self._version}], got {version!r}")
-        if version < self._reset_version:
+        if 0 < version < self._reset_version:
             raise MapError(
                 f"version: {version} predates the reset at version {self._reset_version}; "
                 "fetch the whole map again"
@@ -431,8 +435,12 @@ class OccupancyMap:
         if len(buf) == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int8)
         st = states_of(self._store.counts_view()[buf].transpose(0, 2, 1), self.config)
-        vk = (keys[:, None, :] << 3) + _local_offsets()[None]
-        return self._centres(vk.reshape(-1, 3)), st.reshape(-1)
+        vk = ((keys[:, None, :] << 3) + _local_offsets()[None]).reshape(-1, 3)
+        st = st.reshape(-1)
+        if version == 0:
+            known = st != UNKNOWN
+            vk, st = vk[known], st[known]
+        return self._centres(vk), st
 
     def export_changes(self, since: int = 0) -> dict:
         """Raw evidence of the blocks changed after version ``since`` (0: every block), for
