@@ -119,6 +119,10 @@ def run_scene(
     ref = voxel_down(np.vstack([seen_by_both(f, rig, sid) for f in frames]))
     algos = {c: OrthogonalFusion(rig, FusionConfig.preset(c, **overrides), seed) for c in CONFIGS}
     if with_baseline:
+        # The Lambertian model is linear in echo power: undo the display's log compression
+        # with the sonar's dB-per-grey-level setting (a sensor setting, like its gain).
+        m = dive.image_model
+        base = {"db_per_count": (m.db_max - m.db_min) / 255.0, **base}
         algos = {"westman": WestmanKaessBaseline(rig, BaselineConfig.from_dict(base)), **algos}
     rows = []
     for cname, algo in algos.items():

@@ -91,3 +91,20 @@ def test_bad_input():
     assert cfar_detect(np.zeros((0, 5), np.uint8)).shape == (0, 5)
     # An image shorter than the window is untestable, not an error.
     assert np.isinf(cfar_threshold(np.ones((5, 3), np.float32), train=20, guard=10)).all()
+
+
+@pytest.mark.parametrize("detector", ["ca", "soca", "goca"])
+def test_candidate_tests_match_the_dense_detector(detector):
+    from mapper.fusion.cfar import cfar_test_pixels, first_detections
+
+    rng = np.random.default_rng(4)
+    x = np.clip(rng.exponential(25.0, (300, 64)), 0, 255).astype(np.uint8).astype(np.float32)
+    x[150:160, 10:30] += 120
+    dense = cfar_detect(x, detector, 40, 10, 0.1, min_intensity=90)
+    r, c = np.nonzero(x > 90)
+    ok = cfar_test_pixels(x, r, c, detector, 40, 10, 0.1)
+    sparse = np.zeros_like(dense)
+    sparse[r[ok], c[ok]] = True
+    np.testing.assert_array_equal(sparse, dense)
+    first = first_detections(x, 90, detector, 40, 10, 0.1)
+    np.testing.assert_array_equal(first, np.where(dense.any(0), dense.argmax(0), -1))

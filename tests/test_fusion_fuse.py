@@ -115,6 +115,22 @@ def test_no_features_gives_an_empty_cloud():
     assert c.first_return_h.shape == (h.n_beams,) and np.isinf(c.first_return_h).all()
 
 
+def test_a_weak_surface_still_ends_the_free_space():
+    rig = default_rig().with_preset("tank")
+    h, v = rig.horizontal, rig.vertical
+    z = np.zeros((h.n_ranges, h.n_beams), np.uint8)
+    img = z.copy()
+    img[200:203, 5] = 80  # below the feature gate (120), above the first-return gate (50)
+    img[300, 5] = 200
+    pair = SonarPair(PolarImage(img, h.ranges, h.bearings), PolarImage(z, v.ranges, v.bearings))
+    c = OrthogonalFusion(rig).process(pair)
+    assert c.first_return_h[5] == pytest.approx(h.ranges[200])
+    assert np.isinf(np.delete(c.first_return_h, 5)).all()
+    # The dense path (no first-return gate) agrees on where the surface is.
+    cfg = FusionConfig(first_return_min_intensity=None, min_intensity=None)
+    assert OrthogonalFusion(rig, cfg).process(pair).first_return_h[5] <= h.ranges[200]
+
+
 def test_empty_images_give_an_empty_cloud():
     rig = default_rig()
     h = rig.horizontal

@@ -43,13 +43,14 @@ STATUS = {0: "ok", 1: "no_surface", 2: "left_aperture", 3: "extra_returns"}
 
 @dataclass(frozen=True)
 class BaselineConfig:
-    """CFAR front end (same meaning as :class:`~mapper.fusion.FusionConfig`) and model."""
+    """CFAR front end (same meaning and defaults as :class:`~mapper.fusion.FusionConfig`:
+    the paper runs both methods on the same SOCA-CFAR features) and the model."""
 
     detector: str = "soca"
-    train: int = 20
+    train: int = 40
     guard: int = 10
-    pfa: float = 0.2
-    min_intensity: float | None = 50.0
+    pfa: float = 0.1
+    min_intensity: float | None = 120.0
     window: str = "1d"
     exact: bool = False
     k_quantile: float = 0.99

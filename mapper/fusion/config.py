@@ -1,4 +1,4 @@
-"""Typed configuration of the orthogonal sonar fusion (defaults reproduce the paper).
+"""Typed configuration of the orthogonal sonar fusion (defaults follow the paper).
 
 McConnell, Martin & Englot, "Fusing Concurrent Orthogonal Wide-aperture Sonar Images for
 Dense Underwater 3D Reconstruction" (IROS 2020): SOCA-CFAR features, DBSCAN clusters,
@@ -42,18 +42,26 @@ PRESETS: dict[str, dict[str, Any]] = {
 class FusionConfig:
     """Every parameter of :class:`~mapper.fusion.OrthogonalFusion`.
 
-    CFAR (paper IV-A; values of the authors' public stereo-matching code):
-      ``detector`` "ca" | "soca" | "goca" | "os"; ``train`` and ``guard`` are the TOTAL
-      numbers of training and guard cells of the 1-D window along range (half on each side
-      of the cell under test); with ``window="2d"`` each of the four arms of the cross
-      window is ``train // 2`` cells deep and ``2 * (guard // 2) + 1`` wide around a guard
-      box of half-size ``guard // 2``. ``pfa`` is the design false-alarm probability;
-      ``exact=False`` uses the paper's Eq. 5 factor alpha = N (P_fa^(-1/N) - 1) with N the
-      cells of one group; ``exact=True`` solves the exact exponential-noise false-alarm
-      equation of the chosen detector. ``os_rank`` is the order statistic of OS-CFAR as a
-      fraction of the training cells. ``min_intensity`` is the second gate (raw units,
-      ``None`` disables it).
-    Features (paper IV-C): ``kernel`` is the i of mu_x / mu_y (pixels each side).
+    CFAR (paper IV-A): ``detector`` "ca" | "soca" | "goca" | "os"; ``train`` and ``guard``
+      are the TOTAL numbers of training and guard cells of the 1-D window along range
+      (half on each side of the cell under test); with ``window="2d"`` each of the four
+      arms of the cross window is ``train // 2`` cells deep and ``2 * (guard // 2) + 1``
+      wide around a guard box of half-size ``guard // 2``. ``pfa`` is the design
+      false-alarm probability; ``exact=False`` uses the paper's Eq. 5 factor
+      alpha = N (P_fa^(-1/N) - 1) with N the cells of one group; ``exact=True`` solves the
+      exact exponential-noise false-alarm equation of the detector. ``os_rank`` is OS-CFAR's
+      order statistic as a fraction of the training cells. ``min_intensity`` is the second
+      gate on features (raw grey levels, ``None`` disables it);
+      ``first_return_min_intensity`` the (lower) gate of the per-beam first return used for
+      free-space carving, kept low so that weak real surfaces still end the free space.
+      The paper gives no numbers. train 40 / guard 10 / P_fa 0.1 are the authors' public
+      sonar-SLAM values (their stereo code used 20 / 10 / 0.2, which on the simulated
+      replica lets speckle and sidelobes through: 50-75 cm MAE). The gates are in grey
+      levels of the display, so they depend on the sonar's gain and dB range: 120 (about
+      -33 dB on a 62 dB display) and 50 were measured on the simulated tank replicas (see
+      ``benchmarks/fusion.py``); the authors' real-image gates were 50-65.
+    Features (paper IV-C): ``kernel`` is the i of mu_x / mu_y (pixels each side; the
+      paper gives no value).
     Clustering (IV-B): DBSCAN ``eps`` (m, in each image's own metric plane) and
       ``min_samples``; ``clustering=False`` takes the whole overlap as candidates.
     Cluster association: ``cluster_assignment`` "greedy" (the paper: each horizontal
@@ -61,22 +69,31 @@ class FusionConfig:
       ``scipy.optimize.linear_sum_assignment``); pairs costing more than ``cluster_gate``
       (m) are dropped.
     Feature association (IV-C): ``mode`` "fast" | "brute", ``k`` random candidates in fast
-      mode, ``threshold`` on the normalised L2 cost (Eq. 11).
+      mode drawn among the candidates that can pass the threshold on range
+      (``fast_sampling="window"``) or among the whole cluster (``"group"``, the paper's
+      wording), ``threshold`` on the normalised L2 cost (Eq. 11). Normalisation of the
+      range component: ``range_scale`` (m) fixes it (a range difference of
+      ``range_scale`` costs 1; 0.5 m makes the 0.1 threshold a 5 cm range window, about
+      what two correct features of the same point differ by); ``None`` uses the min-max
+      span, shared by both images (``range_norm="shared"``) or per image
+      (``"per_image"``, the most literal reading of the paper). Intensity components are
+      always min-max normalised per image.
     Fusion: ``refine_iterations`` re-aligns the matched vertical feature with the
       horizontal bearing instead of the zero-elevation guess (0 = the paper's alignment).
     """
 
     detector: str = "soca"
-    train: int = 20
+    train: int = 40
     guard: int = 10
-    pfa: float = 0.2
-    min_intensity: float | None = 50.0
+    pfa: float = 0.1
+    min_intensity: float | None = 120.0
+    first_return_min_intensity: float | None = 50.0
     window: str = "1d"
     exact: bool = False
     os_rank: float = 0.75
     kernel: int = 2
     clustering: bool = True
-    eps: float = 0.1
+    eps: float = 0.05
     min_samples: int = 5
     cluster_assignment: str = "greedy"
     cluster_gate: float = math.inf
@@ -84,7 +101,7 @@ class FusionConfig:
     k: int = 10
     fast_sampling: str = "window"
     threshold: float = 0.1
-    range_scale: float | None = None
+    range_scale: float | None = 0.5
     range_norm: str = "shared"
     refine_iterations: int = 3
 
@@ -114,8 +131,10 @@ class FusionConfig:
             raise bad("pfa", "must lie in (0, 1)")
         if not (0.0 < self.os_rank <= 1.0):
             raise bad("os_rank", "must lie in (0, 1]")
-        if self.min_intensity is not None and not math.isfinite(self.min_intensity):
-            raise bad("min_intensity", "must be finite or None")
+        for name in ("min_intensity", "first_return_min_intensity"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and math.isfinite(v)):
+                raise bad(name, "must be a finite number or None")
         if not (self.eps > 0 and math.isfinite(self.eps)):
             raise bad("eps", "must be a positive distance in metres")
         if not (self.threshold > 0):

@@ -2,7 +2,10 @@
 
 Everything in front of a beam's first return is free. To stay conservative the first return
 is the nearest CFAR detection of the beam over the WHOLE image (not only the overlap), with
-the same detector and gate as the features; a beam with no detection reports +inf.
+the features' detector but the lower ``first_return_min_intensity`` gate, so that a surface
+too faint to be a feature still ends the free space; a beam with no detection reports +inf.
+On the simulated tank replicas (gate 50) fewer than 0.6 % of the beams with a true surface
+reported a first return more than 5 cm beyond it (those surfaces are below the noise).
 """
 
 from __future__ import annotations

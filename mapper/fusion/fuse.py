@@ -125,21 +125,29 @@ class OrthogonalFusion:
     def _detect(self, x: np.ndarray, mask: np.ndarray, ranges: np.ndarray):
         """Detections inside ``mask`` as (rows, cols), and each beam's first return (m).
 
-        With the intensity gate and the 1-D window only the gated candidates are tested
-        (the overlap's, and each beam's nearest ones until one passes for the first
-        return); otherwise the whole image goes through :func:`cfar_detect`. Both give
-        the same detections.
+        Features need CFAR and the ``min_intensity`` gate; the first return (free-space
+        carving) uses the same CFAR with the lower ``first_return_min_intensity`` gate, so
+        that a weak real surface still ends the free space. With gates and the 1-D window
+        only gated candidates are tested (the overlap's, and each beam's nearest ones
+        until one passes); otherwise the whole image goes through :func:`cfar_detect`.
+        Both give the same detections.
         """
         c = self.config
         args = (c.detector, c.train, c.guard, c.pfa)
-        if c.min_intensity is not None and c.window == "1d" and c.detector != "os":
-            rows, cols = np.nonzero(mask & (x > c.min_intensity))
+        g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
+        if g_feat is not None and g_fr is not None and c.window == "1d" and c.detector != "os":
+            rows, cols = np.nonzero(mask & (x > g_feat))
             ok = cfar_test_pixels(x, rows, cols, *args, c.exact)
-            first = first_detections(x, c.min_intensity, *args, c.exact)
+            first = first_detections(x, g_fr, *args, c.exact)
             fr = np.where(first >= 0, ranges[np.maximum(first, 0)], np.inf)
             return (rows[ok], cols[ok]), fr
-        det = cfar_detect(x, *args, c.min_intensity, c.window, c.exact, c.os_rank)
-        return np.nonzero(det & mask), first_returns(det, ranges)
+        det = cfar_detect(x, *args, None, c.window, c.exact, c.os_rank)
+        feat = det & mask
+        if g_feat is not None:
+            feat &= x > g_feat
+        if g_fr is not None:
+            det &= x > g_fr
+        return np.nonzero(feat), first_returns(det, ranges)
 
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
