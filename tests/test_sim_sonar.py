@@ -209,3 +209,31 @@ def test_speckle_is_fully_developed_with_resolution_cell_grains():
     q0 = quantise(detected_power(np.zeros_like(E), sonar, model, np.random.default_rng(1)), model)
     assert np.median(q0) < 20
     assert quantise(np.array([[1.0]], np.float32), model)[0, 0] == 255
+
+
+@pytest.mark.parametrize("name", ["piling", "bop", "pier"])
+def test_truth_of_both_sonars_lies_on_the_scene(name):
+    """End to end through the rig mounts: each truth pixel, placed with Eq. 1 in its own
+    sonar's frame and moved to the map with the frame's pose, lies on a scene surface."""
+    dive = simulate_dive(name, duration_s=2.0, seed=0)
+    f = dive.frame(3)
+    for truth, img, T_body_sonar, T_map_body in (
+        (f.truth_h, f.pair.horizontal, dive.rig.T_body_horizontal, f.T_map_body_h),
+        (f.truth_v, f.pair.vertical, dive.rig.T_body_vertical, f.T_map_body_v),
+    ):
+        ii, jj = np.nonzero(truth.surface_id >= 0)
+        assert len(ii) > 20
+        p = spherical_to_cartesian(img.ranges[ii], img.bearings[jj], truth.elevation[ii, jj])
+        pm = apply(T_map_body @ T_body_sonar, p)
+        res = img.range_resolution
+        assert np.percentile(np.abs(dive.scene.sdf(pm)), 99) < res
+        # the id names the primitive the point lies on
+        sel = slice(None, None, max(1, len(ii) // 300))
+        ids = truth.surface_id[ii, jj][sel]
+        pts = pm[sel]
+        d_own = np.array(
+            [dive.scene.primitives[k].sdf(q[None])[0] for k, q in zip(ids, pts, strict=True)]
+        )
+        assert np.percentile(np.abs(d_own), 99) < res
+        assert np.isnan(truth.elevation[truth.surface_id < 0]).all()
+        assert (np.abs(truth.elevation[ii, jj]) <= img.vertical_aperture / 2 + 1e-6).all()
