@@ -328,3 +328,14 @@ def test_empty_inputs_change_nothing_but_version():
     d, g, n = m.distance(np.ones((2, 3)))
     assert (d == 5.0).all() and (g == 0).all()
     assert len(m.extract_mesh().triangles) == 0
+
+
+def test_far_coordinates_refused_with_the_argument_named():
+    m = OccupancyMap(MapConfig(resolution=RES))
+    with pytest.raises(MapError, match="points_map"):
+        m.insert_pointcloud(np.array([[1e9, 0.0, 0.0]]), np.zeros(3))
+    with pytest.raises(MapError, match="origin_map"):
+        m.insert_pointcloud(np.zeros((1, 3)), np.array([1e9, 0.0, 0.0]))
+    with pytest.raises(MapError, match="points_body"):
+        m.integrate_frame(0, np.eye(4), np.array([[1e9, 0.0, 0.0]]))
+    assert m.version == 0

@@ -36,9 +36,9 @@ from mapper.voxel.queries import (
     states_of,
 )
 from mapper.voxel.raycast_insert import scan_blocks
-from mapper.voxel.store import VoxelStore
+from mapper.voxel.store import VoxelStore, _pack, _unpack
 
-_KEY_LIMIT = float(2**22)  # voxel keys; block keys are packed in 21 bits in places
+_KEY_LIMIT = float(2**20 - 16)  # voxel keys are packed in 3 x 21 bits (e.g. +-52 km at 5 cm)
 
 
 def _check_points(points: object, name: str, allow_nonfinite: bool) -> tuple[np.ndarray, int]:
@@ -114,10 +114,14 @@ class OccupancyMap:
         self._cache[name] = (self._version, value)
         return value
 
-    def _keys(self, points: np.ndarray) -> np.ndarray:
+    def _keys(self, points: np.ndarray, name: str = "points") -> np.ndarray:
         q = points / self.config.resolution
         if len(q) and np.abs(q).max() >= _KEY_LIMIT:
-            raise MapError("points: coordinates too far from the map origin for this resolution")
+            limit = _KEY_LIMIT * self.config.resolution
+            raise MapError(
+                f"{name}: coordinates beyond +-{limit:.0f} m from the map origin at this "
+                "resolution; re-centre the map frame"
+            )
         return np.floor(q).astype(np.int32)
 
     def _centres(self, keys: np.ndarray) -> np.ndarray:
@@ -147,7 +151,7 @@ class OccupancyMap:
         for i, f in enumerate(fans):
             if not isinstance(f, SonarFan):
                 raise MapError(f"fans[{i}]: expected a SonarFan, got {type(f).__name__}")
-        self._keys(pts @ T[:3, :3].T + T[:3, 3])  # range check before any mutation
+        self._keys(pts @ T[:3, :3].T + T[:3, 3], "points_body")  # range check first
         if frame_id in self._frames:
             self._remove(self._frames.pop(frame_id))
         rec = FrameRecord(frame_id, T, np.array(pts, dtype=np.float64, order="C"), fans)
@@ -227,8 +231,8 @@ class OccupancyMap:
         rng = self.config.max_range if max_range is None else float(max_range)
         if not (np.isfinite(rng) and rng > 0):
             raise MapError(f"max_range: must be a positive number of metres, got {max_range}")
-        self._keys(pts)
-        self._keys(origin[None])
+        self._keys(pts, "points_map")
+        self._keys(origin[None], "origin_map")
         bkeys, hm, fm, n_far = scan_blocks(pts, origin, self.config.resolution, rng)
         self._bump()
         self._apply(bkeys, hm, fm, +1)
@@ -306,7 +310,7 @@ class OccupancyMap:
         allk = np.concatenate(nbrs)
         if len(allk) == 0:
             return allk
-        return np.unique(allk, axis=0)
+        return _unpack(np.unique(_pack(allk)))
 
     def distance(
         self, points: np.ndarray, max_distance: float = 5.0, unknown_as_occupied: bool = False
