@@ -339,3 +339,5 @@ def test_far_coordinates_refused_with_the_argument_named():
     with pytest.raises(MapError, match="points_body"):
         m.integrate_frame(0, np.eye(4), np.array([[1e9, 0.0, 0.0]]))
     assert m.version == 0
+    assert m.occupancy(np.array([[1e9, 0.0, 0.0], [0.0, 0.0, 0.0]])).tolist() == [UNKNOWN] * 2
+    assert m.distance(np.array([[1e9, 0.0, 0.0]]), unknown_as_occupied=True)[0][0] == 0.0

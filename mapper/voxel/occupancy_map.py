@@ -250,7 +250,17 @@ class OccupancyMap:
     # ------------------------------------------------------------------ point queries
     def _query_counts(self, points: object, name: str = "points") -> np.ndarray:
         p, _ = _check_points(points, name, allow_nonfinite=False)
-        return self._store.lookup(self._keys(p))
+        return self._lookup_points(p)
+
+    def _lookup_points(self, p: np.ndarray) -> np.ndarray:
+        """Hit/miss counts at finite points; points beyond the key range are unknown."""
+        q = p / self.config.resolution
+        inside = (np.abs(q) < _KEY_LIMIT).all(axis=1)
+        if inside.all():
+            return self._store.lookup(np.floor(q).astype(np.int32))
+        out = np.zeros((len(p), 2), np.int32)
+        out[inside] = self._store.lookup(np.floor(q[inside]).astype(np.int32))
+        return out
 
     def occupancy(self, points: np.ndarray) -> np.ndarray:
         """(N,) int8 UNKNOWN / FREE / OCCUPIED at map-frame points (N, 3)."""
@@ -327,7 +337,7 @@ class OccupancyMap:
             p, float(max_distance)
         )
         if unknown_as_occupied and len(p):
-            unk = states_of(self._store.lookup(self._keys(p)), self.config) == UNKNOWN
+            unk = states_of(self._lookup_points(p), self.config) == UNKNOWN
             dist[unk] = 0.0
             grad[unk] = 0.0
             nearest[unk] = p[unk]
