@@ -117,13 +117,15 @@ def run_dive(args, config: NavConfig) -> dict:
     e_g = evaluate(frame_t, T_graph, frame_t, T_true)
     kf_t = np.array([s for _, s, _ in navigator.keyframes()])
     kf_T = np.stack([T for _, _, T in navigator.keyframes()])
-    out = Path(args.json).with_suffix("")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_tum(f"{out}_graph.tum", frame_t, T_graph)
-    write_tum(f"{out}_dr.tum", frame_t, T_dr)
-    write_tum(f"{out}_gt.tum", frame_t, T_true)
     covs = np.stack([navigator.keyframe_covariance(k) for k in range(len(kf_t))])
-    np.savez(f"{out}_keyframes.npz", stamps=kf_t, poses=kf_T, covariances=covs)
+    if args.outputs:
+        out = Path(args.outputs)
+        out.mkdir(parents=True, exist_ok=True)
+        write_tum(out / "graph.tum", frame_t, T_graph)
+        write_tum(out / "dead_reckoning.tum", frame_t, T_dr)
+        write_tum(out / "ground_truth.tum", frame_t, T_true)
+        write_tum(out / "keyframes.tum", kf_t, kf_T)
+        np.savez(out / "keyframes.npz", stamps=kf_t, poses=kf_T, covariances=covs)
     s = navigator.stats
     return {
         "ate_dr_m": e_dr.ate_rmse_m,
@@ -143,6 +145,9 @@ def run_dive(args, config: NavConfig) -> dict:
         "dvl_dropouts": int(s["dvl_dropouts"]),
         "dive_isam2_ms_median": float(s["isam2_ms_median"]),
         "navigator_s_per_dive_s": wall / traj.duration,
+        "keyframe_sigma_trans_max_m": float(
+            np.sqrt(covs[:, 3:, 3:].diagonal(axis1=1, axis2=2)).max()
+        ),
         "duration_s": float(traj.duration),
         "frames": len(frame_t),
     }
@@ -215,6 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
     ap.add_argument("--between", default="dead_reckoning")
     ap.add_argument("--no-icp", action="store_true")
+    ap.add_argument(
+        "--outputs",
+        default=None,
+        help="directory for TUM trajectories (graph, dead reckoning, ground truth, keyframes) "
+        "and keyframes.npz (stamps, poses, 6x6 [rot, trans] covariances)",
+    )
     ap.add_argument(
         "--clouds",
         choices=["truth", "fused"],

@@ -94,3 +94,16 @@ def test_navigator_closes_loops_on_sonar_clouds_and_beats_dead_reckoning():
     T_dr = dr_T[np.searchsorted(dr_t, ts)]
     e_dr, e_g = ate(T_dr, G)[0], ate(T_graph, G)[0]
     assert e_g < 0.5 * e_dr, (e_g, e_dr)
+
+
+def test_observable_part_keeps_the_prior_along_degenerate_directions():
+    from mapper.odometry.registration import Registration, observable_part
+
+    guess = _pose([0.0, 0.0, 0.1], [1.0, 0.0, 0.0])
+    icp = guess @ _pose([0.0, 0.0, 0.0], [0.05, 2.0, 0.0])  # 5 cm along x, 2 m slide along y
+    info = np.diag([1e4, 1e4, 1e4, 1e4, 1e-2, 1e4])  # y is unobservable
+    r = Registration(icp, 1.0, 0.01, 100, info)
+    T, info_kept, kept = observable_part(guess, r, max_sigma=0.3)
+    np.testing.assert_allclose(kept, [0, 0, 0, 0.05, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(invert(guess) @ T, _pose([0, 0, 0], [0.05, 0, 0]), atol=1e-9)
+    assert info_kept[4, 4] < 1e-3 and info_kept[3, 3] == pytest.approx(1e4)

@@ -58,6 +58,9 @@ class NavConfig:
     # cloud counts as this many independent points of this noise (see registration.register).
     icp_sigma_trans_m: float = 0.1
     icp_effective_points: float = 100.0
+    # ICP result directions with a standard deviation above this (rad / m) are degenerate:
+    # the factor keeps the prior there (registration.observable_part).
+    icp_degenerate_sigma: float = 0.3
     # Sequential ICP results that move the prior relative pose more than this are rejected.
     icp_max_correction_m: float = 0.5
     icp_max_correction_deg: float = 5.0

@@ -19,7 +19,7 @@ from mapper.odometry.config import NavConfig, NavError
 from mapper.odometry.dead_reckoning import DeadReckoner, NavWarning
 from mapper.odometry.graph import PoseGraph
 from mapper.odometry.keyframes import Keyframe, KeyframePolicy, relative_motion
-from mapper.odometry.registration import overlap, prepare_cloud, register
+from mapper.odometry.registration import observable_part, overlap, prepare_cloud, register
 from mapper.rig import Rig
 from mapper.transforms import invert
 
@@ -259,7 +259,8 @@ class Navigator:
                 sigma_m=c.icp_sigma_trans_m,
                 effective_points=c.icp_effective_points,
             )
-            d, a = relative_motion(guess, r.T_target_source)
+            T_meas, info, kept = observable_part(guess, r, c.icp_degenerate_sigma)
+            d, a = float(np.linalg.norm(kept[3:])), float(np.linalg.norm(kept[:3]))
             why = (
                 "fitness"
                 if r.fitness < c.icp_min_fitness
@@ -274,8 +275,8 @@ class Navigator:
                 key = f"icp_rejected_{why}"
                 self.stats[key] = self.stats.get(key, 0) + 1
                 continue
-            noise = gtsam.noiseModel.Gaussian.Information(r.information)
-            g.add_between(i, kf.id, r.T_target_source, _robust(noise, c))
+            noise = gtsam.noiseModel.Gaussian.Information(info)
+            g.add_between(i, kf.id, T_meas, _robust(noise, c))
             self.stats["icp_factors"] += 1
         if not c.loop_closures or kf.id <= c.loop_min_separation:
             return 0
@@ -321,8 +322,9 @@ class Navigator:
             if r.fitness < c.loop_min_fitness or r.inlier_rmse > c.icp_max_rmse_m:
                 self.stats["loop_rejected"] += 1
                 continue
-            noise = gtsam.noiseModel.Gaussian.Information(r.information)
-            g.add_between(int(i), kf.id, r.T_target_source, _robust(noise, c))
+            T_meas, info, _ = observable_part(guess, r, c.icp_degenerate_sigma)
+            noise = gtsam.noiseModel.Gaussian.Information(info)
+            g.add_between(int(i), kf.id, T_meas, _robust(noise, c))
             self.stats["loop_closures"] += 1
             self._last_loop_kf = kf.id
             added += 1

@@ -108,3 +108,25 @@ def register(
     Ad = gtsam.Pose3(T).AdjointMap()
     info = Ad.T @ info_left @ Ad
     return Registration(T, float(res.fitness), float(res.inlier_rmse), n, 0.5 * (info + info.T))
+
+
+def observable_part(
+    T_guess: np.ndarray, result: Registration, max_sigma: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keep an ICP result only along the directions it determines.
+
+    ``delta = Log(T_guess^-1 T_icp)`` is split on the eigenvectors of the information; along
+    eigen-directions whose standard deviation exceeds ``max_sigma`` (mixed rad / m units, as
+    GTSAM's tangent) ICP slid freely (a single piling: yaw about it plus a sideways slide), so
+    there the prior guess is kept and the information dropped (solution remapping in the
+    spirit of Zhang, Kaess & Singh, "On degeneracy of optimization-based state estimation
+    problems", ICRA 2016). Returns ``(T_measured, information, delta_kept)``.
+    """
+    w, U = np.linalg.eigh(result.information)
+    strong = w > 1.0 / max_sigma**2
+    Us = U[:, strong]
+    delta = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_guess) @ result.T_target_source))
+    kept = Us @ (Us.T @ delta)
+    T = T_guess @ gtsam.Pose3.Expmap(kept).matrix()
+    info = (Us * w[strong]) @ Us.T + 1e-6 * np.eye(6)
+    return T, 0.5 * (info + info.T), kept
