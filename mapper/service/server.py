@@ -257,13 +257,22 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return self._ack(0, self.submit_item("cloud", payload))
 
     # -- queries ---------------------------------------------------------------------------
+    def _pin(self, context: grpc.ServicerContext) -> MapView:
+        """The latest view, pinned until the call ends (the writer then may reuse its
+        replica buffer)."""
+        cm = self.store.reading()
+        view = cm.__enter__()
+        if not context.add_callback(lambda: cm.__exit__(None, None, None)):
+            cm.__exit__(None, None, None)  # the call already ended
+        return view
+
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
         return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
 
     @_guard
     def QueryOccupancy(self, request, context):
         pts = self._points(request.points, "points")
-        view = self.store.view
+        view = self._pin(context)
         if not len(pts):
             return pb.OccupancyResponse(map_version=view.version)
         states = view.map.occupancy(pts)
@@ -288,7 +297,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{md} m exceeds the server limit of {self.limits.max_distance_m} m",
                 RESOURCE_EXHAUSTED,
             )
-        view = self.store.view
+        view = self._pin(context)
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         dist, grad, nearest = view.map.distance(
@@ -304,7 +313,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def QueryGrid(self, request, context):
         lo, hi = convert.box_from_proto(request.box_min, request.box_max, "")
-        view = self.store.view
+        view = self._pin(context)
         res = float(view.map.config.resolution)
         n = np.floor(hi / res) - np.floor(lo / res) + 1  # voxels covering the box, per axis
         total = float(np.prod(n))
@@ -351,7 +360,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{max_range} m exceeds the server limit of {self.limits.max_ray_range_m} m",
                 RESOURCE_EXHAUSTED,
             )
-        view = self.store.view
+        view = self._pin(context)
         if not len(origins):
             return pb.RaycastResponse(map_version=view.version)
         hit, points, distance = view.map.raycast(origins, dirs / norms[:, None], max_range)
@@ -421,7 +430,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{chunk} bytes exceeds the limit of {self.limits.max_chunk_bytes}",
                 RESOURCE_EXHAUSTED,
             )
-        view = self.store.view
+        view = self._pin(context)
         with tempfile.TemporaryDirectory(prefix="mapper-export-") as tmp:
             path = Path(tmp) / "export.ply"
             if fmt == pb.EXPORT_FORMAT_MESH_PLY:
@@ -484,21 +493,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             )
         try:
             since = int(request.since_version)
-            view = self.store.view
-            epoch = view.epoch
+            epoch = self.store.view.epoch
             first = True
             while context.is_active():
                 if not first:
-                    view = self.store.wait_for_change(since, epoch, timeout=1.0)
+                    latest = self.store.wait_for_change(since, epoch, timeout=1.0)
                     if not context.is_active() or self.store.stopping:
                         return
-                if view.version == since and view.epoch == epoch and not first:
-                    continue
-                full = view.epoch != epoch or view.version < since
-                update = self._delta(view, 0 if full else since, full)
+                    if latest.version == since and latest.epoch == epoch:
+                        continue
+                with self.store.reading() as view:  # pinned only while the delta is built
+                    full = view.epoch != epoch or view.version < since
+                    update = self._delta(view, 0 if full else since, full)
+                    epoch, since = view.epoch, view.version
                 first = False
-                epoch = view.epoch
-                since = view.version
                 if update is not None:
                     yield update
                 time.sleep(interval)

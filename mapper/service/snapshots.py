@@ -28,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ class MapView:
     keyframes: int
     last_update_stamp: float
     stats: dict = field(default_factory=dict)  # the snapshot's ``stats()``
+    buffer: Any = None  # the replica buffer this view reads (see MapStore.reading)
     published_at: float = field(default_factory=time.monotonic)
 
 
@@ -76,6 +78,38 @@ def _write_meta(path: Path, meta: dict) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, p)
+
+
+def map_changes(m: Any, since: int, generation: int = 0) -> dict:
+    """The voxel blocks of map ``m`` changed after version ``since`` with the map's version
+    fields: what a replica needs to catch up. (Uses the block arrays of ``mapper.voxel``'s
+    store, as ``OccupancyMap.snapshot`` and the map file do.)"""
+    store = m._store
+    buf, keys = store.active()
+    stamps = store.stamps_view()[buf, 0]
+    changed = stamps > since
+    return {
+        "generation": int(generation),
+        "version": int(m.version),
+        "reset_version": int(m._reset_version),
+        "frames": len(m.frame_ids()),
+        "keys": keys[changed].copy(),
+        "counts": store.counts_view()[buf[changed]].copy(),
+        "stamps": stamps[changed].copy(),
+        "dropped": int(m._dropped),
+        "config": m.config,
+    }
+
+
+class _Buffer:
+    """One replica voxel store; mutated only by the writer while no reader holds it."""
+
+    def __init__(self) -> None:
+        self.store = None
+        self.version = -1
+        self.reset_version = -1
+        self.generation = -1
+        self.readers = 0
 
 
 _STOP = object()
@@ -108,6 +142,9 @@ class MapStore:
         self.warm_distance = True
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
+        self._readers = threading.Condition()
+        self._buffers = [_Buffer(), _Buffer()]
+        self._current = 1
         self._saved_version: tuple[int, int] | None = None
         self._stopping = threading.Event()
         self._view = self._make_view()
@@ -125,6 +162,23 @@ class MapStore:
     def view(self) -> MapView:
         """The latest published view (consistent; safe from any thread)."""
         return self._view
+
+    @contextmanager
+    def reading(self):
+        """``with store.reading() as view``: the latest view, pinned (its replica buffer is
+        not reused by the writer until every reader of it has left)."""
+        with self._readers:
+            view = self._view
+            if view.buffer is not None:
+                view.buffer.readers += 1
+        try:
+            yield view
+        finally:
+            if view.buffer is not None:
+                with self._readers:
+                    view.buffer.readers -= 1
+                    if view.buffer.readers == 0:
+                        self._readers.notify_all()
 
     @property
     def pending(self) -> int:
@@ -215,21 +269,57 @@ class MapStore:
             if item is _STOP:
                 return
 
-    def _make_view(self) -> MapView:
+    def _changes(self, since: int) -> dict:
         p = self._pipeline
-        if hasattr(p, "replica"):
-            snap = p.replica()
-            frames = int(p.frames_integrated)
-        else:
-            live = p.map
-            if int(live.stats().get("blocks", 1)) == 0:
-                # an empty map: a fresh empty map answers every query the same way (and
-                # Open3D cannot clone an empty hash map)
-                snap = type(live)(live.config)
-                snap._version = live.version
-            else:
-                snap = live.snapshot()
-            frames = len(live.frame_ids())
+        if hasattr(p, "changes"):  # a PipelineWorker
+            return p.changes(since)
+        return map_changes(p.map, since, self._epoch)
+
+    def _next_buffer(self) -> _Buffer:
+        """The buffer not published last, once its readers have left (a reader pinned for
+        over a second gets the old store to itself and the writer starts a fresh one)."""
+        i = 1 - self._current
+        with self._readers:
+            if not self._readers.wait_for(lambda: self._buffers[i].readers == 0, timeout=1.0):
+                self._buffers[i] = _Buffer()
+        self._current = i
+        return self._buffers[i]
+
+    def _make_view(self) -> MapView:
+        """Bring the next replica buffer up to the live map and wrap it as a read-only map.
+
+        Two buffers alternate: while readers use the published one, the writer applies to
+        the other only the blocks changed since that buffer's version (O(change), no copy of
+        the whole map: an Open3D hash-map clone holds the GIL for ~90 ms at 16 MB)."""
+        from mapper.voxel import OccupancyMap
+        from mapper.voxel.store import VoxelStore
+
+        b = self._next_buffer()
+        ch = self._changes(max(b.version, 0))
+        if (
+            b.store is None
+            or ch["generation"] != b.generation
+            or ch["reset_version"] != b.reset_version
+            or ch["version"] < b.version
+        ):
+            if b.version > 0:
+                ch = self._changes(0)
+            b.store = VoxelStore(capacity=max(4096, 2 * len(ch["keys"])))
+        if len(ch["keys"]):
+            buf = b.store.ensure(ch["keys"])
+            b.store.counts_view()[buf] = ch["counts"]
+            b.store.stamps_view()[buf, 0] = ch["stamps"]
+        b.version, b.reset_version, b.generation = (
+            ch["version"],
+            ch["reset_version"],
+            ch["generation"],
+        )
+        snap = OccupancyMap(ch["config"])
+        snap._store = b.store
+        snap._version = ch["version"]
+        snap._reset_version = ch["reset_version"]
+        snap._dropped = ch["dropped"]
+        frames = int(ch["frames"])
         # Build the snapshot's lazy caches (voxel states, the distance index) here, on the
         # writer thread, so that no reader pays for them on its first query.
         stats = dict(snap.stats())
@@ -249,12 +339,14 @@ class MapStore:
             keyframes=max(self._keyframes, len(self._keyframe_ids)),
             last_update_stamp=self._last_stamp,
             stats=stats,
+            buffer=b,
         )
 
     def _publish(self) -> None:
         view = self._make_view()
-        with self._changed:
+        with self._readers:
             self._view = view
+        with self._changed:
             self._changed.notify_all()
 
     # called on the writer thread by the server's jobs
@@ -277,13 +369,13 @@ class MapStore:
     # -- persistence -----------------------------------------------------------------------
     def _save_job(self, path: Path):
         def job(p):
-            p.map.save(path)
-            frames = int(p.frames_integrated) if hasattr(p, "replica") else len(p.map.frame_ids())
+            saved = p.map.save(path)  # a PipelineWorker returns the version it saved
+            frames = int(p.frames_integrated) if hasattr(p, "changes") else len(p.map.frame_ids())
             meta = {
                 "frames_integrated": frames,
                 "keyframes": max(self._keyframes, len(self._keyframe_ids)),
                 "last_update_stamp": self._last_stamp,
-                "version": int(p.map.version),
+                "version": int(saved) if isinstance(saved, int) else int(p.map.version),
                 "saved_at_unix": time.time(),
             }
             _write_meta(path, meta)

@@ -1,21 +1,14 @@
-"""The pipeline in a worker process, and the query replica it ships deltas to.
+"""The pipeline in a worker process.
 
 With two cores and the GIL, running fusion + pose graph + map integration in the serving
 process makes every planner query wait behind them. :class:`PipelineWorker` runs the one
 :class:`~mapper.pipeline.DivePipeline` (the single writer, with the authoritative map) in a
-spawned child process. After each batch of writes the serving process asks for the voxel
-blocks changed since the version it holds and applies them to its mirror of the voxel store;
-readers get an immutable clone of that mirror (:meth:`PipelineWorker.replica`). Only changed
-8^3 blocks cross the pipe, so a publish costs O(change), not O(map).
-
-The replica answers every query (occupancy, probability, distance, grid, raycast, changes,
-export, stats); saving goes to the worker, whose map also holds the frames needed to re-place
-them after a resume.
-
-The replica is assembled from :mod:`mapper.voxel` internals (``VoxelStore`` block arrays and
-the map's version fields), the same ones ``OccupancyMap.snapshot`` and the map file use; the
-voxel package should grow a public ``export_changes(since)`` / ``apply_changes`` pair so that
-this module can drop them.
+spawned child process at a lower CPU priority. After each batch of writes the serving
+process asks it for the voxel blocks changed since the version its replica holds
+(:meth:`PipelineWorker.changes`) and applies them to the replica buffers of
+:class:`~mapper.service.snapshots.MapStore`; only changed 8^3 blocks cross the pipe, so a
+publish costs O(change), not O(map). Saving goes to the worker, whose map also holds the
+frames needed to re-place them after a resume.
 """
 
 from __future__ import annotations
@@ -48,23 +41,6 @@ class RemoteFailure(MapperError):
 
 
 # ------------------------------------------------------------------------------ child side
-def _changes(m, since: int) -> dict:
-    store = m._store
-    buf, keys = store.active()
-    stamps = store.stamps_view()[buf, 0]
-    changed = stamps > since
-    return {
-        "version": int(m.version),
-        "reset_version": int(m._reset_version),
-        "frames": len(m.frame_ids()),
-        "keys": keys[changed].copy(),
-        "counts": store.counts_view()[buf[changed]].copy(),
-        "stamps": stamps[changed].copy(),
-        "dropped": int(m._dropped),
-        "config": m.config,
-    }
-
-
 def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> None:
     import os
     import warnings
@@ -81,7 +57,13 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> Non
 
     warnings.simplefilter("ignore")  # navigation warnings would flood the server's log
 
+    from mapper.service.snapshots import map_changes
+
+    generation = 0
+
     def make(path):
+        nonlocal generation
+        generation += 1
         m = OccupancyMap.load(path) if path else None
         return DivePipeline(rig, pipeline_config, occupancy_map=m)
 
@@ -113,7 +95,7 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> Non
             elif op == "reset":
                 value = p.map.reset()
             elif op == "changes":
-                value = _changes(p.map, *args)
+                value = map_changes(p.map, args[0], generation)
             elif op == "save":
                 p.map.save(*args)
                 value = int(p.map.version)
@@ -146,10 +128,6 @@ class _RemoteMap:
     def save(self, path):
         return self._w.call("save", str(path))
 
-    @property
-    def version(self) -> int:
-        return self._w.version
-
 
 class PipelineWorker:
     """A DivePipeline in a child process; call only from the MapStore writer thread."""
@@ -172,15 +150,9 @@ class PipelineWorker:
         self._proc.start()
         child.close()
         self._lock = threading.Lock()
-        self._mirror = None
-        self._mirror_reset = -1
-        self.version = 0
         self.frames = 0
-        self._config = None
-        self._dropped = 0
         self._recv_ready()
         self.map = _RemoteMap(self)
-        self.sync()
 
     def _recv_ready(self) -> None:
         if not self._conn.poll(300):
@@ -215,51 +187,18 @@ class PipelineWorker:
     def add_nav(self, sample):
         return self.call("add_nav", sample)
 
+    def changes(self, since: int) -> dict:
+        """Blocks changed after ``since`` in the worker's map (see ``map_changes``)."""
+        ch = self.call("changes", int(since))
+        self.frames = int(ch["frames"])
+        return ch
+
     @property
     def frames_integrated(self) -> int:
         return self.frames
 
     def load(self, path: str | Path) -> None:
         self.call("load", str(path))
-        self._mirror = None  # the next sync is a full one
-        self.sync()
-
-    def sync(self) -> None:
-        """Pull the blocks changed since the mirror's version into the mirror."""
-        from mapper.voxel.store import VoxelStore
-
-        since = self.version if self._mirror is not None else 0
-        ch = self.call("changes", since)
-        full = self._mirror is None or ch["reset_version"] != self._mirror_reset
-        if full and since:
-            ch = self.call("changes", 0)
-        if full:
-            self._mirror = VoxelStore(capacity=max(4096, 2 * len(ch["keys"])))
-            self._mirror_reset = ch["reset_version"]
-        if len(ch["keys"]):
-            buf = self._mirror.ensure(ch["keys"])
-            self._mirror.counts_view()[buf] = ch["counts"]
-            self._mirror.stamps_view()[buf, 0] = ch["stamps"]
-        self.version = ch["version"]
-        self.frames = ch["frames"]
-        self._config = ch["config"]
-        self._dropped = ch["dropped"]
-
-    def replica(self):
-        """An immutable OccupancyMap over a clone of the mirror, for readers."""
-        from mapper.voxel import OccupancyMap
-        from mapper.voxel.store import VoxelStore
-
-        self.sync()
-        m = OccupancyMap(self._config)
-        if self._mirror.n_blocks():
-            m._store = self._mirror.clone()
-        else:
-            m._store = VoxelStore()
-        m._version = self.version
-        m._reset_version = self._mirror_reset
-        m._dropped = self._dropped
-        return m
 
     def close(self, timeout: float = 30.0) -> None:
         if self._proc.is_alive():
