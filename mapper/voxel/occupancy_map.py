@@ -114,6 +114,10 @@ class OccupancyMap:
         self._cache[name] = (self._version, value)
         return value
 
+    def _check_range(self, points: np.ndarray, name: str) -> None:
+        if len(points) and max(-points.min(), points.max()) >= _KEY_LIMIT * self.config.resolution:
+            self._keys(points, name)
+
     def _keys(self, points: np.ndarray, name: str = "points") -> np.ndarray:
         q = points / self.config.resolution
         if len(q) and np.abs(q).max() >= _KEY_LIMIT:
@@ -151,7 +155,7 @@ class OccupancyMap:
         for i, f in enumerate(fans):
             if not isinstance(f, SonarFan):
                 raise MapError(f"fans[{i}]: expected a SonarFan, got {type(f).__name__}")
-        self._keys(pts @ T[:3, :3].T + T[:3, 3], "points_body")  # range check first
+        self._check_range(pts @ T[:3, :3].T + T[:3, 3], "points_body")  # before mutating
         if frame_id in self._frames:
             self._remove(self._frames.pop(frame_id))
         rec = FrameRecord(frame_id, T, np.array(pts, dtype=np.float64, order="C"), fans)
@@ -231,8 +235,8 @@ class OccupancyMap:
         rng = self.config.max_range if max_range is None else float(max_range)
         if not (np.isfinite(rng) and rng > 0):
             raise MapError(f"max_range: must be a positive number of metres, got {max_range}")
-        self._keys(pts, "points_map")
-        self._keys(origin[None], "origin_map")
+        self._check_range(pts, "points_map")
+        self._check_range(origin[None], "origin_map")
         bkeys, hm, fm, n_far = scan_blocks(pts, origin, self.config.resolution, rng)
         self._bump()
         self._apply(bkeys, hm, fm, +1)
