@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import itertools
 import math
 import time
 from collections.abc import Iterator
@@ -76,9 +77,14 @@ def write_dive(
     from mapper.logs.writer import DiveLogWriter
 
     t0 = time.perf_counter()
+    events = dive_events(dive, progress, timings, workers)
+    # Take the first event before the writer exists: with workers > 1 this forks the
+    # rendering processes while this process has no writer thread or open bag yet.
+    first = next(events, None)
+    stream = itertools.chain([] if first is None else [first], events)
     with DiveLogWriter(path, dive.rig, overwrite=overwrite) as w:
         w.write_scene(scene_record(dive))
-        for _, kind, item in dive_events(dive, progress, timings, workers):
+        for _, kind, item in stream:
             if kind == _H:
                 w.write_ping(item[1], "horizontal", ping_id=item[0])
             elif kind == _V:
