@@ -35,7 +35,7 @@ def main() -> int:
     if not bag.exists():
         print(f"simulating {args.duration:.0f} s {args.scene} dive into {bag} ...", flush=True)
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
-        write_dive(dive, bag, overwrite=True, progress=True)
+        write_dive(dive, bag, overwrite=True, progress=True, workers=2)
     with tempfile.TemporaryDirectory() as tmp:
         result = reconstruct(bag, tmp, progress=True, write_frame_clouds=True)
     payload = {

@@ -30,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
     from pathlib import Path
 
     from mapper.commands.reconstruct import print_summary
@@ -47,7 +48,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"simulating a {args.duration:g} s {args.scene} dive -> {bag}")
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
         partial = bag.with_suffix(".partial.bag")
-        write_dive(dive, partial, overwrite=True, progress=not args.quiet)
+        write_dive(
+            dive,
+            partial,
+            overwrite=True,
+            progress=not args.quiet,
+            workers=min(2, os.cpu_count() or 1),
+        )
         partial.replace(bag)  # a half-written log is never mistaken for a finished one
     else:
         print(f"using the simulated dive {bag}")
