@@ -97,8 +97,9 @@ def run_dive(args, config: NavConfig) -> dict:
         c0 = time.perf_counter()
         cloud = None
         if config.icp and fusion is not None:
-            # only keyframes use clouds: render and fuse just those (rendering is slow)
-            if navigator.is_keyframe_due(float(t)):
+            # rendering is slow: fuse keyframes and every fused_stride-th frame (the
+            # Navigator merges the frames of the last icp_submap_s into a keyframe's cloud)
+            if k % args.fused_stride == 0 or navigator.is_keyframe_due(float(t)):
                 cloud = fusion.process(dive.frame(k).pair).points
         elif config.icp:
             cloud = overlap_cloud(scene, T_true[k], rig, rng)
@@ -220,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
     ap.add_argument("--between", default="dead_reckoning")
     ap.add_argument("--no-icp", action="store_true")
+    ap.add_argument("--fused-stride", type=int, default=3, help="--clouds fused: frame stride")
     ap.add_argument(
         "--outputs",
         default=None,

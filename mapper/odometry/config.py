@@ -48,6 +48,9 @@ class NavConfig:
     icp: bool = True
     icp_method: str = "point_to_plane"
     icp_voxel_m: float = 0.1
+    # A keyframe's cloud for ICP: the frames of the last icp_submap_s seconds merged by dead
+    # reckoning (0 = the keyframe's own frame only).
+    icp_submap_s: float = 3.0
     icp_max_correspondence_m: float = 0.5
     icp_max_iterations: int = 40
     icp_min_points: int = 50

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections import deque
 from dataclasses import dataclass
 
 import gtsam
@@ -74,6 +75,7 @@ class Navigator:
         self._reported = np.zeros((0, 4, 4))
         self._last_frame = -math.inf
         self._last_loop_kf = -(10**9)
+        self._recent: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._warned: set[str] = set()
         self._imu_mode = config.between == "imu_preintegration"
         self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
@@ -147,10 +149,14 @@ class Navigator:
         self.stats["frames"] += 1
         T_dr = self.dr.pose_at(stamp)
         self.dr.record(stamp)
+        if cloud_body is not None and len(cloud_body) and self.config.icp:
+            self._recent.append((stamp, T_dr, np.asarray(cloud_body, dtype=np.float64)))
+        while self._recent and self._recent[0][0] < stamp - self.config.icp_submap_s:
+            self._recent.popleft()
         last = self._kfs[-1] if self._kfs else None
         is_kf = self.policy.is_keyframe(last, stamp, T_dr)
         if is_kf:
-            self._new_keyframe(stamp, T_dr, cloud_body)
+            self._new_keyframe(stamp, T_dr, self._submap(T_dr, cloud_body))
         kf = self._kfs[-1]
         T_kf_frame = invert(kf.T_dr) @ T_dr
         return FramePlacement(
@@ -168,6 +174,19 @@ class Navigator:
             return False
         last = self._kfs[-1] if self._kfs else None
         return self.policy.is_keyframe(last, float(stamp), self.dr.pose_at(float(stamp)))
+
+    def _submap(self, T_dr: np.ndarray, cloud: np.ndarray | None) -> np.ndarray | None:
+        """The clouds of the last ``icp_submap_s`` seconds in this frame's body frame, placed
+        by dead reckoning (cm-accurate over seconds): sparse fused clouds become a submap
+        that ICP can register."""
+        if self.config.icp_submap_s <= 0 or not self._recent:
+            return cloud
+        T_inv = invert(T_dr)
+        parts = []
+        for _, T_j, pts in self._recent:
+            T = T_inv @ T_j
+            parts.append(pts @ T[:3, :3].T + T[:3, 3])
+        return np.concatenate(parts)
 
     # ------------------------------------------------------------------ keyframes
     def _dr_noise(self, dt: float, dist: float) -> gtsam.noiseModel.Base:
