@@ -5,7 +5,8 @@ A sensor moves along a lawnmower leg 1.5 m above the seabed and casts a fan of r
 frame; the hits (and misses beyond ``max_range``) are the frames, inserted into our map and
 into an OctoMap ``OcTree`` with the same resolution and max range.
 
-Measured (medians over frames/batches):
+Measured (medians over frames/batches; the machine is shared, so wall-clock rates move
+with its load, which is recorded; CPU-time variants are given beside them):
   insert_points_per_s, octomap_points_per_s, ratio_vs_octomap,
   jaccard_vs_octomap (occupied voxel sets), bytes_per_voxel, octomap_bytes_per_voxel,
   carve_ms_median_10cm / _5cm (one horizontal + vertical sonar fan pair, 512 beams,
@@ -125,8 +126,11 @@ def bench_insert(scene, res: float, max_range: float, n_frames: int, quick: bool
         "octomap_ms_median": 1e3 * float(np.median(t_oct)),
         "insert_points_per_s": n_pts / float(np.median(t_ours)),
         "octomap_points_per_s": n_pts / float(np.median(t_oct)),
-        "ratio_vs_octomap": float(np.median(t_oct)) / float(np.median(t_ours)),
-        "ratio_vs_octomap_cpu_time": float(np.median(c_oct)) / float(np.median(c_ours)),
+        # paired per frame (the two inserts of a frame run back to back, so they see the
+        # same machine load), then the median over frames
+        "ratio_vs_octomap": float(np.median(np.array(t_oct) / np.array(t_ours))),
+        "ratio_of_median_times": float(np.median(t_oct)) / float(np.median(t_ours)),
+        "ratio_vs_octomap_cpu_time": float(np.median(np.array(c_oct) / np.array(c_ours))),
         "jaccard_vs_octomap": len(a & b) / max(len(a | b), 1),
         "occupied_voxels": len(a),
         "octomap_occupied_voxels": len(b),

@@ -17,6 +17,7 @@ import numpy as np
 
 from mapper.voxel.carving import carve_fan
 from mapper.voxel.config import SonarFan
+from mapper.voxel.raycast_insert import _pool
 from mapper.voxel.store import BlockMasks, keys_to_blocks, union_blocks
 
 
@@ -44,7 +45,11 @@ def frame_contribution(
     pts = points_body @ T_map_body[:3, :3].T + T_map_body[:3, 3]
     hit_keys = np.floor(pts / resolution).astype(np.int32)
     hk, (hm,) = keys_to_blocks(hit_keys)
-    carved = [carve_fan(f, T_map_body, resolution, margin) for f in fans]
+    pool = _pool() if len(fans) > 1 else None
+    if pool is not None:  # NumPy releases the GIL in the carving kernels
+        carved = list(pool.map(lambda f: carve_fan(f, T_map_body, resolution, margin), fans))
+    else:
+        carved = [carve_fan(f, T_map_body, resolution, margin) for f in fans]
     bkeys, masks = union_blocks(BlockMasks(hk, hm), *carved)
     hit = masks[0]
     free = np.zeros_like(hit)

@@ -14,6 +14,9 @@ bound memory.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
@@ -65,6 +68,20 @@ def traverse(
         keys.append(k)
         ts.append(t)
     return np.concatenate(rays), np.concatenate(keys), np.concatenate(ts)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor | None:
+    """A process-wide pool of min(2, cores) threads (None on one core)."""
+    global _POOL
+    n = min(2, os.cpu_count() or 1)
+    if n < 2:
+        return None
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(n, thread_name_prefix="voxel-rays")
+    return _POOL
 
 
 def _mark_axis(
@@ -157,8 +174,8 @@ def scan_blocks(
         free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
-    groups = [np.flatnonzero(~far), np.flatnonzero(far)]
-    for gi, rows in enumerate(groups):
+    tiles = []
+    for gi, rows in enumerate((np.flatnonzero(~far), np.flatnonzero(far))):
         if len(rows) == 0:
             continue
         Dg, k1g = D[rows], k1r[rows]
@@ -171,17 +188,19 @@ def scan_blocks(
             sel = sel[np.argsort(n[sel], kind="stable")]
             for c0 in range(0, len(sel), _RAYS_PER_TILE):
                 part = sel[c0 : c0 + _RAYS_PER_TILE]
-                _mark_axis(
-                    free,
-                    strides,
-                    a,
-                    k0r,
-                    Orel,
-                    Dg[part],
-                    n[part],
-                    end_flat[part] if gi == 1 else None,
-                    start_flat,
-                )
+                tiles.append((a, Dg[part], n[part], end_flat[part] if gi == 1 else None))
+
+    def run(tile) -> None:
+        a, Dt, nt, ef = tile
+        _mark_axis(free, strides, a, k0r, Orel, Dt, nt, ef, start_flat)
+
+    # NumPy releases the GIL inside these kernels, so tiles run on a small thread pool.
+    # Concurrent writes only ever store True into the shared scratch: order is irrelevant.
+    if len(tiles) > 1 and _pool() is not None:
+        list(_pool().map(run, tiles))
+    else:
+        for tile in tiles:
+            run(tile)
     hit = np.zeros(n_box, bool)
     hit[k1r[~far] @ strides] = True
     free &= ~hit
