@@ -191,7 +191,7 @@ def test_fuzz_watch(stub):
     @given(message_strategy(pb.WatchRequest.DESCRIPTOR))
     def run(request):
         try:
-            stream = stub.WatchUpdates(request, timeout=0.5)
+            stream = stub.WatchUpdates(request, timeout=0.2)
             for _ in stream:
                 pass
         except grpc.RpcError as e:
