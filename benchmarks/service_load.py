@@ -11,6 +11,11 @@ Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60),
   QueryDistance calls at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
   ask for), measuring each call's latency.
 
+A planners-only phase of ``--baseline-seconds`` (10) comes first and gives
+``baseline_query_p50_ms`` / ``baseline_query_p99_ms``: the latency floor of the machine at that
+moment (the machine is shared; its 1-minute load average is recorded too). ``query_p50_ms`` /
+``query_p99_ms`` cover only the calls made while the ingest stream ran.
+
 Then, with ingest finished, ``--batch-seconds`` (5) of back-to-back batch QueryDistance calls of
 ``--batch`` (10 000) points gives ``batch_points_per_s``. The JSON holds ``errors``,
 ``frames_ingested`` (frames the server acknowledged as integrated), ``frames_in_map`` (the
@@ -154,7 +159,7 @@ def planner(target: str, hz: float, stop: threading.Event, errors: Counter, lat:
             t0 = time.perf_counter()
             try:
                 c.distance(p, max_distance=2.0)
-                lat.append((time.perf_counter() - t0) * 1e3)
+                lat.append((time.monotonic(), (time.perf_counter() - t0) * 1e3))
             except MapperRpcError as e:
                 errors.error(f"planner: {e}")
 
@@ -168,8 +173,13 @@ def planner_process(target, hz, n_threads, seed, duration_event_timeout, conn):
         threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i))
         for i in range(n_threads)
     ]
+    from mapper.client import MapperClient
+
+    with MapperClient(target, timeout=60) as c:  # imports and channel warm before timing
+        c.distance(np.zeros((1, 3)), max_distance=1.0)
     for t in threads:
         t.start()
+    conn.send("ready")
     conn.recv()  # the parent says stop
     stop.set()
     for t in threads:
@@ -212,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--procs", type=int, default=4, help="planner processes (clients split)")
     ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
     ap.add_argument("--batch-seconds", type=float, default=5.0)
+    ap.add_argument(
+        "--baseline-seconds", type=float, default=10.0, help="planners-only phase first (s)"
+    )
     ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
     ap.add_argument("--serve-arg", action="append", default=[], help="extra mapper serve args")
     args = ap.parse_args(argv)
@@ -266,15 +279,23 @@ def main(argv: list[str] | None = None) -> int:
         ing = threading.Thread(
             target=ingest, args=(target, items, threading.Event(), errors, ing_out), daemon=True
         )
-        t_start = time.monotonic()
+        load_start = os.getloadavg()[0]
         for t in planners:
             t.start()
+        for parent, _ in pipes:
+            if not parent.poll(180) or parent.recv() != "ready":
+                raise SystemExit("a planner process did not start")
+        # planners alone first: the latency floor of this machine right now
+        time.sleep(args.baseline_seconds)
+        t_start = time.monotonic()
         if args.rate > 0:
             ing.start()
             ing.join(args.duration * 3 + 60)  # bounded: pacing makes it ~duration
         else:  # planners only: the latency floor of this machine
             time.sleep(args.duration)
         t_ingest = time.monotonic() - t_start
+        t_end = time.monotonic()
+        load_end = os.getloadavg()[0]
         stop.set()
         for parent, _ in pipes:
             parent.send("stop")
@@ -293,7 +314,11 @@ def main(argv: list[str] | None = None) -> int:
         with MapperClient(target, timeout=30) as c:
             stats = c.stats()
         rate, calls = batch_rate(target, args.batch, args.batch_seconds, errors)
-        lat_a = np.array(lat) if lat else np.array([np.nan])
+        stamps = np.array([t for t, _ in lat]) if lat else np.zeros(0)
+        lat_all = np.array([v for _, v in lat]) if lat else np.zeros(0)
+        during = (stamps >= t_start) & (stamps <= t_end)
+        lat_a = lat_all[during] if during.any() else np.array([np.nan])
+        lat_b = lat_all[stamps < t_start] if (stamps < t_start).any() else np.array([np.nan])
         lags = np.array(ing_out.get("ack_lag_ms", [np.nan])) * 1e3
         result = {
             "errors": errors.errors,
@@ -303,7 +328,12 @@ def main(argv: list[str] | None = None) -> int:
             "query_p99_ms": float(np.percentile(lat_a, 99)),
             "batch_points_per_s": float(rate),
             "frames_sent": n_pairs,
-            "queries": len(lat),
+            "queries": int(during.sum()),
+            "baseline_query_p50_ms": float(np.percentile(lat_b, 50)),
+            "baseline_query_p99_ms": float(np.percentile(lat_b, 99)),
+            "baseline_queries": int((stamps < t_start).sum()),
+            "load_avg_1min_start": load_start,
+            "load_avg_1min_end": load_end,
             "query_max_ms": float(lat_a.max()),
             "ingest_wall_s": t_ingest,
             "ack_lag_p50_ms": float(np.nanpercentile(lags, 50)),
@@ -341,6 +371,10 @@ def main(argv: list[str] | None = None) -> int:
         "query_p99_ms",
         "batch_points_per_s",
         "queries",
+        "baseline_query_p50_ms",
+        "baseline_query_p99_ms",
+        "load_avg_1min_start",
+        "load_avg_1min_end",
         "ack_lag_p50_ms",
         "ack_lag_p99_ms",
     ):
