@@ -375,20 +375,22 @@ def first_detections(
     """
     n_r, n_b = x.shape
     out = np.full(n_b, -1, np.intp)
-    cand = x > gate
-    if n_r == 0 or not cand.any():
+    if n_r == 0:
         return out
-    # Candidates column by column, nearest first.
-    cols, rows = np.nonzero(cand.T)
-    start = np.searchsorted(cols, np.arange(n_b))
-    stop = np.searchsorted(cols, np.arange(n_b), side="right")
-    ptr = start.copy()
-    active = np.flatnonzero(ptr < stop)
-    while active.size:
-        k = ptr[active]
-        ok = cfar_test_pixels(x, rows[k], cols[k], detector, train, guard, pfa, exact)
-        out[active[ok]] = rows[k[ok]]
-        ptr[active] += 1
-        active = active[~ok]
-        active = active[ptr[active] < stop[active]]
+    cand = x > gate
+    cols = np.flatnonzero(cand.any(axis=0))
+    for _ in range(3):  # most beams end at their first or second candidate
+        if not cols.size:
+            return out
+        rows = cand[:, cols].argmax(axis=0)  # each remaining beam's nearest untested one
+        ok = cfar_test_pixels(x, rows, cols, detector, train, guard, pfa, exact)
+        out[cols[ok]] = rows[ok]
+        cols, rows = cols[~ok], rows[~ok]
+        cand[rows, cols] = False
+        cols = cols[cand[:, cols].any(axis=0)]
+    if cols.size:  # the stubborn rest: the dense detector on those beams only
+        sub = x[:, cols]
+        det = (sub > cfar_threshold(sub, detector, train, guard, pfa, "1d", exact)) & cand[:, cols]
+        hit = det.any(axis=0)
+        out[cols[hit]] = det.argmax(axis=0)[hit]
     return out

@@ -91,36 +91,36 @@ def candidate_edges(
     fail the threshold on range alone.
     """
     hs, vs, cs = [], [], []
-    for hi, vi in groups:
-        if hi.size == 0 or vi.size == 0:
-            continue
-        if mode == "fast" and sampling == "group":
-            pick = vi[rng.integers(0, vi.size, size=(hi.size, k))] if vi.size > k else None
-            if pick is not None:
-                c = np.linalg.norm(D_h[hi][:, None, :] - D_v[pick], axis=2)
-                a, b = np.nonzero(c < threshold)
-                hs.append(hi[a])
-                vs.append(pick[a, b])
-                cs.append(c[a, b])
+    groups = [(hi, vi) for hi, vi in groups if hi.size and vi.size]
+    if mode == "fast" and sampling == "group":
+        rest = []
+        for hi, vi in groups:
+            if vi.size <= k:  # a group no larger than k is tested whole, below
+                rest.append((hi, vi))
                 continue
-        order = np.argsort(D_v[vi, 0], kind="stable")
-        v_sorted = vi[order]
-        r_v = D_v[v_sorted, 0]
-        r_h = D_h[hi, 0]
-        lo = np.searchsorted(r_v, r_h - threshold, side="left")
-        n = np.searchsorted(r_v, r_h + threshold, side="right") - lo
+            pick = vi[rng.integers(0, vi.size, size=(hi.size, k))]
+            c = np.linalg.norm(D_h[hi][:, None, :] - D_v[pick], axis=2)
+            a, b = np.nonzero(c < threshold)
+            hs.append(hi[a])
+            vs.append(pick[a, b])
+            cs.append(c[a, b])
+        groups, mode = rest, "brute"
+    if groups:
+        DhT, DvT = np.ascontiguousarray(D_h.T), np.ascontiguousarray(D_v.T)
+        t2 = threshold * threshold
+        h_all, v_all, key_h, key_v = _group_keys(D_h, D_v, groups, threshold)
+        order = np.argsort(key_v, kind="stable")
+        v_sorted, key_sorted = v_all[order], key_v[order]
+        lo = np.searchsorted(key_sorted, key_h - threshold, side="left")
+        n = np.searchsorted(key_sorted, key_h + threshold, side="right") - lo
         take = n if mode == "brute" else np.minimum(n, k)
-        if mode == "fast" and sampling == "group":
-            take = n  # the group is no larger than k: test it whole
         total = int(take.sum())
-        if total == 0:
-            continue
         # Blocks of horizontal features so that no block holds more than _CHUNK pairs.
         ends = np.cumsum(take)
-        cuts = np.searchsorted(ends, np.arange(_CHUNK, total, _CHUNK), side="left") + 1
-        for s, e in zip(np.r_[0, cuts], np.r_[cuts, hi.size], strict=True):
+        cuts = np.searchsorted(ends, np.arange(_CHUNK, max(total, 1), _CHUNK), side="left") + 1
+        for s, e in zip(np.r_[0, cuts], np.r_[cuts, h_all.size], strict=True):
             tk = take[s:e]
-            if tk.sum() == 0:
+            if total == 0 or tk.sum() == 0:
                 continue
             rep = np.repeat(np.arange(s, e), tk)
             start = np.cumsum(tk) - tk
@@ -129,16 +129,39 @@ def candidate_edges(
                 rnd = n[rep] > k
                 off = np.where(rnd, rng.integers(0, np.maximum(n[rep], 1)), off)
             vv = v_sorted[lo[rep] + off]
-            hh = hi[rep]
-            c = np.sqrt(((D_h[hh] - D_v[vv]) ** 2).sum(axis=1))
-            ok = c < threshold
+            hh = h_all[rep]
+            # Squared cost one component at a time (1-D gathers from the transposed
+            # descriptors); after range and intensity most window pairs already fail.
+            d = DhT[0][hh] - DvT[0][vv]
+            c2 = d * d
+            d = DhT[1][hh] - DvT[1][vv]
+            c2 += d * d
+            keep = np.flatnonzero(c2 < t2)
+            hh, vv, c2 = hh[keep], vv[keep], c2[keep]
+            for j in (2, 3):
+                d = DhT[j][hh] - DvT[j][vv]
+                c2 += d * d
+            ok = c2 < t2
             hs.append(hh[ok])
             vs.append(vv[ok])
-            cs.append(c[ok])
+            cs.append(np.sqrt(c2[ok]))
     if not hs:
         e = np.zeros(0, np.intp)
         return e, e, np.zeros(0)
     return np.concatenate(hs), np.concatenate(vs), np.concatenate(cs)
+
+
+def _group_keys(D_h, D_v, groups, threshold):
+    """Features of all groups with sort keys ``group * big + range``: one sorted array
+    holds every group's range-sorted vertical features, and no window crosses groups."""
+    h_all = np.concatenate([hi for hi, _ in groups])
+    v_all = np.concatenate([vi for _, vi in groups])
+    g_h = np.repeat(np.arange(len(groups)), [hi.size for hi, _ in groups])
+    g_v = np.repeat(np.arange(len(groups)), [vi.size for _, vi in groups])
+    r_h, r_v = D_h[h_all, 0], D_v[v_all, 0]
+    lo = min(r_h.min(), r_v.min())
+    big = max(r_h.max(), r_v.max()) - lo + 4 * threshold + 1.0
+    return h_all, v_all, g_h * big + (r_h - lo), g_v * big + (r_v - lo)
 
 
 def bijective_match(

@@ -25,7 +25,13 @@ from mapper.fusion.feature_association import (
 )
 from mapper.fusion.features import extract_features
 from mapper.fusion.free_space import first_returns
-from mapper.fusion.overlap import OverlapGeometry, check_overlap, compute_overlap, refine_vertical
+from mapper.fusion.overlap import (
+    ImageOverlap,
+    OverlapGeometry,
+    check_overlap,
+    compute_overlap,
+    refine_vertical,
+)
 from mapper.rig import Rig
 from mapper.sonar import PolarImage, SonarPair, spherical_to_cartesian
 from mapper.transforms import apply
@@ -122,7 +128,7 @@ class OrthogonalFusion:
             self._geom_key = key
         return self._geom
 
-    def _detect(self, x: np.ndarray, mask: np.ndarray, ranges: np.ndarray):
+    def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
         """Detections inside ``mask`` as (rows, cols), and each beam's first return (m).
 
         Features need CFAR and the ``min_intensity`` gate; the first return (free-space
@@ -136,13 +142,14 @@ class OrthogonalFusion:
         args = (c.detector, c.train, c.guard, c.pfa)
         g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
         if g_feat is not None and g_fr is not None and c.window == "1d" and c.detector != "os":
-            rows, cols = np.nonzero(mask & (x > g_feat))
+            idx = ovl.flat[x.ravel()[ovl.flat] > g_feat]
+            rows, cols = np.divmod(idx, x.shape[1])
             ok = cfar_test_pixels(x, rows, cols, *args, c.exact)
             first = first_detections(x, g_fr, *args, c.exact)
             fr = np.where(first >= 0, ranges[np.maximum(first, 0)], np.inf)
             return (rows[ok], cols[ok]), fr
         det = cfar_detect(x, *args, None, c.window, c.exact, c.os_rank)
-        feat = det & mask
+        feat = det & ovl.mask
         if g_feat is not None:
             feat &= x > g_feat
         if g_fr is not None:
@@ -164,8 +171,8 @@ class OrthogonalFusion:
         geom = self.geometry(pair)
         check_overlap(geom)
 
-        px_h, fr_h = self._detect(xh, geom.h.mask, h.ranges)
-        px_v, fr_v = self._detect(xv, geom.v.mask, v.ranges)
+        px_h, fr_h = self._detect(xh, geom.h, h.ranges)
+        px_v, fr_v = self._detect(xv, geom.v, v.ranges)
         fh = extract_features(xh, px_h, h.ranges, h.bearings, c.kernel)
         fv = extract_features(xv, px_v, v.ranges, v.bearings, c.kernel)
         t1 = time.perf_counter()

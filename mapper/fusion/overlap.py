@@ -28,6 +28,7 @@ class ImageOverlap:
     mask: np.ndarray  # (n_ranges, n_beams) bool
     c0: int  # first overlap column
     c1: int  # one past the last overlap column
+    flat: np.ndarray  # (M,) flat indices of the mask's pixels, row-major
 
     @property
     def empty(self) -> bool:
@@ -47,9 +48,10 @@ class OverlapGeometry:
 
 def _image_overlap(mask: np.ndarray) -> ImageOverlap:
     cols = np.flatnonzero(mask.any(axis=0))
+    flat = np.flatnonzero(mask)
     if cols.size == 0:
-        return ImageOverlap(mask, 0, 0)
-    return ImageOverlap(mask, int(cols[0]), int(cols[-1]) + 1)
+        return ImageOverlap(mask, 0, 0, flat)
+    return ImageOverlap(mask, int(cols[0]), int(cols[-1]) + 1, flat)
 
 
 def compute_overlap(
