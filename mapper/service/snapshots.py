@@ -110,6 +110,7 @@ class _Buffer:
         self.reset_version = -1
         self.generation = -1
         self.readers = 0
+        self.states = None  # (capacity, 512) int8 voxel states by store buffer index
 
 
 _STOP = object()
@@ -292,6 +293,7 @@ class MapStore:
         the other only the blocks changed since that buffer's version (O(change), no copy of
         the whole map: an Open3D hash-map clone holds the GIL for ~90 ms at 16 MB)."""
         from mapper.voxel import OccupancyMap
+        from mapper.voxel.queries import states_of
         from mapper.voxel.store import VoxelStore
 
         b = self._next_buffer()
@@ -305,20 +307,35 @@ class MapStore:
             if b.version > 0:
                 ch = self._changes(0)
             b.store = VoxelStore(capacity=max(4096, 2 * len(ch["keys"])))
+            b.states = None
+        cfg = ch["config"]
+        buf = np.zeros(0, np.int64)
         if len(ch["keys"]):
             buf = b.store.ensure(ch["keys"])
             b.store.counts_view()[buf] = ch["counts"]
             b.store.stamps_view()[buf, 0] = ch["stamps"]
+        # Voxel states are kept per buffer and recomputed only for the changed blocks (the
+        # map would recompute every block's state for each new version).
+        counts = b.store.counts_view()
+        if b.states is None or b.states.shape[0] != counts.shape[0]:  # new or rehashed
+            active, _ = b.store.active()
+            b.states = np.full((counts.shape[0], counts.shape[2]), -1, np.int8)
+            if len(active):
+                b.states[active] = states_of(counts[active].transpose(0, 2, 1), cfg)
+        elif len(buf):
+            b.states[buf] = states_of(ch["counts"].transpose(0, 2, 1), cfg)
         b.version, b.reset_version, b.generation = (
             ch["version"],
             ch["reset_version"],
             ch["generation"],
         )
-        snap = OccupancyMap(ch["config"])
+        snap = OccupancyMap(cfg)
         snap._store = b.store
         snap._version = ch["version"]
         snap._reset_version = ch["reset_version"]
         snap._dropped = ch["dropped"]
+        active, keys = b.store.active()
+        snap._cache["states"] = (snap._version, (keys.copy(), b.states[active]))
         frames = int(ch["frames"])
         # Build the snapshot's lazy caches (voxel states, the distance index) here, on the
         # writer thread, so that no reader pays for them on its first query.
