@@ -16,7 +16,7 @@ import numpy as np
 
 from mapper.fusion.cfar import cfar_detect, cfar_test_pixels, first_detections
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
-from mapper.fusion.clustering import cluster_features
+from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
 from mapper.fusion.feature_association import (
     bijective_match,
@@ -184,8 +184,7 @@ class OrthogonalFusion:
 
         # Clusters and their association -> candidate groups.
         if c.clustering:
-            lab_h = cluster_features(fh.xy(), c.eps, c.min_samples)
-            lab_v = cluster_features(fv.xy(), c.eps, c.min_samples)
+            lab_h, lab_v = cluster_two_images(fh.xy(), fv.xy(), c.eps, c.min_samples)
             ids_h, desc_h = cluster_descriptors(fh.r, lab_h)
             ids_v, desc_v = cluster_descriptors(r_v_al, lab_v)
             ih, iv, _ = associate_clusters(desc_h, desc_v, c.cluster_assignment, c.cluster_gate)
