@@ -145,6 +145,7 @@ def run_dive(args, config: NavConfig) -> dict:
         "loop_rejected": int(s["loop_rejected"]),
         "dvl_dropouts": int(s["dvl_dropouts"]),
         "dive_isam2_ms_median": float(s["isam2_ms_median"]),
+        "dive_isam2_ms_median_last100": float(np.median(navigator.graph.update_ms[-100:])),
         "navigator_s_per_dive_s": wall / traj.duration,
         "keyframe_sigma_trans_max_m": float(
             np.sqrt(covs[:, 3:, 3:].diagonal(axis1=1, axis2=2)).max()
@@ -221,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keyframes", type=int, default=1000, help="keyframes in the timing run")
     ap.add_argument("--between", default="dead_reckoning")
     ap.add_argument("--no-icp", action="store_true")
+    ap.add_argument(
+        "--nav", action="append", default=[], metavar="KEY=VALUE", help="NavConfig override"
+    )
     ap.add_argument("--fused-stride", type=int, default=3, help="--clouds fused: frame stride")
     ap.add_argument(
         "--outputs",
@@ -236,7 +240,13 @@ def main(argv: list[str] | None = None) -> int:
         "mapper.fusion (fused; keyframes only, slow)",
     )
     args = ap.parse_args(argv)
-    config = NavConfig(between=args.between, icp=not args.no_icp, loop_closures=not args.no_icp)
+    overrides = {"between": args.between, "icp": not args.no_icp, "loop_closures": not args.no_icp}
+    for kv in args.nav:
+        key, _, value = kv.partition("=")
+        overrides[key] = (
+            json.loads(value) if value[:1] not in "abcdefghijklmnopqrstuvwxyz" else value
+        )
+    config = NavConfig.from_dict(overrides)
     res = run_dive(args, config)
     res.update(run_scaling(args.keyframes, args.seed))
     path = Path(args.json)
@@ -269,6 +279,19 @@ def main(argv: list[str] | None = None) -> int:
             f"| {name} | {v:.4f} | {tgt} |" if isinstance(v, float) else f"| {name} | {v} | {tgt} |"
         )
     cmd = "python benchmarks/odometry.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    md.append("")
+    md.append(
+        f"iSAM2 timing: a {res['scaling_keyframes']}-keyframe graph of 50-keyframe laps "
+        "(odometry, depth, attitude, two ICP-like factors per keyframe, a loop closure every "
+        "`loop_min_interval` keyframes), time of each `ISAM2.update` as it grows. In the dive: "
+        f"median {res['dive_isam2_ms_median']:.2f} ms over {res['keyframes']} keyframes."
+    )
+    md.append(
+        "Clouds: `truth` = ray-cast overlap cone of the sonar pair with 2 cm range noise; "
+        "`fused` = simulated sonar images through `mapper.fusion` (every "
+        f"{args.fused_stride}-th frame and keyframes). ATE after SE(3) alignment at the sonar frame stamps; "
+        "depth RMSE unaligned."
+    )
     md.append("")
     md.append(
         f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}, "
