@@ -139,6 +139,17 @@ def test_empty_images_give_an_empty_cloud():
     assert len(c) == 0 and c.first_return_h.shape == (h.n_beams,)
 
 
+def test_one_empty_image_keeps_the_other_first_returns():
+    rig = default_rig().with_preset("tank")
+    h, v = rig.horizontal, rig.vertical
+    img = np.zeros((h.n_ranges, h.n_beams), np.uint8)
+    img[150:153, 40] = 200
+    e = PolarImage(np.zeros((0, v.n_beams), np.uint8), np.zeros(0), v.bearings)
+    c = OrthogonalFusion(rig).process(SonarPair(PolarImage(img, h.ranges, h.bearings), e))
+    assert len(c) == 0 and c.first_return_h[40] == pytest.approx(h.ranges[150])
+    assert c.first_return_v.shape == (v.n_beams,)
+
+
 def test_images_of_different_sizes_are_fused():
     rig = _rig_skewed()
     p = _points()

@@ -156,6 +156,13 @@ class OrthogonalFusion:
             det &= x > g_fr
         return np.nonzero(feat), first_returns(det, ranges)
 
+    def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """First returns of one image on its own (+inf everywhere for an empty image)."""
+        if x.size == 0:
+            return np.full(x.shape[1], np.inf)
+        ovl = ImageOverlap(np.zeros(x.shape, bool), 0, 0, np.zeros(0, np.intp))
+        return self._detect(x, ovl, ranges)[1]
+
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
         if not isinstance(pair, SonarPair):
@@ -166,7 +173,8 @@ class OrthogonalFusion:
         xh, xv = _as_float(h, "horizontal"), _as_float(v, "vertical")
         timings = {"cfar": 0.0, "cluster": 0.0, "associate": 0.0, "fuse": 0.0}
         if xh.size == 0 or xv.size == 0:
-            fr_h, fr_v = np.full(h.shape[1], np.inf), np.full(v.shape[1], np.inf)
+            # Nothing to fuse, but the image that has data still bounds its free space.
+            fr_h, fr_v = self._first_only(xh, h.ranges), self._first_only(xv, v.ranges)
             return _empty_cloud(pair.stamp, fr_h, fr_v, {**timings, "total": 0.0})
         geom = self.geometry(pair)
         check_overlap(geom)
