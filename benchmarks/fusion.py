@@ -18,6 +18,12 @@ counts all points, ``object_points_per_frame`` the segmented ones. ``ms_per_fram
 median wall-clock time of one ``process`` call (both CFARs, clustering, association,
 fusion) on 512 beams x 500 bins; ``cpu_ms_per_frame`` the median CPU time of the calling
 thread, which is what the code costs when other jobs share the machine's cores.
+
+Each fusion configuration runs twice: ``variant="default"`` (FusionConfig defaults: range
+component on a fixed 0.5 m scale, fast candidates drawn among those that can pass) and
+``variant="paper_literal"`` (``LITERAL``: every component min-max normalised per image,
+fast candidates drawn from the whole cluster). The second is the reading under which the
+paper's key finding, clustering lowering the BOP error several times, appears.
 """
 
 from __future__ import annotations
@@ -56,6 +62,10 @@ PAPER = {  # (MAE, RMSE) cm, Tables I and II
     ("bop", "fast_cluster"): (5.74, 12.75),
 }
 CONFIGS = ("brute_nocluster", "fast_nocluster", "brute_cluster", "fast_cluster")
+#: The most literal reading of the paper's normalisation (Section IV-C): every component,
+#: range included, min-max normalised per image; fast candidates drawn from the whole
+#: cluster. Run beside the defaults because it is what makes clustering matter.
+LITERAL = {"range_scale": None, "range_norm": "per_image", "fast_sampling": "group"}
 CROP_M = 0.5
 FLOOR_MARGIN_M = 0.1
 
@@ -106,7 +116,13 @@ def voxel_down(p: np.ndarray, size: float = 0.01) -> np.ndarray:
 
 
 def run_scene(
-    name: str, n_frames: int, seed: int, overrides: dict, with_baseline: bool, base: dict
+    name: str,
+    n_frames: int,
+    seed: int,
+    overrides: dict,
+    with_baseline: bool,
+    base: dict,
+    literal: bool = True,
 ):
     from mapper.sim.dive import simulate_dive
 
@@ -118,6 +134,10 @@ def run_scene(
     sid = dive.scene.structure_ids
     ref = voxel_down(np.vstack([seen_by_both(f, rig, sid) for f in frames]))
     algos = {c: OrthogonalFusion(rig, FusionConfig.preset(c, **overrides), seed) for c in CONFIGS}
+    if literal:
+        lit = {**overrides, **LITERAL}
+        for c in CONFIGS:
+            algos[c + "+literal"] = OrthogonalFusion(rig, FusionConfig.preset(c, **lit), seed)
     if with_baseline:
         # The Lambertian model is linear in echo power: undo the display's log compression
         # with the sonar's dB-per-grey-level setting (a sensor setting, like its gain).
@@ -142,7 +162,8 @@ def run_scene(
         rows.append(
             {
                 "scene": name,
-                "config": cname,
+                "config": cname.split("+")[0],
+                "variant": "paper_literal" if cname.endswith("+literal") else "default",
                 "mae_cm": m["mae_cm"],
                 "rmse_cm": m["rmse_cm"],
                 "completeness": m["completeness"],
@@ -156,13 +177,18 @@ def run_scene(
         )
         r = rows[-1]
         print(
-            f"{name:7s} {cname:16s} MAE {r['mae_cm']:6.2f} RMSE {r['rmse_cm']:6.2f} "
+            f"{name:7s} {cname:24s} MAE {r['mae_cm']:6.2f} RMSE {r['rmse_cm']:6.2f} "
             f"compl {r['completeness']:.3f} all {r['mae_all_cm']:6.2f} "
             f"pts/frame {r['points_per_frame']:6.1f} obj {r['object_points_per_frame']:6.1f} "
             f"ms {r['ms_per_frame']:6.1f} cpu {r['cpu_ms_per_frame']:6.1f}",
             flush=True,
         )
     return rows
+
+
+def _json_safe(d: dict) -> dict:
+    """Non-finite floats as strings: strict JSON has no Infinity or NaN."""
+    return {k: (str(v) if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
 
 
 def _parse_set(items: list[str]) -> dict:
@@ -189,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=30, help="frames per scene, spread evenly")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenes", default="piling,bop")
+    ap.add_argument("--no-literal", action="store_true", help="skip the paper-literal rows")
     ap.add_argument("--set", nargs="*", default=[], help="FusionConfig overrides key=value")
     ap.add_argument("--base", nargs="*", default=[], help="BaselineConfig overrides key=value")
     args = ap.parse_args(argv)
@@ -196,23 +223,30 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name in args.scenes.split(","):
         rows += run_scene(
-            name, args.frames, args.seed, overrides, name == "piling", _parse_set(args.base)
+            name,
+            args.frames,
+            args.seed,
+            overrides,
+            name == "piling",
+            _parse_set(args.base),
+            not args.no_literal,
         )
     table = []
     for r in rows:
         p = PAPER.get((r["scene"], r["config"]), (float("nan"),) * 2)
         table.append(
-            [r["scene"], r["config"], f"{r['mae_cm']:.2f}", f"{r['rmse_cm']:.2f}",
+            [r["scene"], r["config"], r["variant"], f"{r['mae_cm']:.2f}", f"{r['rmse_cm']:.2f}",
              f"{p[0]:.2f}", f"{p[1]:.2f}", f"{r['completeness']:.3f}",
              f"{r['mae_all_cm']:.2f}", f"{r['points_per_frame']:.0f}",
              f"{r['object_points_per_frame']:.0f}", f"{r['ms_per_frame']:.1f}",
              f"{r['cpu_ms_per_frame']:.1f}"]
         )  # fmt: skip
-    header = ["scene", "config", "MAE cm", "RMSE cm", "paper MAE", "paper RMSE",
+    header = ["scene", "config", "variant", "MAE cm", "RMSE cm", "paper MAE", "paper RMSE",
               "completeness", "MAE all cm", "points/frame", "object points/frame",
               "ms/frame (median wall)", "ms/frame (median CPU)"]  # fmt: skip
     payload = {"rows": rows, "frames_per_scene": args.frames, "seed": args.seed,
-               "overrides": overrides, "fusion_defaults": vars(FusionConfig())}  # fmt: skip
+               "overrides": overrides, "paper_literal": LITERAL,
+               "fusion_defaults": _json_safe(vars(FusionConfig()))}  # fmt: skip
     md = write_results(args.json, payload, table, header, "Fusion: paper Tables I and II replica")
     print(f"wrote {args.json} and {md}")
     return 0
