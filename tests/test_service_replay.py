@@ -49,8 +49,8 @@ def test_replay_matches_offline_pipeline(dive, tmp_path):
         while c.stats()["frames_integrated"] < n_frames and time.monotonic() - t0 < 120:
             time.sleep(0.5)
         s = c.stats()
-        assert s["frames_integrated"] == n_frames
-        assert s["occupied_voxels"] == len(ref_occ)
+        assert s["frames_integrated"] == n_frames, (s, n_frames)
+        assert s["occupied_voxels"] == len(ref_occ), (s, len(ref_occ))
         states, _ = c.occupancy(ref_occ)
         assert (states == 1).all()
         # the same distance field as the offline map
