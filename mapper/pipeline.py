@@ -285,12 +285,14 @@ class DivePipeline:
 
 
 def merge_streams(
-    pairs: Iterable[SonarPair], nav: Iterable[NavSample]
+    pairs: Iterable[SonarPair], nav: Iterable[NavSample], nav_time_offset: float = 0.0
 ) -> Iterator[SonarPair | NavSample]:
-    """Interleave pairs and nav samples by stamp; nav first on ties, so a ping sees the
-    navigation up to its own time. Each input must already be in time order."""
+    """Interleave pairs and nav samples by time; nav first on ties, so a ping sees the
+    navigation up to its own time. Nav samples carry sensor stamps, which are
+    ``nav_time_offset`` (s, the rig's ``nav_time_offset_s``) behind sonar time. Each input
+    must already be in time order."""
     keyed_pairs = ((p.stamp, 1, i, p) for i, p in enumerate(pairs))
-    keyed_nav = ((s.stamp, 0, i, s) for i, s in enumerate(nav))
+    keyed_nav = ((s.stamp + nav_time_offset, 0, i, s) for i, s in enumerate(nav))
     for _, _, _, item in heapq.merge(keyed_nav, keyed_pairs, key=lambda k: (k[0], k[1], k[2])):
         yield item
 

@@ -107,7 +107,7 @@ def reconstruct(
         bar.update(1)
         bar.set_postfix(points=n_points, refresh=False)
 
-    frames = run(pipeline, merge_streams(log.pairs(), log.nav()), on_frame)
+    frames = run(pipeline, merge_streams(log.pairs(), log.nav(), rig.nav_time_offset_s), on_frame)
     pipeline.finish()
     bar.close()
 

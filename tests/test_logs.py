@@ -562,7 +562,7 @@ def test_vertical_resized_to_horizontal(tmp_path):
 # navigation order and offsets
 
 
-def test_nav_keeps_recorded_order_and_applies_offset(tmp_path):
+def test_nav_keeps_recorded_order_and_sensor_stamps(tmp_path):
     rig = small_rig(nav_offset=0.5)
     path = tmp_path / "order.bag"
     with DiveLogWriter(path, rig) as w:
@@ -578,9 +578,10 @@ def test_nav_keeps_recorded_order_and_applies_offset(tmp_path):
     with DiveLog.open(path, rig) as log:
         nav = list(log.nav())
     kinds = [(type(s).__name__, s.stamp) for s in nav]
-    # IMU in recorded order (0.005 stays after 0.01), DVL merged by stamp, offset added
+    # IMU in recorded order (0.005 stays after 0.01), DVL merged by stamp; the rig's time
+    # offset is left to the navigation stage, so stamps are the recorded sensor stamps
     assert [k for k, _ in kinds] == ["ImuSample"] * 3 + ["DvlSample"] + ["ImuSample"] * 2
-    assert [s for _, s in kinds] == [0.5, 0.51, 0.505, 0.515, 0.52, 0.52]
+    assert [s for _, s in kinds] == [0.0, 0.01, 0.005, 0.015, 0.02, 0.02]
 
 
 # ----------------------------------------------------------------------------------------

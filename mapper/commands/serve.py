@@ -71,7 +71,7 @@ def _replay(servicer, path: str, rig, speed: float, stop) -> None:
     t_log0 = None
     n = 0
     last = None
-    for item in merge_streams(dive.pairs(), dive.nav()):
+    for item in merge_streams(dive.pairs(), dive.nav(), dive.rig.nav_time_offset_s):
         if stop.is_set():
             break
         if speed > 0:

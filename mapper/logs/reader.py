@@ -505,8 +505,8 @@ class DiveLog:
                 yield SonarPair(horizontal=h, vertical=v)
 
     # -- navigation ------------------------------------------------------------------------
-    def _imu(self, topic: str, idx: int, msg, offset: float) -> ImuSample:
-        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+    def _imu(self, topic: str, idx: int, msg) -> ImuSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header))
         w = msg.angular_velocity
         a = msg.linear_acceleration
         q = msg.orientation
@@ -522,8 +522,8 @@ class DiveLog:
             orientation = quat
         return ImuSample(stamp, gyro, acc, orientation)
 
-    def _dvl(self, topic: str, idx: int, msg, offset: float) -> DvlSample:
-        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+    def _dvl(self, topic: str, idx: int, msg) -> DvlSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header))
         v = np.array([msg.velocity.x, msg.velocity.y, msg.velocity.z], dtype=np.float64)
         _finite(topic, idx, stamp, "velocity", v)
         alt = float(msg.altitude)
@@ -534,8 +534,8 @@ class DiveLog:
             return DvlSample(stamp, np.full(3, np.nan), False, alt if alt > 0 else math.nan)
         return DvlSample(stamp, v, True, alt)
 
-    def _depth(self, topic: str, idx: int, msg, offset: float) -> DepthSample:
-        stamp = ns_to_stamp(header_stamp_ns(msg.header)) + offset
+    def _depth(self, topic: str, idx: int, msg) -> DepthSample:
+        stamp = ns_to_stamp(header_stamp_ns(msg.header))
         p_mbar = float(msg.pressure_abs)
         depth_field = float(msg.depth)
         _finite(topic, idx, stamp, "pressure_abs", p_mbar)
@@ -550,7 +550,10 @@ class DiveLog:
         return DepthSample(stamp, depth, pressure)
 
     def nav(self) -> Iterator[NavSample]:
-        """IMU, DVL and depth samples merged by stamp (``rig.nav_time_offset_s`` added).
+        """IMU, DVL and depth samples merged by their recorded (sensor) stamps.
+
+        The rig's ``nav_time_offset_s`` is not applied here: the navigation stage applies it,
+        so that logs and live ingest hand it the same sensor times.
 
         Each topic keeps the order in which it was recorded: duplicate or out-of-order stamps
         are passed through, not repaired (the navigation stage drops and counts them); the
@@ -559,12 +562,11 @@ class DiveLog:
         gives ``DvlSample(valid=False)`` with NaN velocity. Non-finite values are a
         :class:`LogError` naming topic and stamp.
         """
-        offset = float(self.rig.nav_time_offset_s)
         t = self.topics
         convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
         streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
         for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
-            streams[topic].append(convert[topic](topic, idx, msg, offset))
+            streams[topic].append(convert[topic](topic, idx, msg))
         return heapq.merge(*streams.values(), key=lambda s: s.stamp)
 
     def ground_truth(self) -> list[PoseSample]:
