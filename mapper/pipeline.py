@@ -141,6 +141,8 @@ class DivePipeline:
         self.stamps: dict[int, float] = {}
         self.timings: dict[str, list[float]] = defaultdict(list)
         self._last_stamp = -np.inf
+        #: Frames that arrived before the first IMU sample and were not placed.
+        self.frames_skipped = 0
 
     @property
     def map(self) -> OccupancyMap:
@@ -184,9 +186,20 @@ class DivePipeline:
             )
         self._last_stamp = stamp
 
-    def add_pair(self, pair: SonarPair) -> FrameResult:
-        """Fuse one concurrent ping pair and place it in the map."""
+    def _waiting_for_navigation(self) -> bool:
+        # Recordings often start the sonars before the IMU: such frames have no attitude to
+        # be placed with, so they are counted and skipped rather than failing the dive.
+        if self.navigator.ready:
+            return False
+        self.frames_skipped += 1
+        return True
+
+    def add_pair(self, pair: SonarPair) -> FrameResult | None:
+        """Fuse one concurrent ping pair and place it in the map; None if it came before
+        the first IMU sample (counted in ``frames_skipped``)."""
         self._check_time(pair.stamp, "pair")
+        if self._waiting_for_navigation():
+            return None
         t0 = time.perf_counter()
         cloud = self.fusion.process(pair)
         t_fusion = _ms(t0)
@@ -195,9 +208,10 @@ class DivePipeline:
 
     def add_cloud(
         self, stamp: float, points_body: np.ndarray, T_map_body: np.ndarray | None = None
-    ) -> FrameResult:
+    ) -> FrameResult | None:
         """Place an already-fused body-frame cloud; at ``T_map_body`` if given, else at the
-        navigation estimate (then it follows its keyframe when the graph moves it)."""
+        navigation estimate (then it follows its keyframe when the graph moves it; None
+        before the first IMU sample, as for :meth:`add_pair`)."""
         self._check_time(stamp, "cloud")
         points = np.asarray(points_body)
         if points.ndim != 2 or points.shape[1] != 3:
@@ -206,6 +220,8 @@ class DivePipeline:
             T = np.asarray(T_map_body, dtype=np.float64)
             if T.shape != (4, 4) or not np.isfinite(T).all():
                 raise PipelineError("T_map_body: expected a finite 4x4 transform")
+        if T_map_body is None and self._waiting_for_navigation():
+            return None
         return self._integrate(float(stamp), points.astype(np.float64), [], None, {}, T_map_body)
 
     def _integrate(
@@ -218,11 +234,18 @@ class DivePipeline:
         fixed_pose: np.ndarray | None,
     ) -> FrameResult:
         t0 = time.perf_counter()
-        placement = self.navigator.add_frame(stamp, points if len(points) else None)
+        if fixed_pose is None:
+            placement = self.navigator.add_frame(stamp, points if len(points) else None)
+            T, keyframe_id, is_keyframe = (
+                placement.T_map_body,
+                placement.keyframe_id,
+                placement.is_keyframe,
+            )
+        else:  # placed by the caller: the pose graph neither sees nor moves it
+            T, keyframe_id, is_keyframe = np.asarray(fixed_pose, np.float64), -1, False
         timings["graph_ms"] = _ms(t0)
         frame_id = self._next_frame_id
         self._next_frame_id += 1
-        T = placement.T_map_body if fixed_pose is None else np.asarray(fixed_pose, np.float64)
 
         t0 = time.perf_counter()
         self._map.integrate_frame(frame_id, T, points, fans)
@@ -248,8 +271,8 @@ class DivePipeline:
             frame_id=frame_id,
             stamp=stamp,
             n_points=len(points),
-            keyframe_id=placement.keyframe_id,
-            is_keyframe=placement.is_keyframe,
+            keyframe_id=keyframe_id,
+            is_keyframe=is_keyframe,
             moved_frames=moved,
             T_map_body=T,
             timings_ms=timings,
@@ -302,11 +325,13 @@ def run(
     stream: Iterable[SonarPair | NavSample],
     on_frame: Callable[[FrameResult], None] | None = None,
 ) -> int:
-    """Feed a merged stream through the pipeline; returns the number of frames."""
+    """Feed a merged stream through the pipeline; returns the number of frames placed."""
     n = 0
     for item in stream:
         if isinstance(item, SonarPair):
             result = pipeline.add_pair(item)
+            if result is None:
+                continue
             n += 1
             if on_frame is not None:
                 on_frame(result)

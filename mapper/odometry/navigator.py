@@ -167,6 +167,11 @@ class Navigator:
             is_keyframe=is_kf,
         )
 
+    @property
+    def ready(self) -> bool:
+        """True once an IMU sample has arrived: frames can be placed from then on."""
+        return self.dr.has_imu
+
     def is_keyframe_due(self, stamp: float) -> bool:
         """Whether a frame at ``stamp`` (after the nav samples up to it) would become a
         keyframe, so a caller can skip computing clouds that only keyframes use."""

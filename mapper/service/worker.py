@@ -83,9 +83,11 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> Non
                 conn.send((True, None))
                 return
             if op == "add_pair":
-                value = dataclasses.replace(p.add_pair(*args), cloud=None)
+                value = p.add_pair(*args)
+                value = value and dataclasses.replace(value, cloud=None)
             elif op == "add_cloud":
-                value = dataclasses.replace(p.add_cloud(*args), cloud=None)
+                value = p.add_cloud(*args)
+                value = value and dataclasses.replace(value, cloud=None)
             elif op == "add_nav":
                 value = p.add_nav(*args)
             elif op == "clear_box":

@@ -1,0 +1,102 @@
+"""End to end: a short simulated dive through ``mapper reconstruct``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapper._open3d import o3d
+from mapper.cli import main
+from mapper.eval.trajectory import read_tum
+from mapper.pipeline import DivePipeline, PipelineConfig, PipelineError, merge_streams
+from mapper.sim.dive import simulate_dive
+from mapper.sim.record import write_dive
+from mapper.voxel import OCCUPIED, OccupancyMap
+
+DIVE_S = 8.0
+# Fused points against the true surface on this short field dive (see the fusion benchmark
+# for the paper's tank replicas); a regression in any stage pushes it over.
+MAE_BOUND_CM = 15.0
+
+
+@pytest.fixture(scope="module")
+def short_dive(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dive")
+    bag = root / "pier.bag"
+    write_dive(simulate_dive("pier", duration_s=DIVE_S, seed=1), bag)
+    return bag
+
+
+@pytest.fixture(scope="module")
+def reconstructed(short_dive, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    code = main(["reconstruct", str(short_dive), "--out", str(out), "--quiet"])
+    assert code == 0
+    return out
+
+
+def test_every_artefact_exists_and_loads(reconstructed):
+    out = reconstructed
+    clouds = sorted((out / "clouds").glob("*.ply"))
+    assert len(clouds) >= 0.8 * DIVE_S * 5
+    frame = o3d.io.read_point_cloud(str(clouds[len(clouds) // 2]))
+    assert len(frame.points) > 0
+    merged = o3d.io.read_point_cloud(str(out / "cloud.ply"))
+    assert len(merged.points) > len(frame.points)
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(mesh.triangles) > 0
+    occupancy_map = OccupancyMap.load(out / "map.vmap")
+    assert occupancy_map.stats()["occupied"] > 0
+    stamps, poses = read_tum(out / "trajectory.tum")
+    assert len(stamps) == len(clouds) and np.all(np.diff(stamps) > 0)
+    assert np.allclose(np.linalg.det(poses[:, :3, :3]), 1.0)
+    report = (out / "report.md").read_text()
+    for png in ("view_isometric.png", "view_top.png", "view_side.png", "trajectory.png"):
+        assert png in report
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_accuracy_is_reported_and_bounded(reconstructed):
+    report = (reconstructed / "report.md").read_text()
+    row = next(line for line in report.splitlines() if line.startswith("| mae_cm"))
+    mae = float(row.split("|")[2])
+    assert math.isfinite(mae) and mae <= MAE_BOUND_CM
+
+
+def test_merge_streams_puts_nav_before_a_ping_of_the_same_stamp():
+    class P:  # a stand-in carrying only a stamp, as merge_streams reads nothing else
+        def __init__(self, stamp):
+            self.stamp = stamp
+
+    pairs = [P(1.0), P(2.0)]
+    nav = [P(0.5), P(1.0), P(1.5), P(2.5)]
+    order = [(type(x) is P and x in pairs, x.stamp) for x in merge_streams(pairs, nav)]
+    assert order == [
+        (False, 0.5),
+        (False, 1.0),
+        (True, 1.0),
+        (False, 1.5),
+        (True, 2.0),
+        (False, 2.5),
+    ]
+
+
+def test_pipeline_rejects_out_of_order_frames_and_bad_config():
+    dive = simulate_dive("pier", duration_s=1.0, seed=2)
+    pipe = DivePipeline(dive.rig)
+    frames = list(dive.frames())
+    for item in merge_streams([f.pair for f in frames[:2]], dive.nav_samples()):
+        if hasattr(item, "horizontal"):
+            pipe.add_pair(item)
+        else:
+            pipe.add_nav(item)
+    with pytest.raises(PipelineError, match="earlier than the previous frame"):
+        pipe.add_pair(frames[0].pair)
+    with pytest.raises(PipelineError, match=r"pipeline\.colour"):
+        PipelineConfig.from_dict({"pipeline": {"colour": True}})
+    with pytest.raises(PipelineError, match=r"\[mapping\]"):
+        PipelineConfig.from_dict({"mapping": {}})
+    assert pipe.map.stats()["frames"] == 2
+    assert (pipe.map.occupancy(pipe.map.occupied_points()) == OCCUPIED).all()
