@@ -10,7 +10,10 @@ import numpy as np
 from service_helpers import free_port, imu_at, pose, serve_subprocess, wait_serving, wall_cloud
 
 INTERVAL = 1.0  # s between snapshots
-SAVE_SLACK = 0.5  # s: a snapshot started before the kill may still be writing
+# s: a save takes time (queued behind ingest on the writer, then written and fsynced), so
+# the guarantee is "loss <= interval + one save"; on a loaded 2-core machine a save of this
+# small map stays well under a second
+SAVE_SLACK = 1.0
 
 
 def test_kill_9_during_ingest_loses_at_most_the_interval(tmp_path):
@@ -19,12 +22,14 @@ def test_kill_9_during_ingest_loses_at_most_the_interval(tmp_path):
         ["--map-dir", str(tmp_path), "--snapshot-interval", str(INTERVAL)], port, tmp_path
     )
     ack_times: list[float] = []
+    sent: list[int] = []
     try:
         c = wait_serving(port, proc)
 
         def frames():
             yield imu_at(0.0)
             for i in range(10_000):
+                sent.append(i)
                 # one wall per frame at a distinct x, so each frame is identifiable in the map
                 yield (0.1 * i, wall_cloud(x=2.0 + 0.2 * (i % 40), half=0.3), pose(0, 0, -i * 0.2))
                 time.sleep(0.05)
@@ -35,7 +40,7 @@ def test_kill_9_during_ingest_loses_at_most_the_interval(tmp_path):
                 continue
             assert a.status == "integrated", a.error
             ack_times.append(time.monotonic())
-            if time.monotonic() - t0 > 3.5 * INTERVAL:
+            if time.monotonic() - t0 > 5 * INTERVAL:
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
                 break
@@ -57,8 +62,10 @@ def test_kill_9_during_ingest_loses_at_most_the_interval(tmp_path):
     try:
         c = wait_serving(port, proc)
         restored = c.stats()["frames_integrated"]
-        assert must_have <= restored <= len(acked), (must_have, restored, len(acked))
+        # frames sent but not yet acknowledged at the kill may be in the snapshot too
+        assert must_have <= restored <= len(sent), (must_have, restored, len(acked), len(sent))
         assert len(acked) - restored <= int(np.sum(acked > t_kill - INTERVAL - SAVE_SLACK))
+        assert must_have > 0
         # the restored frames are really in the map: each one's wall is occupied
         centres = np.array(
             [[2.0 + 0.2 * (i % 40), 0.0, -i * 0.2] for i in range(restored)], dtype=float

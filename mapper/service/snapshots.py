@@ -405,8 +405,12 @@ class MapStore:
         return self.submit(self._save_job(Path(path)), mutates=False).result(timeout=timeout)
 
     def _saver_loop(self) -> None:
-        while not self._stopping.wait(self.snapshot_interval):
+        # a fixed cadence: a save starts every interval, however long the previous one took
+        next_t = time.monotonic() + self.snapshot_interval
+        while not self._stopping.wait(max(0.0, next_t - time.monotonic())):
+            next_t += self.snapshot_interval
             self._save_snapshot()
+            next_t = max(next_t, time.monotonic())
 
     def _save_snapshot(self) -> None:
         view = self._view
