@@ -47,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="run the pipeline in a worker process (default: yes)",
     )
     p.add_argument(
+        "--pipeline-nice",
+        type=int,
+        default=5,
+        help="niceness of the pipeline worker process, 0-19 (default %(default)s)",
+    )
+    p.add_argument(
         "--publish-interval",
         type=float,
         default=0.2,
@@ -149,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         grace=args.grace,
         ingest_process=args.ingest_process,
         publish_interval=args.publish_interval,
+        pipeline_nice=args.pipeline_nice,
     )
     server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
     stop = threading.Event()

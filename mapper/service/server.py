@@ -136,6 +136,8 @@ class ServerConfig:
     publish_interval: float = 0.2
     #: Run the pipeline in a child process (queries then never wait behind fusion).
     ingest_process: bool = False
+    #: CPU niceness added to that process (planner queries first when CPU is short).
+    pipeline_nice: int = 5
 
 
 class MapperServicer(pb_grpc.MapperServiceServicer):
@@ -557,7 +559,7 @@ class MapperServer:
             from mapper.service.worker import PipelineWorker
 
             def factory(path):
-                return PipelineWorker(rig, pipeline_config, path)
+                return PipelineWorker(rig, pipeline_config, path, self.config.pipeline_nice)
         else:
             from mapper.pipeline import DivePipeline
             from mapper.voxel import OccupancyMap

@@ -139,7 +139,7 @@ class PipelineWorker:
         rig: Any,
         pipeline_config: Any = None,
         map_path: str | Path | None = None,
-        niceness: int = 10,
+        niceness: int = 5,
     ):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
