@@ -11,7 +11,9 @@ with its load, which is recorded; CPU-time variants are given beside them):
   jaccard_vs_octomap (occupied voxel sets), bytes_per_voxel, octomap_bytes_per_voxel,
   carve_ms_median_10cm / _5cm (one horizontal + vertical sonar fan pair, 512 beams,
   130 x 20 deg, 10 m, into a map already holding earlier frames),
-  distance_queries_per_s (map of >= 1 M occupied voxels, batches of 100 k).
+  distance_queries_per_s (map of >= 1 M occupied voxels, batches of 100 k: the default
+  path), with _exact (KD-tree) and _field (distance field) measured on the same map and
+  batches, the field's build time and bytes, and its error vs the exact path.
 
 Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [--quick]
 """
@@ -189,7 +191,17 @@ def bench_carve(scene, res: float, n_frames: int) -> dict:
     }
 
 
+def _terrain_queries(rng, side: float, batch: int, within_1m: bool) -> np.ndarray:
+    xy = rng.uniform(-side / 2, side / 2, (batch, 2))
+    if not within_1m:
+        return np.c_[xy, rng.uniform(-2.5, 1.5, batch)]
+    zt = -2.0 + 0.5 * np.sin(xy[:, 0] / 7.0) * np.cos(xy[:, 1] / 5.0)
+    return np.c_[xy, zt + rng.uniform(0.0, 1.0, batch)]
+
+
 def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int) -> dict:
+    """Both distance paths on the same map and the same batches, paired per batch (the two
+    paths answer a batch back to back, alternating which goes first)."""
     rng = np.random.default_rng(0)
     side = np.sqrt(target_occupied * 1.1) * res  # one occupied voxel per column of a terrain
     g = np.arange(-side / 2, side / 2, res / 2)
@@ -199,33 +211,65 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
     m = OccupancyMap(MapConfig(resolution=res))
     m.integrate_frame(0, np.eye(4), pts)
     n_occ = m.stats()["occupied"]
-    a = time.perf_counter()
-    q0 = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
-    m.distance(q0)
-    build = time.perf_counter() - a
-    rates, cpu = [], []
-    for _ in range(n_batches):
-        q = np.c_[rng.uniform(-side / 2, side / 2, (batch, 2)), rng.uniform(-2.5, 1.5, batch)]
-        a, b = time.perf_counter(), time.process_time()
-        m.distance(q, max_distance=5.0)
-        rates.append(batch / (time.perf_counter() - a))
-        cpu.append(batch / (time.process_time() - b))
-    near = []
-    for _ in range(n_batches):
-        xy = rng.uniform(-side / 2, side / 2, (batch, 2))
-        zt = -2.0 + 0.5 * np.sin(xy[:, 0] / 7.0) * np.cos(xy[:, 1] / 5.0)
-        q = np.c_[xy, zt + rng.uniform(0.0, 1.0, batch)]
-        a = time.perf_counter()
-        m.distance(q, max_distance=5.0)
-        near.append(batch / (time.perf_counter() - a))
-    return {
-        "distance_queries_per_s_within_1m": float(np.median(near)),
+    default = MapConfig().distance_method
+    q0 = _terrain_queries(rng, side, batch, False)
+    a, b = time.perf_counter(), time.process_time()
+    m.distance(q0, method="exact")
+    build_exact, build_exact_cpu = time.perf_counter() - a, time.process_time() - b
+    a, b = time.perf_counter(), time.process_time()
+    m.distance(q0, method="field")
+    build_field, build_field_cpu = time.perf_counter() - a, time.process_time() - b
+    field = m._distance_field(False)
+    out: dict = {
         "distance_map_occupied_voxels": n_occ,
         "distance_batch": batch,
-        "distance_index_build_s": build,
-        "distance_queries_per_s": float(np.median(rates)),
-        "distance_queries_per_cpu_s": float(np.median(cpu)),
+        "distance_batches": n_batches,
+        "distance_default_method": default,
+        "distance_index_build_s": build_exact,
+        "distance_index_build_cpu_s": build_exact_cpu,
+        "distance_field_build_s": build_field,
+        "distance_field_build_cpu_s": build_field_cpu,
+        "distance_field_bytes": field.nbytes,
+        "distance_field_grid": [int(v) for v in field.shape],
+        "distance_field_reach_m": field.reach,
+        "distance_error_bound_m": float(np.sqrt(3.0) * res),
     }
+    errs = []
+    for tag, within in (("", False), ("_within_1m", True)):
+        wall = {"exact": [], "field": []}
+        cpu = {"exact": [], "field": []}
+        for i in range(n_batches):
+            q = _terrain_queries(rng, side, batch, within)
+            res_by = {}
+            for meth in ("exact", "field") if i % 2 == 0 else ("field", "exact"):
+                a, b = time.perf_counter(), time.process_time()
+                res_by[meth] = m.distance(q, max_distance=5.0, method=meth)
+                wall[meth].append(batch / (time.perf_counter() - a))
+                cpu[meth].append(batch / max(time.process_time() - b, 1e-9))
+            errs.append(res_by["field"][0] - res_by["exact"][0])
+        for meth in ("exact", "field"):
+            out[f"distance_queries_per_s{tag}_{meth}"] = float(np.median(wall[meth]))
+            out[f"distance_queries_per_cpu_s{tag}_{meth}"] = float(np.median(cpu[meth]))
+        out[f"distance_queries_per_s{tag}"] = out[f"distance_queries_per_s{tag}_{default}"]
+        out[f"distance_queries_per_cpu_s{tag}"] = out[f"distance_queries_per_cpu_s{tag}_{default}"]
+        out[f"distance_field_speedup{tag}"] = float(
+            np.median(np.array(wall["field"]) / np.array(wall["exact"]))
+        )
+    # queries per map version after which the field's slower build has paid for itself
+    saved = (
+        1 / out["distance_queries_per_cpu_s_exact"] - 1 / out["distance_queries_per_cpu_s_field"]
+    )
+    out["distance_field_break_even_queries"] = (
+        float((build_field_cpu - build_exact_cpu) / saved) if saved > 0 else float("inf")
+    )
+    e = np.concatenate(errs)
+    out["distance_field_error_max_m"] = float(e.max())
+    out["distance_field_error_mean_m"] = float(e.mean())
+    out["distance_field_error_min_m"] = float(e.min())  # exact path's float32 near-ties
+    out["distance_field_exact_fraction"] = float(np.mean(np.abs(e) < 1e-9))
+    out["distance_field_error_samples"] = int(len(e))
+    out["distance_load_avg_1min"] = os.getloadavg()[0]
+    return out
 
 
 def machine() -> dict:
@@ -265,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
         "jaccard_vs_octomap": (">=", 0.9),
         "carve_ms_median_10cm": ("<=", 50.0),
         "distance_queries_per_s": (">=", 1_000_000.0),
+        "distance_queries_per_s_field": (">=", 1_000_000.0),
+        "distance_queries_per_s_exact": (">=", 1_000_000.0),
     }
     rows = []
     for k, v in out.items():

@@ -16,6 +16,9 @@ from mapper.errors import MapperError
 UNKNOWN, FREE, OCCUPIED = -1, 0, 1
 """Voxel states returned as int8 by the queries."""
 
+DISTANCE_METHODS = ("field", "exact")
+"""Distance query paths: the distance field (``esdf``) and the exact KD-tree."""
+
 
 class MapError(MapperError, ValueError):
     """A bad argument to the occupancy map, a refused query or a bad map file."""
@@ -33,6 +36,11 @@ class MapConfig:
     ``max_range`` (m) caps generic point-cloud insertion when the caller passes none.
     ``carve_margin`` (m) is how far in front of a beam's first return free space stops;
     ``None`` means one voxel. ``max_box_voxels`` bounds dense box queries.
+    ``distance_method`` is the default path of ``OccupancyMap.distance``: "exact" (KD-tree,
+    cheap to build per version) or "field" (distance field: ~5x faster queries, a much
+    slower build; see ``OccupancyMap.distance``); the distance field covers ``distance_field_reach`` m around the obstacles
+    (at most 127 voxels) and is not built above ``distance_field_max_bytes`` (4 bytes per
+    voxel of the padded obstacle box), where queries take the exact path.
     """
 
     resolution: float = 0.10
@@ -44,6 +52,9 @@ class MapConfig:
     max_range: float = 10.0
     carve_margin: float | None = None
     max_box_voxels: int = 2_000_000
+    distance_method: str = "exact"
+    distance_field_reach: float = 5.0
+    distance_field_max_bytes: int = 1 << 30
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.resolution) and self.resolution > 0):
@@ -72,6 +83,16 @@ class MapConfig:
             raise MapError(f"carve_margin: must be >= 0 m or None, got {self.carve_margin}")
         if not (isinstance(self.max_box_voxels, int) and self.max_box_voxels > 0):
             raise MapError(f"max_box_voxels: must be a positive int, got {self.max_box_voxels!r}")
+        if self.distance_method not in DISTANCE_METHODS:
+            raise MapError(
+                f"distance_method: expected one of {DISTANCE_METHODS}, got {self.distance_method!r}"
+            )
+        r = self.distance_field_reach
+        if not (isinstance(r, (int, float)) and np.isfinite(r) and r > 0):
+            raise MapError(f"distance_field_reach: must be a positive number of metres, got {r!r}")
+        mb = self.distance_field_max_bytes
+        if not (isinstance(mb, int) and mb > 0):
+            raise MapError(f"distance_field_max_bytes: must be a positive int, got {mb!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> MapConfig:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mapper.voxel.config import (
+    DISTANCE_METHODS,
     FREE,
     OCCUPIED,
     UNKNOWN,
@@ -26,6 +27,7 @@ from mapper.voxel.config import (
     SonarFan,
     _as_transform,
 )
+from mapper.voxel.esdf import DistanceField
 from mapper.voxel.frames import FrameRecord, frame_contribution
 from mapper.voxel.queries import (
     DistanceIndex,
@@ -326,20 +328,63 @@ class OccupancyMap:
             return allk
         return _unpack(np.unique(_pack(allk)))
 
+    def _distance_field(self, unknown_as_occupied: bool) -> DistanceField:
+        cfg = self.config
+
+        def build(keys_of):
+            return lambda: DistanceField(
+                keys_of(), cfg.resolution, cfg.distance_field_reach, cfg.distance_field_max_bytes
+            )
+
+        if not unknown_as_occupied:
+            return self._cached("field", build(lambda: self._voxels_with(OCCUPIED)))
+        return self._cached("field_unknown", build(self._frontier_keys))
+
     def distance(
-        self, points: np.ndarray, max_distance: float = 5.0, unknown_as_occupied: bool = False
+        self,
+        points: np.ndarray,
+        max_distance: float = 5.0,
+        unknown_as_occupied: bool = False,
+        method: str | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distance (N,) m from each point to the nearest occupied voxel centre, the unit
         gradient (N, 3) pointing away from it, and that centre (N, 3). Beyond
         ``max_distance`` the distance is ``max_distance``, the gradient 0 and the nearest
         point NaN. With ``unknown_as_occupied`` unknown voxels count as obstacles (a point
-        in an unknown voxel gets distance 0 and gradient 0)."""
+        in an unknown voxel gets distance 0 and gradient 0).
+
+        ``method`` (default ``config.distance_method``, itself ``"exact"``):
+        ``"exact"`` searches a KD-tree over the occupied centres (exact up to float32
+        near-ties); ``"field"`` looks the point up in a distance field (``esdf``) built once
+        per map version: the distance is exact to the returned centre, never below the true
+        minimum and above it by at most ``sqrt(3) * resolution`` (measured: 99.6 % exact,
+        max 0.02 m at 0.10 m voxels). Points farther than ``config.distance_field_reach``
+        from every obstacle, and every point when the field would exceed
+        ``config.distance_field_max_bytes``, take the exact path.
+
+        Why ``"exact"`` is the default (benchmarks/voxel_map.py, 1.25 M occupied voxels,
+        batches of 100 k): the field answers about 5x more queries per CPU second (1.4 M
+        vs 0.27 M), but its build per map version costs about 36 CPU s and 650 MB against
+        1-3 s for the KD-tree, and the padded grid costs about 1 CPU s even for a one-voxel
+        map at 0.05 m with a 5 m reach. It pays off after roughly 10 M queries per version, i.e.
+        for static maps or query-heavy planners (set ``distance_method="field"``), not for
+        a live map whose every version is queried a few thousand times."""
         p, _ = _check_points(points, "points", allow_nonfinite=False)
         if not (np.isfinite(max_distance) and max_distance > 0):
             raise MapError(f"max_distance: must be a positive number of metres, got {max_distance}")
-        dist, grad, nearest = self._distance_index(bool(unknown_as_occupied)).query(
-            p, float(max_distance)
-        )
+        method = self.config.distance_method if method is None else method
+        if method not in DISTANCE_METHODS:
+            raise MapError(f"method: expected one of {DISTANCE_METHODS}, got {method!r}")
+        unknown_as_occupied = bool(unknown_as_occupied)
+        md = float(max_distance)
+
+        def exact(pts: np.ndarray, cap: float):
+            return self._distance_index(unknown_as_occupied).query(pts, cap)
+
+        if method == "exact":
+            dist, grad, nearest = exact(p, md)
+        else:
+            dist, grad, nearest = self._distance_field(unknown_as_occupied).query(p, md, exact)
         if unknown_as_occupied and len(p):
             unk = states_of(self._lookup_points(p), self.config) == UNKNOWN
             dist[unk] = 0.0
