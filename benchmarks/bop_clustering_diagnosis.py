@@ -183,6 +183,7 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
     for (cname, variant), algo in algos.items():
         P, pairs_roles, corr, counts = [], [], [], []
         feat_h, feat_v = Counter(), Counter()
+        spans, dr = [], []
         for f, (a_h, a_v) in zip(frames, attr, strict=True):
             with record_matches({}) as log:
                 cloud = algo.process(f.pair)
@@ -191,6 +192,8 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
                 fh, fv = log["features"]
                 feat_h.update(roles[a_h.surface(fh.row, fh.col)].tolist())
                 feat_v.update(roles[a_v.surface(fv.row, fv.col)].tolist())
+                if fh.size and fv.size:
+                    spans.append(max(np.ptp(fh.r), np.ptp(fv.r)))
             if len(cloud) == 0:
                 continue
             mh, mv = log["match"][0], log["match"][1]
@@ -200,11 +203,13 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
             d = np.linalg.norm(ph - pv, axis=1)
             d[(sid_h < 0) | (sid_v < 0)] = np.nan
             P.append(apply(f.T_map_body_h, cloud.points))
+            dr.append(np.abs(fh.r[mh] - fv.r[mv]))
             pairs_roles.append(np.column_stack([sid_h, sid_v]))
             corr.append(d)
         P = np.vstack(P) if P else np.zeros((0, 3))
         S = np.vstack(pairs_roles) if pairs_roles else np.zeros((0, 2), int)
         d = np.concatenate(corr) if corr else np.zeros(0)
+        dr = np.concatenate(dr) if dr else np.zeros(0)
         inside = obj.inside(P)
         m = surface_metrics(P[inside], obj.sdf, ref, radius=0.05)
         m_all = surface_metrics(P, scene.sdf)
@@ -221,6 +226,12 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
         bg_bg = cross & ~s_h & ~s_v
         n = len(P)
         src = Counter(f"{roles[a]}-{roles[b]}" for a, b in S[wrong])
+        far = err > FAR_M
+        far_src = Counter(f"{roles[a]}-{roles[b]}" for a, b in S[far])
+
+        def mean_cm(sel: np.ndarray, err: np.ndarray = err) -> float:
+            return float(err[sel].mean() * 100) if sel.any() else float("nan")
+
         rows.append(
             {
                 "variant_scene": name,
@@ -259,6 +270,27 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
                 if (~wrong).any()
                 else float("nan"),
                 "wrong_sources_h_v": dict(src.most_common()),
+                "far_sources_h_v": dict(far_src.most_common()),
+                "feature_range_span_m_median": float(np.median(spans)) if spans else float("nan"),
+                "match_range_diff_cm_p50": float(np.median(dr) * 100) if n else float("nan"),
+                "match_range_diff_cm_p95": float(np.percentile(dr, 95) * 100)
+                if n
+                else float("nan"),
+                "far_range_diff_cm_median": float(np.median(dr[far]) * 100)
+                if far.any()
+                else float("nan"),
+                "n_far_cross": int((far & cross).sum()),
+                "n_far_same_surface": int((far & same).sum()),
+                "n_far_noise": int((far & noise).sum()),
+                "n_far_correct": int((far & ~wrong).sum()),
+                "point_err_cm_by_kind": {
+                    "correct": mean_cm(~wrong),
+                    "cross_object_background": mean_cm(obj_bg),
+                    "cross_pipe_box": mean_cm(obj_obj),
+                    "cross_background": mean_cm(bg_bg),
+                    "same_surface": mean_cm(same),
+                    "noise": mean_cm(noise),
+                },
                 "features_h_by_surface_per_frame": {
                     k: v / len(frames) for k, v in feat_h.most_common()
                 },
@@ -302,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     header = ["variant", "config", "norm", "MAE cm", "RMSE cm", "MAE all cm",
               "MAE struct no crop cm", "points/frame", "object pts/frame", "matches",
               "err>20cm", "wrong", "wrong: cross (obj-bg / pipe-box / bg-bg)",
-              "wrong: same surface", "wrong: noise", "wrong on a surface"]  # fmt: skip
+              "wrong: same surface", "wrong: noise", "wrong on a surface",
+              "feature range span m", "matched range difference cm p50 / p95"]  # fmt: skip
     table = []
     for r in rows:
         n = r["n_matches"]
@@ -315,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
              f"{r['n_wrong_cross']} ({r['n_wrong_cross_object_background']} / "
              f"{r['n_wrong_cross_pipe_box']} / {r['n_wrong_cross_background']})",
              r["n_wrong_same_surface"], r["n_wrong_noise"],
-             _fmt(100 * r["wrong_on_surface_frac"], 0) + "%"]
+             _fmt(100 * r["wrong_on_surface_frac"], 0) + "%",
+             _fmt(r["feature_range_span_m_median"]),
+             f"{_fmt(r['match_range_diff_cm_p50'], 1)} / {_fmt(r['match_range_diff_cm_p95'], 1)}"]
         )  # fmt: skip
     payload = {
         "rows": [fb._json_safe(r) for r in rows],
@@ -343,11 +378,27 @@ def main(argv: list[str] | None = None) -> int:
             extra.append(
                 f"| {r['variant_scene']} | {desc} | {dd[0]:.1f}-{dd[1]:.1f} | {fh} | {fv} |"
             )
-    extra += ["", "## Wrong-match sources (horizontal-vertical surface)", ""]
-    extra += ["| variant | config | norm | sources |", "|---|---|---|---|"]
+    extra += ["", "## Points > 20 cm from every surface, and the sources of wrong matches", ""]
+    extra += [
+        "Sources are `horizontal-vertical` surfaces of the two matched features. Mean "
+        "point error (cm) per kind of match: correct / cross structure-background / "
+        "cross pipe-box / cross background-background / same surface / noise.",
+        "",
+    ]
+    extra += [
+        "| variant | config | norm | err>20: cross / same / noise / correct | "
+        "err>20 sources | wrong-match sources | mean point error cm by kind |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         s = ", ".join(f"{k} {v}" for k, v in r["wrong_sources_h_v"].items()) or "-"
-        extra.append(f"| {r['variant_scene']} | {r['config']} | {r['variant']} | {s} |")
+        fs = ", ".join(f"{k} {v}" for k, v in r["far_sources_h_v"].items()) or "-"
+        pe = " / ".join(_fmt(v, 1) for v in r["point_err_cm_by_kind"].values())
+        extra.append(
+            f"| {r['variant_scene']} | {r['config']} | {r['variant']} | "
+            f"{r['n_far_cross']} / {r['n_far_same_surface']} / {r['n_far_noise']} / "
+            f"{r['n_far_correct']} | {fs} | {s} | {pe} |"
+        )
     with md.open("a") as fh_md:
         fh_md.write("\n".join(extra) + "\n")
     print(f"wrote {args.json} and {md}")
