@@ -188,10 +188,17 @@ def dvl_from_proto(msg: pb.DvlSample, field: str) -> DvlSample:
     alt = float(msg.altitude)
     if np.isinf(alt):
         raise RequestError(f"{field}.altitude", "must not be inf")
+    valid = bool(msg.valid)
+    if valid:
+        velocity = array_from_repeated(msg.velocity, f"{field}.velocity", 3)
+    elif len(msg.velocity) not in (0, 3):
+        raise RequestError(f"{field}.velocity", f"expected 0 or 3 values, got {len(msg.velocity)}")
+    else:  # lost bottom lock: the velocity is ignored, as the proto documents
+        velocity = np.full(3, np.nan)
     return DvlSample(
         stamp=finite_scalar(msg.stamp, f"{field}.stamp"),
-        velocity=array_from_repeated(msg.velocity, f"{field}.velocity", 3),
-        valid=bool(msg.valid),
+        velocity=velocity,
+        valid=valid,
         altitude=alt if alt > 0 else float("nan"),
     )
 

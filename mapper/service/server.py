@@ -226,6 +226,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         # pipelining client; acks are yielded in request order.
         pending: queue.Queue = queue.Queue(self.limits.max_ingest_in_flight)
         done = object()
+        closed_by_client = threading.Event()
 
         def reader():
             try:
@@ -239,6 +240,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                             e if isinstance(e, MapperError) else RequestError("payload", str(e))
                         )
                     pending.put((req.seq, fut))
+                closed_by_client.set()
             except Exception as e:  # the client went away or cancelled
                 log.debug("ingest stream ended: %s", e)
             finally:
@@ -252,6 +254,12 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 break
             seq, fut = item
             yield self._ack(seq, fut)
+        if closed_by_client.is_set():
+            # The end of a dive segment: the same final pass as the offline reconstruction.
+            try:
+                self.store.submit(lambda p: p.finish(), mutates=True).result()
+            except MapperError as e:
+                log.warning("final optimisation after ingest failed: %s", e)
 
     @_guard
     def IntegrateCloud(self, request, context):

@@ -90,6 +90,8 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> Non
                 value = value and dataclasses.replace(value, cloud=None)
             elif op == "add_nav":
                 value = p.add_nav(*args)
+            elif op == "finish":
+                value = p.finish()
             elif op == "clear_box":
                 value = p.map.clear_box(*args)
             elif op == "clear_sphere":
@@ -188,6 +190,9 @@ class PipelineWorker:
 
     def add_nav(self, sample):
         return self.call("add_nav", sample)
+
+    def finish(self) -> None:
+        self.call("finish")
 
     def changes(self, since: int) -> dict:
         """Blocks changed after ``since`` in the worker's map (see ``map_changes``)."""

@@ -119,7 +119,10 @@ class MapperServiceServicer:
 
     def Ingest(self, request_iterator, context):
         """Live ingest: sonar pairs, navigation samples and fused clouds in time order. One ack per
-        message, in order. Frames are integrated by the single map writer.
+        message, in order. Frames are integrated by the single map writer. When the client closes
+        its side, the server runs the pose graph's final optimisation pass (as `mapper reconstruct`
+        does at the end of a log) and re-places what it moved, then closes the stream: a map read
+        after the stream ends equals the offline reconstruction of the same messages.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
