@@ -30,7 +30,12 @@ class MapperRpcError(MapperError):
     """A call failed; ``code`` is the ``grpc.StatusCode``."""
 
     def __init__(self, code: grpc.StatusCode, details: str, method: str) -> None:
-        super().__init__(f"{method}: {code.name}: {details}")
+        hint = ""
+        if code == grpc.StatusCode.UNAVAILABLE:
+            hint = " (is `mapper serve` running at that address? check --server)"
+        elif code == grpc.StatusCode.UNAUTHENTICATED:
+            hint = " (pass the server's bearer token with --token)"
+        super().__init__(f"{method}: {code.name}: {details}{hint}")
         self.code = code
         self.details = details
 
