@@ -8,7 +8,7 @@ fusion configurations (defaults and the paper-literal normalisation, exactly as
 physically plausible variations of the tank, built only from the simulator's public
 options, and traces every fused point back to its two features and their per-pixel truth:
 
-    python benchmarks/bop_clustering_diagnosis.py [--frames 15] [--variants a,b,...]
+    python benchmarks/bop_clustering_diagnosis.py [--frames 12] [--variants a,b,...]
 
 Per match: the two features' pixels come from the fusion's own ``extract_features`` and
 ``bijective_match`` calls (recorded by wrapping them for the duration of ``process``; the
@@ -313,6 +313,15 @@ def run_variant(name: str, n_frames: int, seed: int) -> list[dict]:
     return rows
 
 
+def _strict(x):
+    """Non-finite floats (also nested) as strings: strict JSON has no NaN or Infinity."""
+    if isinstance(x, dict):
+        return {k: _strict(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_strict(v) for v in x]
+    return fb._json_safe({"v": x})["v"]
+
+
 def _fmt(x: float, p: int = 2) -> str:
     return f"{x:.{p}f}" if np.isfinite(x) else "-"
 
@@ -324,7 +333,7 @@ def _pct(a: int, b: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default=str(RESULTS / "bop_clustering_diagnosis.json"))
-    ap.add_argument("--frames", type=int, default=15, help="frames per variant, spread evenly")
+    ap.add_argument("--frames", type=int, default=12, help="frames per variant, spread evenly")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", default=",".join(VARIANTS))
     args = ap.parse_args(argv)
@@ -353,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{_fmt(r['match_range_diff_cm_p50'], 1)} / {_fmt(r['match_range_diff_cm_p95'], 1)}"]
         )  # fmt: skip
     payload = {
-        "rows": [fb._json_safe(r) for r in rows],
+        "rows": [_strict(r) for r in rows],
         "variants": {k: {"description": v[0], "simulate_dive": v[1], "trajectory": v[2]}
                      for k, v in VARIANTS.items() if k in args.variants.split(",")},
         "frames_per_variant": args.frames,
