@@ -15,6 +15,8 @@ samples up to a ping's stamp before the ping): :func:`merge_streams` does that f
 from __future__ import annotations
 
 import heapq
+import queue
+import threading
 import time
 import tomllib
 from collections import defaultdict
@@ -46,6 +48,14 @@ class PipelineConfig:
 
     ``carve`` turns sonar free-space carving on; ``keep_clouds`` keeps each frame's fused cloud
     so that per-frame clouds can be written after the dive.
+
+    Re-placement after the graph moves keyframes is coalesced and budgeted: a loop closure
+    moves hundreds of frames at once, and re-carving each costs tens of ms, so each new frame
+    earns ``replace_budget_ms`` of re-placement time (banked up to four frames' worth), spent
+    on the frames that moved most; a frame that moves again before its turn is re-placed once,
+    at its latest pose. Frames whose content
+    would shift by less than ``replace_tolerance_m`` (default: half a voxel) stay put.
+    :meth:`DivePipeline.finish` re-places everything still pending.
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -53,6 +63,8 @@ class PipelineConfig:
     map: MapConfig = field(default_factory=MapConfig)
     carve: bool = True
     keep_clouds: bool = True
+    replace_budget_ms: float = 10.0
+    replace_tolerance_m: float | None = None
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
@@ -143,6 +155,14 @@ class DivePipeline:
         self._last_stamp = -np.inf
         #: Frames that arrived before the first IMU sample and were not placed.
         self.frames_skipped = 0
+        # Re-placement bookkeeping: the pose each frame is integrated at, and the poses the
+        # graph has since moved frames to that the map has not caught up with.
+        self._placed: dict[int, np.ndarray] = {}
+        self._pending: dict[int, np.ndarray] = {}
+        tol = self.config.replace_tolerance_m
+        self._tolerance = self._map.config.resolution / 2 if tol is None else tol
+        self._reach = max(rig.horizontal.range_m, rig.vertical.range_m)
+        self._replace_credit_ms = 0.0
 
     @property
     def map(self) -> OccupancyMap:
@@ -253,6 +273,7 @@ class DivePipeline:
         if fixed_pose is None:
             self._anchor[frame_id] = (placement.keyframe_id, placement.T_keyframe_frame)
             self._frames_of[placement.keyframe_id].append(frame_id)
+            self._placed[frame_id] = T
         else:
             self._anchor[frame_id] = (-1, T)
         self.stamps[frame_id] = stamp
@@ -260,7 +281,7 @@ class DivePipeline:
             self.clouds[frame_id] = cloud
 
         t0 = time.perf_counter()
-        moved = self._replace_moved()
+        moved = self._replace_moved(self.config.replace_budget_ms)
         timings["replace_ms"] = _ms(t0)
         for key, value in timings.items():
             self.timings[key].append(value)
@@ -279,18 +300,42 @@ class DivePipeline:
             cloud=cloud,
         )
 
-    def _replace_moved(self) -> int:
-        moved = self.navigator.pop_moved_keyframes()
-        if not moved:
+    def _replace_moved(self, budget_ms: float | None = None) -> int:
+        """Queue the frames of moved keyframes, then re-place the most displaced ones within
+        ``budget_ms`` (None: all). Returns the number of frames re-placed."""
+        for kf, T_map_kf in self.navigator.pop_moved_keyframes().items():
+            for fid in self._frames_of.get(kf, ()):
+                self._pending[fid] = T_map_kf @ self._anchor[fid][1]
+        if not self._pending:
             return 0
-        new_poses = {
-            fid: T_map_kf @ self._anchor[fid][1]
-            for kf, T_map_kf in moved.items()
-            for fid in self._frames_of.get(kf, ())
-        }
-        if new_poses:
-            self._map.move_frames(new_poses)
-        return len(new_poses)
+        ids = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
+        new = np.stack([self._pending[i] for i in ids])
+        old = np.stack([self._placed[i] for i in ids])
+        # How far the frame's content moves: translation plus rotation at the sonar's reach.
+        cos = (np.einsum("nij,nij->n", new[:, :3, :3], old[:, :3, :3]) - 1.0) / 2.0
+        shift = np.linalg.norm(new[:, :3, 3] - old[:, :3, 3], axis=1)
+        shift += np.arccos(np.clip(cos, -1.0, 1.0)) * self._reach
+        for fid in ids[shift < self._tolerance]:
+            del self._pending[fid]
+        order = ids[shift >= self._tolerance][np.argsort(-shift[shift >= self._tolerance])]
+        if budget_ms is not None:
+            self._replace_credit_ms = min(self._replace_credit_ms + budget_ms, 4 * budget_ms)
+        done = 0
+        for fid in order:
+            if budget_ms is not None and self._replace_credit_ms <= 0:
+                break
+            t0 = time.perf_counter()
+            T = self._pending.pop(int(fid))
+            self._map.move_frames({int(fid): T})
+            self._placed[int(fid)] = T
+            self._replace_credit_ms -= _ms(t0)
+            done += 1
+        return done
+
+    @property
+    def frames_pending_replacement(self) -> int:
+        """Frames the graph moved that the map has not re-placed yet."""
+        return len(self._pending)
 
     def frame_pose(self, frame_id: int) -> np.ndarray:
         """Current ``T_map_body`` of an integrated frame."""
@@ -298,7 +343,7 @@ class DivePipeline:
         return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
 
     def finish(self) -> None:
-        """Final optimisation, then re-place what it moved."""
+        """Final optimisation, then re-place every frame still pending."""
         self.navigator.finish()
         self._replace_moved()
 
@@ -318,6 +363,45 @@ def merge_streams(
     keyed_nav = ((s.stamp + nav_time_offset, 0, i, s) for i, s in enumerate(nav))
     for _, _, _, item in heapq.merge(keyed_nav, keyed_pairs, key=lambda k: (k[0], k[1], k[2])):
         yield item
+
+
+def prefetched(items: Iterable[Any], depth: int = 32) -> Iterator[Any]:
+    """Iterate ``items`` on a background thread, ``depth`` items ahead.
+
+    Reading a log (bag records, PNG decoding) then overlaps with the pipeline's work. An
+    exception raised while reading is re-raised here, at the item where it happened.
+    """
+    buffer: queue.Queue = queue.Queue(maxsize=depth)
+    end = object()
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        buffer.put((True, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            buffer.put((True, end))
+        except BaseException as e:  # handed to the consumer, which raises it
+            buffer.put((False, e))
+
+    thread = threading.Thread(target=produce, name="prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            ok, item = buffer.get()
+            if not ok:
+                raise item
+            if item is end:
+                return
+            yield item
+    finally:
+        stop.set()
 
 
 def run(

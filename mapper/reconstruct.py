@@ -19,7 +19,14 @@ from tqdm import tqdm
 from mapper._open3d import o3d
 from mapper.eval.trajectory import evaluate, write_tum
 from mapper.logs import DiveLog
-from mapper.pipeline import DivePipeline, FrameResult, PipelineConfig, merge_streams, run
+from mapper.pipeline import (
+    DivePipeline,
+    FrameResult,
+    PipelineConfig,
+    merge_streams,
+    prefetched,
+    run,
+)
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
 from mapper.transforms import apply, invert, quat_to_matrix
@@ -107,7 +114,8 @@ def reconstruct(
         bar.update(1)
         bar.set_postfix(points=n_points, refresh=False)
 
-    frames = run(pipeline, merge_streams(log.pairs(), log.nav(), rig.nav_time_offset_s), on_frame)
+    stream = prefetched(merge_streams(log.pairs(), log.nav(), rig.nav_time_offset_s))
+    frames = run(pipeline, stream, on_frame)
     pipeline.finish()
     bar.close()
 

@@ -100,3 +100,29 @@ def test_pipeline_rejects_out_of_order_frames_and_bad_config():
         PipelineConfig.from_dict({"mapping": {}})
     assert pipe.map.stats()["frames"] == 2
     assert (pipe.map.occupancy(pipe.map.occupied_points()) == OCCUPIED).all()
+
+
+def test_deferred_replacement_catches_up_at_finish():
+    dive = simulate_dive("pier", duration_s=2.0, seed=3)
+    pipe = DivePipeline(dive.rig, PipelineConfig(replace_budget_ms=0.0))
+    frames = list(dive.frames())
+    for item in merge_streams([f.pair for f in frames], dive.nav_samples()):
+        if hasattr(item, "horizontal"):
+            pipe.add_pair(item)
+        else:
+            pipe.add_nav(item)
+    # The graph moves the first keyframe by 20 cm: with no budget, the map waits for finish().
+    kf0 = next(iter(pipe._frames_of))
+    shifted = pipe.navigator.keyframe_pose(kf0).copy()
+    shifted[0, 3] += 0.2
+    real_pop = pipe.navigator.pop_moved_keyframes
+    pipe.navigator.pop_moved_keyframes = lambda: {kf0: shifted, **real_pop()}
+    pipe._replace_moved(0.0)
+    moved = list(pipe._frames_of[kf0])
+    assert pipe.frames_pending_replacement == len(moved) > 0
+    pipe.navigator.pop_moved_keyframes = real_pop
+    pipe.finish()
+    assert pipe.frames_pending_replacement == 0
+    for fid in moved:
+        expected = shifted @ pipe._anchor[fid][1]
+        np.testing.assert_allclose(pipe.map.frame_pose(fid), expected, atol=1e-12)
