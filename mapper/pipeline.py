@@ -19,8 +19,9 @@ import queue
 import threading
 import time
 import tomllib
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -214,15 +215,22 @@ class DivePipeline:
         self.frames_skipped += 1
         return True
 
-    def add_pair(self, pair: SonarPair) -> FrameResult | None:
+    def fuse(self, pair: SonarPair) -> tuple[FusedCloud, float]:
+        """Fusion alone (pure, thread-safe): the cloud and its time in ms."""
+        t0 = time.perf_counter()
+        cloud = self.fusion.process(pair)
+        return cloud, _ms(t0)
+
+    def add_pair(
+        self, pair: SonarPair, fused: tuple[FusedCloud, float] | None = None
+    ) -> FrameResult | None:
         """Fuse one concurrent ping pair and place it in the map; None if it came before
-        the first IMU sample (counted in ``frames_skipped``)."""
+        the first IMU sample (counted in ``frames_skipped``). ``fused`` is this pair's
+        :meth:`fuse` result when it was computed ahead."""
         self._check_time(pair.stamp, "pair")
         if self._waiting_for_navigation():
             return None
-        t0 = time.perf_counter()
-        cloud = self.fusion.process(pair)
-        t_fusion = _ms(t0)
+        cloud, t_fusion = fused if fused is not None else self.fuse(pair)
         fans = self._fans(pair, cloud) if self.config.carve else []
         return self._integrate(pair.stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, None)
 
@@ -409,16 +417,38 @@ def run(
     stream: Iterable[SonarPair | NavSample],
     on_frame: Callable[[FrameResult], None] | None = None,
 ) -> int:
-    """Feed a merged stream through the pipeline; returns the number of frames placed."""
+    """Feed a merged stream through the pipeline; returns the number of frames placed.
+
+    Fusion needs nothing but the pair, so it runs one thread ahead of the pose graph and the
+    map: on two cores the next frame is fused while this one is carved. The order in which
+    frames reach the graph and the map is unchanged, so the result is the same.
+    """
     n = 0
-    for item in stream:
-        if isinstance(item, SonarPair):
-            result = pipeline.add_pair(item)
-            if result is None:
-                continue
+    ahead: deque = deque()  # (item, future of its fusion or None), in stream order
+    pairs_ahead = 0
+
+    def place_first() -> None:
+        nonlocal n, pairs_ahead
+        item, fused = ahead.popleft()
+        if fused is None:
+            pipeline.add_nav(item)
+            return
+        pairs_ahead -= 1
+        result = pipeline.add_pair(item, fused.result())
+        if result is not None:
             n += 1
             if on_frame is not None:
                 on_frame(result)
-        else:
-            pipeline.add_nav(item)
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion") as pool:
+        for item in stream:
+            if isinstance(item, SonarPair):
+                ahead.append((item, pool.submit(pipeline.fuse, item)))
+                pairs_ahead += 1
+            else:
+                ahead.append((item, None))
+            while pairs_ahead > 1:  # one pair fuses while everything before it is placed
+                place_first()
+        while ahead:
+            place_first()
     return n
