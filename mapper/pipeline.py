@@ -326,11 +326,15 @@ class DivePipeline:
         for fid in ids[shift < self._tolerance]:
             del self._pending[fid]
         order = ids[shift >= self._tolerance][np.argsort(-shift[shift >= self._tolerance])]
-        if budget_ms is not None:
-            self._replace_credit_ms = min(self._replace_credit_ms + budget_ms, 4 * budget_ms)
+        if budget_ms is None:  # all at once, so the map can take its bulk path
+            batch = {int(fid): self._pending.pop(int(fid)) for fid in order}
+            self._map.move_frames(batch)
+            self._placed.update(batch)
+            return len(batch)
+        self._replace_credit_ms = min(self._replace_credit_ms + budget_ms, 4 * budget_ms)
         done = 0
         for fid in order:
-            if budget_ms is not None and self._replace_credit_ms <= 0:
+            if self._replace_credit_ms <= 0:
                 break
             t0 = time.perf_counter()
             T = self._pending.pop(int(fid))

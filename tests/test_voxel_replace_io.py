@@ -231,3 +231,23 @@ def test_export_apply_changes_keeps_a_replica_identical():
     assert canonical(replica) == canonical(m)
     with pytest.raises(MapError, match="changes"):
         replica.apply_changes({"keys": np.zeros((1, 3))})
+
+
+def test_moving_most_frames_takes_the_bulk_path_with_the_same_counts():
+    m, frames = scene_map(seed=5, n_frames=4)
+    version = m.version
+    rng = np.random.default_rng(3)
+    new = {i: make_transform(rng.normal(0, 0.4, 3), rpy_to_matrix(0, 0.3, 0.1)) for i in (0, 1, 3)}
+    assert m.move_frames(new) == 3
+    fresh = OccupancyMap(MapConfig(resolution=RES))
+    for i, T, pts, fans in frames:
+        fresh.integrate_frame(i, new.get(i, T), pts, fans)
+    assert canonical(m) == canonical(fresh)
+    # every block the old poses touched is reported as changed (replicas see it vanish)
+    centres, states = m.changed_since(version)
+    assert len(centres) >= len(canonical(fresh))
+    # with evidence from outside the frames, the per-frame path keeps that evidence
+    m.insert_pointcloud(np.array([[9.0, 9.0, 0.0]]), np.array([8.0, 9.0, 0.0]))
+    before = m.occupancy(np.array([[9.0, 9.0, 0.0]]))
+    m.move_frames({i: T for i, T, *_ in frames})
+    assert (m.occupancy(np.array([[9.0, 9.0, 0.0]])) == before).all()

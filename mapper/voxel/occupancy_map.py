@@ -91,6 +91,9 @@ class OccupancyMap:
         self.config = config
         self._store = VoxelStore()
         self._frames: dict[int, FrameRecord] = {}
+        # True while every count in the store comes from frames (no ray-cast inserts, clears
+        # or loaded foreign evidence): re-placing most frames may then rebuild from them.
+        self._frames_only = True
         self._version = 0
         self._reset_version = 0
         self._dropped = 0
@@ -198,11 +201,27 @@ class OccupancyMap:
             if fid not in self._frames:
                 raise MapError(f"new_poses: frame_id {fid} was never integrated")
             checked[fid] = _as_transform(T, f"new_poses[{fid}]")
+        checked = {
+            fid: T
+            for fid, T in checked.items()
+            if not np.array_equal(T, self._frames[fid].T_map_body)
+        }
+        if self._frames_only and 2 * len(checked) > len(self._frames):
+            # Moving most frames: zeroing and re-adding every frame costs one contribution per
+            # frame instead of two per moved frame, with the same integer counts.
+            self._bump()
+            buf, _ = self._store.active()
+            if len(buf):
+                self._store.zero(buf, np.ones((len(buf), 512), dtype=bool), self._version)
+            for fid, rec in list(self._frames.items()):
+                T = checked.get(fid, rec.T_map_body)
+                new = FrameRecord(fid, T, rec.points_body, rec.fans)
+                self._apply(*self._contribution(new, T), +1)
+                self._frames[fid] = new
+            return len(checked)
         moved = 0
         for fid, T in checked.items():
             rec = self._frames[fid]
-            if np.array_equal(T, rec.T_map_body):
-                continue
             self._remove(rec)
             new = FrameRecord(fid, T, rec.points_body, rec.fans)
             bkeys, hit, miss = self._contribution(new, T)
@@ -231,6 +250,7 @@ class OccupancyMap:
     ) -> FrameStats:
         """Ray-cast insertion of map-frame points seen from ``origin_map`` (OctoMap
         semantics, see ``raycast_insert``). Not re-placeable."""
+        self._frames_only = False
         t0 = time.perf_counter()
         pts, n_bad = _check_points(points_map, "points_map", allow_nonfinite=True)
         origin = _check_vec3(origin_map, "origin_map")
@@ -468,6 +488,7 @@ class OccupancyMap:
         keep = mask.any(axis=1)
         if not keep.any():
             return 0
+        self._frames_only = False
         self._bump()
         return self._store.zero(buf[keep], mask[keep], self._version)
 
@@ -475,6 +496,7 @@ class OccupancyMap:
         """Drop every voxel and every frame."""
         self._store = VoxelStore()
         self._frames.clear()
+        self._frames_only = True
         self._bump()
         self._reset_version = self._version
 
@@ -581,6 +603,7 @@ class OccupancyMap:
         snap.config = self.config
         snap._store = self._store.clone()
         snap._frames = dict(self._frames)
+        snap._frames_only = self._frames_only
         snap._version = self._version
         snap._reset_version = self._reset_version
         snap._dropped = self._dropped
@@ -600,7 +623,9 @@ class OccupancyMap:
         """Read a map written by :meth:`save`; MapError if truncated, corrupt or foreign."""
         from mapper.voxel.persistence import load_map
 
-        return load_map(Path(path))
+        m = load_map(Path(path))
+        m._frames_only = False  # the file may hold evidence that is not in its frames
+        return m
 
     def extract_mesh(self, color_by_height: bool = True):
         """Triangle mesh (legacy ``o3d.geometry.TriangleMesh``) of the occupied surfaces."""
