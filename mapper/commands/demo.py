@@ -63,9 +63,11 @@ def run(args: argparse.Namespace) -> int:
     print_summary(result)
     if args.serve:
         from mapper.cli import main as cli_main
+        from mapper.eval.trajectory import read_tum
 
+        x, y, z = read_tum(out / "trajectory.tum")[1][-1][:3, 3]
         print(f"serving {out / MAP_FILE} on {args.address}; try, in another terminal:")
-        print(f"  mapper query --server {args.address} distance 0 0 -2")
+        print(f"  mapper query --server {args.address} distance {x:.2f} {y:.2f} {z:.2f}")
         print(f"  mapper query --server {args.address} stats")
         return cli_main(["serve", "--address", args.address, "--map", str(out / MAP_FILE)])
     return 0
