@@ -271,18 +271,7 @@ class Navigator:
             if ki.n_points < c.icp_min_points:
                 continue
             guess = invert(P[i]) @ T_init
-            r = register(
-                kf.cloud,
-                ki.cloud,
-                guess,
-                method=c.icp_method,
-                max_correspondence_m=c.icp_max_correspondence_m,
-                max_iterations=c.icp_max_iterations,
-                kernel=c.robust,
-                kernel_k=c.icp_max_correspondence_m / 3,
-                sigma_m=c.icp_sigma_trans_m,
-                effective_points=c.icp_effective_points,
-            )
+            r = self._register(kf, ki, guess)
             T_meas, info, kept = observable_part(guess, r, c.icp_degenerate_sigma)
             d, a = float(np.linalg.norm(kept[3:])), float(np.linalg.norm(kept[:3]))
             why = (
@@ -330,19 +319,7 @@ class Navigator:
             ):
                 self.stats["loop_rejected"] += 1
                 continue
-            r = register(
-                kf.cloud,
-                ki.cloud,
-                guess,
-                method=c.icp_method,
-                max_correspondence_m=c.icp_max_correspondence_m,
-                max_iterations=c.icp_max_iterations,
-                kernel=c.robust,
-                kernel_k=c.icp_max_correspondence_m / 3,
-                coarse_factor=4.0,
-                sigma_m=c.icp_sigma_trans_m,
-                effective_points=c.icp_effective_points,
-            )
+            r = self._register(kf, ki, guess, coarse_factor=4.0)
             if r.fitness < c.loop_min_fitness or r.inlier_rmse > c.icp_max_rmse_m:
                 self.stats["loop_rejected"] += 1
                 continue
@@ -355,6 +332,23 @@ class Navigator:
         return added
 
     # ------------------------------------------------------------------ output
+    def _register(self, kf: Keyframe, ki: Keyframe, guess: np.ndarray, **extra):
+        """ICP of keyframe ``kf``'s cloud onto ``ki``'s with the configured settings."""
+        c = self.config
+        return register(
+            kf.cloud,
+            ki.cloud,
+            guess,
+            method=c.icp_method,
+            max_correspondence_m=c.icp_max_correspondence_m,
+            max_iterations=c.icp_max_iterations,
+            kernel=c.robust,
+            kernel_k=c.icp_max_correspondence_m / 3,
+            sigma_m=c.icp_sigma_trans_m,
+            effective_points=c.icp_effective_points,
+            **extra,
+        )
+
     def pop_moved_keyframes(self) -> dict[int, np.ndarray]:
         """Keyframes whose pose moved more than the thresholds since last reported (or
         created), with their new ``T_map_body``; marks them reported."""
