@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import write_results  # noqa: E402
 
 from mapper.eval.trajectory import evaluate, write_tum  # noqa: E402
 from mapper.odometry import NavConfig, Navigator  # noqa: E402
@@ -249,9 +252,6 @@ def main(argv: list[str] | None = None) -> int:
     config = NavConfig.from_dict(overrides)
     res = run_dive(args, config)
     res.update(run_scaling(args.keyframes, args.seed))
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=2) + "\n")
     rows = [
         ("ATE RMSE, dead reckoning (m)", res["ate_dr_m"], ""),
         ("ATE RMSE, pose graph (m)", res["ate_graph_m"], "<= 50 % of DR"),
@@ -273,32 +273,29 @@ def main(argv: list[str] | None = None) -> int:
         ("Median iSAM2 update, last 100 keyframes (ms)", res["isam2_update_ms_median_last100"], ""),
         ("Navigator CPU s per dive s", res["navigator_s_per_dive_s"], "< 0.2 (5x real time)"),
     ]
-    md = ["| metric | value | target |", "|---|---|---|"]
-    for name, v, tgt in rows:
-        md.append(
-            f"| {name} | {v:.4f} | {tgt} |" if isinstance(v, float) else f"| {name} | {v} | {tgt} |"
-        )
+    rows = [(name, f"{v:.4f}" if isinstance(v, float) else v, tgt) for name, v, tgt in rows]
     cmd = "python benchmarks/odometry.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    md.append("")
-    md.append(
+    notes = [
         f"iSAM2 timing: a {res['scaling_keyframes']}-keyframe graph of 50-keyframe laps "
         "(odometry, depth, attitude, two ICP-like factors per keyframe, a loop closure every "
         "`loop_min_interval` keyframes), time of each `ISAM2.update` as it grows. In the dive: "
-        f"median {res['dive_isam2_ms_median']:.2f} ms over {res['keyframes']} keyframes."
-    )
-    md.append(
+        f"median {res['dive_isam2_ms_median']:.2f} ms over {res['keyframes']} keyframes.",
         "Clouds: `truth` = ray-cast overlap cone of the sonar pair with 2 cm range noise; "
         "`fused` = simulated sonar images through `mapper.fusion` (every "
         f"{args.fused_stride}-th frame and keyframes). ATE after SE(3) alignment at the sonar frame stamps; "
-        "depth RMSE unaligned."
-    )
-    md.append("")
-    md.append(
+        "depth RMSE unaligned.",
         f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}, "
-        f"clouds={args.clouds}. `{cmd}`"
+        f"clouds={args.clouds}. `{cmd}`",
+    ]
+    md = write_results(
+        args.json,
+        res,
+        rows,
+        ["metric", "value", "target"],
+        "Navigation: dead reckoning vs pose graph",
+        notes,
     )
-    path.with_suffix(".md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+    print(md.read_text())
     return 0
 
 

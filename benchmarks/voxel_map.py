@@ -21,18 +21,17 @@ Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import subprocess
 import sys
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import write_results  # noqa: E402
 
 from mapper._open3d import o3d  # noqa: E402
 from mapper.rig import default_rig  # noqa: E402
@@ -272,19 +271,6 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
     return out
 
 
-def machine() -> dict:
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
-    ).stdout.strip()
-    return {
-        "date_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M"),
-        "cpus": os.cpu_count(),
-        "load_avg_1min": os.getloadavg()[0],
-        "python": platform.python_version(),
-        "commit": commit,
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/voxel_map.json"))
@@ -303,7 +289,6 @@ def main(argv: list[str] | None = None) -> int:
     out["carve_geometry_ms_median_5cm"] = c5["geometry_ms_median"]
     out["carve_free_voxels_5cm"] = c5["free_voxels_median"]
     out.update(bench_distance(0.10, 200_000 if quick else 1_100_000, 3 if quick else 10, 100_000))
-    out["machine"] = machine()
     targets = {
         "ratio_vs_octomap": (">=", 5.0),
         "jaccard_vs_octomap": (">=", 0.9),
@@ -314,34 +299,22 @@ def main(argv: list[str] | None = None) -> int:
     }
     rows = []
     for k, v in out.items():
-        if k == "machine":
-            continue
         t = targets.get(k)
         verdict = ""
         if t:
             ok = v >= t[1] if t[0] == ">=" else v <= t[1]
             verdict = f"{t[0]} {t[1]:g}: {'met' if ok else 'NOT met'}"
-        rows.append(
-            f"| {k} | {v:.4g} | {verdict} |"
-            if isinstance(v, float)
-            else f"| {k} | {v} | {verdict} |"
-        )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2) + "\n")
-    mc = out["machine"]
-    md = [
-        "# Voxel occupancy map vs OctoMap",
-        "",
-        "| metric | value | target |",
-        "|---|---|---|",
-        *rows,
-        "",
-        f"Measured {mc['date_utc']} UTC, {mc['cpus']} CPUs (1-min load {mc['load_avg_1min']:.1f}), "
-        f"Python {mc['python']}, commit {mc['commit']}. Command: `python benchmarks/voxel_map.py "
-        f"--json {args.json}{' --quick' if quick else ''}`.",
-    ]
-    args.json.with_suffix(".md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+        rows.append((k, f"{v:.4g}" if isinstance(v, float) else v, verdict))
+    cmd = f"python benchmarks/voxel_map.py --json {args.json}{' --quick' if quick else ''}"
+    md = write_results(
+        args.json,
+        out,
+        rows,
+        ["metric", "value", "target"],
+        "Voxel occupancy map vs OctoMap",
+        [f"Command: `{cmd}`."],
+    )
+    print(md.read_text())
     return 0
 
 
