@@ -3,15 +3,28 @@ dense box extraction. All inputs are validated by the facade."""
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
-from mapper._open3d import o3d
+# pykdtree answers every batch in an OpenMP region. libgomp's default wait policy spins the
+# worker threads after each region: measured 2.2 ms of CPU burnt per single-point query
+# (0.15 ms passive), which a server answering 800 queries/s on 2 cores cannot afford.
+# Read once, when pykdtree's OpenMP runtime loads; a value set by the user wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from pykdtree.kdtree import KDTree  # noqa: E402
+
 from mapper.voxel.config import FREE, OCCUPIED, UNKNOWN, MapConfig
 from mapper.voxel.raycast_insert import traverse
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, VoxelStore
 
 _RAY_CHUNK_CROSSINGS = 2_000_000
-_SORT_CELL = 2.0  # m, query sort granularity
+_SORT_CELL = 1.0  # m, query sort granularity
+_SORT_MIN = 256  # queries; below this sorting costs more than it saves
+_THREADS = min(2, os.cpu_count() or 1)
+_MIN_SPLIT = 40_000  # queries; below this one thread finishes the answers
+_LEAF_SIZE = 32  # centres per KD-tree leaf (measured best of 8-128 on 1.2 M voxels)
 
 
 def log_odds(counts: np.ndarray, cfg: MapConfig) -> np.ndarray:
@@ -39,55 +52,90 @@ def probabilities_of(counts: np.ndarray, cfg: MapConfig) -> np.ndarray:
 
 
 class DistanceIndex:
-    """Nearest obstacle among voxel centres (M, 3) via Open3D's ``NearestNeighborSearch``
-    (nanoflann KD-tree, multi-threaded).
+    """Nearest obstacle among voxel centres (M, 3) via ``pykdtree`` (a KD-tree queried on
+    all cores with OpenMP).
 
-    The index holds float32 coordinates relative to the centres' mean (|error| ~ 1e-7 of
-    the map's extent); each answer's distance and gradient are then recomputed in float64
-    from the returned centre, so a distance can exceed the true minimum only at near-ties,
-    by at most a few micrometres on a 100 m map. Queries are sorted along a coarse grid
-    first: KD-tree descents of neighbouring queries then share cache lines, which is 3-4x
-    faster on random batches.
+    The tree holds float32 coordinates relative to the centres' mean (|error| ~ 1e-7 of
+    the map's extent) and is searched with the distance cap as its pruning bound; each
+    answer's distance and gradient are then recomputed in float64 from the returned
+    centre, so a distance can exceed the true minimum only at near-ties, by at most a few
+    micrometres on a 100 m map. Queries are sorted along a coarse grid first: KD-tree
+    descents of neighbouring queries then share cache lines, which is 2-3x faster on
+    random batches. (Measured on a 1.2 M-voxel map: pykdtree answers about 1.4x as many
+    queries per second as Open3D's ``NearestNeighborSearch`` and 2.5x scipy's ``cKDTree``.)
     """
 
     def __init__(self, centres: np.ndarray) -> None:
         self.centres = centres
         self.offset = centres.mean(axis=0) if len(centres) else np.zeros(3)
-        self.nns = None
+        self.tree = None
         if len(centres):
-            rel = (centres - self.offset).astype(np.float32)
-            self.nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor.from_numpy(rel))
-            self.nns.knn_index()
+            rel = np.ascontiguousarray(centres - self.offset, dtype=np.float32)
+            self.tree = KDTree(rel, leafsize=_LEAF_SIZE)
 
     def query(
         self, points: np.ndarray, max_distance: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(points)
-        dist = np.full(n, max_distance, np.float64)
-        grad = np.zeros((n, 3))
-        nearest = np.full((n, 3), np.nan)
-        if self.nns is None or n == 0:
-            return dist, grad, nearest
-        rel = points - self.offset
-        cell = np.floor(rel / _SORT_CELL).astype(np.int64)
-        cell -= cell.min(axis=0)
-        span = cell.max(axis=0) + 1
-        order = np.argsort(
-            (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2], kind="stable"
+        if self.tree is None or n == 0:
+            return np.full(n, max_distance, np.float64), np.zeros((n, 3)), np.full((n, 3), np.nan)
+        rel = (points - self.offset).astype(np.float32)
+        order = None
+        if n > _SORT_MIN:
+            lo = rel.min(axis=0)
+            cell = ((rel - lo) * np.float32(1.0 / _SORT_CELL)).astype(np.int32)
+            span = cell.max(axis=0) + 1
+            order = np.argsort((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2])
+            rel = rel[order]
+            points = points[order]
+        # the float32 cap is padded so float32 rounding never drops a centre that the
+        # float64 check below accepts
+        _, idx = self.tree.query(rel, k=1, distance_upper_bound=max_distance * (1 + 1e-5) + 1e-6)
+        dist = np.empty(n, np.float64)
+        grad = np.empty((n, 3))
+        nearest = np.empty((n, 3))
+        # in query order the gathers below read the centres nearly sequentially
+        parts = np.array_split(np.arange(n), _THREADS) if n >= _MIN_SPLIT else [np.arange(n)]
+        _map(
+            lambda rows: self._answer(points, idx, rows, max_distance, dist, grad, nearest),
+            parts,
         )
-        q = o3d.core.Tensor.from_numpy(np.ascontiguousarray(rel[order], dtype=np.float32))
-        idx, _ = self.nns.knn_search(q, 1)
-        near = np.empty(n, np.int64)
-        near[order] = idx.numpy()[:, 0]
-        cand = self.centres[near]
-        diff = points - cand
-        d = np.sqrt((diff * diff).sum(axis=1))
-        ok = d <= max_distance
-        dist[ok] = d[ok]
-        nearest[ok] = cand[ok]
+        if order is None:
+            return dist, grad, nearest
+        out = (np.empty_like(dist), np.empty_like(grad), np.empty_like(nearest))
+        out[0][order], out[1][order], out[2][order] = dist, grad, nearest
+        return out
+
+    def _answer(self, points, idx, rows, max_distance, dist, grad, nearest) -> None:
+        """Exact float64 distance, gradient and centre for ``rows`` (a contiguous range)."""
+        sl = slice(rows[0], rows[-1] + 1)
+        near = idx[sl].astype(np.int64)
+        found = near < len(self.centres)
+        cand = np.take(self.centres, np.where(found, near, 0), axis=0)
+        diff = points[sl] - cand
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        ok = found & (d <= max_distance)
+        dist[sl] = np.where(ok, d, max_distance)
+        nearest[sl] = np.where(ok[:, None], cand, np.nan)
         pos = ok & (d > 0)
-        grad[pos] = diff[pos] / d[pos, None]
-        return dist, grad, nearest
+        grad[sl] = np.where(pos[:, None], diff / np.where(pos, d, 1.0)[:, None], 0.0)
+
+
+def _map(fn, parts) -> None:
+    if len(parts) == 1:
+        fn(parts[0])
+    else:
+        list(_pool().map(fn, parts))
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="distance")
+    return _POOL
 
 
 def raycast(
