@@ -174,7 +174,9 @@ def scan_blocks(
         free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
-    tiles = []
+    # One thread: marking is bound by scattered stores into the scratch, and two cores
+    # storing into the same cache lines ping-pong them (measured per frame at 0.1 m:
+    # 41 ms on one thread, 49 ms on two sharing the scratch, 44 ms with a scratch each).
     for gi, rows in enumerate((np.flatnonzero(~far), np.flatnonzero(far))):
         if len(rows) == 0:
             continue
@@ -188,19 +190,8 @@ def scan_blocks(
             sel = sel[np.argsort(n[sel], kind="stable")]
             for c0 in range(0, len(sel), _RAYS_PER_TILE):
                 part = sel[c0 : c0 + _RAYS_PER_TILE]
-                tiles.append((a, Dg[part], n[part], end_flat[part] if gi == 1 else None))
-
-    def run(tile) -> None:
-        a, Dt, nt, ef = tile
-        _mark_axis(free, strides, a, k0r, Orel, Dt, nt, ef, start_flat)
-
-    # NumPy releases the GIL inside these kernels, so tiles run on a small thread pool.
-    # Concurrent writes only ever store True into the shared scratch: order is irrelevant.
-    if len(tiles) > 1 and _pool() is not None:
-        list(_pool().map(run, tiles))
-    else:
-        for tile in tiles:
-            run(tile)
+                ef = end_flat[part] if gi == 1 else None
+                _mark_axis(free, strides, a, k0r, Orel, Dg[part], n[part], ef, start_flat)
     hit = np.zeros(n_box, bool)
     hit[k1r[~far] @ strides] = True
     free &= ~hit
