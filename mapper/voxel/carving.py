@@ -17,12 +17,14 @@ store's 8^3 blocks so the result is produced directly as block masks.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from mapper.voxel.config import MapError, SonarFan
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS, BlockMasks
 
-_CHUNK_VOXELS = 2_000_000
+_CHUNK_VOXELS = 65_536  # per pass: the float32 temporaries stay in the core's L2 cache
 _MAX_BOX_BLOCKS = 8_000_000
 
 
@@ -138,6 +140,39 @@ def _range_min_max(
     return lo, hi
 
 
+@lru_cache(maxsize=16)
+def _beam_table(bearings_bytes: bytes) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Beam lookup of one bearing table: padded edges ``E`` (float32, -inf/+inf at both
+    ends), the table's start and cells per radian, and ``lut[c]`` = the beam of the lower
+    bound of cell ``c``. The cells are a quarter of the narrowest beam, so a bearing is at
+    most one beam from its cell's entry and one comparison each way makes it exact: the
+    same index as ``np.searchsorted(edges, theta)``, without a binary search per voxel."""
+    b = np.frombuffer(bearings_bytes, dtype=np.float64)
+    edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
+    step = float(np.diff(b).min()) / 4
+    lo = float(b[0]) - 2 * float(np.diff(b[:2])[0]) - step
+    n = int(np.ceil((float(b[-1]) - lo) / step)) + 8
+    cells = (lo + step * np.arange(n)).astype(np.float32)
+    lut = np.searchsorted(edges, cells).astype(np.intp)
+    E = np.concatenate([[-np.inf], edges, [np.inf]]).astype(np.float32)
+    return E, lo, 1.0 / step, lut
+
+
+def _beam_of(theta: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+    """``np.searchsorted(edges, theta)`` (edges: float32 mid-bearings) by table lookup.
+    Exact for bearings inside the fan; outside it the index is clipped to a valid beam."""
+    if len(bearings) < 2:
+        return np.zeros(len(theta), np.intp)
+    E, lo, inv, lut = _beam_table(np.ascontiguousarray(bearings, np.float64).tobytes())
+    c = ((theta - np.float32(lo)) * np.float32(inv)).astype(np.intp)
+    np.clip(c, 0, len(lut) - 1, out=c)
+    e = lut[c]  # candidate beam; E is shifted by one: E[e + 1] = edges[e]
+    e += theta > E[e + 1]
+    e -= theta <= E[e]
+    np.clip(e, 0, len(bearings) - 1, out=e)
+    return e
+
+
 def _carve_blocks(
     fan: SonarFan,
     R: np.ndarray,
@@ -169,8 +204,7 @@ def _carve_blocks(
         b = fan.bearings
         half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
         inside = (theta >= b[0] - half_bw) & (theta <= b[-1] + half_bw)
-        edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
-        beam = np.searchsorted(edges, theta)
+        beam = _beam_of(theta, b)
         lim2 = np.where(limit > 0, limit * limit, -1.0).astype(np.float32)
         free = inside & (r2.ravel()[idx] < lim2[beam])
         mask.ravel()[idx[free]] = True
