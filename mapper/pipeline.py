@@ -15,6 +15,8 @@ samples up to a ping's stamp before the ping): :func:`merge_streams` does that f
 from __future__ import annotations
 
 import heapq
+import multiprocessing
+import pickle
 import queue
 import threading
 import time
@@ -33,7 +35,7 @@ from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry import NavConfig, Navigator
 from mapper.rig import Rig
-from mapper.sonar import SonarPair
+from mapper.sonar import PolarImage, SonarPair
 from mapper.voxel import MapConfig, OccupancyMap, SonarFan
 
 NavSample = ImuSample | DvlSample | DepthSample
@@ -126,6 +128,49 @@ class FrameResult:
     cloud: FusedCloud | None = None
 
 
+@dataclass(frozen=True)
+class FanGeometry:
+    """What carving needs of one sonar image: its bearings (rad, increasing), vertical
+    aperture (rad) and first and last range bin (m)."""
+
+    bearings: np.ndarray
+    vertical_aperture: float
+    min_range: float
+    max_range: float
+
+    @classmethod
+    def of(cls, image: PolarImage) -> FanGeometry:
+        return cls(
+            bearings=image.bearings,
+            vertical_aperture=float(image.vertical_aperture),
+            min_range=float(image.ranges[0]),
+            max_range=float(image.ranges[-1]),
+        )
+
+
+@dataclass(frozen=True)
+class FusedPair:
+    """A sonar pair after fusion, without its images: everything
+    :meth:`DivePipeline.add_fused` needs to place it (stamp in s, the two images' fan
+    geometry, the fused cloud and the fusion time in ms)."""
+
+    stamp: float
+    horizontal: FanGeometry
+    vertical: FanGeometry
+    cloud: FusedCloud
+    fusion_ms: float
+
+    @classmethod
+    def of(cls, pair: SonarPair, cloud: FusedCloud, fusion_ms: float) -> FusedPair:
+        return cls(
+            float(pair.stamp),
+            FanGeometry.of(pair.horizontal),
+            FanGeometry.of(pair.vertical),
+            cloud,
+            float(fusion_ms),
+        )
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -179,20 +224,20 @@ class DivePipeline:
         self.navigator.add_nav(sample)
         self.timings["navigation_ms"].append(_ms(t0))
 
-    def _fans(self, pair: SonarPair, cloud: FusedCloud) -> list[SonarFan]:
+    def _fans(self, h: FanGeometry, v: FanGeometry, cloud: FusedCloud) -> list[SonarFan]:
         fans = []
-        for which, image, first in (
-            ("horizontal", pair.horizontal, cloud.first_return_h),
-            ("vertical", pair.vertical, cloud.first_return_v),
+        for which, geom, first in (
+            ("horizontal", h, cloud.first_return_h),
+            ("vertical", v, cloud.first_return_v),
         ):
             fans.append(
                 SonarFan(
                     T_body_sonar=self.rig.sonar_mount(which),
-                    bearings=image.bearings,
+                    bearings=geom.bearings,
                     first_return=first,
-                    vertical_aperture=float(image.vertical_aperture),
-                    min_range=float(image.ranges[0]),
-                    max_range=float(image.ranges[-1]),
+                    vertical_aperture=geom.vertical_aperture,
+                    min_range=geom.min_range,
+                    max_range=geom.max_range,
                 )
             )
         return fans
@@ -231,8 +276,24 @@ class DivePipeline:
         if self._waiting_for_navigation():
             return None
         cloud, t_fusion = fused if fused is not None else self.fuse(pair)
-        fans = self._fans(pair, cloud) if self.config.carve else []
-        return self._integrate(pair.stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, None)
+        h, v = FanGeometry.of(pair.horizontal), FanGeometry.of(pair.vertical)
+        return self._place_fused(pair.stamp, h, v, cloud, t_fusion)
+
+    def add_fused(self, fused: FusedPair) -> FrameResult | None:
+        """Place a pair fused elsewhere (e.g. by :func:`fused_in_process`); the same as
+        :meth:`add_pair` with that pair and its fusion result."""
+        self._check_time(fused.stamp, "pair")
+        if self._waiting_for_navigation():
+            return None
+        return self._place_fused(
+            fused.stamp, fused.horizontal, fused.vertical, fused.cloud, fused.fusion_ms
+        )
+
+    def _place_fused(
+        self, stamp: float, h: FanGeometry, v: FanGeometry, cloud: FusedCloud, t_fusion: float
+    ) -> FrameResult:
+        fans = self._fans(h, v, cloud) if self.config.carve else []
+        return self._integrate(stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, None)
 
     def add_cloud(
         self, stamp: float, points_body: np.ndarray, T_map_body: np.ndarray | None = None
@@ -425,7 +486,9 @@ def run(
 
     Fusion needs nothing but the pair, so it runs one thread ahead of the pose graph and the
     map: on two cores the next frame is fused while this one is carved. The order in which
-    frames reach the graph and the map is unchanged, so the result is the same.
+    frames reach the graph and the map is unchanged, so the result is the same. Items that
+    are already :class:`FusedPair` (e.g. from :func:`fused_in_process`) are placed as they
+    come.
     """
     n = 0
     ahead: deque = deque()  # (item, future of its fusion or None), in stream order
@@ -434,11 +497,14 @@ def run(
     def place_first() -> None:
         nonlocal n, pairs_ahead
         item, fused = ahead.popleft()
-        if fused is None:
+        if isinstance(item, FusedPair):
+            result = pipeline.add_fused(item)
+        elif fused is None:
             pipeline.add_nav(item)
             return
-        pairs_ahead -= 1
-        result = pipeline.add_pair(item, fused.result())
+        else:
+            pairs_ahead -= 1
+            result = pipeline.add_pair(item, fused.result())
         if result is not None:
             n += 1
             if on_frame is not None:
@@ -451,8 +517,86 @@ def run(
                 pairs_ahead += 1
             else:
                 ahead.append((item, None))
-            while pairs_ahead > 1:  # one pair fuses while everything before it is placed
+            # One pair fuses while everything before it is placed; with no pair fusing here,
+            # nothing waits.
+            while ahead and (pairs_ahead > 1 or pairs_ahead == 0):
                 place_first()
         while ahead:
             place_first()
     return n
+
+
+def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> None:
+    """Child process of :func:`fused_in_process`: read, fuse, send in order."""
+
+    def send(msg) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(msg, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    try:
+        fusion = OrthogonalFusion(rig, config)
+        for pair in open_pairs():
+            t0 = time.perf_counter()
+            cloud = fusion.process(pair)
+            if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):
+                return
+        send(("end", None))
+    except BaseException as e:  # handed to the parent, which raises it
+        try:
+            pickle.loads(pickle.dumps(e))
+        except Exception:
+            e = PipelineError(f"fusion worker: {type(e).__name__}: {e}")
+        send(("error", e))
+
+
+def fused_in_process(
+    rig: Rig,
+    config: FusionConfig,
+    open_pairs: Callable[[], Iterable[SonarPair]],
+    depth: int = 32,
+) -> Iterator[FusedPair]:
+    """Read and fuse sonar pairs in a child process, in order, ``depth`` pairs ahead.
+
+    ``open_pairs`` (picklable, e.g. a ``functools.partial`` of a module-level function)
+    returns the pairs when called in the child, so that neither log decoding nor fusion
+    competes with the map for this process's interpreter lock. Each item equals
+    ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``. An exception
+    in the child is re-raised here; closing the iterator stops the child.
+    """
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
+    out = ctx.Queue(maxsize=depth)
+    stop = ctx.Event()
+    proc = ctx.Process(
+        target=_fusion_worker,
+        args=(rig, config, open_pairs, out, stop),
+        name="mapper-fusion",
+        daemon=True,
+    )
+    proc.start()
+    try:
+        while True:
+            try:
+                kind, payload = out.get(timeout=1.0)
+            except queue.Empty:
+                if not proc.is_alive():
+                    raise PipelineError(
+                        f"fusion worker exited unexpectedly (exit code {proc.exitcode})"
+                    ) from None
+                continue
+            if kind == "item":
+                yield payload
+            elif kind == "end":
+                return
+            else:
+                raise payload
+    finally:
+        stop.set()
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join()

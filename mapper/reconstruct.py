@@ -8,8 +8,10 @@ carries it (simulated dives record their scene and true poses).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,12 +25,14 @@ from mapper.pipeline import (
     DivePipeline,
     FrameResult,
     PipelineConfig,
+    fused_in_process,
     merge_streams,
     prefetched,
     run,
 )
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
+from mapper.sonar import SonarPair
 from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
 
 MAP_FILE = "map.vmap"
@@ -94,6 +98,11 @@ def recorded_rig(log: DiveLog) -> Rig:
     return rig
 
 
+def _log_pairs(log_path: str, rig: Rig) -> Iterator[SonarPair]:
+    """The sonar pairs of a log read with ``rig`` (module level: runs in the fusion child)."""
+    return DiveLog.open(log_path, rig).pairs()
+
+
 def reconstruct(
     log_path: str | Path,
     out_dir: str | Path,
@@ -101,8 +110,14 @@ def reconstruct(
     config: PipelineConfig | None = None,
     progress: bool = True,
     write_frame_clouds: bool = True,
+    fusion_process: bool = True,
 ) -> ReconstructionResult:
-    """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts."""
+    """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts.
+
+    With ``fusion_process`` the sonar images are decoded and fused in a child process
+    (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation, the pose
+    graph and the map: the same frames in the same order, so the same result, on two cores
+    instead of one interpreter lock."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log = DiveLog.open(log_path, rig)
@@ -123,7 +138,13 @@ def reconstruct(
         bar.update(1)
         bar.set_postfix(points=n_points, refresh=False)
 
-    stream = prefetched(merge_streams(log.pairs(), log.nav(), rig.nav_time_offset_s))
+    if fusion_process:
+        pairs = fused_in_process(
+            rig, pipeline.config.fusion, functools.partial(_log_pairs, str(log_path), rig)
+        )
+    else:
+        pairs = log.pairs()
+    stream = prefetched(merge_streams(pairs, log.nav(), rig.nav_time_offset_s))
     frames = run(pipeline, stream, on_frame)
     pipeline.finish()
     bar.close()
