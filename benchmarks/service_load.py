@@ -30,6 +30,7 @@ pairs would take minutes on the two cores this runs on.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import subprocess
@@ -143,8 +144,23 @@ def ingest(target: str, items, stop: threading.Event, errors: Counter, out: dict
     out["ack_lag_ms"] = lags
 
 
-def planner(target: str, hz: float, stop: threading.Event, errors: Counter, lat: list, seed: int):
+def planner(
+    target: str,
+    hz: float,
+    stop: threading.Event,
+    errors: Counter,
+    lat: list,
+    seed: int,
+    timings: bool = False,
+):
+    """One planner: a single-point QueryDistance every 1/hz s; appends (end, ms, send) to
+    ``lat`` (monotonic s). With ``timings`` the call carries its send time as metadata so
+    the server's stage log can be joined to it."""
+    import grpc
+
     from mapper.client import MapperClient, MapperRpcError
+    from mapper.service.proto_gen import mapper_pb2 as pb
+    from mapper.service.timing import CLIENT_SEND_KEY
 
     rng = np.random.default_rng(seed)
     period = 1.0 / hz
@@ -156,21 +172,33 @@ def planner(target: str, hz: float, stop: threading.Event, errors: Counter, lat:
                 time.sleep(next_t - now)
             next_t += period
             p = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0])[None, :]
-            t0 = time.perf_counter()
+            t0 = time.monotonic()
             try:
-                c.distance(p, max_distance=2.0)
-                lat.append((time.monotonic(), (time.perf_counter() - t0) * 1e3))
+                if timings:
+                    req = pb.DistanceRequest(
+                        points=pb.Points(xyz=p.ravel().tolist()), max_distance=2.0
+                    )
+                    try:
+                        c.stub.QueryDistance(
+                            req, timeout=5.0, metadata=((CLIENT_SEND_KEY, repr(t0)),)
+                        )
+                    except grpc.RpcError as e:
+                        raise MapperRpcError(e.code(), e.details() or "", "QueryDistance") from None
+                else:
+                    c.distance(p, max_distance=2.0)
+                t1 = time.monotonic()
+                lat.append((t1, (t1 - t0) * 1e3, t0))
             except MapperRpcError as e:
                 errors.error(f"planner: {e}")
 
 
-def planner_process(target, hz, n_threads, seed, duration_event_timeout, conn):
+def planner_process(target, hz, n_threads, seed, timings, conn):
     """One planner process with ``n_threads`` clients; sends back (latencies, errors)."""
     stop = threading.Event()
     errors = Counter()
     lat: list[float] = []
     threads = [
-        threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i))
+        threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i, timings))
         for i in range(n_threads)
     ]
     from mapper.client import MapperClient
@@ -210,6 +238,61 @@ def batch_rate(target: str, n: int, seconds: float, errors: Counter) -> tuple[fl
     return done / elapsed, calls
 
 
+def _pct(a, q) -> float | None:
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    return round(float(np.percentile(a, q)), 3) if len(a) else None
+
+
+def stage_report(path: Path, lat: list, t_start: float, t_end: float) -> dict:
+    """Where single-point queries made during ingest spent their time (ms), joined with the
+    server's stage log by the client's send time: ``pre`` (client send -> handler start:
+    client serialisation, transport, gRPC core, thread pool, GIL), ``decode``, ``pin``,
+    ``query`` (the map), ``build`` (response), ``post`` (handler end -> client has the
+    answer). Plus the serving process's probe lateness and the writer's publishes."""
+    log = json.loads(Path(path).read_text())
+    by_send = {c[0]: c for c in log["calls"] if c[0] == c[0]}
+    rows = []
+    for t_recv, ms, t_send in lat:
+        if not (t_start <= t_recv <= t_end):
+            continue
+        c = by_send.get(t_send)
+        if c is None:
+            continue
+        _, enter, dec, pin, qry, built = c
+        rows.append(
+            (ms, enter - t_send, dec - enter, pin - dec, qry - pin, built - qry, t_recv - built)
+        )
+    out: dict = {"joined_calls": len(rows)}
+    if not rows:
+        return out
+    a = np.array(rows)
+    a[:, 1:] *= 1e3
+    names = ["total", "pre", "decode", "pin", "query", "build", "post"]
+    out["p50"] = {n: _pct(a[:, i], 50) for i, n in enumerate(names)}
+    out["p99"] = {n: _pct(a[:, i], 99) for i, n in enumerate(names)}
+    slow = a[a[:, 0] >= np.percentile(a[:, 0], 99)]
+    out["slowest_1pct_mean"] = {n: round(float(slow[:, i].mean()), 3) for i, n in enumerate(names)}
+    probe = np.array([p for p in log["probe"] if t_start <= p[0] <= t_end]).reshape(-1, 2)
+    span = max(t_end - t_start, 1e-9)
+    out["probe_late_over_2ms_per_s"] = round(float((probe[:, 1] > 0.002).sum()) / span, 2)
+    out["probe_late_p99_ms"] = _pct(probe[:, 1] * 1e3, 99) if len(probe) else 0.0
+    out["probe_late_max_ms"] = round(float(probe[:, 1].max() * 1e3), 3) if len(probe) else 0.0
+    names = sorted({e[0] for e in log["events"]})
+    for name in names:
+        ev = np.array(
+            [e[2] - e[1] for e in log["events"] if e[0] == name and t_start <= e[1] <= t_end]
+        )
+        out[name] = {
+            "n": len(ev),
+            "p50_ms": _pct(ev * 1e3, 50),
+            "p99_ms": _pct(ev * 1e3, 99),
+            "max_ms": round(float(ev.max() * 1e3), 3) if len(ev) else None,
+            "busy_fraction": round(float(ev.sum()) / span, 3),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", default="benchmarks/results/service_load.json")
@@ -227,6 +310,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
     ap.add_argument("--serve-arg", action="append", default=[], help="extra mapper serve args")
+    ap.add_argument(
+        "--timings",
+        action="store_true",
+        help="log server-side stage timings and report where slow queries spent their time",
+    )
     args = ap.parse_args(argv)
     if not (0 < args.duration <= 600):
         ap.error("--duration: must be in (0, 600] s")
@@ -239,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     tmp = tempfile.mkdtemp(prefix="mapper-bench-")
     cmd = [sys.executable, "-m", "mapper.cli", "serve", "--address", target, "--map-dir", tmp]
     cmd += ["--log-level", "WARNING", *args.serve_arg]
+    timing_path = Path(tmp) / "timing.json"
+    if args.timings:
+        cmd += ["--timing-log", str(timing_path)]
     log_path = Path(tmp) / "server.log"
     server = subprocess.Popen(
         cmd, stdout=open(log_path, "w"), stderr=subprocess.STDOUT, env=dict(os.environ)
@@ -271,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         planners = [
             ctx.Process(
                 target=planner_process,
-                args=(target, args.query_hz, per[i], 100 * i, None, pipes[i][1]),
+                args=(target, args.query_hz, per[i], 100 * i, args.timings, pipes[i][1]),
                 daemon=True,
             )
             for i in range(n_proc)
@@ -314,8 +405,8 @@ def main(argv: list[str] | None = None) -> int:
         with MapperClient(target, timeout=30) as c:
             stats = c.stats()
         rate, calls = batch_rate(target, args.batch, args.batch_seconds, errors)
-        stamps = np.array([t for t, _ in lat]) if lat else np.zeros(0)
-        lat_all = np.array([v for _, v in lat]) if lat else np.zeros(0)
+        stamps = np.array([t[0] for t in lat]) if lat else np.zeros(0)
+        lat_all = np.array([t[1] for t in lat]) if lat else np.zeros(0)
         during = (stamps >= t_start) & (stamps <= t_end)
         lat_a = lat_all[during] if during.any() else np.array([np.nan])
         lat_b = lat_all[stamps < t_start] if (stamps < t_start).any() else np.array([np.nan])
@@ -353,6 +444,9 @@ def main(argv: list[str] | None = None) -> int:
             server.wait(60)
         except subprocess.TimeoutExpired:
             server.kill()
+    if args.timings and result and timing_path.exists():
+        result["stages"] = stage_report(timing_path, lat, t_start, t_end)
+        print(json.dumps(result["stages"], indent=1))
     targets = {
         "errors": ("== 0", result.get("errors") == 0),
         "frames_in_map": (

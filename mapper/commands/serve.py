@@ -58,6 +58,17 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=0.2,
         help="shortest time between published map versions, s (default %(default)s)",
     )
+    p.add_argument(
+        "--switch-interval",
+        type=float,
+        default=0.0005,
+        help="Python thread switch interval of the server, s (default %(default)s)",
+    )
+    p.add_argument(
+        "--timing-log",
+        default=None,
+        help="write per-call stage timings of QueryDistance (JSON) here at shutdown (diagnosis)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     p.set_defaults(func=run)
     return p
@@ -156,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         ingest_process=args.ingest_process,
         publish_interval=args.publish_interval,
         pipeline_nice=args.pipeline_nice,
+        timing_log=Path(args.timing_log) if args.timing_log else None,
+        switch_interval=args.switch_interval,
     )
     server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
     stop = threading.Event()

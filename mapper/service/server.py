@@ -19,6 +19,7 @@ import logging
 import os
 import queue
 import re
+import sys
 import tempfile
 import threading
 import time
@@ -47,6 +48,7 @@ from mapper.service.limits import (
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
 from mapper.service.snapshots import MapStore, MapView
+from mapper.service.timing import StageTimer, client_send_time
 
 log = logging.getLogger("mapper.service")
 
@@ -138,6 +140,12 @@ class ServerConfig:
     ingest_process: bool = False
     #: CPU niceness added to that process (planner queries first when CPU is short).
     pipeline_nice: int = 5
+    #: Python thread switch interval of the serving process (s; ``sys.setswitchinterval``).
+    #: A query thread that wakes while another thread runs Python waits up to this long for
+    #: the GIL; CPython's 5 ms default shows up directly in the planners' tail latency.
+    switch_interval: float = 0.0005
+    #: Write per-call stage timings (JSON, at stop) here; None: record nothing.
+    timing_log: Path | None = None
 
 
 class MapperServicer(pb_grpc.MapperServiceServicer):
@@ -153,6 +161,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             float(rig.vertical.vertical_aperture_rad),
         )
         self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
+        self.timer = store.timer
 
     # -- ingest ----------------------------------------------------------------------------
     def _decode_ingest(self, req: pb.IngestRequest):
@@ -295,6 +304,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     @_guard
     def QueryDistance(self, request, context):
+        timer = self.timer
+        t0 = time.monotonic() if timer is not None else 0.0
         pts = self._points(request.points, "points")
         md = convert.finite_scalar(request.max_distance, "max_distance")
         if md == 0:
@@ -307,18 +318,24 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{md} m exceeds the server limit of {self.limits.max_distance_m} m",
                 RESOURCE_EXHAUSTED,
             )
+        t1 = time.monotonic() if timer is not None else 0.0
         view = self._pin(context)
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
+        t2 = time.monotonic() if timer is not None else 0.0
         dist, grad, nearest = view.map.distance(
             pts, max_distance=md, unknown_as_occupied=bool(request.unknown_as_occupied)
         )
-        return pb.DistanceResponse(
+        t3 = time.monotonic() if timer is not None else 0.0
+        response = pb.DistanceResponse(
             distance=np.asarray(dist, np.float64).tolist(),
             gradient=np.asarray(grad, np.float64).ravel().tolist(),
             nearest=np.asarray(nearest, np.float64).ravel().tolist(),
             map_version=view.version,
         )
+        if timer is not None:
+            timer.call((client_send_time(context), t0, t1, t2, t3, time.monotonic()))
+        return response
 
     @_guard
     def QueryGrid(self, request, context):
@@ -583,6 +600,8 @@ class MapperServer:
             snapshot_interval=self.config.snapshot_interval,
             publish_interval=self.config.publish_interval,
         )
+        if self.config.timing_log is not None:
+            self.store.timer = StageTimer(self.config.timing_log)
         self.servicer = MapperServicer(self.store, rig, self.config)
         lim = self.config.limits
         interceptors = [BearerTokenInterceptor(self.config.token)] if self.config.token else []
@@ -617,6 +636,9 @@ class MapperServer:
         return f"{host}:{self.port}"
 
     def start(self) -> None:
+        sys.setswitchinterval(self.config.switch_interval)
+        if self.store.timer is not None:
+            self.store.timer.start()
         self.store.start()
         self._server.start()
         for name in ("", SERVICE_NAME):
@@ -633,6 +655,8 @@ class MapperServer:
         ev = self._server.stop(self.config.grace if grace is None else grace)
         ev.wait()
         self.store.stop(save=save)
+        if self.store.timer is not None:
+            self.store.timer.write()
 
     def wait(self) -> None:
         self._server.wait_for_termination()

@@ -84,17 +84,21 @@ def map_changes(m: Any, since: int, generation: int = 0) -> dict:
     """The voxel blocks of map ``m`` changed after version ``since`` with the map's version
     fields: what a replica needs to catch up. (Uses the block arrays of ``mapper.voxel``'s
     store, as ``OccupancyMap.snapshot`` and the map file do.)"""
+    from mapper.voxel.queries import states_of
+
     store = m._store
     buf, keys = store.active()
     stamps = store.stamps_view()[buf, 0]
     changed = stamps > since
+    counts = store.counts_view()[buf[changed]]
     return {
         "generation": int(generation),
         "version": int(m.version),
         "reset_version": int(m._reset_version),
         "frames": len(m.frame_ids()),
         "keys": keys[changed].copy(),
-        "counts": store.counts_view()[buf[changed]].copy(),
+        "counts": counts,
+        "states": states_of(counts.transpose(0, 2, 1), m.config),
         "stamps": stamps[changed].copy(),
         "dropped": int(m._dropped),
         "config": m.config,
@@ -111,10 +115,14 @@ class _Buffer:
         self.generation = -1
         self.readers = 0
         self.states = None  # (capacity, 512) int8 voxel states by store buffer index
+        self.n_occupied = None  # (capacity,) occupied voxels per block
+        self.n_free = None  # (capacity,) free voxels per block
 
 
 _STOP = object()
 _ORIGIN = np.zeros((1, 3))
+#: Blocks (8^3 voxels, 4 KiB of counts each) applied to a replica between two GIL releases.
+_APPLY_CHUNK = 256
 
 
 class MapStore:
@@ -141,6 +149,8 @@ class MapStore:
         self.snapshot_interval = float(snapshot_interval)
         self.publish_interval = float(publish_interval)
         self.warm_distance = True
+        #: a :class:`~mapper.service.timing.StageTimer` (diagnosis) or None
+        self.timer = None
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
         self._readers = threading.Condition()
@@ -247,12 +257,16 @@ class MapStore:
                         item = _STOP
                         break
                     batch.append(nxt)
+            timer = self.timer
             for fn, mutates, fut in batch:
+                t0 = time.monotonic()
                 try:
                     held.append((fut, True, fn(self._pipeline)))
                 except Exception as e:  # a bad message must not kill the writer
                     held.append((fut, False, e))
                 dirty |= mutates
+                if timer is not None:
+                    timer.event("job", t0, time.monotonic())
             due = time.monotonic() >= last_publish + self.publish_interval
             if held and (due or not dirty or item is _STOP):
                 if dirty:
@@ -293,11 +307,16 @@ class MapStore:
         the other only the blocks changed since that buffer's version (O(change), no copy of
         the whole map: an Open3D hash-map clone holds the GIL for ~90 ms at 16 MB)."""
         from mapper.voxel import OccupancyMap
+        from mapper.voxel.config import FREE, OCCUPIED
         from mapper.voxel.queries import states_of
         from mapper.voxel.store import VoxelStore
 
+        timer = self.timer
+        t0 = time.monotonic()
         b = self._next_buffer()
+        t1 = time.monotonic()
         ch = self._changes(max(b.version, 0))
+        t2 = time.monotonic()
         if (
             b.store is None
             or ch["generation"] != b.generation
@@ -309,21 +328,38 @@ class MapStore:
             b.store = VoxelStore(capacity=max(4096, 2 * len(ch["keys"])))
             b.states = None
         cfg = ch["config"]
+        states = ch.get("states")  # computed by the worker (it has the CPU time to spare)
+        if states is None and len(ch["keys"]):
+            states = states_of(ch["counts"].transpose(0, 2, 1), cfg)
         buf = np.zeros(0, np.int64)
         if len(ch["keys"]):
             buf = b.store.ensure(ch["keys"])
-            b.store.counts_view()[buf] = ch["counts"]
-            b.store.stamps_view()[buf, 0] = ch["stamps"]
-        # Voxel states are kept per buffer and recomputed only for the changed blocks (the
-        # map would recompute every block's state for each new version).
+            counts, stamps = b.store.counts_view(), b.store.stamps_view()
+            for s in range(0, len(buf), _APPLY_CHUNK):
+                sl = slice(s, s + _APPLY_CHUNK)
+                counts[buf[sl]] = ch["counts"][sl]
+                stamps[buf[sl], 0] = ch["stamps"][sl]
+                time.sleep(0)  # let waiting query threads take the GIL between chunks
+        t3 = time.monotonic()
+        # Voxel states (and per-block occupied/free counts for the stats) are kept per
+        # buffer and replaced only for the changed blocks.
         counts = b.store.counts_view()
         if b.states is None or b.states.shape[0] != counts.shape[0]:  # new or rehashed
             active, _ = b.store.active()
             b.states = np.full((counts.shape[0], counts.shape[2]), -1, np.int8)
-            if len(active):
-                b.states[active] = states_of(counts[active].transpose(0, 2, 1), cfg)
+            b.n_occupied = np.zeros(counts.shape[0], np.int64)
+            b.n_free = np.zeros(counts.shape[0], np.int64)
+            for s in range(0, len(active), _APPLY_CHUNK):
+                a = active[s : s + _APPLY_CHUNK]
+                st = states_of(counts[a].transpose(0, 2, 1), cfg)
+                b.states[a] = st
+                b.n_occupied[a] = (st == OCCUPIED).sum(axis=1)
+                b.n_free[a] = (st == FREE).sum(axis=1)
+                time.sleep(0)
         elif len(buf):
-            b.states[buf] = states_of(ch["counts"].transpose(0, 2, 1), cfg)
+            b.states[buf] = states
+            b.n_occupied[buf] = (states == OCCUPIED).sum(axis=1)
+            b.n_free[buf] = (states == FREE).sum(axis=1)
         b.version, b.reset_version, b.generation = (
             ch["version"],
             ch["reset_version"],
@@ -337,17 +373,42 @@ class MapStore:
         active, keys = b.store.active()
         snap._cache["states"] = (snap._version, (keys.copy(), b.states[active]))
         frames = int(ch["frames"])
+        t4 = time.monotonic()
         # Build the snapshot's lazy caches (voxel states, the distance index) here, on the
         # writer thread, so that no reader pays for them on its first query.
-        stats = dict(snap.stats())
-        stats["frames"] = frames
+        n_occ, n_free = int(b.n_occupied[active].sum()), int(b.n_free[active].sum())
+        stats = {
+            "voxels": n_occ + n_free,
+            "occupied": n_occ,
+            "free": n_free,
+            "blocks": len(active),
+            "frames": frames,
+            "store_bytes": b.store.nbytes(),
+            "dropped_points": int(ch["dropped"]),
+            "version": int(ch["version"]),
+            "resolution": cfg.resolution,
+        }
+        time.sleep(0)
         occ = snap.occupied_points()
         if len(occ):
             half = 0.5 * float(snap.config.resolution)
             stats["bounds_min"] = (occ.min(axis=0) - half).tolist()
             stats["bounds_max"] = (occ.max(axis=0) + half).tolist()
+        time.sleep(0)
+        t5 = time.monotonic()
         if self.warm_distance:
             snap.distance(_ORIGIN, max_distance=1.0)
+        if timer is not None:
+            t6 = time.monotonic()
+            for name, a, z in (
+                ("pub.wait_buffer", t0, t1),
+                ("pub.changes", t1, t2),
+                ("pub.apply", t2, t3),
+                ("pub.states", t3, t4),
+                ("pub.stats", t4, t5),
+                ("pub.warm", t5, t6),
+            ):
+                timer.event(name, a, z)
         return MapView(
             map=snap,
             version=int(snap.version),
@@ -360,7 +421,10 @@ class MapStore:
         )
 
     def _publish(self) -> None:
+        t0 = time.monotonic()
         view = self._make_view()
+        if self.timer is not None:
+            self.timer.event("publish", t0, time.monotonic())
         with self._readers:
             self._view = view
         with self._changed:

@@ -143,6 +143,11 @@ class PipelineWorker:
         map_path: str | Path | None = None,
         niceness: int = 5,
     ):
+        # The worker's answers unpickle to pipeline types (frame results ...): import their
+        # modules now, before serving, not on the first ingest message (an import holds the
+        # GIL for seconds and would stall every planner query meanwhile).
+        import mapper.pipeline  # noqa: F401
+
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
