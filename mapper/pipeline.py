@@ -15,8 +15,6 @@ samples up to a ping's stamp before the ping): :func:`merge_streams` does that f
 from __future__ import annotations
 
 import heapq
-import multiprocessing
-import pickle
 import queue
 import threading
 import time
@@ -32,13 +30,27 @@ import numpy as np
 
 from mapper.errors import MapperError
 from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
+from mapper.fusion.worker import FanGeometry, FusedPair, fused_in_process
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry import NavConfig, Navigator
 from mapper.rig import Rig
-from mapper.sonar import PolarImage, SonarPair
+from mapper.sonar import SonarPair
 from mapper.voxel import MapConfig, OccupancyMap, SonarFan
 
 NavSample = ImuSample | DvlSample | DepthSample
+
+__all__ = [
+    "DivePipeline",
+    "FanGeometry",
+    "FrameResult",
+    "FusedPair",
+    "PipelineConfig",
+    "PipelineError",
+    "fused_in_process",
+    "merge_streams",
+    "prefetched",
+    "run",
+]
 
 
 class PipelineError(MapperError, ValueError):
@@ -58,7 +70,11 @@ class PipelineConfig:
     on the frames that moved most; a frame that moves again before its turn is re-placed once,
     at its latest pose. Frames whose content
     would shift by less than ``replace_tolerance_m`` (default: half a voxel) stay put.
-    :meth:`DivePipeline.finish` re-places everything still pending.
+    :meth:`DivePipeline.finish` re-places everything still pending; when that is most
+    frames the map is rebuilt from all of them, in ``rebuild_processes`` processes
+    (:meth:`OccupancyMap.move_frames`; 1 keeps it in this process). A budget of 0 defers
+    all re-placement to :meth:`DivePipeline.finish` (offline work, with no live map to
+    keep current).
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -68,6 +84,7 @@ class PipelineConfig:
     keep_clouds: bool = True
     replace_budget_ms: float = 10.0
     replace_tolerance_m: float | None = None
+    rebuild_processes: int = 1
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
@@ -126,49 +143,6 @@ class FrameResult:
     T_map_body: np.ndarray
     timings_ms: dict[str, float]
     cloud: FusedCloud | None = None
-
-
-@dataclass(frozen=True)
-class FanGeometry:
-    """What carving needs of one sonar image: its bearings (rad, increasing), vertical
-    aperture (rad) and first and last range bin (m)."""
-
-    bearings: np.ndarray
-    vertical_aperture: float
-    min_range: float
-    max_range: float
-
-    @classmethod
-    def of(cls, image: PolarImage) -> FanGeometry:
-        return cls(
-            bearings=image.bearings,
-            vertical_aperture=float(image.vertical_aperture),
-            min_range=float(image.ranges[0]),
-            max_range=float(image.ranges[-1]),
-        )
-
-
-@dataclass(frozen=True)
-class FusedPair:
-    """A sonar pair after fusion, without its images: everything
-    :meth:`DivePipeline.add_fused` needs to place it (stamp in s, the two images' fan
-    geometry, the fused cloud and the fusion time in ms)."""
-
-    stamp: float
-    horizontal: FanGeometry
-    vertical: FanGeometry
-    cloud: FusedCloud
-    fusion_ms: float
-
-    @classmethod
-    def of(cls, pair: SonarPair, cloud: FusedCloud, fusion_ms: float) -> FusedPair:
-        return cls(
-            float(pair.stamp),
-            FanGeometry.of(pair.horizontal),
-            FanGeometry.of(pair.vertical),
-            cloud,
-            float(fusion_ms),
-        )
 
 
 def _ms(t0: float) -> float:
@@ -389,7 +363,7 @@ class DivePipeline:
         order = ids[shift >= self._tolerance][np.argsort(-shift[shift >= self._tolerance])]
         if budget_ms is None:  # all at once, so the map can take its bulk path
             batch = {int(fid): self._pending.pop(int(fid)) for fid in order}
-            self._map.move_frames(batch)
+            self._map.move_frames(batch, processes=self.config.rebuild_processes)
             self._placed.update(batch)
             return len(batch)
         self._replace_credit_ms = min(self._replace_credit_ms + budget_ms, 4 * budget_ms)
@@ -524,79 +498,3 @@ def run(
         while ahead:
             place_first()
     return n
-
-
-def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> None:
-    """Child process of :func:`fused_in_process`: read, fuse, send in order."""
-
-    def send(msg) -> bool:
-        while not stop.is_set():
-            try:
-                out.put(msg, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    try:
-        fusion = OrthogonalFusion(rig, config)
-        for pair in open_pairs():
-            t0 = time.perf_counter()
-            cloud = fusion.process(pair)
-            if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):
-                return
-        send(("end", None))
-    except BaseException as e:  # handed to the parent, which raises it
-        try:
-            pickle.loads(pickle.dumps(e))
-        except Exception:
-            e = PipelineError(f"fusion worker: {type(e).__name__}: {e}")
-        send(("error", e))
-
-
-def fused_in_process(
-    rig: Rig,
-    config: FusionConfig,
-    open_pairs: Callable[[], Iterable[SonarPair]],
-    depth: int = 32,
-) -> Iterator[FusedPair]:
-    """Read and fuse sonar pairs in a child process, in order, ``depth`` pairs ahead.
-
-    ``open_pairs`` (picklable, e.g. a ``functools.partial`` of a module-level function)
-    returns the pairs when called in the child, so that neither log decoding nor fusion
-    competes with the map for this process's interpreter lock. Each item equals
-    ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``. An exception
-    in the child is re-raised here; closing the iterator stops the child.
-    """
-    ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
-    out = ctx.Queue(maxsize=depth)
-    stop = ctx.Event()
-    proc = ctx.Process(
-        target=_fusion_worker,
-        args=(rig, config, open_pairs, out, stop),
-        name="mapper-fusion",
-        daemon=True,
-    )
-    proc.start()
-    try:
-        while True:
-            try:
-                kind, payload = out.get(timeout=1.0)
-            except queue.Empty:
-                if not proc.is_alive():
-                    raise PipelineError(
-                        f"fusion worker exited unexpectedly (exit code {proc.exitcode})"
-                    ) from None
-                continue
-            if kind == "item":
-                yield payload
-            elif kind == "end":
-                return
-            else:
-                raise payload
-    finally:
-        stop.set()
-        proc.join(timeout=5)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join()

@@ -8,10 +8,11 @@ carries it (simulated dives record their scene and true poses).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+import os
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from tqdm import tqdm
 
 from mapper._open3d import o3d
 from mapper.eval.trajectory import evaluate, write_tum
+from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog
 from mapper.pipeline import (
     DivePipeline,
@@ -32,7 +34,6 @@ from mapper.pipeline import (
 )
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
-from mapper.sonar import SonarPair
 from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
 
 MAP_FILE = "map.vmap"
@@ -98,11 +99,6 @@ def recorded_rig(log: DiveLog) -> Rig:
     return rig
 
 
-def _log_pairs(log_path: str, rig: Rig) -> Iterator[SonarPair]:
-    """The sonar pairs of a log read with ``rig`` (module level: runs in the fusion child)."""
-    return DiveLog.open(log_path, rig).pairs()
-
-
 def reconstruct(
     log_path: str | Path,
     out_dir: str | Path,
@@ -111,13 +107,19 @@ def reconstruct(
     progress: bool = True,
     write_frame_clouds: bool = True,
     fusion_process: bool = True,
+    processes: int | None = None,
 ) -> ReconstructionResult:
     """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts.
 
-    With ``fusion_process`` the sonar images are decoded and fused in a child process
-    (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation, the pose
-    graph and the map: the same frames in the same order, so the same result, on two cores
-    instead of one interpreter lock."""
+    Offline, nobody reads the map while the dive is read, so the work is arranged for
+    throughput on ``processes`` cores (default: up to two) with the same result:
+      * with ``fusion_process`` the sonar images are decoded and fused in a child process
+        (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation, the
+        pose graph and the map, frame by frame in the same order;
+      * re-placement of frames the graph moves waits for the end of the dive
+        (``replace_budget_ms=0``): each moved frame is re-placed once, at its final pose,
+        and when that is most frames the map is rebuilt from all of them in parallel
+        (``rebuild_processes``) instead of being re-carved after every loop closure."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log = DiveLog.open(log_path, rig)
@@ -126,6 +128,10 @@ def reconstruct(
         if recorded is not log.rig:
             log = DiveLog.open(log_path, recorded)
     rig = log.rig
+    n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
+    config = dataclasses.replace(
+        config or PipelineConfig(), replace_budget_ms=0.0, rebuild_processes=n_proc
+    )
     pipeline = DivePipeline(rig, config)
 
     t_start = time.perf_counter()
@@ -138,9 +144,9 @@ def reconstruct(
         bar.update(1)
         bar.set_postfix(points=n_points, refresh=False)
 
-    if fusion_process:
+    if fusion_process and n_proc > 1:
         pairs = fused_in_process(
-            rig, pipeline.config.fusion, functools.partial(_log_pairs, str(log_path), rig)
+            rig, pipeline.config.fusion, functools.partial(log_pairs, str(log_path), rig)
         )
     else:
         pairs = log.pairs()

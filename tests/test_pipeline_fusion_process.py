@@ -8,18 +8,18 @@ import functools
 import numpy as np
 import pytest
 
-from mapper.fusion import OrthogonalFusion
+from mapper.fusion import FusionError, OrthogonalFusion
+from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog
 from mapper.pipeline import (
     DivePipeline,
     FusedPair,
     PipelineConfig,
-    PipelineError,
     fused_in_process,
     merge_streams,
     run,
 )
-from mapper.reconstruct import _log_pairs, recorded_rig
+from mapper.reconstruct import recorded_rig
 from mapper.sim.dive import simulate_dive
 from mapper.sim.record import write_dive
 
@@ -47,7 +47,7 @@ def test_child_process_fuses_exactly_as_this_process(bag_and_rig):
     bag, rig = bag_and_rig
     pairs = list(DiveLog.open(bag, rig).pairs())
     fusion = OrthogonalFusion(rig)
-    got = list(fused_in_process(rig, fusion.config, functools.partial(_log_pairs, str(bag), rig)))
+    got = list(fused_in_process(rig, fusion.config, functools.partial(log_pairs, str(bag), rig)))
     assert len(got) == len(pairs) > 10
     for item, pair in zip(got, pairs, strict=True):
         assert isinstance(item, FusedPair) and item.stamp == pair.stamp
@@ -70,7 +70,7 @@ def test_pipeline_places_fused_pairs_as_it_places_pairs(bag_and_rig):
     ref.finish()
 
     pipe = DivePipeline(rig, config)
-    fused = fused_in_process(rig, config.fusion, functools.partial(_log_pairs, str(bag), rig))
+    fused = fused_in_process(rig, config.fusion, functools.partial(log_pairs, str(bag), rig))
     n = run(pipe, merge_streams(fused, log.nav(), rig.nav_time_offset_s))
     pipe.finish()
     assert n == n_ref > 10
@@ -95,16 +95,14 @@ def test_an_error_in_the_child_is_raised_in_the_parent(bag_and_rig):
 
 def test_closing_early_stops_the_child(bag_and_rig):
     bag, rig = bag_and_rig
-    it = fused_in_process(
-        rig, PipelineConfig().fusion, functools.partial(_log_pairs, str(bag), rig)
-    )
+    it = fused_in_process(rig, PipelineConfig().fusion, functools.partial(log_pairs, str(bag), rig))
     assert isinstance(next(it), FusedPair)
     it.close()  # joins or terminates the child; must not hang
 
 
 def test_a_child_that_dies_is_reported(bag_and_rig):
     bag, rig = bag_and_rig
-    with pytest.raises(PipelineError, match="fusion worker exited"):
+    with pytest.raises(FusionError, match="fusion worker exited"):
         list(fused_in_process(rig, PipelineConfig().fusion, functools.partial(_exit_hard)))
 
 

@@ -251,3 +251,26 @@ def test_moving_most_frames_takes_the_bulk_path_with_the_same_counts():
     before = m.occupancy(np.array([[9.0, 9.0, 0.0]]))
     m.move_frames({i: T for i, T, *_ in frames})
     assert (m.occupancy(np.array([[9.0, 9.0, 0.0]])) == before).all()
+
+
+def test_parallel_rebuild_equals_integrating_every_frame_at_its_new_pose():
+    """Moving most frames rebuilds from all of them; summed in worker processes the counts
+    are the same integers as adding every frame at its new pose in one process."""
+    m, frames = scene_map(seed=5, n_frames=132)  # enough for two processes to be used
+    rng = np.random.default_rng(1)
+    new = {
+        i: make_transform(T[:3, 3] + rng.normal(0, 0.2, 3), T[:3, :3])
+        for i, T, *_ in frames[::3] + frames[1::3]  # two thirds move
+    }
+    serial = m.snapshot()
+    assert m.move_frames(new, processes=2) == len(new)
+    assert serial.move_frames(new, processes=1) == len(new)
+    fresh = OccupancyMap(MapConfig(resolution=RES))
+    for i, T, pts, fans in frames:
+        fresh.integrate_frame(i, new.get(i, T), pts, fans)
+    ref = canonical(fresh)
+    assert len(ref) > 1000
+    assert canonical(m) == ref
+    assert canonical(serial) == ref
+    for i, T, *_ in frames:
+        np.testing.assert_array_equal(m.frame_pose(i), new.get(i, T))

@@ -18,7 +18,7 @@ import numpy as np
 from mapper.voxel.carving import carve_fan
 from mapper.voxel.config import SonarFan
 from mapper.voxel.raycast_insert import _pool
-from mapper.voxel.store import BlockMasks, keys_to_blocks, union_blocks
+from mapper.voxel.store import BlockMasks, VoxelStore, keys_to_blocks, union_blocks
 
 
 @dataclass(frozen=True)
@@ -40,12 +40,14 @@ def frame_contribution(
     fans: Sequence[SonarFan],
     resolution: float,
     margin: float,
+    threads: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Block keys (T, 3) and hit / miss masks (T, 512) of one frame at ``T_map_body``."""
+    """Block keys (T, 3) and hit / miss masks (T, 512) of one frame at ``T_map_body``.
+    With ``threads`` the fans are carved on the process's two voxel threads."""
     pts = points_body @ T_map_body[:3, :3].T + T_map_body[:3, 3]
     hit_keys = np.floor(pts / resolution).astype(np.int32)
     hk, (hm,) = keys_to_blocks(hit_keys)
-    pool = _pool() if len(fans) > 1 else None
+    pool = _pool() if threads and len(fans) > 1 else None
     if pool is not None:  # NumPy releases the GIL in the carving kernels
         carved = list(pool.map(lambda f: carve_fan(f, T_map_body, resolution, margin), fans))
     else:
@@ -57,3 +59,19 @@ def frame_contribution(
         free |= m
     free &= ~hit
     return bkeys, hit, free
+
+
+def summed_contributions(
+    records: Sequence[FrameRecord], resolution: float, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Block keys (A, 3) int32 and summed hit/miss counts (A, 2, 512) int32 of the frames
+    ``records``, each at its own pose: what adding them one by one to an empty store gives.
+    Runs in a worker process of a parallel rebuild (one carving thread per process)."""
+    store = VoxelStore(capacity=4096)
+    for rec in records:
+        bkeys, hit, miss = frame_contribution(
+            rec.T_map_body, rec.points_body, rec.fans, resolution, margin, threads=False
+        )
+        store.add(bkeys, hit, miss, +1, 0)
+    keys, counts, _ = store.export()
+    return keys, counts

@@ -10,8 +10,10 @@ swaps atomically after each write batch.
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +30,7 @@ from mapper.voxel.config import (
     _as_transform,
 )
 from mapper.voxel.esdf import DistanceField
-from mapper.voxel.frames import FrameRecord, frame_contribution
+from mapper.voxel.frames import FrameRecord, frame_contribution, summed_contributions
 from mapper.voxel.queries import (
     DistanceIndex,
     box_keys,
@@ -39,6 +41,17 @@ from mapper.voxel.queries import (
 )
 from mapper.voxel.raycast_insert import scan_blocks
 from mapper.voxel.store import VoxelStore, _pack, _unpack
+
+_MIN_FRAMES_PER_PROCESS = 64  # below this a rebuild is not worth starting processes for
+
+
+def _can_start_workers(processes: int, n_frames: int) -> bool:
+    return (
+        int(processes) > 1
+        and n_frames >= _MIN_FRAMES_PER_PROCESS * int(processes)
+        and not multiprocessing.current_process().daemon
+    )
+
 
 _KEY_LIMIT = float(2**20 - 16)  # voxel keys are packed in 3 x 21 bits (e.g. +-52 km at 5 cm)
 
@@ -189,9 +202,14 @@ class OccupancyMap:
         self._bump()
         self._apply(bkeys, hit, miss, -1)
 
-    def move_frames(self, new_poses: Mapping[int, np.ndarray]) -> int:
+    def move_frames(self, new_poses: Mapping[int, np.ndarray], processes: int = 1) -> int:
         """Re-place frames at new poses ``{frame_id: T_map_body}``; unknown ids raise.
-        Returns the number of frames moved. Equal to integrating them there from scratch."""
+        Returns the number of frames moved. Equal to integrating them there from scratch.
+
+        When most frames move, the map is rebuilt from every frame; with ``processes`` > 1
+        the frames' contributions are summed in that many worker processes (integer counts:
+        the same map), unless this process is itself a daemon process, which may not
+        start any."""
         if not isinstance(new_poses, Mapping):
             raise MapError(
                 f"new_poses: expected a mapping frame_id -> (4, 4), got {type(new_poses).__name__}"
@@ -213,11 +231,16 @@ class OccupancyMap:
             buf, _ = self._store.active()
             if len(buf):
                 self._store.zero(buf, np.ones((len(buf), 512), dtype=bool), self._version)
-            for fid, rec in list(self._frames.items()):
-                T = checked.get(fid, rec.T_map_body)
-                new = FrameRecord(fid, T, rec.points_body, rec.fans)
-                self._apply(*self._contribution(new, T), +1)
-                self._frames[fid] = new
+            records = [
+                FrameRecord(fid, checked.get(fid, rec.T_map_body), rec.points_body, rec.fans)
+                for fid, rec in self._frames.items()
+            ]
+            if _can_start_workers(processes, len(records)):
+                self._add_in_processes(records, int(processes))
+            else:
+                for rec in records:
+                    self._apply(*self._contribution(rec, rec.T_map_body), +1)
+            self._frames.update((rec.frame_id, rec) for rec in records)
             return len(checked)
         moved = 0
         for fid, T in checked.items():
@@ -229,6 +252,26 @@ class OccupancyMap:
             self._frames[fid] = new
             moved += 1
         return moved
+
+    def _add_in_processes(self, records: list[FrameRecord], processes: int) -> None:
+        """Add the contributions of ``records`` in ``processes`` shares (interleaved, so
+        each gets frames from the whole dive): this process carves one share while spawned
+        workers sum the others."""
+        ctx = multiprocessing.get_context("spawn")
+        res, margin = self.config.resolution, self.config.margin
+        with ProcessPoolExecutor(processes - 1, mp_context=ctx) as pool:
+            futures = [
+                pool.submit(summed_contributions, records[i::processes], res, margin)
+                for i in range(1, processes)
+            ]
+            for rec in records[::processes]:
+                bkeys, hit, miss = frame_contribution(
+                    rec.T_map_body, rec.points_body, rec.fans, res, margin, threads=False
+                )
+                self._apply(bkeys, hit, miss, +1)
+            for future in as_completed(futures):
+                keys, counts = future.result()
+                self._store.add_counts(keys, counts, self._version)
 
     def remove_frame(self, frame_id: int) -> None:
         """Subtract a frame's evidence exactly and forget it."""

@@ -232,6 +232,16 @@ class VoxelStore:
         counts[buf] = block
         self.stamps_view()[buf, 0] = stamp
 
+    def add_counts(self, bkeys: np.ndarray, counts: np.ndarray, stamp: int) -> None:
+        """Add hit/miss counts (T, 2, 512) int32 to blocks ``bkeys`` (T, 3), unique,
+        creating them as needed."""
+        if len(bkeys) == 0:
+            return
+        buf = self.ensure(bkeys)
+        view = self.counts_view()
+        view[buf] += counts
+        self.stamps_view()[buf, 0] = stamp
+
     def lookup(self, keys: np.ndarray) -> np.ndarray:
         """(M, 2) int32 hit/miss counts of voxel keys (M, 3) int32; zeros where unstored."""
         out = np.zeros((len(keys), 2), np.int32)

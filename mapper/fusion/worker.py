@@ -1,0 +1,156 @@
+"""Fusion in a child process, for offline work on two cores.
+
+:func:`fused_in_process` reads sonar pairs (through a picklable callable, e.g.
+:func:`log_pairs`) and fuses them in a spawned child process, handing back
+:class:`FusedPair` items in order: the pair's stamp and fan geometry with its fused cloud,
+without the images. The child imports only the fusion and the log reader, so it starts
+quickly, and neither image decoding nor fusion competes with the caller's map for one
+interpreter lock. Each cloud is exactly what :class:`OrthogonalFusion` gives in-process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import pickle
+import queue
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapper.fusion.config import FusionConfig, FusionError
+from mapper.fusion.fuse import FusedCloud, OrthogonalFusion
+from mapper.rig import Rig
+from mapper.sonar import PolarImage, SonarPair
+
+
+@dataclass(frozen=True)
+class FanGeometry:
+    """What carving needs of one sonar image: its bearings (rad, increasing), vertical
+    aperture (rad) and first and last range bin (m)."""
+
+    bearings: np.ndarray
+    vertical_aperture: float
+    min_range: float
+    max_range: float
+
+    @classmethod
+    def of(cls, image: PolarImage) -> FanGeometry:
+        return cls(
+            bearings=image.bearings,
+            vertical_aperture=float(image.vertical_aperture),
+            min_range=float(image.ranges[0]),
+            max_range=float(image.ranges[-1]),
+        )
+
+
+@dataclass(frozen=True)
+class FusedPair:
+    """A sonar pair after fusion, without its images: everything
+    :meth:`DivePipeline.add_fused` needs to place it (stamp in s, the two images' fan
+    geometry, the fused cloud and the fusion time in ms)."""
+
+    stamp: float
+    horizontal: FanGeometry
+    vertical: FanGeometry
+    cloud: FusedCloud
+    fusion_ms: float
+
+    @classmethod
+    def of(cls, pair: SonarPair, cloud: FusedCloud, fusion_ms: float) -> FusedPair:
+        return cls(
+            float(pair.stamp),
+            FanGeometry.of(pair.horizontal),
+            FanGeometry.of(pair.vertical),
+            cloud,
+            float(fusion_ms),
+        )
+
+
+def log_pairs(log_path: str, rig: Rig) -> Iterator[SonarPair]:
+    """The sonar pairs of the log at ``log_path`` read with ``rig`` (picklable as a
+    ``functools.partial``, for :func:`fused_in_process`)."""
+    from mapper.logs import DiveLog
+
+    return DiveLog.open(log_path, rig).pairs()
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> None:
+    """Child process of :func:`fused_in_process`: read, fuse, send in order."""
+
+    def send(msg) -> bool:
+        while not stop.is_set():
+            try:
+                out.put(msg, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    try:
+        fusion = OrthogonalFusion(rig, config)
+        for pair in open_pairs():
+            t0 = time.perf_counter()
+            cloud = fusion.process(pair)
+            if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):
+                return
+        send(("end", None))
+    except BaseException as e:  # handed to the parent, which raises it
+        try:
+            pickle.loads(pickle.dumps(e))
+        except Exception:
+            e = FusionError(f"fusion worker: {type(e).__name__}: {e}")
+        send(("error", e))
+
+
+def fused_in_process(
+    rig: Rig,
+    config: FusionConfig,
+    open_pairs: Callable[[], Iterable[SonarPair]],
+    depth: int = 32,
+) -> Iterator[FusedPair]:
+    """Read and fuse sonar pairs in a child process, in order, ``depth`` pairs ahead.
+
+    ``open_pairs`` (picklable, e.g. a ``functools.partial`` of a module-level function)
+    returns the pairs when called in the child, so that neither log decoding nor fusion
+    competes with the map for this process's interpreter lock. Each item equals
+    ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``. An exception
+    in the child is re-raised here; closing the iterator stops the child.
+    """
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
+    out = ctx.Queue(maxsize=depth)
+    stop = ctx.Event()
+    proc = ctx.Process(
+        target=_fusion_worker,
+        args=(rig, config, open_pairs, out, stop),
+        name="mapper-fusion",
+        daemon=True,
+    )
+    proc.start()
+    try:
+        while True:
+            try:
+                kind, payload = out.get(timeout=1.0)
+            except queue.Empty:
+                if not proc.is_alive():
+                    raise FusionError(
+                        f"fusion worker exited unexpectedly (exit code {proc.exitcode})"
+                    ) from None
+                continue
+            if kind == "item":
+                yield payload
+            elif kind == "end":
+                return
+            else:
+                raise payload
+    finally:
+        stop.set()
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join()
