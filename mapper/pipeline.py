@@ -179,6 +179,7 @@ class DivePipeline:
         # graph has since moved frames to that the map has not caught up with.
         self._placed: dict[int, np.ndarray] = {}
         self._pending: dict[int, np.ndarray] = {}
+        self._pending_kf: dict[int, np.ndarray] = {}  # moved keyframes, re-placement deferred
         tol = self.config.replace_tolerance_m
         self._tolerance = self._map.config.resolution / 2 if tol is None else tol
         self._reach = max(rig.horizontal.range_m, rig.vertical.range_m)
@@ -346,7 +347,16 @@ class DivePipeline:
     def _replace_moved(self, budget_ms: float | None = None) -> int:
         """Queue the frames of moved keyframes, then re-place the most displaced ones within
         ``budget_ms`` (None: all). Returns the number of frames re-placed."""
-        for kf, T_map_kf in self.navigator.pop_moved_keyframes().items():
+        moved = self.navigator.pop_moved_keyframes()
+        if budget_ms is not None and budget_ms <= 0:
+            # Deferred: keep each moved keyframe's latest pose; its frames are worked out
+            # once, when re-placement happens (a loop closure moves every keyframe).
+            self._pending_kf.update(moved)
+            return 0
+        if self._pending_kf:
+            moved = {**self._pending_kf, **moved}
+            self._pending_kf.clear()
+        for kf, T_map_kf in moved.items():
             for fid in self._frames_of.get(kf, ()):
                 self._pending[fid] = T_map_kf @ self._anchor[fid][1]
         if not self._pending:
@@ -382,7 +392,8 @@ class DivePipeline:
     @property
     def frames_pending_replacement(self) -> int:
         """Frames the graph moved that the map has not re-placed yet."""
-        return len(self._pending)
+        deferred = {fid for kf in self._pending_kf for fid in self._frames_of.get(kf, ())}
+        return len(deferred | self._pending.keys())
 
     def frame_pose(self, frame_id: int) -> np.ndarray:
         """Current ``T_map_body`` of an integrated frame."""
