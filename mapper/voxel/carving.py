@@ -33,7 +33,7 @@ def fan_bounds(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned map-frame bounds (m) of the fan out to ``reach`` metres."""
     b = fan.bearings
-    half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 0.0
+    half_bw = _half_beam(b) if len(b) > 1 else 0.0
     th = np.linspace(b[0] - half_bw, b[-1] + half_bw, 65)
     ph = np.linspace(-fan.vertical_aperture / 2, fan.vertical_aperture / 2, 9)
     TH, PH = np.meshgrid(th, ph, indexing="ij")
@@ -80,7 +80,7 @@ def carve_fan(
     rc = np.sqrt((pc * pc).sum(axis=1))
     rxy = np.hypot(pc[:, 0], pc[:, 1])
     b = fan.bearings
-    half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
+    half_bw = _half_beam(b) if len(b) > 1 else 1e-9
     half_ap = fan.vertical_aperture / 2
     with np.errstate(invalid="ignore", divide="ignore"):
         ang = np.arcsin(np.minimum(1.0, rho / rc))
@@ -138,6 +138,16 @@ def _range_min_max(
         lo[sel] = np.minimum(mins[lv][a], mins[lv][c])
         hi[sel] = np.maximum(maxs[lv][a], maxs[lv][c])
     return lo, hi
+
+
+def _half_beam(bearings: np.ndarray) -> float:
+    """Half the median beam spacing (rad) of a bearing table (at least two beams)."""
+    return _half_beam_of(np.ascontiguousarray(bearings, np.float64).tobytes())
+
+
+@lru_cache(maxsize=16)
+def _half_beam_of(bearings_bytes: bytes) -> float:
+    return 0.5 * float(np.median(np.diff(np.frombuffer(bearings_bytes, dtype=np.float64))))
 
 
 @lru_cache(maxsize=16)
@@ -202,7 +212,7 @@ def _carve_blocks(
     if len(idx):
         theta = np.arctan2(Y.ravel()[idx], X.ravel()[idx])
         b = fan.bearings
-        half_bw = 0.5 * float(np.median(np.diff(b))) if len(b) > 1 else 1e-9
+        half_bw = _half_beam(b) if len(b) > 1 else 1e-9
         inside = (theta >= b[0] - half_bw) & (theta <= b[-1] + half_bw)
         beam = _beam_of(theta, b)
         lim2 = np.where(limit > 0, limit * limit, -1.0).astype(np.float32)
