@@ -401,9 +401,12 @@ class DivePipeline:
         return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
 
     def finish(self) -> None:
-        """Final optimisation, then re-place every frame still pending."""
+        """Final optimisation, then re-place every frame still pending (its time is
+        recorded as the ``finish_ms`` stage)."""
+        t0 = time.perf_counter()
         self.navigator.finish()
         self._replace_moved()
+        self.timings["finish_ms"].append(_ms(t0))
 
     def stage_ms(self) -> dict[str, float]:
         """Median time per call of each stage (ms)."""
