@@ -221,15 +221,19 @@ class VoxelStore:
             if len(buf) == 0:
                 return
         counts = self.counts_view()
-        block = counts[buf]
         if sign > 0:
-            block[:, 0] += hit.view(np.int8)
-            block[:, 1] += miss.view(np.int8)
+            # Only the blocks with hits have their hit row touched (a frame's points fill
+            # a few blocks; its carved misses fill hundreds).
+            counts[buf, 1] += miss.view(np.int8)
+            with_hits = np.flatnonzero(hit.any(axis=1))
+            if len(with_hits):
+                counts[buf[with_hits], 0] += hit[with_hits].view(np.int8)
         else:
+            block = counts[buf]
             block[:, 0] -= hit.view(np.int8)
             block[:, 1] -= miss.view(np.int8)
             np.maximum(block, 0, out=block)
-        counts[buf] = block
+            counts[buf] = block
         self.stamps_view()[buf, 0] = stamp
 
     def add_counts(self, bkeys: np.ndarray, counts: np.ndarray, stamp: int) -> None:
