@@ -1,5 +1,7 @@
 """End-to-end throughput: a simulated 10-minute pier dive (5 Hz, both sonars) through
-``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms"}``.
+``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms"}``, plus
+the CPU time of this process and of its children (the fusion process and the rebuild worker)
+and the load average before and after, since a shared machine slows the wall time.
 
 The simulated log is cached under ``benchmarks/results/cache/`` (simulation is not part of the
 measured time; it has its own benchmark, ``benchmarks/simulate.py``).
@@ -8,6 +10,8 @@ measured time; it has its own benchmark, ``benchmarks/simulate.py``).
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -23,6 +27,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=600.0, help="dive length (s)")
     ap.add_argument("--scene", default="pier")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--processes", type=int, default=None, help="cores to use (default: up to 2)")
     args = ap.parse_args()
 
     from mapper.reconstruct import reconstruct
@@ -36,8 +41,22 @@ def main() -> int:
         print(f"simulating {args.duration:.0f} s {args.scene} dive into {bag} ...", flush=True)
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
         write_dive(dive, bag, overwrite=True, progress=True, workers=2)
+
+    def cpu_s(who: int) -> float:
+        r = resource.getrusage(who)
+        return r.ru_utime + r.ru_stime
+
+    load_before = os.getloadavg()[0]
+    cpu0 = cpu_s(resource.RUSAGE_SELF), cpu_s(resource.RUSAGE_CHILDREN)
     with tempfile.TemporaryDirectory() as tmp:
-        result = reconstruct(bag, tmp, progress=True, write_frame_clouds=True)
+        result = reconstruct(
+            bag, tmp, progress=True, write_frame_clouds=True, processes=args.processes
+        )
+    cpu = {
+        "main_s": cpu_s(resource.RUSAGE_SELF) - cpu0[0],
+        "children_s": cpu_s(resource.RUSAGE_CHILDREN) - cpu0[1],
+    }
+    load_after = os.getloadavg()[0]
     payload = {
         "scene": args.scene,
         "frames": result.frames,
@@ -47,12 +66,17 @@ def main() -> int:
         "realtime_factor": result.realtime_factor,
         "stage_ms": result.stage_ms,
         "metrics": result.metrics,
+        "cpu": cpu,
+        "load_avg_1min": {"before": load_before, "after": load_after},
     }
     rows = [
         ["dive (s)", f"{result.dive_s:.1f}"],
         ["wall (s)", f"{result.wall_s:.1f}"],
         ["real-time factor", f"{result.realtime_factor:.2f}"],
         ["frames", result.frames],
+        ["CPU, main process (s)", f"{cpu['main_s']:.1f}"],
+        ["CPU, fusion and rebuild processes (s)", f"{cpu['children_s']:.1f}"],
+        ["1-min load before / after", f"{load_before:.1f} / {load_after:.1f}"],
     ] + [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in result.stage_ms.items()]
     md = write_results(
         args.json,
@@ -60,6 +84,15 @@ def main() -> int:
         rows,
         ["quantity", "value"],
         f"Reconstruction throughput: {args.scene} dive",
+        notes=[
+            "Work split (same frames, same order, same map as one process): the sonar images "
+            "are decoded and fused in a child process (fusion_ms is measured there) while "
+            "the main process runs navigation, the pose graph and the map (map_ms: points "
+            "plus carving of both fans); re-placement of frames moved by the pose graph "
+            "waits for the end of the dive (replace_ms is only the bookkeeping) and "
+            "finish_ms, the final optimisation plus the rebuild of the map from every frame "
+            "at its final pose, is shared with one worker process."
+        ],
     )
     print(md.read_text())
     return 0
