@@ -13,7 +13,7 @@ from __future__ import annotations
 import multiprocessing
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -254,24 +254,31 @@ class OccupancyMap:
         return moved
 
     def _add_in_processes(self, records: list[FrameRecord], processes: int) -> None:
-        """Add the contributions of ``records`` in ``processes`` shares (interleaved, so
-        each gets frames from the whole dive): this process carves one share while spawned
-        workers sum the others."""
+        """Add the contributions of ``records`` with ``processes - 1`` spawned workers.
+
+        The frames are cut into runs of consecutive frames (few blocks each, so a worker's
+        summed counts are small to send back); the workers take runs from the front and
+        this process carves runs from the back until the two meet, so that neither waits
+        for the other when the machine is shared."""
         ctx = multiprocessing.get_context("spawn")
         res, margin = self.config.resolution, self.config.margin
+        n_runs = max(4 * processes, min(64, len(records) // 32))
+        cuts = np.linspace(0, len(records), n_runs + 1).astype(int)
+        runs = [records[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
         with ProcessPoolExecutor(processes - 1, mp_context=ctx) as pool:
-            futures = [
-                pool.submit(summed_contributions, records[i::processes], res, margin)
-                for i in range(1, processes)
-            ]
-            for rec in records[::processes]:
-                bkeys, hit, miss = frame_contribution(
-                    rec.T_map_body, rec.points_body, rec.fans, res, margin, threads=False
-                )
-                self._apply(bkeys, hit, miss, +1)
-            for future in as_completed(futures):
-                keys, counts = future.result()
-                self._store.add_counts(keys, counts, self._version)
+            futures = [pool.submit(summed_contributions, run, res, margin) for run in runs]
+            for run, future in zip(reversed(runs), reversed(futures), strict=True):
+                if not future.cancel():  # a worker has it: the rest is theirs
+                    break
+                for rec in run:
+                    bkeys, hit, miss = frame_contribution(
+                        rec.T_map_body, rec.points_body, rec.fans, res, margin, threads=False
+                    )
+                    self._apply(bkeys, hit, miss, +1)
+            for future in futures:
+                if not future.cancelled():
+                    keys, counts = future.result()
+                    self._store.add_counts(keys, counts, self._version)
 
     def remove_frame(self, frame_id: int) -> None:
         """Subtract a frame's evidence exactly and forget it."""
