@@ -274,3 +274,16 @@ def test_parallel_rebuild_equals_integrating_every_frame_at_its_new_pose():
     assert canonical(serial) == ref
     for i, T, *_ in frames:
         np.testing.assert_array_equal(m.frame_pose(i), new.get(i, T))
+
+
+def test_summed_contributions_of_a_worker_equal_adding_the_frames():
+    """What a rebuild worker sends back, added to an empty map, is that map's evidence."""
+    from mapper.voxel.frames import FrameRecord, summed_contributions
+
+    m, frames = scene_map(seed=6, n_frames=5)
+    records = [FrameRecord(i, T, pts, tuple(fans)) for i, T, pts, fans in frames]
+    keys, counts = summed_contributions(records, m.config.resolution, m.config.margin)
+    assert keys.shape == (len(counts), 3) and counts.shape[1:] == (2, 512)
+    empty = OccupancyMap(MapConfig(resolution=RES))
+    empty._store.add_counts(keys, counts, 1)
+    assert canonical(empty) == canonical(m)
