@@ -1,6 +1,7 @@
 """Orthogonal sonar fusion (McConnell, Martin & Englot, IROS 2020) and the single-sonar
 baseline (Westman & Kaess, IROS 2019). Pure per-frame code: no I/O, never imports the
-simulator, the odometry or the voxel map.
+simulator, the odometry or the voxel map. :mod:`mapper.fusion.worker` runs the same fusion
+in a child process for offline work (reading pairs through a callable it is handed).
 """
 
 from mapper.fusion.baseline import BaselineCloud, BaselineConfig, WestmanKaessBaseline

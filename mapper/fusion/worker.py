@@ -152,7 +152,9 @@ def fused_in_process(
     returns the pairs when called in the child, so that neither log decoding nor fusion
     competes with the map for this process's interpreter lock. Each item equals
     ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``. An exception
-    in the child is re-raised here; closing the iterator stops the child.
+    in the child is re-raised here; closing the iterator stops the child. The child is
+    spawned, so a calling script needs the usual ``if __name__ == "__main__":`` guard, and a
+    daemonic process (which may not have children) cannot use this.
     """
     ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
     out = ctx.Queue(maxsize=depth)
