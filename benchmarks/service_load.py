@@ -6,8 +6,9 @@ Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60),
 
 * one Ingest stream of simulated sonar pairs at ``--rate`` frame pairs/s (10) with the
   simulated IMU/DVL/depth samples interleaved in time order, paced in real time;
-* ``--clients`` (16) concurrent planner clients (threads spread over ``--procs`` (4)
-  processes, as planners are separate programs), each sending single-point
+* ``--clients`` (16) concurrent planner clients, each on its own channel (by default
+  ``grpc.aio`` coroutines of one process, which costs the two shared cores less than
+  threads of the sync client spread over ``--procs`` processes), each sending single-point
   QueryDistance calls at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
   ask for), measuring each call's latency.
 
@@ -192,14 +193,75 @@ def planner(
                 errors.error(f"planner: {e}")
 
 
-def planner_process(target, hz, n_threads, seed, timings, conn):
-    """One planner process with ``n_threads`` clients; sends back (latencies, errors)."""
-    stop = threading.Event()
+async def planner_aio(target, hz, stop, errors: Counter, lat: list, seed: int, timings: bool):
+    """As :func:`planner` on a ``grpc.aio`` channel of its own (one coroutine per planner)."""
+    import asyncio
+
+    import grpc
+
+    from mapper.service.limits import ServiceLimits
+    from mapper.service.proto_gen import mapper_pb2 as pb
+    from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+    from mapper.service.timing import CLIENT_SEND_KEY
+
+    rng = np.random.default_rng(seed)
+    period = 1.0 / hz
+    # a connection of its own, as a separate planner program would have
+    options = [*ServiceLimits().grpc_options(), ("grpc.use_local_subchannel_pool", 1)]
+    async with grpc.aio.insecure_channel(target, options=options) as ch:
+        stub = pb_grpc.MapperServiceStub(ch)
+        await stub.QueryDistance(
+            pb.DistanceRequest(points=pb.Points(xyz=[0.0, 0.0, 0.0]), max_distance=1.0),
+            timeout=60,
+        )
+        next_t = time.monotonic() + rng.uniform(0, period)
+        while not stop.is_set():
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            next_t += period
+            p = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0])
+            t0 = time.monotonic()
+            req = pb.DistanceRequest(points=pb.Points(xyz=p.tolist()), max_distance=2.0)
+            md = ((CLIENT_SEND_KEY, repr(t0)),) if timings else None
+            try:
+                r = await stub.QueryDistance(req, timeout=5.0, metadata=md)
+                # the same decoding as MapperClient.distance
+                np.asarray(r.distance, np.float64), np.asarray(r.gradient).reshape(-1, 3)
+                np.asarray(r.nearest).reshape(-1, 3)
+                t1 = time.monotonic()
+                lat.append((t1, (t1 - t0) * 1e3, t0))
+            except grpc.aio.AioRpcError as e:
+                errors.error(f"planner: QueryDistance: {e.code().name}: {e.details()}")
+
+
+def planner_process(target, hz, n_clients, seed, timings, mode, conn):
+    """One planner process with ``n_clients`` clients (threads, or coroutines of one event
+    loop with ``mode="aio"``); sends back (latencies, errors) when the parent says stop."""
     errors = Counter()
-    lat: list[float] = []
+    lat: list[tuple] = []
+    if mode == "aio":
+        import asyncio
+
+        async def main():
+            stop = asyncio.Event()
+            tasks = [
+                asyncio.create_task(planner_aio(target, hz, stop, errors, lat, seed + i, timings))
+                for i in range(n_clients)
+            ]
+            await asyncio.sleep(0.5)
+            conn.send("ready")
+            await asyncio.get_running_loop().run_in_executor(None, conn.recv)
+            stop.set()
+            await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 10)
+
+        asyncio.run(main())
+        conn.send((lat, errors.errors, errors.messages))
+        return
+    stop = threading.Event()
     threads = [
         threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i, timings))
-        for i in range(n_threads)
+        for i in range(n_clients)
     ]
     from mapper.client import MapperClient
 
@@ -302,7 +364,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--clients", type=int, default=16, help="concurrent planner clients")
     ap.add_argument("--query-hz", type=float, default=50.0, help="calls/s per planner client")
-    ap.add_argument("--procs", type=int, default=4, help="planner processes (clients split)")
+    ap.add_argument(
+        "--client-mode",
+        choices=("aio", "threads"),
+        default="aio",
+        help="planner clients as grpc.aio coroutines (one channel each) or as threads of "
+        "the sync client (default %(default)s)",
+    )
+    ap.add_argument(
+        "--procs",
+        type=int,
+        default=None,
+        help="planner processes the clients are split over (default: 1 with aio, 4 with threads)",
+    )
     ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
     ap.add_argument("--batch-seconds", type=float, default=5.0)
     ap.add_argument(
@@ -356,13 +430,22 @@ def main(argv: list[str] | None = None) -> int:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        n_proc = max(1, min(args.procs, args.clients))
+        procs = args.procs or (1 if args.client_mode == "aio" else 4)
+        n_proc = max(1, min(procs, args.clients))
         per = [args.clients // n_proc + (i < args.clients % n_proc) for i in range(n_proc)]
         pipes = [ctx.Pipe() for _ in range(n_proc)]
         planners = [
             ctx.Process(
                 target=planner_process,
-                args=(target, args.query_hz, per[i], 100 * i, args.timings, pipes[i][1]),
+                args=(
+                    target,
+                    args.query_hz,
+                    per[i],
+                    100 * i,
+                    args.timings,
+                    args.client_mode,
+                    pipes[i][1],
+                ),
                 daemon=True,
             )
             for i in range(n_proc)
@@ -411,6 +494,9 @@ def main(argv: list[str] | None = None) -> int:
         lat_a = lat_all[during] if during.any() else np.array([np.nan])
         lat_b = lat_all[stamps < t_start] if (stamps < t_start).any() else np.array([np.nan])
         lags = np.array(ing_out.get("ack_lag_ms", [np.nan])) * 1e3
+        # p99 per 5 s of the ingest phase: a start-up stall and a steady tail look different
+        edges = np.arange(t_start, t_end + 5.0, 5.0)
+        window_p99 = [_pct(lat_all[(stamps >= a) & (stamps < a + 5.0)], 99) for a in edges[:-1]]
         result = {
             "errors": errors.errors,
             "frames_ingested": int(ing_out.get("frames_ingested", 0)),
@@ -426,6 +512,7 @@ def main(argv: list[str] | None = None) -> int:
             "load_avg_1min_start": load_start,
             "load_avg_1min_end": load_end,
             "query_max_ms": float(lat_a.max()),
+            "query_p99_ms_per_5s": window_p99,
             "ingest_wall_s": t_ingest,
             "ack_lag_p50_ms": float(np.nanpercentile(lags, 50)),
             "ack_lag_p99_ms": float(np.nanpercentile(lags, 99)),
@@ -435,7 +522,16 @@ def main(argv: list[str] | None = None) -> int:
             "error_samples": errors.messages,
             "settings": {
                 k: getattr(args, k)
-                for k in ("duration", "rate", "clients", "query_hz", "batch", "render_hz")
+                for k in (
+                    "duration",
+                    "rate",
+                    "clients",
+                    "query_hz",
+                    "batch",
+                    "render_hz",
+                    "client_mode",
+                    "serve_arg",
+                )
             },
         }
     finally:

@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--pipeline-nice",
         type=int,
-        default=5,
+        default=19,
         help="niceness of the pipeline worker process, 0-19 (default %(default)s)",
     )
     p.add_argument(
@@ -63,6 +63,14 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         type=float,
         default=0.0005,
         help="Python thread switch interval of the server, s (default %(default)s)",
+    )
+    p.add_argument(
+        "--query-threads",
+        type=int,
+        default=1,
+        help="CPU threads (OpenMP, Open3D) of the serving process's map queries with "
+        "--ingest-process; the pipeline worker keeps the machine default; 0 = no limit "
+        "(default %(default)s)",
     )
     p.add_argument(
         "--timing-log",
@@ -110,7 +118,21 @@ def _replay(servicer, path: str, rig, speed: float, stop) -> None:
     log.info("replay of %s done: %d frames", path, n)
 
 
+def _limit_query_threads(args: argparse.Namespace) -> dict:
+    """Give the serving process ``--query-threads`` OpenMP threads (read once, when the
+    KD-tree's OpenMP runtime loads, so this runs before any map import); a single-point
+    query then never waits at a barrier for a second thread. Returns the environment
+    changes that give the pipeline worker the default back. A value set by the user wins."""
+    import os
+
+    if args.query_threads <= 0 or not args.ingest_process or "OMP_NUM_THREADS" in os.environ:
+        return {}
+    os.environ["OMP_NUM_THREADS"] = str(args.query_threads)
+    return {"OMP_NUM_THREADS": None}
+
+
 def run(args: argparse.Namespace) -> int:
+    pipeline_env = _limit_query_threads(args)
     import dataclasses
     import logging
     import signal
@@ -169,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
         pipeline_nice=args.pipeline_nice,
         timing_log=Path(args.timing_log) if args.timing_log else None,
         switch_interval=args.switch_interval,
+        query_threads=max(0, args.query_threads),
+        pipeline_env=pipeline_env,
     )
     server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
     stop = threading.Event()

@@ -139,11 +139,21 @@ class ServerConfig:
     #: Run the pipeline in a child process (queries then never wait behind fusion).
     ingest_process: bool = False
     #: CPU niceness added to that process (planner queries first when CPU is short).
-    pipeline_nice: int = 5
+    pipeline_nice: int = 19
     #: Python thread switch interval of the serving process (s; ``sys.setswitchinterval``).
     #: A query thread that wakes while another thread runs Python waits up to this long for
     #: the GIL; CPython's 5 ms default shows up directly in the planners' tail latency.
     switch_interval: float = 0.0005
+    #: Open3D CPU threads of the serving process when the pipeline runs in a worker (0:
+    #: Open3D's default). One thread: a single-point query then never fans out to (and
+    #: waits at a barrier for) a second thread that the pipeline or a planner has
+    #: preempted. (``mapper serve --query-threads`` also sets ``OMP_NUM_THREADS`` of the
+    #: serving process, for the KD-tree's OpenMP, before it loads.)
+    query_threads: int = 1
+    #: Environment changes for the pipeline worker process (value None: unset), applied
+    #: before it imports anything; e.g. to give it back the OpenMP threads the serving
+    #: process gave up.
+    pipeline_env: dict | None = None
     #: Write per-call stage timings (JSON, at stop) here; None: record nothing.
     timing_log: Path | None = None
 
@@ -584,7 +594,13 @@ class MapperServer:
             from mapper.service.worker import PipelineWorker
 
             def factory(path):
-                return PipelineWorker(rig, pipeline_config, path, self.config.pipeline_nice)
+                return PipelineWorker(
+                    rig,
+                    pipeline_config,
+                    path,
+                    self.config.pipeline_nice,
+                    env=self.config.pipeline_env,
+                )
         else:
             from mapper.pipeline import DivePipeline
             from mapper.voxel import OccupancyMap
@@ -637,6 +653,10 @@ class MapperServer:
 
     def start(self) -> None:
         sys.setswitchinterval(self.config.switch_interval)
+        if self.config.ingest_process and self.config.query_threads:
+            from mapper._open3d import o3d
+
+            o3d.utility.set_max_threads(int(self.config.query_threads))
         if self.store.timer is not None:
             self.store.timer.start()
         self.store.start()

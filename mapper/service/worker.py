@@ -41,9 +41,15 @@ class RemoteFailure(MapperError):
 
 
 # ------------------------------------------------------------------------------ child side
-def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0) -> None:
+def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0, env=None) -> None:
     import os
     import warnings
+
+    for key, value in (env or {}).items():  # before any library reads it
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = str(value)
 
     if niceness:
         # Planner queries come first: when CPU is short the pipeline, not the server, waits.
@@ -141,8 +147,11 @@ class PipelineWorker:
         rig: Any,
         pipeline_config: Any = None,
         map_path: str | Path | None = None,
-        niceness: int = 5,
+        niceness: int = 19,
+        env: dict | None = None,
     ):
+        """``env``: environment changes for the child (value None: unset), applied before
+        it imports the pipeline."""
         # The worker's answers unpickle to pipeline types (frame results ...): import their
         # modules now, before serving, not on the first ingest message (an import holds the
         # GIL for seconds and would stall every planner query meanwhile).
@@ -152,7 +161,14 @@ class PipelineWorker:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_worker_main,
-            args=(child, rig, pipeline_config, str(map_path) if map_path else None, niceness),
+            args=(
+                child,
+                rig,
+                pipeline_config,
+                str(map_path) if map_path else None,
+                niceness,
+                dict(env or {}),
+            ),
             name="mapper-pipeline",
             daemon=True,
         )
