@@ -240,11 +240,24 @@ def planner_process(target, hz, n_clients, seed, timings, mode, conn):
     loop with ``mode="aio"``); sends back (latencies, errors) when the parent says stop."""
     errors = Counter()
     lat: list[tuple] = []
+    client_probe: list[tuple] = []
     if mode == "aio":
         import asyncio
 
+        async def loop_probe(stop):
+            # how late this process's event loop wakes from a 1 ms sleep: a planner's own
+            # delay (CPU, the loop busy with other planners), part of every latency
+            while not stop.is_set():
+                t = time.monotonic()
+                await asyncio.sleep(0.001)
+                late = time.monotonic() - t - 0.001
+                if late > 0.001:
+                    client_probe.append((t, late))
+
         async def main():
             stop = asyncio.Event()
+            if timings:
+                asyncio.create_task(loop_probe(stop))
             tasks = [
                 asyncio.create_task(planner_aio(target, hz, stop, errors, lat, seed + i, timings))
                 for i in range(n_clients)
@@ -256,7 +269,7 @@ def planner_process(target, hz, n_clients, seed, timings, mode, conn):
             await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 10)
 
         asyncio.run(main())
-        conn.send((lat, errors.errors, errors.messages))
+        conn.send((lat, errors.errors, errors.messages, client_probe))
         return
     stop = threading.Event()
     threads = [
@@ -274,7 +287,7 @@ def planner_process(target, hz, n_clients, seed, timings, mode, conn):
     stop.set()
     for t in threads:
         t.join(10)
-    conn.send((lat, errors.errors, errors.messages))
+    conn.send((lat, errors.errors, errors.messages, client_probe))
 
 
 def batch_rate(target: str, n: int, seconds: float, errors: Counter) -> tuple[float, int]:
@@ -311,7 +324,8 @@ def stage_report(path: Path, lat: list, t_start: float, t_end: float) -> dict:
     server's stage log by the client's send time: ``pre`` (client send -> handler start:
     client serialisation, transport, gRPC core, thread pool, GIL), ``decode``, ``pin``,
     ``query`` (the map), ``build`` (response), ``post`` (handler end -> client has the
-    answer). Plus the serving process's probe lateness and the writer's publishes."""
+    answer). Plus the serving process's probe (how often, and how late beyond 1 ms, a 1 ms
+    sleep wakes: GIL or CPU unavailable) and the writer's jobs and publishes."""
     log = json.loads(Path(path).read_text())
     by_send = {c[0]: c for c in log["calls"] if c[0] == c[0]}
     rows = []
@@ -426,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.2)
         stop = threading.Event()
         lat: list[float] = []
+        client_probe: list[tuple] = []
         ing_out: dict = {}
         import multiprocessing as mp
 
@@ -475,8 +490,9 @@ def main(argv: list[str] | None = None) -> int:
             parent.send("stop")
         for (parent, _), proc in zip(pipes, planners, strict=True):
             if parent.poll(30):
-                p_lat, p_err, p_msgs = parent.recv()
+                p_lat, p_err, p_msgs, p_probe = parent.recv()
                 lat.extend(p_lat)
+                client_probe.extend(p_probe)
                 for m in p_msgs[: max(0, p_err)]:
                     errors.error(m)
                 errors.errors += max(0, p_err - len(p_msgs))
@@ -542,6 +558,13 @@ def main(argv: list[str] | None = None) -> int:
             server.kill()
     if args.timings and result and timing_path.exists():
         result["stages"] = stage_report(timing_path, lat, t_start, t_end)
+        cp = np.array([p for p in client_probe if t_start <= p[0] <= t_end]).reshape(-1, 2)
+        result["stages"]["client_loop_late_over_2ms_per_s"] = round(
+            float((cp[:, 1] > 0.002).sum()) / max(t_end - t_start, 1e-9), 2
+        )
+        result["stages"]["client_loop_late_max_ms"] = (
+            round(float(cp[:, 1].max() * 1e3), 3) if len(cp) else 0.0
+        )
         print(json.dumps(result["stages"], indent=1))
     targets = {
         "errors": ("== 0", result.get("errors") == 0),
