@@ -85,13 +85,20 @@ def main() -> int:
         ["quantity", "value"],
         f"Reconstruction throughput: {args.scene} dive",
         notes=[
-            "Work split (same frames, same order, same map as one process): the sonar images "
-            "are decoded and fused in a child process (fusion_ms is measured there) while "
-            "the main process runs navigation, the pose graph and the map (map_ms: points "
-            "plus carving of both fans); re-placement of frames moved by the pose graph "
-            "waits for the end of the dive (replace_ms is only the bookkeeping) and "
-            "finish_ms, the final optimisation plus the rebuild of the map from every frame "
-            "at its final pose, is shared with one worker process."
+            (
+                "Work split (same frames, same order, same map as one process): the sonar "
+                "images are decoded and fused in a child process (fusion_ms is measured there) "
+                "while the main process runs navigation, the pose graph and the map (map_ms: "
+                "points plus carving of both fans); re-placement of frames moved by the pose "
+                "graph waits for the end of the dive (replace_ms is only the bookkeeping) and "
+                "finish_ms, the final optimisation plus the rebuild of the map from every frame "
+                "at its final pose, is shared with one worker process."
+            )
+            if args.processes != 1
+            else (
+                "One process (--processes 1): fusion one frame ahead on a thread, re-placement "
+                "deferred to finish_ms, which rebuilds the map from every frame here."
+            )
         ],
     )
     print(md.read_text())
