@@ -222,6 +222,26 @@ def test_fuzz_ingest(stub):
     run()
 
 
+def test_fuzz_stream_distance(stub):
+    @SETTINGS
+    @given(st.lists(message_strategy(pb.DistanceRequest.DESCRIPTOR), min_size=1, max_size=4))
+    def run(requests):
+        answers = []
+        try:
+            for r in stub.StreamDistance(iter(requests), timeout=30):
+                answers.append(r)
+        except grpc.RpcError as e:
+            _check(e, "StreamDistance")
+            # the requests before the bad one were answered, one response each
+            assert len(answers) < len(requests)
+            return
+        assert len(answers) == len(requests)
+        for q, a in zip(requests, answers, strict=True):
+            assert len(a.distance) * 3 == len(q.points.xyz)
+
+    run()
+
+
 def test_server_alive_after_fuzz(stub):
     r = stub.GetStats(pb.StatsRequest(), timeout=10)
     assert r.map_version >= 0

@@ -10,6 +10,8 @@ Points are ``(N, 3)`` arrays in the map frame (m). Server errors raise
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,6 +190,18 @@ class MapperClient:
             "QueryDistance", pb.DistanceRequest(points=_pts(points, "points"), **kwargs)
         )
 
+    def distance_stream(
+        self,
+        max_distance: float = 0.0,
+        unknown_as_occupied: bool = False,
+        timeout: float | None = None,
+    ) -> DistanceStream:
+        """A planner stream (``StreamDistance``): distance queries over one long-lived
+        stream, about half the per-query CPU of :meth:`distance`. ``max_distance`` (m) and
+        ``unknown_as_occupied`` are the defaults of its queries; ``timeout`` (s) bounds the
+        whole stream (None: no deadline). Use as a context manager or call ``close()``."""
+        return DistanceStream(self, max_distance, unknown_as_occupied, timeout)
+
     def grid(self, box_min, box_max) -> tuple[np.ndarray, np.ndarray, float]:
         """Dense int8 grid ``[ix, iy, iz]``, origin (m, min corner of voxel 0), resolution (m)."""
         r = self._call(
@@ -335,3 +349,122 @@ class MapperClient:
                 )
         except grpc.RpcError as e:
             raise MapperRpcError(e.code(), e.details() or "", "WatchUpdates") from None
+
+
+class DistanceStream:
+    """An open ``StreamDistance`` call of a :class:`MapperClient`; numpy in, numpy out.
+
+    >>> with client.distance_stream(max_distance=2.0) as s:
+    ...     dist, grad, nearest = s.distance([[1.0, 2.0, -3.0]])
+
+    Thread-safe: calls from several threads are serialised (one request in flight per
+    stream; open one stream per thread for parallel queries). The stream opens on the first
+    call. After an error (MapperRpcError, e.g. INVALID_ARGUMENT for a NaN point) the next call
+    opens a new stream. When the server ended the stream cleanly (graceful shutdown) before
+    answering, the request is sent once more on a new stream (queries do not change the map),
+    so a restarted server at the same address is picked up; a server that is down gives
+    UNAVAILABLE.
+    """
+
+    def __init__(
+        self,
+        client: MapperClient,
+        max_distance: float = 0.0,
+        unknown_as_occupied: bool = False,
+        timeout: float | None = None,
+    ) -> None:
+        self._client = client
+        self.max_distance = float(max_distance)
+        self.unknown_as_occupied = bool(unknown_as_occupied)
+        self.timeout = timeout
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue | None = None
+        self._call = None
+
+    def _open(self) -> None:
+        q: queue.SimpleQueue = queue.SimpleQueue()
+
+        def requests():
+            while (r := q.get()) is not None:
+                yield r
+
+        self._call = self._client.stub.StreamDistance(
+            requests(), timeout=self.timeout, metadata=self._client._metadata
+        )
+        self._queue = q
+
+    def _drop(self) -> None:
+        if self._queue is not None:
+            self._queue.put(None)
+        if self._call is not None:
+            self._call.cancel()
+        self._queue = self._call = None
+
+    def _roundtrip(self, request: pb.DistanceRequest) -> pb.DistanceResponse:
+        for attempt in (0, 1):
+            if self._call is None:
+                self._open()
+            self._queue.put(request)
+            try:
+                return next(self._call)
+            except StopIteration:  # ended by the server with OK before answering
+                self._drop()
+                if attempt:
+                    raise MapperRpcError(
+                        grpc.StatusCode.UNAVAILABLE,
+                        "the server ended the stream (shutting down?)",
+                        "StreamDistance",
+                    ) from None
+            except grpc.RpcError as e:
+                self._drop()
+                raise MapperRpcError(e.code(), e.details() or "", "StreamDistance") from None
+        raise AssertionError("unreachable")
+
+    def response(
+        self,
+        points,
+        max_distance: float | None = None,
+        unknown_as_occupied: bool | None = None,
+    ) -> pb.DistanceResponse:
+        """The raw DistanceResponse (with ``map_version``) for ``points`` (N, 3) m."""
+        request = pb.DistanceRequest(
+            points=_pts(points, "points"),
+            max_distance=self.max_distance if max_distance is None else float(max_distance),
+            unknown_as_occupied=(
+                self.unknown_as_occupied
+                if unknown_as_occupied is None
+                else bool(unknown_as_occupied)
+            ),
+        )
+        with self._lock:
+            return self._roundtrip(request)
+
+    def distance(
+        self,
+        points,
+        max_distance: float | None = None,
+        unknown_as_occupied: bool | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`MapperClient.distance`: distance (N,) m, unit gradient (N, 3), nearest
+        obstacle point (N, 3) m, all from one map version."""
+        r = self.response(points, max_distance, unknown_as_occupied)
+        return np.asarray(r.distance, np.float64), _n3(r.gradient), _n3(r.nearest)
+
+    def close(self) -> None:
+        """Half-close the stream and wait for the server to end it (OK)."""
+        with self._lock:
+            if self._call is None:
+                return
+            self._queue.put(None)
+            try:
+                for _ in self._call:
+                    pass
+            except grpc.RpcError:
+                pass
+            self._queue = self._call = None
+
+    def __enter__(self) -> DistanceStream:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

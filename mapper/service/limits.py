@@ -58,8 +58,11 @@ class ServiceLimits:
     max_concurrent_rpcs: int = 256
     #: Open WatchUpdates streams.
     max_watchers: int = 16
-    #: Worker threads of the gRPC server.
-    max_workers: int = 48
+    #: Open StreamDistance (planner) streams; each holds a worker thread while open.
+    max_distance_streams: int = 32
+    #: Worker threads of the gRPC server (more than the open watcher and planner streams
+    #: together, so unary calls always find one).
+    max_workers: int = 64
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -67,6 +70,11 @@ class ServiceLimits:
                 raise ServiceError(f"ServiceLimits.{name}: must be > 0, got {value}")
         if self.default_max_distance_m > self.max_distance_m:
             raise ServiceError("ServiceLimits.default_max_distance_m: exceeds max_distance_m")
+        if self.max_watchers + self.max_distance_streams >= self.max_workers:
+            raise ServiceError(
+                "ServiceLimits.max_workers: must exceed max_watchers + max_distance_streams "
+                "(each open stream holds a worker thread)"
+            )
 
     def grpc_options(self) -> list[tuple[str, int]]:
         """Channel/server options that enforce the message size on both sides."""

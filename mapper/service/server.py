@@ -171,6 +171,9 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             float(rig.vertical.vertical_aperture_rad),
         )
         self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
+        self._distance_streams = threading.BoundedSemaphore(self.limits.max_distance_streams)
+        #: Set on graceful shutdown: open StreamDistance calls end (OK) after their next answer.
+        self._closing = threading.Event()
         self.timer = store.timer
 
     # -- ingest ----------------------------------------------------------------------------
@@ -312,10 +315,9 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             map_version=view.version,
         )
 
-    @_guard
-    def QueryDistance(self, request, context):
-        timer = self.timer
-        t0 = time.monotonic() if timer is not None else 0.0
+    def _distance_args(self, request: pb.DistanceRequest) -> tuple[np.ndarray, float, bool]:
+        """Validate a DistanceRequest: (points (N,3) m, max_distance m, unknown_as_occupied),
+        or raise RequestError naming the field. Shared by QueryDistance and StreamDistance."""
         pts = self._points(request.points, "points")
         md = convert.finite_scalar(request.max_distance, "max_distance")
         if md == 0:
@@ -328,13 +330,24 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{md} m exceeds the server limit of {self.limits.max_distance_m} m",
                 RESOURCE_EXHAUSTED,
             )
+        return pts, md, bool(request.unknown_as_occupied)
+
+    def _distance_answer(
+        self, request: pb.DistanceRequest, pin, client_send: float = float("nan")
+    ) -> pb.DistanceResponse:
+        """The one implementation of a distance query: validate ``request``, read the view
+        that ``pin()`` returns (one consistent map version), build the response. Records the
+        stages when timing is on."""
+        timer = self.timer
+        t0 = time.monotonic() if timer is not None else 0.0
+        pts, md, unknown_as_occupied = self._distance_args(request)
         t1 = time.monotonic() if timer is not None else 0.0
-        view = self._pin(context)
+        view = pin()
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         t2 = time.monotonic() if timer is not None else 0.0
         dist, grad, nearest = view.map.distance(
-            pts, max_distance=md, unknown_as_occupied=bool(request.unknown_as_occupied)
+            pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
         )
         t3 = time.monotonic() if timer is not None else 0.0
         response = pb.DistanceResponse(
@@ -344,8 +357,39 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             map_version=view.version,
         )
         if timer is not None:
-            timer.call((client_send_time(context), t0, t1, t2, t3, time.monotonic()))
+            timer.call((client_send, t0, t1, t2, t3, time.monotonic()))
         return response
+
+    @_guard
+    def QueryDistance(self, request, context):
+        client_send = client_send_time(context) if self.timer is not None else float("nan")
+        return self._distance_answer(request, lambda: self._pin(context), client_send)
+
+    @_guard_stream
+    def StreamDistance(self, request_iterator, context):
+        # One handler thread per open stream (the gRPC pool), so open streams are bounded.
+        if not self._distance_streams.acquire(blocking=False):
+            raise RequestError(
+                "StreamDistance",
+                f"already {self.limits.max_distance_streams} distance streams open; "
+                "use QueryDistance or try later",
+                RESOURCE_EXHAUSTED,
+            )
+        try:
+            while not self._closing.is_set():
+                try:
+                    request = next(request_iterator)
+                except StopIteration:  # the client closed its side: end with OK
+                    return
+                except grpc.RpcError:  # cancelled, deadline passed or the client went away
+                    return
+                # each message pins the latest view only while it is answered
+                with self.store.reading() as view:
+                    response = self._distance_answer(request, lambda v=view: v)
+                yield response
+            # graceful shutdown: the request in hand was answered; end the stream with OK
+        finally:
+            self._distance_streams.release()
 
     @_guard
     def QueryGrid(self, request, context):
@@ -672,6 +716,7 @@ class MapperServer:
             return
         self._stopped.set()
         self.health.enter_graceful_shutdown()
+        self.servicer._closing.set()
         ev = self._server.stop(self.config.grace if grace is None else grace)
         ev.wait()
         self.store.stop(save=save)

@@ -58,6 +58,11 @@ class MapperServiceStub:
                 request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
                 response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
                 _registered_method=True)
+        self.StreamDistance = channel.stream_stream(
+                '/mapper.v1.MapperService/StreamDistance',
+                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
+                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+                _registered_method=True)
         self.QueryGrid = channel.unary_unary(
                 '/mapper.v1.MapperService/QueryGrid',
                 request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridRequest.SerializeToString,
@@ -149,6 +154,26 @@ class MapperServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def StreamDistance(self, request_iterator, context):
+        """The planner stream: QueryDistance over one long-lived bidirectional stream (about half
+        the per-query CPU of a unary call on both sides). Send DistanceRequests; the server sends
+        exactly one DistanceResponse per request, in request order: response i answers request i.
+        Each response is read from one consistent map version (its `map_version`); consecutive
+        responses may come from newer versions as the map grows. Units, frames, limits and
+        validation are those of QueryDistance. A bad request (NaN/inf or out-of-range
+        coordinates, an xyz length not a multiple of 3, too many points, max_distance out of
+        range) ends the stream with INVALID_ARGUMENT or RESOURCE_EXHAUSTED naming the field,
+        after the responses to the requests before it; the server keeps serving and the client
+        may open a new stream. The call's deadline, if any, bounds the whole stream. On a
+        graceful server shutdown the server answers the request it is working on, then ends the
+        stream with OK; a request it had not read yet gets no response: the client resends it on
+        a new stream (queries do not change the map). Closing the client side ends the stream
+        with OK after the last response.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def QueryGrid(self, request, context):
         """Dense occupancy grid of a box.
         """
@@ -233,6 +258,11 @@ def add_MapperServiceServicer_to_server(servicer, server):
             ),
             'QueryDistance': grpc.unary_unary_rpc_method_handler(
                     servicer.QueryDistance,
+                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.FromString,
+                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.SerializeToString,
+            ),
+            'StreamDistance': grpc.stream_stream_rpc_method_handler(
+                    servicer.StreamDistance,
                     request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.FromString,
                     response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.SerializeToString,
             ),
@@ -397,6 +427,33 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/QueryDistance',
+            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
+            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def StreamDistance(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/mapper.v1.MapperService/StreamDistance',
             mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
             mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
             options,
