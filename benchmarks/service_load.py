@@ -9,8 +9,19 @@ Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60),
 * ``--clients`` (16) concurrent planner clients, each on its own channel (by default
   ``grpc.aio`` coroutines of one process, which costs the two shared cores less than
   threads of the sync client spread over ``--procs`` processes), each sending single-point
-  QueryDistance calls at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
-  ask for), measuring each call's latency.
+  distance queries at ``--query-hz`` (50 Hz, the upper middle of the 10-100 Hz planners
+  ask for), measuring each call's latency. By default (``--query-api stream``) a planner
+  keeps one StreamDistance stream open and sends each query on it (request -> response);
+  ``--query-api unary`` makes each query a QueryDistance call.
+
+Both APIs are measured in the same run under the same load: time is cut into windows of
+``--compare-window`` s (5) on one clock shared by all planner processes, and all planners
+use the default API in even windows and the other API in odd ones (0: the default API
+only). ``query_p50_ms`` / ``query_p99_ms`` are the default API's; ``stream_query_*`` and
+``unary_query_*`` name each API. The serving process's CPU time (and the planner
+processes') is sampled at the window boundaries: ``*_server_cpu_ms_per_query`` is its CPU
+in one API's windows over the queries answered in them (it includes the ingest stream's
+share, the same in both; the difference between the two is the API's cost).
 
 A planners-only phase of ``--baseline-seconds`` (10) comes first and gives
 ``baseline_query_p50_ms`` / ``baseline_query_p99_ms``: the latency floor of the machine at that
@@ -145,6 +156,16 @@ def ingest(target: str, items, stop: threading.Event, errors: Counter, out: dict
     out["ack_lag_ms"] = lags
 
 
+def api_at(t: float, schedule: tuple) -> str:
+    """The API (``"stream"`` or ``"unary"``) planners use at monotonic time ``t`` under
+    ``schedule = (default, t_ref, window)``: the default in even windows from ``t_ref``,
+    the other in odd ones; ``window`` 0: always the default."""
+    default, t_ref, window = schedule
+    if window <= 0 or int((t - t_ref) // window) % 2 == 0:
+        return default
+    return "unary" if default == "stream" else "stream"
+
+
 def planner(
     target: str,
     hz: float,
@@ -153,10 +174,12 @@ def planner(
     lat: list,
     seed: int,
     timings: bool = False,
+    schedule: tuple = ("unary", 0.0, 0.0),
 ):
-    """One planner: a single-point QueryDistance every 1/hz s; appends (end, ms, send) to
-    ``lat`` (monotonic s). With ``timings`` the call carries its send time as metadata so
-    the server's stage log can be joined to it."""
+    """One planner: a single-point distance query every 1/hz s, as a QueryDistance call or on
+    its StreamDistance stream (see :func:`api_at`); appends (end, ms, send, api) to ``lat``
+    (monotonic s). With ``timings`` a unary call carries its send time as metadata so the
+    server's stage log can be joined to it."""
     import grpc
 
     from mapper.client import MapperClient, MapperRpcError
@@ -165,7 +188,7 @@ def planner(
 
     rng = np.random.default_rng(seed)
     period = 1.0 / hz
-    with MapperClient(target, timeout=5.0) as c:
+    with MapperClient(target, timeout=5.0) as c, c.distance_stream(max_distance=2.0) as ds:
         next_t = time.monotonic() + rng.uniform(0, period)
         while not stop.is_set():
             now = time.monotonic()
@@ -174,8 +197,11 @@ def planner(
             next_t += period
             p = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0])[None, :]
             t0 = time.monotonic()
+            api = api_at(t0, schedule)
             try:
-                if timings:
+                if api == "stream":
+                    ds.distance(p)
+                elif timings:
                     req = pb.DistanceRequest(
                         points=pb.Points(xyz=p.ravel().tolist()), max_distance=2.0
                     )
@@ -188,13 +214,16 @@ def planner(
                 else:
                     c.distance(p, max_distance=2.0)
                 t1 = time.monotonic()
-                lat.append((t1, (t1 - t0) * 1e3, t0))
+                lat.append((t1, (t1 - t0) * 1e3, t0, api))
             except MapperRpcError as e:
-                errors.error(f"planner: {e}")
+                errors.error(f"planner ({api}): {e}")
 
 
-async def planner_aio(target, hz, stop, errors: Counter, lat: list, seed: int, timings: bool):
-    """As :func:`planner` on a ``grpc.aio`` channel of its own (one coroutine per planner)."""
+async def planner_aio(
+    target, hz, stop, errors: Counter, lat: list, seed: int, timings: bool, schedule: tuple
+):
+    """As :func:`planner` on a ``grpc.aio`` channel of its own (one coroutine per planner),
+    with one StreamDistance stream kept open on it (reopened after an error)."""
     import asyncio
 
     import grpc
@@ -214,6 +243,18 @@ async def planner_aio(target, hz, stop, errors: Counter, lat: list, seed: int, t
             pb.DistanceRequest(points=pb.Points(xyz=[0.0, 0.0, 0.0]), max_distance=1.0),
             timeout=60,
         )
+        stream = None
+
+        async def open_stream():
+            s = stub.StreamDistance()  # no deadline: the stream lives for the whole run
+            await s.write(
+                pb.DistanceRequest(points=pb.Points(xyz=[0.0, 0.0, 0.0]), max_distance=1.0)
+            )
+            if await s.read() is grpc.aio.EOF:
+                raise RuntimeError("StreamDistance ended at once")
+            return s
+
+        stream = await open_stream()
         next_t = time.monotonic() + rng.uniform(0, period)
         while not stop.is_set():
             delay = next_t - time.monotonic()
@@ -222,20 +263,36 @@ async def planner_aio(target, hz, stop, errors: Counter, lat: list, seed: int, t
             next_t += period
             p = rng.uniform([-8.0, -8.0, -4.0], [13.0, 13.0, 0.0])
             t0 = time.monotonic()
+            api = api_at(t0, schedule)
             req = pb.DistanceRequest(points=pb.Points(xyz=p.tolist()), max_distance=2.0)
-            md = ((CLIENT_SEND_KEY, repr(t0)),) if timings else None
             try:
-                r = await stub.QueryDistance(req, timeout=5.0, metadata=md)
+                if api == "stream":
+                    if stream is None:
+                        stream = await open_stream()
+                    await stream.write(req)
+                    r = await stream.read()
+                    if r is grpc.aio.EOF:
+                        stream = None
+                        raise RuntimeError("the server ended the stream")
+                else:
+                    md = ((CLIENT_SEND_KEY, repr(t0)),) if timings else None
+                    r = await stub.QueryDistance(req, timeout=5.0, metadata=md)
                 # the same decoding as MapperClient.distance
                 np.asarray(r.distance, np.float64), np.asarray(r.gradient).reshape(-1, 3)
                 np.asarray(r.nearest).reshape(-1, 3)
                 t1 = time.monotonic()
-                lat.append((t1, (t1 - t0) * 1e3, t0))
+                lat.append((t1, (t1 - t0) * 1e3, t0, api))
             except grpc.aio.AioRpcError as e:
-                errors.error(f"planner: QueryDistance: {e.code().name}: {e.details()}")
+                if api == "stream":
+                    stream = None
+                errors.error(f"planner ({api}): {e.code().name}: {e.details()}")
+            except RuntimeError as e:
+                errors.error(f"planner ({api}): {e}")
+        if stream is not None:
+            await stream.done_writing()
 
 
-def planner_process(target, hz, n_clients, seed, timings, mode, conn):
+def planner_process(target, hz, n_clients, seed, timings, mode, conn, schedule):
     """One planner process with ``n_clients`` clients (threads, or coroutines of one event
     loop with ``mode="aio"``); sends back (latencies, errors) when the parent says stop."""
     errors = Counter()
@@ -259,7 +316,9 @@ def planner_process(target, hz, n_clients, seed, timings, mode, conn):
             if timings:
                 asyncio.create_task(loop_probe(stop))
             tasks = [
-                asyncio.create_task(planner_aio(target, hz, stop, errors, lat, seed + i, timings))
+                asyncio.create_task(
+                    planner_aio(target, hz, stop, errors, lat, seed + i, timings, schedule)
+                )
                 for i in range(n_clients)
             ]
             await asyncio.sleep(0.5)
@@ -273,7 +332,9 @@ def planner_process(target, hz, n_clients, seed, timings, mode, conn):
         return
     stop = threading.Event()
     threads = [
-        threading.Thread(target=planner, args=(target, hz, stop, errors, lat, seed + i, timings))
+        threading.Thread(
+            target=planner, args=(target, hz, stop, errors, lat, seed + i, timings, schedule)
+        )
         for i in range(n_clients)
     ]
     from mapper.client import MapperClient
@@ -313,6 +374,54 @@ def batch_rate(target: str, n: int, seconds: float, errors: Counter) -> tuple[fl
     return done / elapsed, calls
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time (s) of process ``pid`` (all its threads, not its children)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def window_sampler(pids: dict, schedule: tuple, stop: threading.Event, out: list) -> None:
+    """Sample the CPU time of ``pids`` ({name: pid}) just after every window boundary of
+    ``schedule``: appends (t, {name: cpu s}); consecutive samples bracket one window."""
+    _, t_ref, window = schedule
+    step = window if window > 0 else 5.0
+    k = int((time.monotonic() - t_ref) // step) + 1
+    while not stop.is_set():
+        t = t_ref + k * step + 0.02
+        if stop.wait(max(0.0, t - time.monotonic())):
+            break
+        try:
+            out.append((time.monotonic(), {n: cpu_seconds(p) for n, p in pids.items()}))
+        except (OSError, ValueError, IndexError):
+            break
+        k += 1
+
+
+def cpu_per_query(samples: list, lat: list, schedule: tuple, t_start: float, t_end: float):
+    """{api: {name: CPU ms per query}} over the whole windows inside [t_start, t_end]."""
+    cpu: dict = {}
+    queries: dict = {}
+    for (ta, a), (tb, b) in zip(samples, samples[1:], strict=False):
+        if ta < t_start or tb > t_end:
+            continue
+        api = api_at(0.5 * (ta + tb), schedule)
+        n = sum(1 for x in lat if ta <= x[0] < tb and x[3] == api)
+        queries[api] = queries.get(api, 0) + n
+        for name in a:
+            cpu.setdefault(api, {}).setdefault(name, 0.0)
+            cpu[api][name] += b[name] - a[name]
+    return {
+        api: {
+            "queries": queries[api],
+            **{
+                f"{n}_cpu_ms_per_query": round(1e3 * v / max(queries[api], 1), 4)
+                for n, v in c.items()
+            },
+        }
+        for api, c in cpu.items()
+    }
+
+
 def _pct(a, q) -> float | None:
     a = np.asarray(a, float)
     a = a[np.isfinite(a)]
@@ -329,7 +438,7 @@ def stage_report(path: Path, lat: list, t_start: float, t_end: float) -> dict:
     log = json.loads(Path(path).read_text())
     by_send = {c[0]: c for c in log["calls"] if c[0] == c[0]}
     rows = []
-    for t_recv, ms, t_send in lat:
+    for t_recv, ms, t_send, *_ in lat:  # only unary calls carry their send time
         if not (t_start <= t_recv <= t_end):
             continue
         c = by_send.get(t_send)
@@ -391,6 +500,20 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="planner processes the clients are split over (default: 1 with aio, 4 with threads)",
     )
+    ap.add_argument(
+        "--query-api",
+        choices=("stream", "unary"),
+        default="stream",
+        help="planner queries on a StreamDistance stream or as QueryDistance calls "
+        "(default %(default)s)",
+    )
+    ap.add_argument(
+        "--compare-window",
+        type=float,
+        default=5.0,
+        help="planners alternate between the default and the other API in windows of this "
+        "many seconds (0: the default API only)",
+    )
     ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
     ap.add_argument("--batch-seconds", type=float, default=5.0)
     ap.add_argument(
@@ -406,6 +529,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not (0 < args.duration <= 600):
         ap.error("--duration: must be in (0, 600] s")
+    if args.compare_window < 0:
+        ap.error("--compare-window: must be >= 0")
 
     items, n_pairs = (
         simulate(args.duration, args.rate, args.render_hz) if args.rate > 0 else ([], 0)
@@ -445,6 +570,8 @@ def main(argv: list[str] | None = None) -> int:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
+        # windows on CLOCK_MONOTONIC, which every process of the machine shares
+        schedule = (args.query_api, time.monotonic(), float(args.compare_window))
         procs = args.procs or (1 if args.client_mode == "aio" else 4)
         n_proc = max(1, min(procs, args.clients))
         per = [args.clients // n_proc + (i < args.clients % n_proc) for i in range(n_proc)]
@@ -460,6 +587,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.timings,
                     args.client_mode,
                     pipes[i][1],
+                    schedule,
                 ),
                 daemon=True,
             )
@@ -474,6 +602,13 @@ def main(argv: list[str] | None = None) -> int:
         for parent, _ in pipes:
             if not parent.poll(180) or parent.recv() != "ready":
                 raise SystemExit("a planner process did not start")
+        cpu_samples: list = []
+        pids = {"server": server.pid, **{f"planner{i}": p.pid for i, p in enumerate(planners)}}
+        sampler_stop = threading.Event()
+        sampler = threading.Thread(
+            target=window_sampler, args=(pids, schedule, sampler_stop, cpu_samples), daemon=True
+        )
+        sampler.start()
         # planners alone first: the latency floor of this machine right now
         time.sleep(args.baseline_seconds)
         t_start = time.monotonic()
@@ -485,6 +620,7 @@ def main(argv: list[str] | None = None) -> int:
         t_ingest = time.monotonic() - t_start
         t_end = time.monotonic()
         load_end = os.getloadavg()[0]
+        sampler_stop.set()
         stop.set()
         for parent, _ in pipes:
             parent.send("stop")
@@ -504,11 +640,24 @@ def main(argv: list[str] | None = None) -> int:
         with MapperClient(target, timeout=30) as c:
             stats = c.stats()
         rate, calls = batch_rate(target, args.batch, args.batch_seconds, errors)
-        stamps = np.array([t[0] for t in lat]) if lat else np.zeros(0)
-        lat_all = np.array([t[1] for t in lat]) if lat else np.zeros(0)
+        stamps_any = np.array([t[0] for t in lat]) if lat else np.zeros(0)
+        lat_any = np.array([t[1] for t in lat]) if lat else np.zeros(0)
+        apis = np.array([t[3] for t in lat]) if lat else np.zeros(0, str)
+        by_api = {}
+        for api in ("stream", "unary"):
+            sel = (apis == api) & (stamps_any >= t_start) & (stamps_any <= t_end)
+            by_api[api] = lat_any[sel]
+        # the default API's calls
+        mine = apis == args.query_api
+        stamps, lat_all = stamps_any[mine], lat_any[mine]
         during = (stamps >= t_start) & (stamps <= t_end)
         lat_a = lat_all[during] if during.any() else np.array([np.nan])
         lat_b = lat_all[stamps < t_start] if (stamps < t_start).any() else np.array([np.nan])
+        cpu = cpu_per_query(cpu_samples, lat, schedule, t_start, t_end)
+        planner_cpu = {
+            api: round(sum(v for k, v in c.items() if k.startswith("planner")), 4)
+            for api, c in cpu.items()
+        }
         lags = np.array(ing_out.get("ack_lag_ms", [np.nan])) * 1e3
         # p99 per 5 s of the ingest phase: a start-up stall and a steady tail look different
         edges = np.arange(t_start, t_end + 5.0, 5.0)
@@ -520,6 +669,19 @@ def main(argv: list[str] | None = None) -> int:
             "query_p50_ms": float(np.percentile(lat_a, 50)),
             "query_p99_ms": float(np.percentile(lat_a, 99)),
             "batch_points_per_s": float(rate),
+            "query_api": args.query_api,
+            **{
+                f"{api}_query_{q}_ms": _pct(by_api[api], int(q[1:]))
+                for api in ("stream", "unary")
+                for q in ("p50", "p99")
+            },
+            **{f"{api}_queries": int(len(by_api[api])) for api in ("stream", "unary")},
+            **{
+                f"{api}_server_cpu_ms_per_query": cpu[api].get("server_cpu_ms_per_query")
+                for api in cpu
+            },
+            **{f"{api}_planner_cpu_ms_per_query": planner_cpu[api] for api in cpu},
+            "cpu_per_query_windows": cpu,
             "frames_sent": n_pairs,
             "queries": int(during.sum()),
             "baseline_query_p50_ms": float(np.percentile(lat_b, 50)),
@@ -547,6 +709,8 @@ def main(argv: list[str] | None = None) -> int:
                     "render_hz",
                     "client_mode",
                     "serve_arg",
+                    "query_api",
+                    "compare_window",
                 )
             },
         }
@@ -582,6 +746,14 @@ def main(argv: list[str] | None = None) -> int:
         "frames_in_map",
         "query_p50_ms",
         "query_p99_ms",
+        "stream_query_p50_ms",
+        "stream_query_p99_ms",
+        "unary_query_p50_ms",
+        "unary_query_p99_ms",
+        "stream_server_cpu_ms_per_query",
+        "unary_server_cpu_ms_per_query",
+        "stream_planner_cpu_ms_per_query",
+        "unary_planner_cpu_ms_per_query",
         "batch_points_per_s",
         "queries",
         "baseline_query_p50_ms",
@@ -602,6 +774,28 @@ def main(argv: list[str] | None = None) -> int:
             ]
         )
     result["targets_met"] = {k: bool(v[1]) for k, v in targets.items()}
+    other = "unary" if args.query_api == "stream" else "stream"
+    notes = [
+        f"Planner queries: single points, `--query-api {args.query_api}` "
+        + (
+            "(one StreamDistance stream per planner, request -> response). "
+            if args.query_api == "stream"
+            else "(one QueryDistance call per query). "
+        )
+        + (
+            f"Both APIs in the same run under the same load: all {args.clients} planners "
+            f"use {args.query_api} in even and {other} in odd {args.compare_window:g} s windows "
+            "(one clock for all processes), during the planners-only baseline and the "
+            "ingest phase alike; `query_*` are the default API's calls made during ingest, "
+            "`stream_query_*` / `unary_query_*` each API's."
+            if args.compare_window > 0
+            else "Only the default API was measured (`--compare-window 0`)."
+        ),
+        "CPU per query: CPU time of the serving process (its pipeline worker excluded) and "
+        "of the planner processes, sampled at the window boundaries, over the queries "
+        "answered in one API's windows of the ingest phase; it includes the ingest stream's "
+        "share of the serving process, the same in both APIs' windows.",
+    ]
     md = write_results(
         args.json,
         result,
@@ -609,6 +803,7 @@ def main(argv: list[str] | None = None) -> int:
         ["metric", "value", "target", ""],
         f"Service load: {args.clients} planners at {args.query_hz:g} Hz + ingest at "
         f"{args.rate:g} pairs/s for {args.duration:g} s",
+        notes,
     )
     print(md.read_text())
     return 0

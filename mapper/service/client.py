@@ -363,7 +363,9 @@ class DistanceStream:
     opens a new stream. When the server ended the stream cleanly (graceful shutdown) before
     answering, the request is sent once more on a new stream (queries do not change the map),
     so a restarted server at the same address is picked up; a server that is down gives
-    UNAVAILABLE.
+    UNAVAILABLE. (A stream left idle through a server's shutdown grace period is cancelled:
+    that call raises, and the next one opens a new stream.) The ``timeout`` bounds the
+    whole stream, not one query.
     """
 
     def __init__(

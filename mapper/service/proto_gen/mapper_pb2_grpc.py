@@ -167,8 +167,10 @@ class MapperServiceServicer:
         may open a new stream. The call's deadline, if any, bounds the whole stream. On a
         graceful server shutdown the server answers the request it is working on, then ends the
         stream with OK; a request it had not read yet gets no response: the client resends it on
-        a new stream (queries do not change the map). Closing the client side ends the stream
-        with OK after the last response.
+        a new stream (queries do not change the map). A stream that sends nothing during the
+        shutdown grace period is cancelled at its end, like any other call still open. Closing
+        the client side ends the stream with OK after the last response. Open streams are limited
+        (RESOURCE_EXHAUSTED naming StreamDistance beyond the limit).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
