@@ -222,22 +222,29 @@ def test_fuzz_ingest(stub):
     run()
 
 
-def test_fuzz_stream_distance(stub):
+@pytest.mark.parametrize(
+    "method, request_type, outputs",
+    [
+        ("StreamDistance", pb.DistanceRequest, "distance"),
+        ("StreamOccupancy", pb.OccupancyRequest, "states"),
+    ],
+)
+def test_fuzz_planner_streams(stub, method, request_type, outputs):
     @SETTINGS
-    @given(st.lists(message_strategy(pb.DistanceRequest.DESCRIPTOR), min_size=1, max_size=4))
+    @given(st.lists(message_strategy(request_type.DESCRIPTOR), min_size=1, max_size=4))
     def run(requests):
         answers = []
         try:
-            for r in stub.StreamDistance(iter(requests), timeout=30):
+            for r in getattr(stub, method)(iter(requests), timeout=30):
                 answers.append(r)
         except grpc.RpcError as e:
-            _check(e, "StreamDistance")
+            _check(e, method)
             # the requests before the bad one were answered, one response each
             assert len(answers) < len(requests)
             return
         assert len(answers) == len(requests)
         for q, a in zip(requests, answers, strict=True):
-            assert len(a.distance) * 3 == len(q.points.xyz)
+            assert len(getattr(a, outputs)) * 3 == len(q.points.xyz)
 
     run()
 

@@ -1,4 +1,4 @@
-"""The planner stream (``StreamDistance``) through a real server on a free loopback port:
+"""The planner streams (``StreamDistance``, ``StreamOccupancy``) through a real server on a free loopback port:
 the same answers as ``QueryDistance``, in request order; bad requests mid-stream end the
 stream with a documented code naming the field and the server keeps serving; auth;
 deadlines, cancellation and the stream limit; graceful shutdown ends open streams with OK."""
@@ -25,7 +25,7 @@ def _config(tmp, **kw) -> ServerConfig:
         address="127.0.0.1:0",
         map_dir=tmp,
         snapshot_interval=60.0,
-        limits=ServiceLimits(max_points_per_query=2_000, max_distance_streams=2),
+        limits=ServiceLimits(max_points_per_query=2_000, max_planner_streams=2),
         grace=5.0,
         **kw,
     )
@@ -171,6 +171,10 @@ def test_deadline_cancel_and_stream_limit(server, client):
         client.distance_stream().distance([[2.0, 0.0, 0.0]])
     assert e3.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert "StreamDistance" in e3.value.details
+    with pytest.raises(MapperRpcError) as e4:  # the limit covers both planner streams
+        client.occupancy_stream().occupancy([[2.0, 0.0, 0.0]])
+    assert e4.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert "StreamOccupancy" in e4.value.details
     # a cancelled stream frees its slot (the handler ends; wait for it)
     streams[0]._call.cancel()
     for _ in range(200):
@@ -246,3 +250,34 @@ def test_graceful_shutdown_ends_open_streams_with_ok(tmp_path):
         stopper.join(60)
         assert not stopper.is_alive()
     assert (tmp_path / "snapshot.map").exists()  # the server still saved
+
+
+def test_occupancy_stream_equals_query_occupancy(client):
+    rng = np.random.default_rng(5)
+    sets = [rng.uniform([-1, -2, -2], [4, 2, 2], size=(n, 3)) for n in (1, 50, 1)]
+    sets.append(np.array([[2.5, 0.0, 0.0], [-20.0, 0.0, 0.0]]))  # occupied, unknown
+    with client.occupancy_stream() as s:
+        for pts in sets:
+            a = s.response(pts)
+            b = client._call("QueryOccupancy", pb.OccupancyRequest(points=_req(pts).points))
+            assert a.map_version == b.map_version
+            assert list(a.states) == list(b.states) and list(a.probability) == list(b.probability)
+        states, prob = s.occupancy([[2.5, 0.0, 0.0], [-20.0, 0.0, 0.0]])
+        assert states.tolist() == [1, -1] and prob[1] == pytest.approx(0.5)
+        # a bad request ends the stream with the field named; the next call reopens it
+        with pytest.raises(MapperRpcError) as e:
+            s.occupancy(np.zeros((2_001, 3)))
+        assert (
+            e.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "points.xyz" in e.value.details
+        )
+        assert s.occupancy([[2.5, 0.0, 0.0]])[0].tolist() == [1]
+    bad = pb.OccupancyRequest(points=pb.Points(xyz=[0.0, float("nan"), 0.0]))
+    good = pb.OccupancyRequest(points=pb.Points(xyz=[2.5, 0.0, 0.0]))
+    got = []
+    with pytest.raises(grpc.RpcError) as e2:
+        for r in client.stub.StreamOccupancy(iter([good, bad, good]), timeout=30):
+            got.append(r)
+    assert (
+        e2.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "points.xyz" in e2.value.details()
+    )
+    assert len(got) == 1

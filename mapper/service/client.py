@@ -202,6 +202,11 @@ class MapperClient:
         whole stream (None: no deadline). Use as a context manager or call ``close()``."""
         return DistanceStream(self, max_distance, unknown_as_occupied, timeout)
 
+    def occupancy_stream(self, timeout: float | None = None) -> OccupancyStream:
+        """A planner stream of occupancy queries (``StreamOccupancy``), as
+        :meth:`distance_stream`."""
+        return OccupancyStream(self, timeout)
+
     def grid(self, box_min, box_max) -> tuple[np.ndarray, np.ndarray, float]:
         """Dense int8 grid ``[ix, iy, iz]``, origin (m, min corner of voxel 0), resolution (m)."""
         r = self._call(
@@ -351,7 +356,79 @@ class MapperClient:
             raise MapperRpcError(e.code(), e.details() or "", "WatchUpdates") from None
 
 
-class DistanceStream:
+class _QueryStream:
+    """An open planner stream (one request in flight, reopened after an error)."""
+
+    _method = ""
+
+    def __init__(self, client: MapperClient, timeout: float | None = None) -> None:
+        self._client = client
+        self.timeout = timeout
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue | None = None
+        self._call = None
+
+    def _open(self) -> None:
+        q: queue.SimpleQueue = queue.SimpleQueue()
+
+        def requests():
+            while (r := q.get()) is not None:
+                yield r
+
+        self._call = getattr(self._client.stub, self._method)(
+            requests(), timeout=self.timeout, metadata=self._client._metadata
+        )
+        self._queue = q
+
+    def _drop(self) -> None:
+        if self._queue is not None:
+            self._queue.put(None)
+        if self._call is not None:
+            self._call.cancel()
+        self._queue = self._call = None
+
+    def _roundtrip(self, request):
+        with self._lock:
+            for attempt in (0, 1):
+                if self._call is None:
+                    self._open()
+                self._queue.put(request)
+                try:
+                    return next(self._call)
+                except StopIteration:  # ended by the server with OK before answering
+                    self._drop()
+                    if attempt:
+                        raise MapperRpcError(
+                            grpc.StatusCode.UNAVAILABLE,
+                            "the server ended the stream (shutting down?)",
+                            self._method,
+                        ) from None
+                except grpc.RpcError as e:
+                    self._drop()
+                    raise MapperRpcError(e.code(), e.details() or "", self._method) from None
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        """Half-close the stream and wait for the server to end it (OK)."""
+        with self._lock:
+            if self._call is None:
+                return
+            self._queue.put(None)
+            try:
+                for _ in self._call:
+                    pass
+            except grpc.RpcError:
+                pass
+            self._queue = self._call = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class DistanceStream(_QueryStream):
     """An open ``StreamDistance`` call of a :class:`MapperClient`; numpy in, numpy out.
 
     >>> with client.distance_stream(max_distance=2.0) as s:
@@ -368,6 +445,8 @@ class DistanceStream:
     whole stream, not one query.
     """
 
+    _method = "StreamDistance"
+
     def __init__(
         self,
         client: MapperClient,
@@ -375,52 +454,9 @@ class DistanceStream:
         unknown_as_occupied: bool = False,
         timeout: float | None = None,
     ) -> None:
-        self._client = client
+        super().__init__(client, timeout)
         self.max_distance = float(max_distance)
         self.unknown_as_occupied = bool(unknown_as_occupied)
-        self.timeout = timeout
-        self._lock = threading.Lock()
-        self._queue: queue.SimpleQueue | None = None
-        self._call = None
-
-    def _open(self) -> None:
-        q: queue.SimpleQueue = queue.SimpleQueue()
-
-        def requests():
-            while (r := q.get()) is not None:
-                yield r
-
-        self._call = self._client.stub.StreamDistance(
-            requests(), timeout=self.timeout, metadata=self._client._metadata
-        )
-        self._queue = q
-
-    def _drop(self) -> None:
-        if self._queue is not None:
-            self._queue.put(None)
-        if self._call is not None:
-            self._call.cancel()
-        self._queue = self._call = None
-
-    def _roundtrip(self, request: pb.DistanceRequest) -> pb.DistanceResponse:
-        for attempt in (0, 1):
-            if self._call is None:
-                self._open()
-            self._queue.put(request)
-            try:
-                return next(self._call)
-            except StopIteration:  # ended by the server with OK before answering
-                self._drop()
-                if attempt:
-                    raise MapperRpcError(
-                        grpc.StatusCode.UNAVAILABLE,
-                        "the server ended the stream (shutting down?)",
-                        "StreamDistance",
-                    ) from None
-            except grpc.RpcError as e:
-                self._drop()
-                raise MapperRpcError(e.code(), e.details() or "", "StreamDistance") from None
-        raise AssertionError("unreachable")
 
     def response(
         self,
@@ -438,8 +474,7 @@ class DistanceStream:
                 else bool(unknown_as_occupied)
             ),
         )
-        with self._lock:
-            return self._roundtrip(request)
+        return self._roundtrip(request)
 
     def distance(
         self,
@@ -452,21 +487,18 @@ class DistanceStream:
         r = self.response(points, max_distance, unknown_as_occupied)
         return np.asarray(r.distance, np.float64), _n3(r.gradient), _n3(r.nearest)
 
-    def close(self) -> None:
-        """Half-close the stream and wait for the server to end it (OK)."""
-        with self._lock:
-            if self._call is None:
-                return
-            self._queue.put(None)
-            try:
-                for _ in self._call:
-                    pass
-            except grpc.RpcError:
-                pass
-            self._queue = self._call = None
 
-    def __enter__(self) -> DistanceStream:
-        return self
+class OccupancyStream(_QueryStream):
+    """An open ``StreamOccupancy`` call; as :class:`DistanceStream` (thread-safe, reopened
+    after an error), answering as :meth:`MapperClient.occupancy`."""
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    _method = "StreamOccupancy"
+
+    def response(self, points) -> pb.OccupancyResponse:
+        """The raw OccupancyResponse (with ``map_version``) for ``points`` (N, 3) m."""
+        return self._roundtrip(pb.OccupancyRequest(points=_pts(points, "points")))
+
+    def occupancy(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """States (int8: -1 unknown, 0 free, 1 occupied) and probabilities at ``points``."""
+        r = self.response(points)
+        return np.asarray(r.states, np.int8), np.asarray(r.probability, np.float32)

@@ -58,8 +58,9 @@ class ServiceLimits:
     max_concurrent_rpcs: int = 256
     #: Open WatchUpdates streams.
     max_watchers: int = 16
-    #: Open StreamDistance (planner) streams; each holds a worker thread while open.
-    max_distance_streams: int = 32
+    #: Open planner streams (StreamDistance and StreamOccupancy together); each holds a
+    #: worker thread while open.
+    max_planner_streams: int = 32
     #: Worker threads of the gRPC server (more than the open watcher and planner streams
     #: together, so unary calls always find one).
     max_workers: int = 64
@@ -70,9 +71,9 @@ class ServiceLimits:
                 raise ServiceError(f"ServiceLimits.{name}: must be > 0, got {value}")
         if self.default_max_distance_m > self.max_distance_m:
             raise ServiceError("ServiceLimits.default_max_distance_m: exceeds max_distance_m")
-        if self.max_watchers + self.max_distance_streams >= self.max_workers:
+        if self.max_watchers + self.max_planner_streams >= self.max_workers:
             raise ServiceError(
-                "ServiceLimits.max_workers: must exceed max_watchers + max_distance_streams "
+                "ServiceLimits.max_workers: must exceed max_watchers + max_planner_streams "
                 "(each open stream holds a worker thread)"
             )
 

@@ -171,7 +171,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             float(rig.vertical.vertical_aperture_rad),
         )
         self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
-        self._distance_streams = threading.BoundedSemaphore(self.limits.max_distance_streams)
+        self._planner_streams = threading.BoundedSemaphore(self.limits.max_planner_streams)
         #: Set on graceful shutdown: open StreamDistance calls end (OK) after their next answer.
         self._closing = threading.Event()
         self.timer = store.timer
@@ -301,10 +301,11 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
         return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
 
-    @_guard
-    def QueryOccupancy(self, request, context):
+    def _occupancy_answer(self, request: pb.OccupancyRequest, pin) -> pb.OccupancyResponse:
+        """The one implementation of an occupancy query (QueryOccupancy, StreamOccupancy):
+        validate, read the view that ``pin()`` returns, build the response."""
         pts = self._points(request.points, "points")
-        view = self._pin(context)
+        view = pin()
         if not len(pts):
             return pb.OccupancyResponse(map_version=view.version)
         states = view.map.occupancy(pts)
@@ -314,6 +315,10 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             probability=np.asarray(prob, np.float32).tolist(),
             map_version=view.version,
         )
+
+    @_guard
+    def QueryOccupancy(self, request, context):
+        return self._occupancy_answer(request, lambda: self._pin(context))
 
     def _distance_args(self, request: pb.DistanceRequest) -> tuple[np.ndarray, float, bool]:
         """Validate a DistanceRequest: (points (N,3) m, max_distance m, unknown_as_occupied),
@@ -365,14 +370,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         client_send = client_send_time(context) if self.timer is not None else float("nan")
         return self._distance_answer(request, lambda: self._pin(context), client_send)
 
-    @_guard_stream
-    def StreamDistance(self, request_iterator, context):
+    def _answer_stream(self, method: str, request_iterator, answer):
+        """A planner stream: ``answer(request, pin)`` for each request, in order, each on the
+        latest view pinned only while it is answered. Ends (OK) when the client closes its
+        side, after the answer in hand on shutdown, or quietly when the call is cancelled."""
         # One handler thread per open stream (the gRPC pool), so open streams are bounded.
-        if not self._distance_streams.acquire(blocking=False):
+        if not self._planner_streams.acquire(blocking=False):
             raise RequestError(
-                "StreamDistance",
-                f"already {self.limits.max_distance_streams} distance streams open; "
-                "use QueryDistance or try later",
+                method,
+                f"already {self.limits.max_planner_streams} planner streams open; "
+                "use the unary query or try later",
                 RESOURCE_EXHAUSTED,
             )
         try:
@@ -383,13 +390,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                     return
                 except grpc.RpcError:  # cancelled, deadline passed or the client went away
                     return
-                # each message pins the latest view only while it is answered
                 with self.store.reading() as view:
-                    response = self._distance_answer(request, lambda v=view: v)
+                    response = answer(request, lambda v=view: v)
                 yield response
             # graceful shutdown: the request in hand was answered; end the stream with OK
         finally:
-            self._distance_streams.release()
+            self._planner_streams.release()
+
+    @_guard_stream
+    def StreamDistance(self, request_iterator, context):
+        yield from self._answer_stream("StreamDistance", request_iterator, self._distance_answer)
+
+    @_guard_stream
+    def StreamOccupancy(self, request_iterator, context):
+        yield from self._answer_stream("StreamOccupancy", request_iterator, self._occupancy_answer)
 
     @_guard
     def QueryGrid(self, request, context):

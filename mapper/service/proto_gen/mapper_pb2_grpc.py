@@ -63,6 +63,11 @@ class MapperServiceStub:
                 request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
                 response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
                 _registered_method=True)
+        self.StreamOccupancy = channel.stream_stream(
+                '/mapper.v1.MapperService/StreamOccupancy',
+                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
+                _registered_method=True)
         self.QueryGrid = channel.unary_unary(
                 '/mapper.v1.MapperService/QueryGrid',
                 request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridRequest.SerializeToString,
@@ -176,6 +181,16 @@ class MapperServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def StreamOccupancy(self, request_iterator, context):
+        """QueryOccupancy over one long-lived stream, exactly as StreamDistance: one response per
+        request in request order, each from one map version; QueryOccupancy's validation and
+        limits; a bad request ends the stream with the status naming the field. Counts towards
+        the same limit of open planner streams.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def QueryGrid(self, request, context):
         """Dense occupancy grid of a box.
         """
@@ -267,6 +282,11 @@ def add_MapperServiceServicer_to_server(servicer, server):
                     servicer.StreamDistance,
                     request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.FromString,
                     response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.SerializeToString,
+            ),
+            'StreamOccupancy': grpc.stream_stream_rpc_method_handler(
+                    servicer.StreamOccupancy,
+                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.FromString,
+                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.SerializeToString,
             ),
             'QueryGrid': grpc.unary_unary_rpc_method_handler(
                     servicer.QueryGrid,
@@ -458,6 +478,33 @@ class MapperService:
             '/mapper.v1.MapperService/StreamDistance',
             mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
             mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def StreamOccupancy(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/mapper.v1.MapperService/StreamOccupancy',
+            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
             options,
             channel_credentials,
             insecure,
