@@ -72,12 +72,13 @@ def _overlap_cloud(scene, T_map_body, rig, rng, n=40):
     return apply(rig.T_body_horizontal, p_s)
 
 
-def test_navigator_closes_loops_on_sonar_clouds_and_beats_dead_reckoning():
+@pytest.mark.parametrize("sequential", [0, 3])
+def test_navigator_closes_loops_on_sonar_clouds_and_beats_dead_reckoning(sequential):
     dive = simulate_dive("pier", duration_s=200.0, seed=3)
     rig, traj = dive.rig, dive.trajectory
     nav = list(dive.nav_samples())
     rng = np.random.default_rng(0)
-    n = Navigator(rig, NavConfig())
+    n = Navigator(rig, NavConfig(icp_sequential=sequential))
     ts = dive.frame_stamps
     G = traj.pose(ts)
     pl, i = [], 0
@@ -87,7 +88,10 @@ def test_navigator_closes_loops_on_sonar_clouds_and_beats_dead_reckoning():
             i += 1
         pl.append(n.add_frame(float(t), _overlap_cloud(dive.scene, G[k], rig, rng)))
     n.finish()
-    assert n.stats["icp_factors"] > 10 and n.stats["loop_closures"] >= 3
+    # default: loop closures only; with sequential ICP each keyframe also registers
+    # against its predecessors
+    assert (n.stats["icp_factors"] > 10) if sequential else (n.stats["icp_factors"] == 0)
+    assert n.stats["loop_closures"] >= 3
     kf = {k: T for k, _, T in n.keyframes()}
     T_graph = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in pl])
     dr_t, dr_T = n.dead_reckoning()

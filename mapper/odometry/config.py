@@ -56,7 +56,11 @@ class NavConfig:
     icp_min_points: int = 50
     icp_min_fitness: float = 0.6
     icp_max_rmse_m: float = 0.15
-    icp_sequential: int = 3  # register against this many previous keyframes
+    # Register each keyframe against this many previous keyframes. Off by default: on
+    # simulated pier dives sequential ICP between sparse fused clouds only added error to
+    # the DVL + IMU + depth odometry (ATE 60 s dive 0.31 vs 0.19 m without; 10-minute dive
+    # 0.28 vs 0.20 m; 5-minute odometry benchmark 0.050 vs 0.046 m); loop closures do the work.
+    icp_sequential: int = 0
     # ICP information: (sum J^T J / N) * icp_effective_points / icp_sigma_trans_m^2, i.e. the
     # cloud counts as this many independent points of this noise (see registration.register).
     icp_sigma_trans_m: float = 0.1
