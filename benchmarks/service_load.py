@@ -659,9 +659,16 @@ def main(argv: list[str] | None = None) -> int:
             for api, c in cpu.items()
         }
         lags = np.array(ing_out.get("ack_lag_ms", [np.nan])) * 1e3
-        # p99 per 5 s of the ingest phase: a start-up stall and a steady tail look different
-        edges = np.arange(t_start, t_end + 5.0, 5.0)
-        window_p99 = [_pct(lat_all[(stamps >= a) & (stamps < a + 5.0)], 99) for a in edges[:-1]]
+        # p99 per 5 s of the ingest phase: a start-up stall and a steady tail look different.
+        # With alternating APIs: per window of the default API (aligned to the schedule).
+        step = args.compare_window or 5.0
+        first = schedule[1] + step * np.floor((t_start - schedule[1]) / step)
+        edges = np.arange(first, t_end, step)
+        window_p99 = [
+            _pct(lat_all[(stamps >= max(a, t_start)) & (stamps < min(a + step, t_end))], 99)
+            for a in edges
+            if api_at(a + 0.5 * step, schedule) == args.query_api
+        ]
         result = {
             "errors": errors.errors,
             "frames_ingested": int(ing_out.get("frames_ingested", 0)),
