@@ -14,10 +14,13 @@ Starts ``mapper serve`` on a free 127.0.0.1 port and, for ``--duration`` s (60),
   keeps one StreamDistance stream open and sends each query on it (request -> response);
   ``--query-api unary`` makes each query a QueryDistance call.
 
-Both APIs are measured in the same run under the same load: time is cut into windows of
-``--compare-window`` s (5) on one clock shared by all planner processes, and all planners
-use the default API in even windows and the other API in odd ones (0: the default API
-only). ``query_p50_ms`` / ``query_p99_ms`` are the default API's; ``stream_query_*`` and
+One API per run by default: the results quote a stream run
+(``benchmarks/results/service_load.json``) and a unary run
+(``--query-api unary --json benchmarks/results/service_load_unary.json``). With
+``--compare-window`` s > 0 (default 0) both APIs share one run instead: time is cut into
+windows on one clock shared by all planner processes, and all planners use the default API
+in even windows and the other API in odd ones; the unary windows' extra CPU then also
+loads the stream windows (measured: stream p99 14 ms alternating, 6 ms alone). ``query_p50_ms`` / ``query_p99_ms`` are the default API's; ``stream_query_*`` and
 ``unary_query_*`` name each API. The serving process's CPU time (and the planner
 processes') is sampled at the window boundaries: ``*_server_cpu_ms_per_query`` is its CPU
 in one API's windows over the queries answered in them (it includes the ingest stream's
@@ -510,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--compare-window",
         type=float,
-        default=5.0,
+        default=0.0,
         help="planners alternate between the default and the other API in windows of this "
         "many seconds (0: the default API only)",
     )

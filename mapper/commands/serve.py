@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--switch-interval",
         type=float,
-        default=0.0005,
+        default=0.005,
         help="Python thread switch interval of the server, s (default %(default)s)",
     )
     p.add_argument(

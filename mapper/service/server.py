@@ -141,9 +141,11 @@ class ServerConfig:
     #: CPU niceness added to that process (planner queries first when CPU is short).
     pipeline_nice: int = 19
     #: Python thread switch interval of the serving process (s; ``sys.setswitchinterval``).
-    #: A query thread that wakes while another thread runs Python waits up to this long for
-    #: the GIL; CPython's 5 ms default shows up directly in the planners' tail latency.
-    switch_interval: float = 0.0005
+    #: CPython's 5 ms. Measured under load (benchmarks/service_load.py, both APIs
+    #: alternating): 0.5 ms gave a stream p99 of 22 ms and a map 10 s behind ingest, 5 ms
+    #: 14 ms and 2 s; forced switches between the many server threads cost more than the
+    #: shorter GIL waits save.
+    switch_interval: float = 0.005
     #: Open3D CPU threads of the serving process when the pipeline runs in a worker (0:
     #: Open3D's default). One thread: a single-point query then never fans out to (and
     #: waits at a barrier for) a second thread that the pipeline or a planner has
