@@ -433,12 +433,13 @@ class OccupancyMap:
         ``config.distance_field_max_bytes``, take the exact path.
 
         Why ``"exact"`` is the default (benchmarks/voxel_map.py, 1.25 M occupied voxels,
-        batches of 100 k): the field answers about 5x more queries per CPU second (1.4 M
-        vs 0.27 M), but its build per map version costs about 36 CPU s and 650 MB against
-        1-3 s for the KD-tree, and the padded grid costs about 1 CPU s even for a one-voxel
-        map at 0.05 m with a 5 m reach. It pays off after roughly 10 M queries per version, i.e.
-        for static maps or query-heavy planners (set ``distance_method="field"``), not for
-        a live map whose every version is queried a few thousand times."""
+        batches of 100 k): the field answers about 5x more queries per second (3.4 M vs
+        0.74 M on two cores), but its build per map version costs about 24 CPU s and 650 MB
+        against 0.5 CPU s for the KD-tree, and the padded grid costs about 1 CPU s even for a
+        one-voxel map at 0.05 m with a 5 m reach. It pays off after roughly 10 M queries per
+        version, i.e. for static maps or query-heavy planners (set
+        ``distance_method="field"``), not for a live map whose every version is queried a few
+        thousand times."""
         p, _ = _check_points(points, "points", allow_nonfinite=False)
         if not (np.isfinite(max_distance) and max_distance > 0):
             raise MapError(f"max_distance: must be a positive number of metres, got {max_distance}")
