@@ -15,8 +15,6 @@ samples up to a ping's stamp before the ping): :func:`merge_streams` does that f
 from __future__ import annotations
 
 import heapq
-import queue
-import threading
 import time
 import tomllib
 from collections import defaultdict, deque
@@ -33,6 +31,7 @@ from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
 from mapper.fusion.worker import FanGeometry, FusedPair, fused_in_process
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry import NavConfig, Navigator
+from mapper.prefetch import prefetched
 from mapper.rig import Rig
 from mapper.sonar import SonarPair
 from mapper.voxel import MapConfig, OccupancyMap, SonarFan
@@ -424,45 +423,6 @@ def merge_streams(
     keyed_nav = ((s.stamp + nav_time_offset, 0, i, s) for i, s in enumerate(nav))
     for _, _, _, item in heapq.merge(keyed_nav, keyed_pairs, key=lambda k: (k[0], k[1], k[2])):
         yield item
-
-
-def prefetched(items: Iterable[Any], depth: int = 32) -> Iterator[Any]:
-    """Iterate ``items`` on a background thread, ``depth`` items ahead.
-
-    Reading a log (bag records, PNG decoding) then overlaps with the pipeline's work. An
-    exception raised while reading is re-raised here, at the item where it happened.
-    """
-    buffer: queue.Queue = queue.Queue(maxsize=depth)
-    end = object()
-    stop = threading.Event()
-
-    def produce() -> None:
-        try:
-            for item in items:
-                while not stop.is_set():
-                    try:
-                        buffer.put((True, item), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            buffer.put((True, end))
-        except BaseException as e:  # handed to the consumer, which raises it
-            buffer.put((False, e))
-
-    thread = threading.Thread(target=produce, name="prefetch", daemon=True)
-    thread.start()
-    try:
-        while True:
-            ok, item = buffer.get()
-            if not ok:
-                raise item
-            if item is end:
-                return
-            yield item
-    finally:
-        stop.set()
 
 
 def run(

@@ -13,7 +13,6 @@ from __future__ import annotations
 import multiprocessing
 import pickle
 import queue
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import numpy as np
 
 from mapper.fusion.config import FusionConfig, FusionError
 from mapper.fusion.fuse import FusedCloud, OrthogonalFusion
+from mapper.prefetch import prefetched
 from mapper.rig import Rig
 from mapper.sonar import PolarImage, SonarPair
 
@@ -81,37 +81,6 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def _read_ahead(items: Iterable, stop, depth: int = 8) -> Iterator:
-    """``items`` produced on a thread ``depth`` ahead (image decoding releases the
-    interpreter lock, so it overlaps with fusion); a reading error is re-raised in order."""
-    buffer: queue.Queue = queue.Queue(maxsize=depth)
-    end = object()
-
-    def produce() -> None:
-        try:
-            for item in items:
-                while not stop.is_set():
-                    try:
-                        buffer.put((True, item), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            buffer.put((True, end))
-        except BaseException as e:
-            buffer.put((False, e))
-
-    threading.Thread(target=produce, name="fusion-read", daemon=True).start()
-    while True:
-        ok, item = buffer.get()
-        if not ok:
-            raise item
-        if item is end:
-            return
-        yield item
-
-
 def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> None:
     """Child process of :func:`fused_in_process`: read, fuse, send in order."""
 
@@ -126,7 +95,7 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> Non
 
     try:
         fusion = OrthogonalFusion(rig, config)
-        for pair in _read_ahead(open_pairs(), stop):
+        for pair in prefetched(open_pairs(), depth=8, stop=stop):
             t0 = time.perf_counter()
             cloud = fusion.process(pair)
             if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):

@@ -34,27 +34,16 @@ exceed that, otherwise answered by the caller's exact fallback.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy import ndimage
 
+from mapper.voxel.threads import THREADS, run_parts
+
 _SENTINEL = -128
 _MAX_REACH_VOXELS = 127
-_THREADS = min(2, os.cpu_count() or 1)
 _MIN_SPLIT = 20_000  # rows per thread below which one thread answers the batch
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="esdf")
-    return _POOL
-
-
 # candidate offsets around the query
 _DUAL8 = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 _N27 = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -170,17 +159,12 @@ class DistanceField:
             return np.full(n, max_distance, np.float64), np.zeros((n, 3)), np.full((n, 3), np.nan)
         if self.field is None:
             return _call_exact(exact, points, max_distance)
-        if n >= 2 * _MIN_SPLIT and _THREADS > 1:
-            # NumPy's gathers and arithmetic release the GIL: the parts run on two cores
-            outs = list(
-                _pool().map(
-                    lambda part: self._lookup(part, max_distance, neighbourhood),
-                    np.array_split(points, _THREADS),
-                )
-            )
-            dist, grad, nearest, near = (np.concatenate(x) for x in zip(*outs, strict=True))
-        else:
-            dist, grad, nearest, near = self._lookup(points, max_distance, neighbourhood)
+        # NumPy's gathers and arithmetic release the GIL: the parts run on two cores
+        outs = run_parts(
+            lambda part: self._lookup(part, max_distance, neighbourhood),
+            np.array_split(points, THREADS if n >= 2 * _MIN_SPLIT else 1),
+        )
+        dist, grad, nearest, near = (np.concatenate(x) for x in zip(*outs, strict=True))
         far_rows = np.flatnonzero(~near)
         if len(far_rows) and max_distance > self.reach - self.half_diag:
             d_f, g_f, n_f = _call_exact(exact, points[far_rows], max_distance)

@@ -17,8 +17,8 @@ import numpy as np
 
 from mapper.voxel.carving import carve_fan
 from mapper.voxel.config import SonarFan
-from mapper.voxel.raycast_insert import _pool
 from mapper.voxel.store import BlockMasks, VoxelStore, keys_to_blocks, union_blocks
+from mapper.voxel.threads import run_parts
 
 
 @dataclass(frozen=True)
@@ -47,11 +47,12 @@ def frame_contribution(
     pts = points_body @ T_map_body[:3, :3].T + T_map_body[:3, 3]
     hit_keys = np.floor(pts / resolution).astype(np.int32)
     hk, (hm,) = keys_to_blocks(hit_keys)
-    pool = _pool() if threads and len(fans) > 1 else None
-    if pool is not None:  # NumPy releases the GIL in the carving kernels
-        carved = list(pool.map(lambda f: carve_fan(f, T_map_body, resolution, margin), fans))
-    else:
-        carved = [carve_fan(f, T_map_body, resolution, margin) for f in fans]
+
+    def carve(f: SonarFan) -> BlockMasks:
+        return carve_fan(f, T_map_body, resolution, margin)
+
+    # NumPy releases the GIL in the carving kernels
+    carved = run_parts(carve, fans) if threads else [carve(f) for f in fans]
     bkeys, masks = union_blocks(BlockMasks(hk, hm), *carved)
     hit = masks[0]
     free = np.zeros_like(hit)

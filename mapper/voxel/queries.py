@@ -4,7 +4,6 @@ dense box extraction. All inputs are validated by the facade."""
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -18,11 +17,11 @@ from pykdtree.kdtree import KDTree  # noqa: E402
 from mapper.voxel.config import FREE, OCCUPIED, UNKNOWN, MapConfig
 from mapper.voxel.raycast_insert import traverse
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, VoxelStore
+from mapper.voxel.threads import THREADS, run_parts
 
 _RAY_CHUNK_CROSSINGS = 2_000_000
 _SORT_CELL = 1.0  # m, query sort granularity
 _SORT_MIN = 256  # queries; below this sorting costs more than it saves
-_THREADS = min(2, os.cpu_count() or 1)
 _MIN_SPLIT = 40_000  # queries; below this one thread finishes the answers
 _LEAF_SIZE = 32  # centres per KD-tree leaf (measured best of 8-128 on 1.2 M voxels)
 
@@ -95,8 +94,8 @@ class DistanceIndex:
         grad = np.empty((n, 3))
         nearest = np.empty((n, 3))
         # in query order the gathers below read the centres nearly sequentially
-        parts = np.array_split(np.arange(n), _THREADS) if n >= _MIN_SPLIT else [np.arange(n)]
-        _map(
+        parts = np.array_split(np.arange(n), THREADS) if n >= _MIN_SPLIT else [np.arange(n)]
+        run_parts(
             lambda rows: self._answer(points, idx, rows, max_distance, dist, grad, nearest),
             parts,
         )
@@ -119,23 +118,6 @@ class DistanceIndex:
         nearest[sl] = np.where(ok[:, None], cand, np.nan)
         pos = ok & (d > 0)
         grad[sl] = np.where(pos[:, None], diff / np.where(pos, d, 1.0)[:, None], 0.0)
-
-
-def _map(fn, parts) -> None:
-    if len(parts) == 1:
-        fn(parts[0])
-    else:
-        list(_pool().map(fn, parts))
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="distance")
-    return _POOL
 
 
 def raycast(

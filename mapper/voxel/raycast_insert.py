@@ -14,9 +14,6 @@ bound memory.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
@@ -68,20 +65,6 @@ def traverse(
         keys.append(k)
         ts.append(t)
     return np.concatenate(rays), np.concatenate(keys), np.concatenate(ts)
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor | None:
-    """A process-wide pool of min(2, cores) threads (None on one core)."""
-    global _POOL
-    n = min(2, os.cpu_count() or 1)
-    if n < 2:
-        return None
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(n, thread_name_prefix="voxel-rays")
-    return _POOL
 
 
 def _mark_axis(
