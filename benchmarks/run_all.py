@@ -10,21 +10,30 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = [
-    "simulate.py",
-    "fusion.py",
-    "odometry.py",
-    "voxel_map.py",
-    "service_load.py",
-    "reconstruct.py",
+    ["simulate.py"],
+    ["fusion.py"],
+    ["odometry.py"],
+    ["odometry.py", "--clouds", "fused", "--json", "benchmarks/results/odometry_fused.json"],
+    ["voxel_map.py"],
+    ["service_load.py"],
+    [
+        "service_load.py",
+        "--query-api",
+        "unary",
+        "--json",
+        "benchmarks/results/service_load_unary.json",
+    ],
+    ["reconstruct.py"],
 ]
 
 
 def main() -> int:
     failed = []
-    for name in SCRIPTS:
+    for script, *args in SCRIPTS:
+        name = " ".join([script, *args])
         t0 = time.perf_counter()
         print(f"== {name}", flush=True)
-        code = subprocess.call([sys.executable, str(HERE / name)], cwd=HERE.parent)
+        code = subprocess.call([sys.executable, str(HERE / script), *args], cwd=HERE.parent)
         print(f"== {name}: exit {code} in {time.perf_counter() - t0:.0f} s", flush=True)
         if code:
             failed.append(name)
