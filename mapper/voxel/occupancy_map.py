@@ -68,6 +68,8 @@ def _check_points(points: object, name: str, allow_nonfinite: bool) -> tuple[np.
     if not np.issubdtype(points.dtype, np.floating):
         raise MapError(f"{name}: dtype must be float32 or float64, got {points.dtype}")
     p = points.astype(np.float64, copy=False)
+    if np.isfinite(p).all():  # a flat test first: the row-wise one costs ~2 ms per 100 k
+        return p, 0
     finite = np.isfinite(p).all(axis=1)
     n_bad = int(len(p) - finite.sum())
     if n_bad:

@@ -22,6 +22,7 @@ from mapper.voxel.threads import THREADS, run_parts
 _RAY_CHUNK_CROSSINGS = 2_000_000
 _SORT_CELL = 1.0  # m, query sort granularity
 _SORT_MIN = 256  # queries; below this sorting costs more than it saves
+_SORT_STRIDE = 1 << 21  # cells per axis in the sort key: any map within +-1000 km
 _MIN_SPLIT = 40_000  # queries; below this one thread finishes the answers
 _LEAF_SIZE = 32  # centres per KD-tree leaf (measured best of 8-128 on 1.2 M voxels)
 
@@ -81,43 +82,41 @@ class DistanceIndex:
         rel = (points - self.offset).astype(np.float32)
         order = None
         if n > _SORT_MIN:
-            lo = rel.min(axis=0)
-            cell = ((rel - lo) * np.float32(1.0 / _SORT_CELL)).astype(np.int32)
-            span = cell.max(axis=0) + 1
-            order = np.argsort((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2])
+            # Row-major order of coarse cells. A fixed stride instead of the batch's key box:
+            # a column-wise min over an (n, 3) array costs more than the whole sort.
+            cell = np.floor(rel * np.float32(1.0 / _SORT_CELL)).astype(np.int64)
+            order = np.argsort((cell[:, 0] * _SORT_STRIDE + cell[:, 1]) * _SORT_STRIDE + cell[:, 2])
             rel = rel[order]
-            points = points[order]
         # the float32 cap is padded so float32 rounding never drops a centre that the
         # float64 check below accepts
         _, idx = self.tree.query(rel, k=1, distance_upper_bound=max_distance * (1 + 1e-5) + 1e-6)
         dist = np.empty(n, np.float64)
         grad = np.empty((n, 3))
         nearest = np.empty((n, 3))
-        # in query order the gathers below read the centres nearly sequentially
+        # Answers are computed in query order, so the gathers below read the centres nearly
+        # sequentially, and scattered straight to the caller's order.
         parts = np.array_split(np.arange(n), THREADS) if n >= _MIN_SPLIT else [np.arange(n)]
         run_parts(
-            lambda rows: self._answer(points, idx, rows, max_distance, dist, grad, nearest),
+            lambda rows: self._answer(points, idx, order, rows, max_distance, dist, grad, nearest),
             parts,
         )
-        if order is None:
-            return dist, grad, nearest
-        out = (np.empty_like(dist), np.empty_like(grad), np.empty_like(nearest))
-        out[0][order], out[1][order], out[2][order] = dist, grad, nearest
-        return out
+        return dist, grad, nearest
 
-    def _answer(self, points, idx, rows, max_distance, dist, grad, nearest) -> None:
-        """Exact float64 distance, gradient and centre for ``rows`` (a contiguous range)."""
+    def _answer(self, points, idx, order, rows, max_distance, dist, grad, nearest) -> None:
+        """Exact float64 distance, gradient and centre for ``rows`` (a contiguous range of
+        the search order), written at the callers' positions ``order[rows]``."""
         sl = slice(rows[0], rows[-1] + 1)
+        at = sl if order is None else order[sl]
         near = idx[sl].astype(np.int64)
         found = near < len(self.centres)
         cand = np.take(self.centres, np.where(found, near, 0), axis=0)
-        diff = points[sl] - cand
+        diff = points[at] - cand
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         ok = found & (d <= max_distance)
-        dist[sl] = np.where(ok, d, max_distance)
-        nearest[sl] = np.where(ok[:, None], cand, np.nan)
+        dist[at] = np.where(ok, d, max_distance)
+        nearest[at] = np.where(ok[:, None], cand, np.nan)
         pos = ok & (d > 0)
-        grad[sl] = np.where(pos[:, None], diff / np.where(pos, d, 1.0)[:, None], 0.0)
+        grad[at] = np.where(pos[:, None], diff / np.where(pos, d, 1.0)[:, None], 0.0)
 
 
 def raycast(
