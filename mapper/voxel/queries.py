@@ -3,28 +3,17 @@ dense box extraction. All inputs are validated by the facade."""
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
-
-# pykdtree answers every batch in an OpenMP region. libgomp's default wait policy spins the
-# worker threads after each region: measured 2.2 ms of CPU burnt per single-point query
-# (0.15 ms passive), which a server answering 800 queries/s on 2 cores cannot afford.
-# Read once, when pykdtree's OpenMP runtime loads; a value set by the user wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-from pykdtree.kdtree import KDTree  # noqa: E402
 
 from mapper.voxel.config import FREE, OCCUPIED, UNKNOWN, MapConfig
 from mapper.voxel.raycast_insert import traverse
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, VoxelStore
-from mapper.voxel.threads import THREADS, run_parts
 
 _RAY_CHUNK_CROSSINGS = 2_000_000
 _SORT_CELL = 1.0  # m, query sort granularity
 _SORT_MIN = 256  # queries; below this sorting costs more than it saves
 _SORT_STRIDE = 1 << 21  # cells per axis in the sort key: any map within +-1000 km
-_MIN_SPLIT = 40_000  # queries; below this one thread finishes the answers
-_LEAF_SIZE = 32  # centres per KD-tree leaf (measured best of 8-128 on 1.2 M voxels)
+_LEAF_SIZE = 32  # centres per KD-tree leaf (measured best of 8-64 on 1.25 M voxels)
 
 
 def log_odds(counts: np.ndarray, cfg: MapConfig) -> np.ndarray:
@@ -52,26 +41,24 @@ def probabilities_of(counts: np.ndarray, cfg: MapConfig) -> np.ndarray:
 
 
 class DistanceIndex:
-    """Nearest obstacle among voxel centres (M, 3) via ``pykdtree`` (a KD-tree queried on
-    all cores with OpenMP).
+    """Nearest obstacle among voxel centres (M, 3) m, map frame: a tight-box KD-tree
+    (:mod:`mapper.voxel.kdtree`) searched on the map's threads.
 
     The tree holds float32 coordinates relative to the centres' mean (|error| ~ 1e-7 of
-    the map's extent) and is searched with the distance cap as its pruning bound; each
-    answer's distance and gradient are then recomputed in float64 from the returned
-    centre, so a distance can exceed the true minimum only at near-ties, by at most a few
-    micrometres on a 100 m map. Queries are sorted along a coarse grid first: KD-tree
-    descents of neighbouring queries then share cache lines, which is 2-3x faster on
-    random batches. (Measured on a 1.2 M-voxel map: pykdtree answers about 1.4x as many
-    queries per second as Open3D's ``NearestNeighborSearch`` and 2.5x scipy's ``cKDTree``.)
+    the map's extent) and is searched with the distance cap as its initial bound; each
+    answer's distance and gradient are then recomputed in float64 from the chosen centre,
+    so a distance can exceed the true minimum only at near-ties, by at most a few
+    micrometres on a 100 m map. Batches are searched in the order of a coarse grid:
+    neighbouring queries then descend through the same nodes while they are in cache
+    (1.5x faster on random batches).
     """
 
     def __init__(self, centres: np.ndarray) -> None:
-        self.centres = centres
-        self.offset = centres.mean(axis=0) if len(centres) else np.zeros(3)
         self.tree = None
         if len(centres):
-            rel = np.ascontiguousarray(centres - self.offset, dtype=np.float32)
-            self.tree = KDTree(rel, leafsize=_LEAF_SIZE)
+            from mapper.voxel.kdtree import CentreTree  # numba: imported on first use
+
+            self.tree = CentreTree(centres, leafsize=_LEAF_SIZE)
 
     def query(
         self, points: np.ndarray, max_distance: float
@@ -79,44 +66,13 @@ class DistanceIndex:
         n = len(points)
         if self.tree is None or n == 0:
             return np.full(n, max_distance, np.float64), np.zeros((n, 3)), np.full((n, 3), np.nan)
-        rel = (points - self.offset).astype(np.float32)
         order = None
         if n > _SORT_MIN:
-            # Row-major order of coarse cells. A fixed stride instead of the batch's key box:
-            # a column-wise min over an (n, 3) array costs more than the whole sort.
-            cell = np.floor(rel * np.float32(1.0 / _SORT_CELL)).astype(np.int64)
+            # Row-major order of coarse cells, with a fixed stride: a column-wise minimum
+            # over an (n, 3) array would cost more than the whole sort.
+            cell = np.floor((points - self.tree.offset) * (1.0 / _SORT_CELL)).astype(np.int64)
             order = np.argsort((cell[:, 0] * _SORT_STRIDE + cell[:, 1]) * _SORT_STRIDE + cell[:, 2])
-            rel = rel[order]
-        # the float32 cap is padded so float32 rounding never drops a centre that the
-        # float64 check below accepts
-        _, idx = self.tree.query(rel, k=1, distance_upper_bound=max_distance * (1 + 1e-5) + 1e-6)
-        dist = np.empty(n, np.float64)
-        grad = np.empty((n, 3))
-        nearest = np.empty((n, 3))
-        # Answers are computed in query order, so the gathers below read the centres nearly
-        # sequentially, and scattered straight to the caller's order.
-        parts = np.array_split(np.arange(n), THREADS) if n >= _MIN_SPLIT else [np.arange(n)]
-        run_parts(
-            lambda rows: self._answer(points, idx, order, rows, max_distance, dist, grad, nearest),
-            parts,
-        )
-        return dist, grad, nearest
-
-    def _answer(self, points, idx, order, rows, max_distance, dist, grad, nearest) -> None:
-        """Exact float64 distance, gradient and centre for ``rows`` (a contiguous range of
-        the search order), written at the callers' positions ``order[rows]``."""
-        sl = slice(rows[0], rows[-1] + 1)
-        at = sl if order is None else order[sl]
-        near = idx[sl].astype(np.int64)
-        found = near < len(self.centres)
-        cand = np.take(self.centres, np.where(found, near, 0), axis=0)
-        diff = points[at] - cand
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        ok = found & (d <= max_distance)
-        dist[at] = np.where(ok, d, max_distance)
-        nearest[at] = np.where(ok[:, None], cand, np.nan)
-        pos = ok & (d > 0)
-        grad[at] = np.where(pos[:, None], diff / np.where(pos, d, 1.0)[:, None], 0.0)
+        return self.tree.nearest(points, max_distance, order)
 
 
 def raycast(
