@@ -13,7 +13,8 @@ with its load, which is recorded; CPU-time variants are given beside them):
   130 x 20 deg, 10 m, into a map already holding earlier frames),
   distance_queries_per_s (map of >= 1 M occupied voxels, batches of 100 k: the default
   path), with _exact (KD-tree) and _field (distance field) measured on the same map and
-  batches, the field's build time and bytes, and its error vs the exact path.
+  batches, the field's build time and bytes, and its error vs the exact path; and the
+  search alone of pykdtree (a library KD-tree) on the same centres and batches, as a peer.
 
 Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [--quick]
 """
@@ -198,6 +199,26 @@ def _terrain_queries(rng, side: float, batch: int, within_1m: bool) -> np.ndarra
     return np.c_[xy, zt + rng.uniform(0.0, 1.0, batch)]
 
 
+class _PykdtreeSearch:
+    """The peer: pykdtree's KD-tree (OpenMP, float32, leaves of 32) over the same centres,
+    searched with the same cap on the same coarse-grid query order as ours. Only the
+    search is timed, not the float64 answers around it, so the ratio is conservative."""
+
+    def __init__(self, centres: np.ndarray) -> None:
+        from pykdtree.kdtree import KDTree
+
+        a = time.perf_counter()
+        self.offset = centres.mean(axis=0)
+        self.tree = KDTree(np.ascontiguousarray(centres - self.offset, np.float32), leafsize=32)
+        self.build_s = time.perf_counter() - a
+
+    def search(self, q: np.ndarray, cap: float) -> None:
+        rel = (q - self.offset).astype(np.float32)
+        cell = np.floor(rel).astype(np.int64)
+        order = np.argsort((cell[:, 0] * 2**21 + cell[:, 1]) * 2**21 + cell[:, 2])
+        self.tree.query(rel[order], k=1, distance_upper_bound=cap)
+
+
 def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int) -> dict:
     """Both distance paths on the same map and the same batches, paired per batch (the two
     paths answer a batch back to back, alternating which goes first)."""
@@ -233,19 +254,29 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
         "distance_field_reach_m": field.reach,
         "distance_error_bound_m": float(np.sqrt(3.0) * res),
     }
+    peer = _PykdtreeSearch(m.occupied_points())
+    out["distance_pykdtree_build_s"] = peer.build_s
     errs = []
     for tag, within in (("", False), ("_within_1m", True)):
-        wall = {"exact": [], "field": []}
-        cpu = {"exact": [], "field": []}
+        wall = {"exact": [], "field": [], "pykdtree": []}
+        cpu = {"exact": [], "field": [], "pykdtree": []}
         for i in range(n_batches):
             q = _terrain_queries(rng, side, batch, within)
             res_by = {}
-            for meth in ("exact", "field") if i % 2 == 0 else ("field", "exact"):
+            runs = ("exact", "field", "pykdtree")
+            for meth in runs if i % 2 == 0 else runs[::-1]:
                 a, b = time.perf_counter(), time.process_time()
-                res_by[meth] = m.distance(q, max_distance=5.0, method=meth)
+                if meth == "pykdtree":
+                    peer.search(q, 5.0)
+                else:
+                    res_by[meth] = m.distance(q, max_distance=5.0, method=meth)
                 wall[meth].append(batch / (time.perf_counter() - a))
                 cpu[meth].append(batch / max(time.process_time() - b, 1e-9))
             errs.append(res_by["field"][0] - res_by["exact"][0])
+        out[f"distance_queries_per_s{tag}_pykdtree_search"] = float(np.median(wall["pykdtree"]))
+        out[f"distance_speedup{tag}_vs_pykdtree"] = float(
+            np.median(np.array(wall["exact"]) / np.array(wall["pykdtree"]))
+        )
         for meth in ("exact", "field"):
             out[f"distance_queries_per_s{tag}_{meth}"] = float(np.median(wall[meth]))
             out[f"distance_queries_per_cpu_s{tag}_{meth}"] = float(np.median(cpu[meth]))

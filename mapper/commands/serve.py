@@ -68,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--query-threads",
         type=int,
         default=1,
-        help="CPU threads (OpenMP, Open3D) of the serving process's map queries with "
+        help="CPU threads (KD-tree, Open3D) of the serving process's map queries with "
         "--ingest-process; the pipeline worker keeps the machine default; 0 = no limit "
         "(default %(default)s)",
     )
@@ -119,9 +119,9 @@ def _replay(servicer, path: str, rig, speed: float, stop) -> None:
 
 
 def _limit_query_threads(args: argparse.Namespace) -> dict:
-    """Give the serving process ``--query-threads`` OpenMP threads (read once, when the
-    KD-tree's OpenMP runtime loads, so this runs before any map import); a single-point
-    query then never waits at a barrier for a second thread. Returns the environment
+    """Give the serving process ``--query-threads`` threads through ``OMP_NUM_THREADS``
+    (read once, when the KD-tree module loads, so this runs before any map import); a
+    single-point query then never waits at a barrier for a second thread. Returns the environment
     changes that give the pipeline worker the default back. A value set by the user wins."""
     import os
 

@@ -150,11 +150,11 @@ class ServerConfig:
     #: Open3D's default). One thread: a single-point query then never fans out to (and
     #: waits at a barrier for) a second thread that the pipeline or a planner has
     #: preempted. (``mapper serve --query-threads`` also sets ``OMP_NUM_THREADS`` of the
-    #: serving process, for the KD-tree's OpenMP, before it loads.)
+    #: serving process, read by the KD-tree module when it loads.)
     query_threads: int = 1
     #: Environment changes for the pipeline worker process (value None: unset), applied
-    #: before it imports anything; e.g. to give it back the OpenMP threads the serving
-    #: process gave up.
+    #: before it imports anything; e.g. to give it back the threads the serving process
+    #: gave up.
     pipeline_env: dict | None = None
     #: Write per-call stage timings (JSON, at stop) here; None: record nothing.
     timing_log: Path | None = None

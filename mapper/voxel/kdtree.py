@@ -4,18 +4,21 @@ with numba and searched on all of the map's threads.
 Why not a library KD-tree. Occupied voxel centres lie on a lattice, mostly on thin
 surfaces: a leaf of 32 terrain centres straddles one or two lattice steps in height. A
 query 2 m above the terrain must rule out every leaf whose bound comes closer than its
-nearest centre, and the split-plane bounds of pykdtree and nanoflann stay a full cell
-thick, so their cost grows with the query's height. Here every node keeps the tight box
-of its own centres and is skipped when that box is farther than the best centre so far.
-Measured on the benchmark terrain (1.25 M centres at 0.10 m, 100 k queries up to 3.5 m
-above it, two cores, same run): 32 ms per batch against 89 ms for pykdtree, whose
-throughput nanoflann (napf) matched to 10 %; Open3D's ``NearestNeighborSearch`` and
-scipy's ``cKDTree`` were slower still.
+nearest centre. Bounds made of split planes (pykdtree, nanoflann) are looser than the
+centres' own box, and their cost grew with the query's height (on a flat lattice sheet
+it did not). Here every node keeps the tight box of its centres and is skipped when that
+box is farther than the best centre so far. Measured by benchmarks/voxel_map.py (1.25 M
+terrain centres at 0.10 m, 100 k queries up to 3.5 m above it, two cores, same run and
+batches): 2.6 M answers/s against 1.2 M for pykdtree's search alone (2.2x; 1.5x for
+queries within 1 m of the terrain). Beforehand, nanoflann (napf) matched pykdtree to
+10 %, and Open3D's ``NearestNeighborSearch`` and scipy's ``cKDTree`` were slower.
 
-Build: median splits along the widest axis of each node's box (a three-way quickselect,
-so the many equal lattice coordinates cost nothing extra), ``leafsize`` centres per leaf,
-children stored side by side. The search keeps float32 coordinates relative to the
-centres' mean; each answer is then recomputed in float64 from the chosen centre.
+Build: each node splits at the middle of its box's widest side (one partition pass;
+0.2 s for 1.25 M centres), down to ``leafsize`` centres per leaf, children side by side.
+Each split at least halves one side of a tight box, so on voxel centres (integer keys
+within +-2^21) no branch is deeper than 3 x 22 levels. The search keeps float32
+coordinates relative to the centres' mean; each answer is then recomputed in float64
+from the chosen centre.
 """
 
 from __future__ import annotations
@@ -36,13 +39,13 @@ def _thread_count() -> int:
     return max(1, min(THREADS, want))
 
 
-# numba reads both once, when its thread pool starts. libgomp's default wait policy spins
-# idle workers after each parallel region (measured 2.2 ms of CPU burnt per single-point
-# query with the earlier OpenMP KD-tree). A value set by the user wins.
+# libgomp (numba's OpenMP layer) reads this once, when it loads: its default wait policy
+# spins idle workers after each parallel region (measured 2.2 ms of CPU burnt per
+# single-point query with an earlier OpenMP KD-tree). A value set by the user wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-os.environ.setdefault("NUMBA_NUM_THREADS", str(_thread_count()))
 # OpenMP, then numba's own pool; never an outdated TBB (it only warns and falls through).
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
+_THREADS = _thread_count()  # read once, at import, as OpenMP does
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
@@ -281,7 +284,10 @@ class CentreTree:
         dist = np.empty(n)
         grad = np.empty((n, 3))
         nearest = np.empty((n, 3))
-        search = _search_parallel if n >= _PARALLEL_MIN else _search_serial
+        search = _search_serial
+        if n >= _PARALLEL_MIN and _THREADS > 1:
+            numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))  # per thread
+            search = _search_parallel
         search(
             points, self.offset, order, self._tpts, self.centres, self._lo, self._hi,
             self._start, self._stop, self._child, self._depth, float(max_distance),
