@@ -719,6 +719,9 @@ class MapperServer:
             o3d.utility.set_max_threads(int(self.config.query_threads))
         if self.store.timer is not None:
             self.store.timer.start()
+        from mapper.voxel import kdtree
+
+        kdtree.warm_up()  # numba's import and code load would stall the first queries
         self.store.start()
         self._server.start()
         for name in ("", SERVICE_NAME):

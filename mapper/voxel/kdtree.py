@@ -294,3 +294,18 @@ class CentreTree:
             dist, grad, nearest,
         )  # fmt: skip
         return dist, grad, nearest
+
+
+def warm_up() -> None:
+    """Load (or, on a fresh install, compile: several seconds, holding the interpreter
+    lock) both search kernels and the build now, e.g. before a server starts answering."""
+    rng = np.random.default_rng(0)
+    tree = CentreTree(rng.uniform(0, 1, (64, 3)))
+    tree.nearest(rng.uniform(0, 1, (4, 3)), 1.0)
+    many = rng.uniform(0, 1, (_PARALLEL_MIN, 3))
+    for search in (_search_parallel, _search_serial):
+        out = (np.empty(len(many)), np.empty((len(many), 3)), np.empty((len(many), 3)))
+        search(
+            many, tree.offset, np.arange(len(many)), tree._tpts, tree.centres, tree._lo,
+            tree._hi, tree._start, tree._stop, tree._child, tree._depth, 1.0, *out,
+        )  # fmt: skip
