@@ -20,7 +20,6 @@ from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
 
 _CHUNK_CROSSINGS = 3_000_000
 _SCRATCH_VOXELS = 96_000_000
-_RAYS_PER_TILE = 2048
 
 
 def _floor_keys(p: np.ndarray, res: float) -> np.ndarray:
@@ -67,50 +66,6 @@ def traverse(
     return np.concatenate(rays), np.concatenate(keys), np.concatenate(ts)
 
 
-def _mark_axis(
-    free: np.ndarray,
-    strides: np.ndarray,
-    a: int,
-    k0r: np.ndarray,
-    Orel: np.ndarray,
-    D: np.ndarray,
-    n: np.ndarray,
-    end_flat: np.ndarray | None,
-    start_flat: int,
-) -> None:
-    """Mark the voxels entered when rays (rows of ``D``, voxel units, from ``Orel``) cross
-    the boundary planes of axis ``a``: crossing c (0..n-1) enters voxel ``k0 + s (c + 1)``
-    along ``a`` at t = t0 + c dt, and the other axes follow as arithmetic progressions.
-    The tile is (rays, max n) with columns past a ray's n clamped to its last crossing
-    (marking is idempotent). ``end_flat`` (rays cut at max_range) unmarks the own end voxel.
-    """
-    Da = D[:, a]
-    s = np.where(Da > 0, 1, -1)
-    first_plane = np.where(s > 0, k0r[a] + 1, k0r[a])
-    t0 = (first_plane - Orel[a]) / Da
-    dt = 1.0 / np.abs(Da)
-    c = np.minimum(
-        np.arange(int(n[-1]), dtype=np.int32)[None, :], (n - 1).astype(np.int32)[:, None]
-    )
-    flat = c * (s * strides[a]).astype(np.int32)[:, None]
-    flat += ((k0r[a] + s) * strides[a]).astype(np.int32)[:, None]
-    cf = c.astype(np.float32)
-    for b in range(3):
-        if b == a:
-            continue
-        A = (Orel[b] + D[:, b] * t0).astype(np.float32)
-        B = (D[:, b] * dt).astype(np.float32)
-        q = cf * B[:, None]
-        q += A[:, None]
-        qi = q.astype(np.int32)  # truncation == floor: coordinates are >= 0 in the box
-        if strides[b] != 1:
-            qi *= np.int32(strides[b])
-        flat += qi
-    if end_flat is not None:
-        flat[flat == end_flat[:, None]] = start_flat
-    free[flat] = True
-
-
 def scan_blocks(
     points: np.ndarray, origin: np.ndarray, res: float, max_range: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -119,10 +74,9 @@ def scan_blocks(
     points beyond ``max_range``.
 
     The scan's bounding box (block aligned, with at least one voxel of slack so float32
-    round-up stays inside) gets a dense bool scratch array; each axis' crossings of all
-    rays are enumerated as (rays x crossings) tiles of arithmetic progressions in voxel
-    units, so a visit costs a few int32/float32 operations and one scatter. The scratch is
-    then regrouped into 8^3 blocks. Scans whose box exceeds the scratch limit fall back
+    round-up stays inside) gets a dense bool scratch array; each axis' crossings of each
+    ray are arithmetic progressions in voxel units, marked by the compiled loop of
+    :mod:`mapper.voxel.ray_marking`. The scratch is then regrouped into 8^3 blocks. Scans whose box exceeds the scratch limit fall back
     to :func:`scan_keys`.
     """
     d = points - origin
@@ -157,24 +111,9 @@ def scan_blocks(
         free[start_flat] = True
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
-    # One thread: marking is bound by scattered stores into the scratch, and two cores
-    # storing into the same cache lines ping-pong them (measured per frame at 0.1 m:
-    # 41 ms on one thread, 49 ms on two sharing the scratch, 44 ms with a scratch each).
-    for gi, rows in enumerate((np.flatnonzero(~far), np.flatnonzero(far))):
-        if len(rows) == 0:
-            continue
-        Dg, k1g = D[rows], k1r[rows]
-        end_flat = (k1g @ strides).astype(np.int32)
-        for a in range(3):
-            n = np.abs(k1g[:, a] - k0r[a])
-            sel = np.flatnonzero(n)
-            if len(sel) == 0:
-                continue
-            sel = sel[np.argsort(n[sel], kind="stable")]
-            for c0 in range(0, len(sel), _RAYS_PER_TILE):
-                part = sel[c0 : c0 + _RAYS_PER_TILE]
-                ef = end_flat[part] if gi == 1 else None
-                _mark_axis(free, strides, a, k0r, Orel, Dg[part], n[part], ef, start_flat)
+    from mapper.voxel.ray_marking import mark_crossings  # numba: imported on first use
+
+    mark_crossings(free, strides, k0r, Orel, D, k1r, far, start_flat)
     hit = np.zeros(n_box, bool)
     hit[k1r[~far] @ strides] = True
     free &= ~hit
