@@ -58,7 +58,7 @@ def test_parallel_and_serial_paths_agree_and_order_does_not_matter():
     tree = CentreTree(centres)
     big = tree.nearest(points, 2.0)  # parallel
     small = [tree.nearest(points[i : i + 100], 2.0) for i in range(0, len(points), 100)]
-    for a, b in zip(big, (np.concatenate(p) for p in zip(*small)), strict=True):
+    for a, b in zip(big, (np.concatenate(p) for p in zip(*small, strict=True)), strict=True):
         np.testing.assert_array_equal(a, b)
     order = rng.permutation(len(points))
     for a, b in zip(big, tree.nearest(points, 2.0, order), strict=True):
