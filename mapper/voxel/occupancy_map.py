@@ -426,19 +426,19 @@ class OccupancyMap:
         in an unknown voxel gets distance 0 and gradient 0).
 
         ``method`` (default ``config.distance_method``, itself ``"exact"``):
-        ``"exact"`` searches a KD-tree over the occupied centres (exact up to float32
-        near-ties); ``"field"`` looks the point up in a distance field (``esdf``) built once
-        per map version: the distance is exact to the returned centre, never below the true
-        minimum and above it by at most ``sqrt(3) * resolution`` (measured: 99.6 % exact,
-        max 0.02 m at 0.10 m voxels). Points farther than ``config.distance_field_reach``
+        ``"exact"`` searches a KD-tree (:mod:`mapper.voxel.kdtree`) over the occupied
+        centres (exact up to float32 near-ties); ``"field"`` looks the point up in a distance
+        field (``esdf``) built once per map version: the distance is exact to the returned
+        centre, never below the true minimum and above it by at most
+        ``sqrt(3) * resolution`` (measured: 99.6 % exact, max 0.02 m at 0.10 m voxels). Points farther than ``config.distance_field_reach``
         from every obstacle, and every point when the field would exceed
         ``config.distance_field_max_bytes``, take the exact path.
 
         Why ``"exact"`` is the default (benchmarks/voxel_map.py, 1.25 M occupied voxels,
-        batches of 100 k): the field answers about 5x more queries per second (3.4 M vs
-        0.74 M on two cores), but its build per map version costs about 24 CPU s and 650 MB
-        against 0.5 CPU s for the KD-tree, and the padded grid costs about 1 CPU s even for a
-        one-voxel map at 0.05 m with a 5 m reach. It pays off after roughly 10 M queries per
+        batches of 100 k): the field answers about 1.8x more queries per second (4.8 M vs
+        2.7 M on two cores), but its build per map version costs about 21 CPU s and 650 MB
+        against 0.3 s for the KD-tree, and the padded grid costs about 1 CPU s even for a
+        one-voxel map at 0.05 m with a 5 m reach. It pays off after roughly 75 M queries per
         version, i.e. for static maps or query-heavy planners (set
         ``distance_method="field"``), not for a live map whose every version is queried a few
         thousand times."""
