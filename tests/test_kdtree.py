@@ -93,3 +93,13 @@ def test_kernels_release_the_interpreter_lock():
     """The service builds trees and answers queries beside its gRPC threads."""
     for fn in (kdtree._build, kdtree._search_parallel, kdtree._search_serial):
         assert fn.targetoptions.get("nogil") is True
+
+
+def test_node_arrays_grow_on_skewed_sets():
+    """Midpoint splits of a geometric sequence peel off one centre at a time, so the tree
+    needs more nodes than a balanced one (the build's first guess)."""
+    centres = np.c_[2.0 ** -np.arange(100), np.zeros(100), np.zeros(100)]
+    tree = CentreTree(centres, leafsize=32)
+    assert len(tree._start) > 4 * (100 // 32) + 16
+    points = np.random.default_rng(3).uniform(-0.5, 1.5, (300, 3))
+    check(tree, points, centres, 2.0)

@@ -77,16 +77,23 @@ def _partition(pts, idx, ax, lo, hi, split):
 
 
 @numba.njit(cache=True, nogil=True)
+def _nodes(size):
+    """Room for ``size`` nodes: box lo, box hi, start, stop, first child, level."""
+    return (
+        np.empty((size, 3), np.float32),
+        np.empty((size, 3), np.float32),
+        np.empty(size, np.int64),
+        np.empty(size, np.int64),
+        np.full(size, -1, np.int64),
+        np.zeros(size, np.int64),
+    )
+
+
+@numba.njit(cache=True, nogil=True)
 def _grow(lo, hi, start, stop, child, level):
     """The node arrays with twice the room (numba arrays do not resize)."""
-    size = 2 * len(start)
-    lo2 = np.empty((size, 3), np.float32)
-    hi2 = np.empty((size, 3), np.float32)
-    start2 = np.empty(size, np.int64)
-    stop2 = np.empty(size, np.int64)
-    child2 = np.full(size, -1, np.int64)
-    level2 = np.zeros(size, np.int64)
     n = len(start)
+    lo2, hi2, start2, stop2, child2, level2 = _nodes(2 * n)
     lo2[:n], hi2[:n], start2[:n], stop2[:n] = lo, hi, start, stop
     child2[:n], level2[:n] = child, level
     return lo2, hi2, start2, stop2, child2, level2
@@ -101,13 +108,7 @@ def _build(pts, leafsize):
     a node of identical points stays a leaf whatever its size."""
     n = pts.shape[0]
     idx = np.arange(n)
-    size = 4 * (n // leafsize) + 16
-    lo = np.empty((size, 3), np.float32)
-    hi = np.empty((size, 3), np.float32)
-    start = np.empty(size, np.int64)
-    stop = np.empty(size, np.int64)
-    child = np.full(size, -1, np.int64)
-    level = np.zeros(size, np.int64)
+    lo, hi, start, stop, child, level = _nodes(4 * (n // leafsize) + 16)
     todo = np.empty(256, np.int64)
     start[0], stop[0] = 0, n
     n_nodes, n_todo, depth = 1, 1, 0
