@@ -103,3 +103,18 @@ def test_node_arrays_grow_on_skewed_sets():
     assert len(tree._start) > 4 * (100 // 32) + 16
     points = np.random.default_rng(3).uniform(-0.5, 1.5, (300, 3))
     check(tree, points, centres, 2.0)
+
+
+def test_concurrent_batches_from_many_threads():
+    """gRPC handler threads may search one tree at once, large batches and single points."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(4)
+    centres = (rng.integers(0, 80, (20_000, 3)) + 0.5) * 0.1
+    tree = CentreTree(centres)
+    batches = [rng.uniform(-1, 9, (n, 3)) for n in (3000, 1, 5000, 7, 2500, 1, 4000, 3)]
+    want = [tree.nearest(b, 1.0)[0] for b in batches]
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda b: tree.nearest(b, 1.0)[0], batches * 3))
+    for a, b in zip(got, want * 3, strict=True):
+        np.testing.assert_array_equal(a, b)

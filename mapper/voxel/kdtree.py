@@ -24,6 +24,7 @@ from the chosen centre.
 from __future__ import annotations
 
 import os
+import threading
 import types
 
 from mapper.voxel.threads import THREADS
@@ -51,6 +52,10 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 _PARALLEL_MIN = 2048  # queries; below this one thread answers (no fan-out)
+# One parallel search at a time: numba's fallback thread pool ("workqueue", used where no
+# OpenMP runtime is installed) aborts the process on concurrent launches, and two batches
+# would only share the same cores anyway. Serial searches run concurrently.
+_PARALLEL_LOCK = threading.Lock()
 _CHUNK = 256  # queries per parallel work item
 
 
@@ -285,28 +290,25 @@ class CentreTree:
         dist = np.empty(n)
         grad = np.empty((n, 3))
         nearest = np.empty((n, 3))
-        search = _search_serial
-        if n >= _PARALLEL_MIN and _THREADS > 1:
-            numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))  # per thread
-            search = _search_parallel
-        search(
+        args = (
             points, self.offset, order, self._tpts, self.centres, self._lo, self._hi,
             self._start, self._stop, self._child, self._depth, float(max_distance),
             dist, grad, nearest,
         )  # fmt: skip
+        if n >= _PARALLEL_MIN and _THREADS > 1:
+            with _PARALLEL_LOCK:
+                numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))
+                _search_parallel(*args)
+        else:
+            _search_serial(*args)
         return dist, grad, nearest
 
 
 def warm_up() -> None:
     """Load (or, on a fresh install, compile: several seconds, holding the interpreter
-    lock) both search kernels and the build now, e.g. before a server starts answering."""
+    lock) the build and both searches now, e.g. before a server starts answering. (On a
+    one-core machine only the serial search is used, and loaded.)"""
     rng = np.random.default_rng(0)
     tree = CentreTree(rng.uniform(0, 1, (64, 3)))
     tree.nearest(rng.uniform(0, 1, (4, 3)), 1.0)
-    many = rng.uniform(0, 1, (_PARALLEL_MIN, 3))
-    for search in (_search_parallel, _search_serial):
-        out = (np.empty(len(many)), np.empty((len(many), 3)), np.empty((len(many), 3)))
-        search(
-            many, tree.offset, np.arange(len(many)), tree._tpts, tree.centres, tree._lo,
-            tree._hi, tree._start, tree._stop, tree._child, tree._depth, 1.0, *out,
-        )  # fmt: skip
+    tree.nearest(rng.uniform(0, 1, (_PARALLEL_MIN, 3)), 1.0)
