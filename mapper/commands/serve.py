@@ -121,8 +121,9 @@ def _replay(servicer, path: str, rig, speed: float, stop) -> None:
 def _limit_query_threads(args: argparse.Namespace) -> dict:
     """Give the serving process ``--query-threads`` threads through ``OMP_NUM_THREADS``
     (read once, when the KD-tree module loads, so this runs before any map import); a
-    single-point query then never waits at a barrier for a second thread. Returns the environment
-    changes that give the pipeline worker the default back. A value set by the user wins."""
+    single-point query then never waits at a barrier for a second thread. Returns the
+    environment changes that give the pipeline worker the default back. A value set by
+    the user wins."""
     import os
 
     if args.query_threads <= 0 or not args.ingest_process or "OMP_NUM_THREADS" in os.environ:

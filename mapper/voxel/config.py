@@ -39,8 +39,9 @@ class MapConfig:
     ``distance_method`` is the default path of ``OccupancyMap.distance``: "exact" (KD-tree,
     cheap to build per version) or "field" (distance field: ~1.8x faster queries, a 70x
     slower build; see ``OccupancyMap.distance``); the distance field covers
-    ``distance_field_reach`` m around the obstacles (at most 127 voxels) and is not built above ``distance_field_max_bytes`` (4 bytes per
-    voxel of the padded obstacle box), where queries take the exact path.
+    ``distance_field_reach`` m around the obstacles (at most 127 voxels) and is not built
+    above ``distance_field_max_bytes`` (4 bytes per voxel of the padded obstacle box),
+    where queries take the exact path.
     """
 
     resolution: float = 0.10

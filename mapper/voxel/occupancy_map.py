@@ -430,9 +430,10 @@ class OccupancyMap:
         centres (exact up to float32 near-ties); ``"field"`` looks the point up in a distance
         field (``esdf``) built once per map version: the distance is exact to the returned
         centre, never below the true minimum and above it by at most
-        ``sqrt(3) * resolution`` (measured: 99.6 % exact, max 0.02 m at 0.10 m voxels). Points farther than ``config.distance_field_reach``
-        from every obstacle, and every point when the field would exceed
-        ``config.distance_field_max_bytes``, take the exact path.
+        ``sqrt(3) * resolution`` (measured: 99.6 % exact, max 0.02 m at 0.10 m voxels).
+        Points farther than ``config.distance_field_reach`` from every obstacle, and every
+        point when the field would exceed ``config.distance_field_max_bytes``, take the
+        exact path.
 
         Why ``"exact"`` is the default (benchmarks/voxel_map.py, 1.25 M occupied voxels,
         batches of 100 k): the field answers about 1.8x more queries per second (4.8 M vs

@@ -76,8 +76,8 @@ def scan_blocks(
     The scan's bounding box (block aligned, with at least one voxel of slack so float32
     round-up stays inside) gets a dense bool scratch array; each axis' crossings of each
     ray are arithmetic progressions in voxel units, marked by the compiled loop of
-    :mod:`mapper.voxel.ray_marking`. The scratch is then regrouped into 8^3 blocks. Scans whose box exceeds the scratch limit fall back
-    to :func:`scan_keys`.
+    :mod:`mapper.voxel.ray_marking`. The scratch is then regrouped into 8^3 blocks. Scans
+    whose box exceeds the scratch limit fall back to :func:`scan_keys`.
     """
     d = points - origin
     dist = np.sqrt((d * d).sum(axis=1))
