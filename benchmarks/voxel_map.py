@@ -38,6 +38,7 @@ from mapper._open3d import o3d  # noqa: E402
 from mapper.rig import default_rig  # noqa: E402
 from mapper.transforms import make_transform, rpy_to_matrix  # noqa: E402
 from mapper.voxel import MapConfig, OccupancyMap, SonarFan  # noqa: E402
+from mapper.voxel.queries import grid_order  # noqa: E402
 
 
 def build_scene() -> o3d.t.geometry.RaycastingScene:
@@ -213,15 +214,13 @@ class _PykdtreeSearch:
         self.build_s = time.perf_counter() - a
 
     def search(self, q: np.ndarray, cap: float) -> None:
-        rel = (q - self.offset).astype(np.float32)
-        cell = np.floor(rel).astype(np.int64)
-        order = np.argsort((cell[:, 0] * 2**21 + cell[:, 1]) * 2**21 + cell[:, 2])
-        self.tree.query(rel[order], k=1, distance_upper_bound=cap)
+        rel = (q[grid_order(q, self.offset)] - self.offset).astype(np.float32)
+        self.tree.query(rel, k=1, distance_upper_bound=cap)
 
 
 def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int) -> dict:
-    """Both distance paths on the same map and the same batches, paired per batch (the two
-    paths answer a batch back to back, alternating which goes first)."""
+    """Both distance paths and the pykdtree peer on the same map and the same batches,
+    paired per batch (they answer a batch back to back, alternating which goes first)."""
     rng = np.random.default_rng(0)
     side = np.sqrt(target_occupied * 1.1) * res  # one occupied voxel per column of a terrain
     g = np.arange(-side / 2, side / 2, res / 2)

@@ -66,13 +66,16 @@ class DistanceIndex:
         n = len(points)
         if self.tree is None or n == 0:
             return np.full(n, max_distance, np.float64), np.zeros((n, 3)), np.full((n, 3), np.nan)
-        order = None
-        if n > _SORT_MIN:
-            # Row-major order of coarse cells, with a fixed stride: a column-wise minimum
-            # over an (n, 3) array would cost more than the whole sort.
-            cell = np.floor((points - self.tree.offset) * (1.0 / _SORT_CELL)).astype(np.int64)
-            order = np.argsort((cell[:, 0] * _SORT_STRIDE + cell[:, 1]) * _SORT_STRIDE + cell[:, 2])
+        order = grid_order(points, self.tree.offset) if n > _SORT_MIN else None
         return self.tree.nearest(points, max_distance, order)
+
+
+def grid_order(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The permutation of (N, 3) points (m) that visits them in row-major order of 1 m
+    cells about ``origin``: the order in which a batch searches a KD-tree fastest. The
+    stride is fixed: a column-wise minimum over the batch would cost more than the sort."""
+    cell = np.floor((points - origin) * (1.0 / _SORT_CELL)).astype(np.int64)
+    return np.argsort((cell[:, 0] * _SORT_STRIDE + cell[:, 1]) * _SORT_STRIDE + cell[:, 2])
 
 
 def raycast(
