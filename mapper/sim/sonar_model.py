@@ -33,6 +33,7 @@ Frames: the sonar frame has x along the boresight, y to port, z up; bearing thet
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +83,11 @@ class ImageModel:
     ghost_sector: tuple[float, float] = (0.15, 0.5)  # fraction of the beams it covers
     db_min: float = -62.0  # dB mapped to 0
     db_max: float = 0.0  # dB mapped to 255
+    # The operator's display settings, recorded in each ping: a gain (dB) added to every
+    # cell before the dB window, and a gamma on the normalised level (1 = linear in dB;
+    # the Oculus "gamma correction" byte 127 is about 0.5). Detection must not depend on them.
+    display_gain_db: float = 0.0
+    display_gamma: float = 1.0
 
     def __post_init__(self) -> None:
         if self.n_elevation_rays < 2:
@@ -90,6 +96,10 @@ class ImageModel:
             raise SimError("db_max: must exceed db_min")
         if int(self.speckle_looks) != self.speckle_looks or self.speckle_looks < 1:
             raise SimError(f"speckle_looks: must be an integer >= 1 (got {self.speckle_looks})")
+        if not (math.isfinite(self.display_gain_db) and -40.0 <= self.display_gain_db <= 40.0):
+            raise SimError(f"display_gain_db: must be in [-40, 40] dB (got {self.display_gain_db})")
+        if not (math.isfinite(self.display_gamma) and 0.1 <= self.display_gamma <= 10.0):
+            raise SimError(f"display_gamma: must be in [0.1, 10] (got {self.display_gamma})")
         if not 0.0 <= self.ghost_probability <= 1.0:
             raise SimError(f"ghost_probability: must be in [0, 1] (got {self.ghost_probability})")
 
@@ -333,10 +343,15 @@ def detected_power(
 
 
 def quantise(power: np.ndarray, model: ImageModel) -> np.ndarray:
-    """Step 6: log-compress power to dB and map ``[db_min, db_max]`` onto uint8."""
+    """Step 6: log-compress power to dB, add the display gain, map ``[db_min, db_max]``
+    onto [0, 1], apply the display gamma and quantise to uint8."""
     db = 10.0 * np.log10(np.maximum(power, np.float32(1e-30)))
-    q = (db - np.float32(model.db_min)) * np.float32(255.0 / (model.db_max - model.db_min))
-    return np.clip(q, 0, 255).astype(np.uint8)
+    db += np.float32(model.display_gain_db)
+    q = (db - np.float32(model.db_min)) * np.float32(1.0 / (model.db_max - model.db_min))
+    np.clip(q, 0, 1, out=q)
+    if model.display_gamma != 1.0:
+        q **= np.float32(model.display_gamma)
+    return (q * np.float32(255.0)).astype(np.uint8)
 
 
 def render(
