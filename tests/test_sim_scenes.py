@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from mapper._open3d import o3d
-from mapper.sim.scenes import Box, Cylinder, HalfSpace, Scene, SceneError, make_scene
+from mapper.sim.scenes import (
+    SCENE_NAMES,
+    Box,
+    Cylinder,
+    HalfSpace,
+    Scene,
+    SceneError,
+    make_scene,
+)
 from mapper.sim.trajectories import TrajectoryError, make_trajectory
 
 
@@ -49,7 +57,20 @@ def test_sdf_analytic_values():
     np.testing.assert_allclose(Scene("f", (floor,)).sdf(np.array([[5.0, 2.0, -1.0]])), [2.0])
 
 
-@pytest.mark.parametrize("name", ["piling", "bop", "pier"])
+def _fine_mesh(scene):
+    """The scene's mesh with curved primitives finely tessellated (spheres 256, capsules
+    128 around), so that it lies within ~0.5 mm of the analytic surfaces."""
+    verts, tris, off = [], [], 0
+    for p in scene.primitives:
+        v, t = p.mesh(resolution=256 if p.kind == "sphere" else 128) if p.kind in (
+            "sphere", "capsule") else p.mesh()  # fmt: skip
+        verts.append(v)
+        tris.append(t + off)
+        off += len(v)
+    return np.vstack(verts), np.vstack(tris).astype(np.int32)
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
 def test_scene_sdf_is_exact_in_water(name):
     scene = make_scene(name, floor=True, walls=True)
     v, t = scene.mesh()
@@ -60,9 +81,11 @@ def test_scene_sdf_is_exact_in_water(name):
     sdf = scene.sdf(pts)
     out = pts[sdf > 0.05]
     assert len(out) > 500
-    ref = _mesh_distance(v, t, out)
-    # Cylinders are meshed with 64 sides: the mesh lies within r (1 - cos(pi/64)) of the truth.
-    np.testing.assert_allclose(scene.sdf(out), ref, atol=0.175 * (1 - np.cos(np.pi / 64)) + 1e-4)
+    ref = _mesh_distance(*_fine_mesh(scene), out)
+    # Cylinders are meshed with 64 sides: the mesh lies within r (1 - cos(pi/64)) of the
+    # truth; the 4 m mound spheres at 256 within R (1 - cos(pi/256)), about twice over.
+    tol = max(0.175 * (1 - np.cos(np.pi / 64)), 2 * 4.0 * (1 - np.cos(np.pi / 256))) + 1e-4
+    np.testing.assert_allclose(scene.sdf(out), ref, atol=tol)
 
 
 def test_intersect_hits_surface_with_outward_normal():
@@ -99,7 +122,7 @@ def test_intersect_miss_and_shapes():
         make_scene("reef")
 
 
-@pytest.mark.parametrize("name", ["piling", "bop", "pier"])
+@pytest.mark.parametrize("name", SCENE_NAMES)
 def test_scene_dict_round_trip_and_structure_mesh(name):
     scene = make_scene(name, floor=True, walls=True)
     assert Scene.from_dict(scene.to_dict()) == scene

@@ -12,7 +12,10 @@ Kinds (after the flights in McConnell, Martin & Englot, IROS 2020):
   structure stays at a similar range and bearing.
 * ``orbit_depths``: the same orbit while the depth moves slowly between levels.
 * ``pier``: loops around the pier field at a stand-off that keeps the pilings at 3-10 m
-  range; each loop revisits the same places, so loop closures exist on multi-minute dives.
+  range, holding altitude above the sloping seabed; each loop revisits the same places, so
+  loop closures exist on multi-minute dives.
+* ``mooring``: the same kind of loop around the mooring field, 3-4 m outside its objects,
+  panning (yaw sweep) across the field.
 
 Speeds are 0.1-0.5 m/s with gentle yaw; small roll/pitch/heave wobbles make it realistic.
 """
@@ -158,7 +161,7 @@ def _orbit(
 def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
     """A built-in trajectory for ``scene`` (a :class:`~mapper.sim.scenes.Scene`).
 
-    ``kind`` is ``"orbit"``, ``"orbit_depths"`` or ``"pier"``. Keywords (all optional):
+    ``kind`` is ``"orbit"``, ``"orbit_depths"``, ``"pier"`` or ``"mooring"``. Keywords (all optional):
 
     * orbit / orbit_depths: ``radius`` (m, default 3.0: the structure at ~3 m in the 5 m
       tank image), ``depth`` (m, positive down; default 1.0), ``arc_deg`` (full arc swept, default 70), ``period_s`` (one swing to port
@@ -166,9 +169,18 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
       structure, default 180 i.e. the vehicle sits at -x looking +x);
       orbit_depths also ``depth_range`` ((shallow, deep) m, default (1.0, 2.4)) and
       ``depth_period_s`` (default 90).
-    * pier: ``standoff`` (m from the field centre, default 8.5), ``depth`` (default 3.7,
-      about 1.2 m above the 5 m seabed, so that level sonars see the seabed and the
-      pilings' shadows beyond ~7 m) and ``speed`` (m/s along the loop, default 0.3).
+    * pier: ``standoff`` (m from the field centre, default 8.5; the loop is an ellipse
+      of semi-axes standoff and 0.8 standoff), ``altitude`` (m above the floor plane,
+      default 1.0: the vehicle holds altitude over the sloping river bed, so the level
+      horizontal sonar, whose lower beams look 10 deg down, has the seabed in view from
+      about 5-8 m out all the way round), or instead ``depth`` (m, a fixed depth; the
+      default without a floor is 3.7), ``speed`` (m/s along the loop, default 0.3) and
+      ``sweep_deg`` / ``sweep_period_s`` (a yaw sweep about the look-at heading, default
+      0 deg / 30 s).
+    * mooring: the same loop around the mooring field (semi-axes standoff, default 7.0,
+      and 6/7 standoff: 3-4 m outside the outermost objects), at ``altitude`` 1.0 m by
+      default, with a +-20 deg yaw sweep so the vertical sonar's 20 deg fan passes over
+      the objects on the floor ahead, which lie below the horizontal sonar's fan.
     * all: ``attitude_wobble`` (default True): small roll/pitch oscillations.
     """
     from mapper.sim.scenes import structure_center
@@ -203,44 +215,90 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
             raise TrajectoryError("radius, period_s: must be positive")
         traj = _orbit(c, radius, depth_fn, arc / 2, period, approach, duration, kind, wobble)
         return Trajectory(traj.kind, traj.duration, traj.position, traj.rpy, scene)
-    if kind == "pier":
-        standoff = float(kw.pop("standoff", 8.5))
-        d0 = float(kw.pop("depth", 3.7))
+    if kind in ("pier", "mooring"):
+        pier = kind == "pier"
+        standoff = float(kw.pop("standoff", 8.5 if pier else 7.0))
+        depth = kw.pop("depth", None)
+        altitude = float(kw.pop("altitude", 1.0))
         speed = float(kw.pop("speed", 0.3))
+        sweep = np.deg2rad(float(kw.pop("sweep_deg", 0.0 if pier else 20.0)))
+        sweep_period = float(kw.pop("sweep_period_s", 30.0))
         if kw:
             raise TrajectoryError(f"{sorted(kw)[0]}: unknown keyword for trajectory {kind!r}")
-        if standoff <= 0 or speed <= 0:
-            raise TrajectoryError("standoff, speed: must be positive")
-        # An ellipse around the field (semi-axes standoff and 0.8 standoff): every loop
-        # passes the same places. Angular rate set so the mean speed is ``speed``.
-        a, b = standoff, 0.8 * standoff
-        perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
-        omega = 2 * np.pi * speed / perimeter
+        if standoff <= 0 or speed <= 0 or altitude <= 0 or sweep_period <= 0:
+            raise TrajectoryError("standoff, speed, altitude, sweep_period_s: must be positive")
+        floor_z = _floor_plane(scene)
+        if depth is not None or floor_z is None:
+            d0 = 3.7 if depth is None else float(depth)
 
-        def position(t: np.ndarray) -> np.ndarray:
-            s = np.pi + omega * t
-            return np.stack(
-                [
-                    c[0] + a * np.cos(s),
-                    c[1] + b * np.sin(s),
-                    -d0 + _wobble(t, 0.05, 19.0, 0.4),
-                ],
-                axis=-1,
-            )
+            def height(xy: np.ndarray) -> np.ndarray:
+                return np.full(len(xy), -d0)
 
-        def rpy(t: np.ndarray) -> np.ndarray:
-            p = position(t)
-            # Look at the field centre; the angle is unwrapped analytically by following s.
-            s = np.pi + omega * t
-            look = np.arctan2(c[1] - p[:, 1], c[0] - p[:, 0])
-            base = s + np.pi
-            yaw = base + np.angle(np.exp(1j * (look - base))) + _wobble(t, np.deg2rad(5), 21, 0)
-            w = 1.0 if wobble else 0.0
-            roll = w * _wobble(t, np.deg2rad(2.0), 6.7, 0.5)
-            pitch = w * _wobble(t, np.deg2rad(1.5), 8.3, 1.7)
-            return np.stack([roll, pitch, yaw], axis=-1)
+        else:
 
-        return Trajectory(kind, float(duration), position, rpy, scene)
+            def height(xy: np.ndarray) -> np.ndarray:
+                return floor_z(xy) + altitude
+
+        traj = _loop(c, standoff, 0.8 * standoff if pier else 6.0 / 7.0 * standoff, speed,
+                     height, sweep, sweep_period, wobble, kind, duration)  # fmt: skip
+        return Trajectory(kind, float(duration), traj.position, traj.rpy, scene)
     raise TrajectoryError(
-        f"trajectory: unknown kind {kind!r}; choose one of ['orbit', 'orbit_depths', 'pier']"
+        f"trajectory: unknown kind {kind!r}; choose one of "
+        "['orbit', 'orbit_depths', 'pier', 'mooring']"
     )
+
+
+def _floor_plane(scene) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Height z(xy) (m) of the scene's floor plane (its ``role == "floor"`` half space,
+    relief ignored), or None without a floor."""
+    for p in getattr(scene, "primitives", ()):
+        if getattr(p, "role", None) == "floor" and getattr(p, "kind", "") == "halfspace":
+            n = np.asarray(p.normal, dtype=float)
+            if n[2] > 0.5:
+
+                def z(xy: np.ndarray, n=n, off=float(p.offset)) -> np.ndarray:
+                    return (off - xy[:, 0] * n[0] - xy[:, 1] * n[1]) / n[2]
+
+                return z
+    return None
+
+
+def _loop(
+    c: np.ndarray,
+    a: float,
+    b: float,
+    speed: float,
+    height: Callable[[np.ndarray], np.ndarray],
+    sweep: float,
+    sweep_period: float,
+    wobble: bool,
+    kind: str,
+    duration: float,
+) -> Trajectory:
+    """An ellipse (semi-axes ``a`` along x, ``b`` along y, m) around ``c`` at mean speed
+    ``speed`` (m/s), heading at ``c`` with a yaw sweep of +-``sweep`` (rad): every loop
+    passes the same places. ``height(xy)`` gives z (m): a fixed depth, or the floor plane
+    plus an altitude (the pilot holds altitude on the DVL; a plane keeps it smooth)."""
+    perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
+    omega = 2 * np.pi * speed / perimeter
+
+    def position(t: np.ndarray) -> np.ndarray:
+        s = np.pi + omega * t
+        xy = np.stack([c[0] + a * np.cos(s), c[1] + b * np.sin(s)], axis=-1)
+        z = height(xy) + _wobble(t, 0.05, 19.0, 0.4)
+        return np.concatenate([xy, z[:, None]], axis=-1)
+
+    def rpy(t: np.ndarray) -> np.ndarray:
+        p = position(t)
+        # Look at the centre; the angle is unwrapped analytically by following s.
+        s = np.pi + omega * t
+        look = np.arctan2(c[1] - p[:, 1], c[0] - p[:, 0])
+        base = s + np.pi
+        yaw = base + np.angle(np.exp(1j * (look - base))) + _wobble(t, np.deg2rad(5), 21, 0)
+        yaw = yaw + sweep * np.sin(2 * np.pi * t / sweep_period)
+        w = 1.0 if wobble else 0.0
+        roll = w * _wobble(t, np.deg2rad(2.0), 6.7, 0.5)
+        pitch = w * _wobble(t, np.deg2rad(1.5), 8.3, 1.7)
+        return np.stack([roll, pitch, yaw], axis=-1)
+
+    return Trajectory(kind, float(duration), position, rpy)
