@@ -8,7 +8,11 @@ accelerometer tilt correction. The position comes
 from an :class:`filterpy.kalman.ExtendedKalmanFilter` on ``x = [p_map (3), v_body (3)]`` that
 runs at DVL/depth rate: between its steps the IMU attitude history is summarised in
 ``M = sum(R_map_body dt)``, so the prediction ``p += M v_body`` is exact for a constant body
-velocity through a turn, and the per-IMU-sample work is a few 3x3 products. DVL readings are
+velocity through a turn, and the per-IMU-sample work is a few 3x3 products. The attitude
+integral telescopes: a DVL/depth sample between two IMU samples splits the IMU interval, the
+part before it goes into that EKF step and only the part after it into the next, so every
+time slice is integrated exactly once whatever the sensors' rates and phases (see
+:meth:`DeadReckoner._predict_to`). DVL readings are
 ``v_dvl = R_body_dvl^T (v_body + w x r_dvl)``; depth readings ``d = -(p + R r_pressure)_z``.
 During DVL dropouts the body velocity is held and its covariance grows.
 """
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections import deque
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -24,6 +29,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry.config import NavConfig, NavError
 from mapper.rig import Rig
+
+#: IMU samples kept to integrate the attitude back from the newest one (0.6 s at 400 Hz).
+_IMU_HISTORY = 256
 
 
 class NavWarning(RuntimeWarning):
@@ -97,7 +105,12 @@ class DeadReckoner:
         ekf.P = np.diag([1e-6, 1e-6, 100.0, 1.0, 1.0, 1.0])
         self.ekf = ekf
         self.t_ekf: float | None = None
-        self._M = np.zeros((3, 3))  # sum R dt from t_ekf to t_imu
+        # integral of R dt from t_ekf to t_imu (s); negative-time when t_ekf > t_imu, i.e. it
+        # then removes the slice after t_imu that the last EKF step already took with R held
+        self._M = np.zeros((3, 3))
+        # (t, R) of the latest IMU samples, to cut the integral at a nav stamp that falls
+        # before the newest IMU sample (samples fed late, or equal stamps)
+        self._imu_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=_IMU_HISTORY)
         self._depth_init = False
         self.last_depth: tuple[float, float] | None = None  # (stamp, body-origin depth)
         self.last_dvl: tuple[float, np.ndarray] | None = None  # (stamp, body velocity)
@@ -169,6 +182,7 @@ class DeadReckoner:
                 self._M = self.R * (t - self.t_ekf)
             self.omega = w_b
             self.latest_imu = (t, w, f)
+            self._imu_hist.append((t, self.R))
             self._record(t)
             return True
         dt = t - self.t_imu
@@ -198,8 +212,9 @@ class DeadReckoner:
                 k = min(1.0, dt / self.config.tilt_correction_tau_s)
                 R = R @ so3_exp(-k * np.cross(u_pred, u_meas))
             self.R = R
-        self._M += 0.5 * (R_prev + self.R) * dt
+        self._M += 0.5 * (R_prev + self.R) * dt  # trapezoid: R linear between samples
         self.t_imu = t
+        self._imu_hist.append((t, self.R))
         self.omega = w_b
         self.latest_imu = (t, w, f)
         if not self._hist_t or t - self._hist_t[-1] >= self.config.dr_history_dt_s:
@@ -221,16 +236,49 @@ class DeadReckoner:
             self.R = Ry @ Rx
 
     # ---------------------------------------------------------------- EKF
+    def _integral_back_to(self, t: float) -> np.ndarray:
+        """Integral of ``R_map_body`` dt (s) from ``t`` to the newest IMU sample ``t_imu``
+        (``t <= t_imu``): the same trapezoids :meth:`add_imu` added to ``M`` (R linear between
+        samples), cut at ``t``; the oldest kept attitude is held before the kept samples."""
+        hist = self._imu_hist
+        acc = np.zeros((3, 3))
+        t_hi, R_hi = hist[-1]
+        for k in range(len(hist) - 2, -1, -1):
+            t_lo, R_lo = hist[k]
+            if t_lo <= t:
+                a = (t - t_lo) / (t_hi - t_lo)
+                R_t = R_lo + a * (R_hi - R_lo)
+                return acc + 0.5 * (R_t + R_hi) * (t_hi - t)
+            acc += 0.5 * (R_lo + R_hi) * (t_hi - t_lo)
+            t_hi, R_hi = t_lo, R_lo
+        return acc + R_hi * (t_hi - t)
+
+    def _split_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(M, rest)``: the attitude integral from ``t_ekf`` to ``t`` and the one from ``t``
+        to ``t_imu`` (negative beyond ``t_imu``), with ``M + rest == self._M``.
+
+        Beyond the newest IMU sample the attitude is held; the next IMU step adds its whole
+        trapezoid to ``rest``, so the held slice is taken back there and each slice of time
+        counts exactly once (the held-vs-trapezoid difference moves to the next step)."""
+        if self.t_imu is None:  # no attitude yet: nothing integrated, identity attitude
+            ref = self.t_ekf if self.t_ekf is not None else t
+            return self.R * (t - ref), np.zeros((3, 3))
+        if t >= self.t_imu:
+            rest = self.R * (self.t_imu - t)
+        else:
+            rest = self._integral_back_to(t)
+        return self._M - rest, rest
+
     def _predict_to(self, t: float) -> None:
         ekf = self.ekf
         if self.t_ekf is None:
             self.t_ekf = t
             return
-        ref = self.t_imu if self.t_imu is not None else self.t_ekf
-        M = self._M + self.R * (t - ref)
         dt = t - self.t_ekf
-        if dt <= 0:  # sample between the last EKF step and the last IMU sample: no motion
+        if dt <= 0:  # sample before the last EKF step (another sensor's later stamp): the
+            # update applies at the current state; no motion to predict
             return
+        M, rest = self._split_at(t)
         F = np.eye(6)
         F[:3, 3:] = M
         q2 = self.config.ekf_velocity_random_walk**2
@@ -244,7 +292,9 @@ class DeadReckoner:
         ekf.Q = Q
         ekf.predict()
         self.t_ekf = t
-        self._M = self.R * (ref - t) if ref > t else np.zeros((3, 3))
+        # The remainder [t, t_imu] is the next step's; before this fix it was dropped when
+        # t > t_imu, and the next IMU trapezoid then integrated [t_imu, t] a second time.
+        self._M = rest
 
     def add_dvl(self, s: DvlSample) -> bool:
         topic = self.rig.dvl.topic
@@ -327,8 +377,7 @@ class DeadReckoner:
     def pose_at(self, t: float) -> np.ndarray:
         """Current dead-reckoning ``T_map_body`` extrapolated to ``t`` (s, sonar time)."""
         x = self.ekf.x[:, 0]
-        ref = self.t_imu if self.t_imu is not None else (self.t_ekf or t)
-        M = self._M + self.R * (t - ref)
+        M, _ = self._split_at(t)
         T = np.eye(4)
         T[:3, :3] = self.R
         T[:3, 3] = x[:3] + M @ x[3:]
