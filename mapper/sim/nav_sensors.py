@@ -1,9 +1,13 @@
 """Navigation sensors along a trajectory: IMU, DVL, pressure depth and ground truth.
 
-Each sensor is sampled at its rig rate from t = 0 to the trajectory's duration, at its
-mount (lever arms included), with the rig's noise model. Results are deterministic given
-the numpy ``Generator``. Stamps are sensor time: true time minus ``rig.nav_time_offset_s``,
-so that a reader that adds the offset recovers the true time.
+Each sensor is sampled on its :class:`~mapper.sim.clocks.SensorClock` (by default the rig
+rate from t = 0, every sample delivered, stamps = true times), at its mount (lever arms
+included), with the rig's noise model. Measurements are taken at the true sample times; the
+stamp is the clock's host stamp (true time + latency + jitter) minus
+``rig.nav_time_offset_s``, so that a reader that adds the offset recovers the host time.
+Messages the clock loses are left out after the device has sampled them, so its noise
+processes (bias walks, dropouts) do not depend on transport losses. Results are
+deterministic given the numpy ``Generator`` (and ``clock_rng``, when the clock draws).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from mapper.measurements import DepthSample, DvlSample, ImuSample, PoseSample
 from mapper.rig import GRAVITY_M_S2, Rig
+from mapper.sim.clocks import ClockSamples, SensorClock
 from mapper.sim.trajectories import Trajectory
 from mapper.transforms import matrix_to_quat
 
@@ -29,8 +34,31 @@ def _check_rng(rng: np.random.Generator) -> np.random.Generator:
     return rng
 
 
-def simulate_imu(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[ImuSample]:
-    """IMU samples at ``rig.imu.rate_hz``, in the IMU frame as mounted.
+def _clock_samples(
+    clock: SensorClock | None,
+    rate_hz: float,
+    duration: float,
+    rng: np.random.Generator,
+    clock_rng: np.random.Generator | None,
+) -> tuple[SensorClock, ClockSamples]:
+    """The sensor's clock (the rig rate from t = 0 when None) and its samples; its draws
+    come from ``clock_rng``, or from ``rng`` before any measurement noise when None."""
+    if clock is None:
+        clock = SensorClock(rate_hz)
+    if not isinstance(clock, SensorClock):
+        raise TypeError(f"clock: expected a SensorClock or None, got {type(clock).__name__}")
+    return clock, clock.sample(duration, clock_rng if clock_rng is not None else rng)
+
+
+def simulate_imu(
+    traj: Trajectory,
+    rig: Rig,
+    rng: np.random.Generator,
+    clock: SensorClock | None = None,
+    clock_rng: np.random.Generator | None = None,
+) -> list[ImuSample]:
+    """IMU samples on ``clock`` (default ``rig.imu.rate_hz`` from t = 0), in the IMU frame
+    as mounted. Noise densities are scaled by the clock's rate.
 
     Gyro: true rate + bias + white noise; the bias starts at a turn-on value
     (``gyro_bias_initial_sigma``) and random-walks. Accelerometer: specific force
@@ -40,8 +68,10 @@ def simulate_imu(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[I
     """
     cfg = rig.imu
     rng = _check_rng(rng)
-    t = _sample_times(traj.duration, cfg.rate_hz)
-    n, dt = len(t), 1.0 / cfg.rate_hz
+    clock, cs = _clock_samples(clock, cfg.rate_hz, traj.duration, rng, clock_rng)
+    t = cs.true_s
+    rate = clock.rate_hz
+    n, dt = len(t), 1.0 / rate
     R_mount = cfg.mount.T_body_sensor[:3, :3]
     R_mb = traj.rotation(t)
     _, _, a_map = traj.point_kinematics(t, np.asarray(cfg.mount.xyz_m))
@@ -58,21 +88,22 @@ def simulate_imu(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[I
 
     bg = bias(cfg.gyro_bias_initial_sigma, cfg.gyro_bias_random_walk)
     ba = bias(cfg.accel_bias_initial_sigma, cfg.accel_bias_random_walk)
-    gyro = w_imu + bg + rng.normal(0.0, cfg.gyro_noise_density * np.sqrt(cfg.rate_hz), (n, 3))
-    acc = f_imu + ba + rng.normal(0.0, cfg.accel_noise_density * np.sqrt(cfg.rate_hz), (n, 3))
+    gyro = w_imu + bg + rng.normal(0.0, cfg.gyro_noise_density * np.sqrt(rate), (n, 3))
+    acc = f_imu + ba + rng.normal(0.0, cfg.accel_noise_density * np.sqrt(rate), (n, 3))
     quats: np.ndarray | None = None
     if cfg.publishes_orientation:
         R_mi = R_mb @ R_mount
         ypr = Rotation.from_matrix(R_mi).as_euler("ZYX")
         # Yaw error: the integral of the gyro's vertical bias (in the map frame).
         bz = np.einsum("nij,nj->ni", R_mi, bg)[:, 2]
-        yaw_drift = np.concatenate([[0.0], np.cumsum(0.5 * (bz[1:] + bz[:-1]) * dt)])
+        steps_s = dt if clock.period_jitter_s == 0 else np.diff(t)
+        yaw_drift = np.concatenate([[0.0], np.cumsum(0.5 * (bz[1:] + bz[:-1]) * steps_s)])
         noise = rng.normal(0.0, cfg.orientation_sigma_rad, (n, 3))
         ypr_meas = ypr + noise
         ypr_meas[:, 0] += yaw_drift
         quats = Rotation.from_euler("ZYX", ypr_meas).as_quat()
         quats *= np.where(quats[:, 3:4] < 0, -1.0, 1.0)
-    stamps = t - rig.nav_time_offset_s
+    stamps = cs.stamp_s - rig.nav_time_offset_s
     return [
         ImuSample(
             stamp=float(stamps[i]),
@@ -80,7 +111,7 @@ def simulate_imu(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[I
             linear_acceleration=acc[i].copy(),
             orientation=None if quats is None else quats[i].copy(),
         )
-        for i in range(n)
+        for i in np.flatnonzero(cs.delivered)
     ]
 
 
@@ -102,9 +133,16 @@ def dropout_mask(
     return lost
 
 
-def simulate_dvl(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[DvlSample]:
-    """DVL samples at ``rig.dvl.rate_hz``: the velocity of the DVL's mount point in the DVL
-    frame + white noise, and the altitude above the bottom along the body -z axis.
+def simulate_dvl(
+    traj: Trajectory,
+    rig: Rig,
+    rng: np.random.Generator,
+    clock: SensorClock | None = None,
+    clock_rng: np.random.Generator | None = None,
+) -> list[DvlSample]:
+    """DVL samples on ``clock`` (default ``rig.dvl.rate_hz`` from t = 0): the velocity of the
+    DVL's mount point in the DVL frame at the true ping time + white noise, and the altitude
+    above the bottom along the body -z axis.
 
     During a dropout (bottom lock lost) ``valid`` is False and ``velocity`` and ``altitude``
     are NaN. Without a bottom below (no floor in the scene) the altitude is NaN but the
@@ -112,7 +150,8 @@ def simulate_dvl(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[D
     """
     cfg = rig.dvl
     rng = _check_rng(rng)
-    t = _sample_times(traj.duration, cfg.rate_hz)
+    _, cs = _clock_samples(clock, cfg.rate_hz, traj.duration, rng, clock_rng)
+    t = cs.true_s
     n = len(t)
     R_mount = cfg.mount.T_body_sensor[:3, :3]
     R_mb = traj.rotation(t)
@@ -129,7 +168,7 @@ def simulate_dvl(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[D
         altitude = altitude + rng.normal(0.0, 0.01, n) * np.isfinite(altitude)
     v_meas[lost] = np.nan
     altitude[lost] = np.nan
-    stamps = t - rig.nav_time_offset_s
+    stamps = cs.stamp_s - rig.nav_time_offset_s
     return [
         DvlSample(
             stamp=float(stamps[i]),
@@ -137,25 +176,33 @@ def simulate_dvl(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[D
             valid=not bool(lost[i]),
             altitude=float(altitude[i]),
         )
-        for i in range(n)
+        for i in np.flatnonzero(cs.delivered)
     ]
 
 
-def simulate_depth(traj: Trajectory, rig: Rig, rng: np.random.Generator) -> list[DepthSample]:
-    """Pressure-sensor samples at ``rig.pressure.rate_hz``: absolute pressure from the true
-    depth of the sensor mount, with Gaussian noise of ``depth_sigma_m`` (in depth units);
-    ``depth`` is computed back from the noisy pressure as the vehicle's driver does."""
+def simulate_depth(
+    traj: Trajectory,
+    rig: Rig,
+    rng: np.random.Generator,
+    clock: SensorClock | None = None,
+    clock_rng: np.random.Generator | None = None,
+) -> list[DepthSample]:
+    """Pressure-sensor samples on ``clock`` (default ``rig.pressure.rate_hz`` from t = 0):
+    absolute pressure from the true depth of the sensor mount, with Gaussian noise of
+    ``depth_sigma_m`` (in depth units); ``depth`` is computed back from the noisy pressure as
+    the vehicle's driver does."""
     cfg = rig.pressure
     rng = _check_rng(rng)
-    t = _sample_times(traj.duration, cfg.rate_hz)
+    _, cs = _clock_samples(clock, cfg.rate_hz, traj.duration, rng, clock_rng)
+    t = cs.true_s
     p, _, _ = traj.point_kinematics(t, np.asarray(cfg.mount.xyz_m))
     true_depth = -p[:, 2]
     pressure = cfg.pressure_from_depth(true_depth + rng.normal(0.0, cfg.depth_sigma_m, len(t)))
     depth = cfg.depth_from_pressure(pressure)
-    stamps = t - rig.nav_time_offset_s
+    stamps = cs.stamp_s - rig.nav_time_offset_s
     return [
         DepthSample(stamp=float(stamps[i]), depth=float(depth[i]), pressure=float(pressure[i]))
-        for i in range(len(t))
+        for i in np.flatnonzero(cs.delivered)
     ]
 
 
@@ -175,3 +222,25 @@ def ground_truth(traj: Trajectory, rate_hz: float = 50.0) -> list[PoseSample]:
         )
         for i in range(len(t))
     ]
+
+
+def noise_free_rig(rig: Rig) -> Rig:
+    """``rig`` with every navigation noise, bias and DVL dropout set to zero (a test rig:
+    only the sampling and the algorithms remain)."""
+    import dataclasses
+
+    imu = dataclasses.replace(
+        rig.imu,
+        gyro_noise_density=0.0,
+        accel_noise_density=0.0,
+        gyro_bias_random_walk=0.0,
+        accel_bias_random_walk=0.0,
+        gyro_bias_initial_sigma=0.0,
+        accel_bias_initial_sigma=0.0,
+        orientation_sigma_rad=0.0,
+    )
+    dvl = dataclasses.replace(
+        rig.dvl, velocity_sigma_mps=0.0, dropout_rate_per_s=0.0, dropout_mean_s=0.0
+    )
+    pressure = dataclasses.replace(rig.pressure, depth_sigma_m=0.0)
+    return dataclasses.replace(rig, imu=imu, dvl=dvl, pressure=pressure)
