@@ -57,13 +57,20 @@ def test_sdf_analytic_values():
     np.testing.assert_allclose(Scene("f", (floor,)).sdf(np.array([[5.0, 2.0, -1.0]])), [2.0])
 
 
+SAG_M = 1e-3  # curved primitives are meshed finely enough to lie this close to the truth
+
+
 def _fine_mesh(scene):
-    """The scene's mesh with curved primitives finely tessellated (spheres 256, capsules
-    128 around), so that it lies within ~0.5 mm of the analytic surfaces."""
+    """The scene's mesh with spheres and capsules tessellated so finely that the mesh lies
+    within about ``SAG_M`` of the analytic surfaces (a chord of angle a on radius R sags
+    R (1 - cos(a / 2)); a UV sphere's quads sag up to about twice that)."""
     verts, tris, off = [], [], 0
     for p in scene.primitives:
-        v, t = p.mesh(resolution=256 if p.kind == "sphere" else 128) if p.kind in (
-            "sphere", "capsule") else p.mesh()  # fmt: skip
+        if p.kind in ("sphere", "capsule"):
+            n = int(np.ceil(np.pi / np.arccos(1 - SAG_M / (2 * p.radius))))
+            v, t = p.mesh(resolution=max(16, n + n % 4))
+        else:
+            v, t = p.mesh()
         verts.append(v)
         tris.append(t + off)
         off += len(v)
@@ -82,9 +89,8 @@ def test_scene_sdf_is_exact_in_water(name):
     out = pts[sdf > 0.05]
     assert len(out) > 500
     ref = _mesh_distance(*_fine_mesh(scene), out)
-    # Cylinders are meshed with 64 sides: the mesh lies within r (1 - cos(pi/64)) of the
-    # truth; the 4 m mound spheres at 256 within R (1 - cos(pi/256)), about twice over.
-    tol = max(0.175 * (1 - np.cos(np.pi / 64)), 2 * 4.0 * (1 - np.cos(np.pi / 256))) + 1e-4
+    # Cylinders are meshed with 64 sides: the mesh lies within r (1 - cos(pi/64)) of the truth.
+    tol = max(0.175 * (1 - np.cos(np.pi / 64)), SAG_M) + 1e-4
     np.testing.assert_allclose(scene.sdf(out), ref, atol=tol)
 
 
