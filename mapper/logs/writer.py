@@ -39,6 +39,66 @@ _SALINITY_PPT = {"fresh": 0.0, "salt": 35.0}
 _SPEED_OF_SOUND = {"fresh": 1481.0, "salt": 1500.0}
 
 
+# -- display settings in the Oculus fire message ----------------------------------------
+# The Oculus fire message holds a receiver gain (``gain``, float64 percent) and a gamma
+# correction byte (``gamma``, uint8; the device default is 127). The image a ping carries
+# was made with a display gain (dB added before the log window) and a display gamma
+# (exponent on the normalised level; 1 = linear in dB), and a log must say which, since
+# detection thresholds read the 8-bit values. Our mapping (the Oculus documentation gives
+# no dB or exponent scale for either field, so this is a convention, not the device's):
+#
+# * ``gamma`` byte = round(254 * gamma): 127 is gamma 0.5 (the device default) and 254 is
+#   gamma 1 (the simulator's default, linear in dB); bytes 1-255 hold gammas 1/254-1.004 in
+#   steps of 1/254. A larger gamma cannot be logged.
+# * ``gain`` = the rig's ``gain_percent`` + 1 % per dB of display gain: a ping without a
+#   display gain logs the rig's gain, as before; the result must lie in [0, 100] %.
+GAMMA_BYTE_PER_UNIT = 254.0
+GAIN_PERCENT_PER_DB = 1.0
+DEFAULT_GAMMA_BYTE = 127  # written when the caller does not know the display gamma
+
+
+def encode_display(
+    gain_db: float, gamma: float | None, base_gain_percent: float
+) -> tuple[float, int]:
+    """Display gain (dB) and gamma -> the Oculus fire message's ``gain`` (percent) and
+    ``gamma`` (byte), by the mapping above; ``gamma=None`` gives the device default byte.
+    Raises :class:`LogArgumentError` naming the value that does not fit."""
+    g = float(gain_db)
+    if not math.isfinite(g):
+        raise LogArgumentError(f"gain_db: must be a finite number of dB (got {gain_db})")
+    percent = float(base_gain_percent) + GAIN_PERCENT_PER_DB * g
+    if not 0.0 <= percent <= 100.0:
+        raise LogArgumentError(
+            f"gain_db: {g} dB on the rig's {base_gain_percent} % gives {percent} %, outside the "
+            "Oculus gain field's 0-100 %; use a display gain within "
+            f"[{-base_gain_percent / GAIN_PERCENT_PER_DB}, "
+            f"{(100.0 - base_gain_percent) / GAIN_PERCENT_PER_DB}] dB"
+        )
+    if gamma is None:
+        return percent, DEFAULT_GAMMA_BYTE
+    gm = float(gamma)
+    byte = round(GAMMA_BYTE_PER_UNIT * gm) if math.isfinite(gm) else -1
+    if not 1 <= byte <= 255:
+        raise LogArgumentError(
+            f"gamma: the Oculus gamma byte holds display gammas {1 / GAMMA_BYTE_PER_UNIT:.4f}-"
+            f"{255 / GAMMA_BYTE_PER_UNIT:.4f} as round({GAMMA_BYTE_PER_UNIT:g} gamma); got "
+            f"{gamma}. Use a display gamma in that range"
+        )
+    return percent, int(byte)
+
+
+def decode_display(
+    gain_percent: float, gamma_byte: int, base_gain_percent: float
+) -> tuple[float, float]:
+    """Inverse of :func:`encode_display`: the fire message's ``gain`` (percent) and
+    ``gamma`` (byte) -> display gain (dB) and gamma, for a rig whose base gain is
+    ``base_gain_percent``. The gamma comes back to within 1/508."""
+    return (
+        (float(gain_percent) - float(base_gain_percent)) / GAIN_PERCENT_PER_DB,
+        int(gamma_byte) / GAMMA_BYTE_PER_UNIT,
+    )
+
+
 def _vec3(v, name: str, finite: bool = True) -> np.ndarray:
     a = np.asarray(v, dtype=np.float64)
     if a.shape != (3,):
@@ -260,16 +320,37 @@ class DiveLogWriter:
             self._counts[topic] = self._counts.get(topic, 0) + 1
 
     # -- sonar -----------------------------------------------------------------------------
-    def write_pair(self, pair: SonarPair, ping_id: int | None = None) -> None:
-        """Write both pings of a pair, each at its own stamp, with the same ``ping_id``."""
+    def write_pair(
+        self,
+        pair: SonarPair,
+        ping_id: int | None = None,
+        *,
+        gain_db: float = 0.0,
+        gamma: float | None = None,
+    ) -> None:
+        """Write both pings of a pair, each at its own stamp, with the same ``ping_id`` and
+        display settings (see :meth:`write_ping`)."""
         if not isinstance(pair, SonarPair):
             raise LogArgumentError(f"pair: expected a SonarPair, got {type(pair).__name__}")
-        self.write_ping(pair.horizontal, "horizontal", ping_id=ping_id)
-        self.write_ping(pair.vertical, "vertical", ping_id=ping_id)
+        self.write_ping(
+            pair.horizontal, "horizontal", ping_id=ping_id, gain_db=gain_db, gamma=gamma
+        )
+        self.write_ping(pair.vertical, "vertical", ping_id=ping_id, gain_db=gain_db, gamma=gamma)
 
-    def write_ping(self, image: PolarImage, which: Which, ping_id: int | None = None) -> None:
+    def write_ping(
+        self,
+        image: PolarImage,
+        which: Which,
+        ping_id: int | None = None,
+        *,
+        gain_db: float = 0.0,
+        gamma: float | None = None,
+    ) -> None:
         """Write one ping of the ``which`` sonar. Intensities must be uint8 and ranges the
-        Oculus grid ``range_resolution * (1 + i)``."""
+        Oculus grid ``range_resolution * (1 + i)``. ``gain_db`` and ``gamma`` are the
+        display gain (dB) and gamma the image was made with; they are recorded in the fire
+        message's ``gain`` and ``gamma`` fields by :func:`encode_display` (``gamma=None``,
+        unknown, records the device default byte 127)."""
         if which not in ("horizontal", "vertical"):
             raise LogArgumentError(f"which: must be 'horizontal' or 'vertical' (got {which!r})")
         if not isinstance(image, PolarImage):
@@ -289,6 +370,7 @@ class DiveLogWriter:
                 f"these ranges are not on that grid (first {image.ranges[0]}, last {image.ranges[-1]})"
             )
         sonar: SonarConfig = getattr(self.rig, which)
+        gain_percent, gamma_byte = encode_display(gain_db, gamma, sonar.gain_percent)
         logged = bearings_to_centideg(image.bearings, sonar.bearing_sign)
         img = image.intensities
         if logged[-1] < logged[0]:  # the device orders columns by increasing logged bearing
@@ -311,10 +393,10 @@ class DiveLogWriter:
         fire = Fire(
             header=header,
             mode=int(sonar.mode),
-            gamma=127,
+            gamma=gamma_byte,
             flags=0,
             range=float(res * n_r),
-            gain=float(sonar.gain_percent),
+            gain=gain_percent,
             speed_of_sound=_SPEED_OF_SOUND.get(water, 1500.0),
             salinity=_SALINITY_PPT.get(water, 0.0),
         )

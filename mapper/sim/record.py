@@ -49,8 +49,9 @@ def dive_events(
 
 
 def scene_record(dive: SimulatedDive) -> dict:
-    """The scene description recorded in the log, with the dive settings and the sonar
-    mounts (the pitch is not otherwise in the log)."""
+    """The scene description recorded in the log, with the dive settings, the sonar
+    mounts (the pitch is not otherwise in the log) and the display gain (dB) and gamma of
+    the simulated images."""
     d = dive.scene.to_dict()
     d["dive"] = dataclasses.asdict(dive.spec)
     d["rig"] = {
@@ -59,6 +60,11 @@ def scene_record(dive: SimulatedDive) -> dict:
         "pitch_deg": math.degrees(dive.rig.pitch_rad),
         "T_body_horizontal": dive.rig.T_body_horizontal.tolist(),
         "T_body_vertical": dive.rig.T_body_vertical.tolist(),
+    }
+    # Exact values; each ping's fire message holds them rounded (mapper.logs.writer).
+    d["display"] = {
+        "gain_db": float(dive.image_model.display_gain_db),
+        "gamma": float(dive.image_model.display_gamma),
     }
     return d
 
@@ -82,13 +88,16 @@ def write_dive(
     # rendering processes while this process has no writer thread or open bag yet.
     first = next(events, None)
     stream = itertools.chain([] if first is None else [first], events)
+    # Every ping records the display gain and gamma its image was made with.
+    model = dive.image_model
+    display = {"gain_db": model.display_gain_db, "gamma": model.display_gamma}
     with DiveLogWriter(path, dive.rig, overwrite=overwrite) as w:
         w.write_scene(scene_record(dive))
         for _, kind, item in stream:
             if kind == _H:
-                w.write_ping(item[1], "horizontal", ping_id=item[0])
+                w.write_ping(item[1], "horizontal", ping_id=item[0], **display)
             elif kind == _V:
-                w.write_ping(item[1], "vertical", ping_id=item[0])
+                w.write_ping(item[1], "vertical", ping_id=item[0], **display)
             elif kind == _IMU:
                 w.write_imu(item)
             elif kind == _DVL:
