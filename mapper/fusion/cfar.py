@@ -20,6 +20,7 @@ On 8-bit log-compressed images P_fa is only nominal.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -321,12 +322,16 @@ def cfar_test_pixels(
     guard: int = 10,
     pfa: float = 0.2,
     exact: bool = False,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
     """1-D CFAR decision (bool, one per pixel) at the pixels ``(rows, cols)`` of ``x`` only.
 
     The training sums are gathered directly (``train`` cells per pixel), so testing a few
     thousand candidate pixels costs far less than a pass over the whole image. Same
-    decision as :func:`cfar_detect` with ``window="1d"`` at those pixels.
+    decision as :func:`cfar_detect` with ``window="1d"`` at those pixels. ``transform``
+    (elementwise, e.g. :meth:`mapper.fusion.gates.NoiseFloor.to_snr`) is applied to the
+    gathered cells only: the decision is that of the dense detector on ``transform(x)``
+    without transforming the whole image.
     """
     _check_params(detector, "1d", train, guard, pfa)
     if detector == "os":
@@ -343,8 +348,9 @@ def cfar_test_pixels(
     lead_r = np.clip(rows[:, None] - g - off[None, :], 0, n_r - 1)
     lag_r = np.clip(rows[:, None] + g + off[None, :], 0, n_r - 1)
     c2 = cols[:, None]
-    lead = x[lead_r, c2].sum(axis=1, dtype=np.float32)
-    lag = x[lag_r, c2].sum(axis=1, dtype=np.float32)
+    f = (lambda v: v) if transform is None else transform
+    lead = f(x[lead_r, c2]).sum(axis=1, dtype=np.float32)
+    lag = f(x[lag_r, c2]).sum(axis=1, dtype=np.float32)
     a1 = _group_alpha(detector, 1, t, pfa, exact) / t
     a2 = _group_alpha(detector, 2, t, pfa, exact) / (t if detector != "ca" else 2 * t)
     if detector == "ca":
@@ -355,7 +361,7 @@ def cfar_test_pixels(
         mu2 = np.maximum(lead, lag)
     beta = np.where(has_lead & has_lag, a2 * mu2, a1 * np.where(has_lead, lead, lag))
     beta = np.where(has_lead | has_lag, beta, np.inf)
-    return x[rows, cols] > beta
+    return f(x[rows, cols]) > beta
 
 
 def first_detections(
@@ -366,12 +372,15 @@ def first_detections(
     guard: int = 10,
     pfa: float = 0.2,
     exact: bool = False,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
     """(n_beams,) row of each beam's first gated 1-D CFAR detection; -1 where none.
 
-    Tests each beam's candidates (pixels above ``gate``) nearest first, all beams at once,
-    moving a beam to its next candidate only when the current one fails: the same answer
-    as the first True of :func:`cfar_detect` per column, without testing every pixel.
+    Tests each beam's candidates (pixels above ``gate``, in the units of ``x``) nearest
+    first, all beams at once, moving a beam to its next candidate only when the current one
+    fails: the same answer as the first True of :func:`cfar_detect` per column, without
+    testing every pixel. With ``transform`` (monotone, elementwise) the CFAR runs on
+    ``transform(x)`` while ``gate`` stays in the units of ``x``.
     """
     n_r, n_b = x.shape
     out = np.full(n_b, -1, np.intp)
@@ -383,13 +392,13 @@ def first_detections(
         if not cols.size:
             return out
         rows = cand[:, cols].argmax(axis=0)  # each remaining beam's nearest untested one
-        ok = cfar_test_pixels(x, rows, cols, detector, train, guard, pfa, exact)
+        ok = cfar_test_pixels(x, rows, cols, detector, train, guard, pfa, exact, transform)
         out[cols[ok]] = rows[ok]
         cols, rows = cols[~ok], rows[~ok]
         cand[rows, cols] = False
         cols = cols[cand[:, cols].any(axis=0)]
     if cols.size:  # the stubborn rest: the dense detector on those beams only
-        sub = x[:, cols]
+        sub = x[:, cols] if transform is None else transform(x[:, cols])
         det = (sub > cfar_threshold(sub, detector, train, guard, pfa, "1d", exact)) & cand[:, cols]
         hit = det.any(axis=0)
         out[cols[hit]] = det.argmax(axis=0)[hit]

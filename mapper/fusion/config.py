@@ -28,6 +28,7 @@ MODES = ("fast", "brute")
 CLUSTER_ASSIGNMENTS = ("greedy", "hungarian")
 RANGE_NORMS = ("shared", "per_image")
 FAST_SAMPLINGS = ("window", "group")
+GATES = ("noise", "absolute")
 
 #: The four configurations of the paper's Tables I and II.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -50,16 +51,26 @@ class FusionConfig:
       false-alarm probability; ``exact=False`` uses the paper's Eq. 5 factor
       alpha = N (P_fa^(-1/N) - 1) with N the cells of one group; ``exact=True`` solves the
       exact exponential-noise false-alarm equation of the detector. ``os_rank`` is OS-CFAR's
-      order statistic as a fraction of the training cells. ``min_intensity`` is the second
-      gate on features (raw grey levels, ``None`` disables it);
-      ``first_return_min_intensity`` the (lower) gate of the per-beam first return used for
-      free-space carving, kept low so that weak real surfaces still end the free space.
+      order statistic as a fraction of the training cells.
       The paper gives no numbers. train 40 / guard 10 / P_fa 0.1 are the authors' public
       sonar-SLAM values (their stereo code used 20 / 10 / 0.2, which on the simulated
-      replica lets speckle and sidelobes through: 50-75 cm MAE). The gates are in grey
-      levels of the display, so they depend on the sonar's gain and dB range: 120 (about
-      -33 dB on a 62 dB display) and 50 were measured on the simulated tank replicas (see
-      ``benchmarks/fusion.py``); the authors' real-image gates were 50-65.
+      replica lets speckle and sidelobes through: 50-75 cm MAE).
+    Gates (a second test after CFAR; :mod:`mapper.fusion.gates`): ``gate="noise"`` (the
+      default) references everything to each image's own noise floor, estimated from the
+      image (the ``noise_quantile`` quantile of per-tile estimates on ``noise_tile`` pixel
+      tiles): features need an SNR above ``min_snr_db`` (dB over the noise mean power),
+      the per-beam first return used for free-space carving ``first_return_min_snr_db``
+      (kept low so that weak real surfaces still end the free space), and CFAR runs on the
+      SNR scale, whose zero lies ``snr_floor_db`` below the noise mean, so its
+      ``alpha * mu`` no longer moves with the display gain. ``db_per_count`` is the
+      display's log compression (dB per grey level; 62 dB over 255 levels on the simulated
+      Oculus display), a device setting, not the gain. ``gate="absolute"`` is the old
+      behaviour, for reproducing old results: CFAR on raw grey levels, features above
+      ``min_intensity`` and first returns above ``first_return_min_intensity`` (grey
+      levels; ``None`` disables a gate), which hold only at the display they were tuned on.
+      The SNR defaults reproduce the absolute 120 / 50 on the simulated 0 dB display
+      (whose noise mean the estimator puts at grey level ~15, 3.6 dB above the floor); the
+      authors' real-image absolute gates were 50-65.
     Features (paper IV-C): ``kernel`` is the i of mu_x / mu_y (pixels each side; the
       paper gives no value).
     Clustering (IV-B): DBSCAN ``eps`` (m, in each image's own metric plane) and
@@ -86,6 +97,13 @@ class FusionConfig:
     train: int = 40
     guard: int = 10
     pfa: float = 0.1
+    gate: str = "noise"
+    min_snr_db: float | None = 25.5
+    first_return_min_snr_db: float | None = 8.5
+    snr_floor_db: float = 3.6
+    db_per_count: float = 62.0 / 255.0
+    noise_tile: int = 64
+    noise_quantile: float = 0.1
     min_intensity: float | None = 120.0
     first_return_min_intensity: float | None = 50.0
     window: str = "1d"
@@ -116,10 +134,18 @@ class FusionConfig:
             ("cluster_assignment", CLUSTER_ASSIGNMENTS),
             ("range_norm", RANGE_NORMS),
             ("fast_sampling", FAST_SAMPLINGS),
+            ("gate", GATES),
         ):
             if getattr(self, name) not in allowed:
                 raise bad(name, f"must be one of {list(allowed)}")
-        for name, lo in (("train", 2), ("guard", 0), ("kernel", 1), ("min_samples", 1), ("k", 1)):
+        for name, lo in (
+            ("train", 2),
+            ("guard", 0),
+            ("kernel", 1),
+            ("min_samples", 1),
+            ("k", 1),
+            ("noise_tile", 4),
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise bad(name, f"must be an integer >= {lo}")
@@ -131,10 +157,23 @@ class FusionConfig:
             raise bad("pfa", "must lie in (0, 1)")
         if not (0.0 < self.os_rank <= 1.0):
             raise bad("os_rank", "must lie in (0, 1]")
-        for name in ("min_intensity", "first_return_min_intensity"):
+        for name in (
+            "min_intensity",
+            "first_return_min_intensity",
+            "min_snr_db",
+            "first_return_min_snr_db",
+        ):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int | float) and math.isfinite(v)):
+            if v is not None and not (
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            ):
                 raise bad(name, "must be a finite number or None")
+        if not (isinstance(self.snr_floor_db, int | float) and 0 <= self.snr_floor_db < 60):
+            raise bad("snr_floor_db", "must be a number of dB in [0, 60)")
+        if not (isinstance(self.db_per_count, int | float) and 0 < self.db_per_count <= 10):
+            raise bad("db_per_count", "must be the display's dB per grey level, in (0, 10]")
+        if not (isinstance(self.noise_quantile, int | float) and 0 <= self.noise_quantile <= 1):
+            raise bad("noise_quantile", "must lie in [0, 1]")
         if not (self.eps > 0 and math.isfinite(self.eps)):
             raise bad("eps", "must be a positive distance in metres")
         if not (self.threshold > 0):
@@ -168,7 +207,14 @@ class FusionConfig:
             ):
                 value = float(value)
             if (
-                key in ("min_intensity", "range_scale")
+                key
+                in (
+                    "min_intensity",
+                    "first_return_min_intensity",
+                    "min_snr_db",
+                    "first_return_min_snr_db",
+                    "range_scale",
+                )
                 and isinstance(value, int)
                 and not isinstance(value, bool)
             ):

@@ -25,6 +25,7 @@ from mapper.fusion.feature_association import (
 )
 from mapper.fusion.features import extract_features
 from mapper.fusion.free_space import first_returns
+from mapper.fusion.gates import estimate_noise_floor
 from mapper.fusion.overlap import (
     ImageOverlap,
     OverlapGeometry,
@@ -131,24 +132,38 @@ class OrthogonalFusion:
     def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
         """Detections inside ``mask`` as (rows, cols), and each beam's first return (m).
 
-        Features need CFAR and the ``min_intensity`` gate; the first return (free-space
-        carving) uses the same CFAR with the lower ``first_return_min_intensity`` gate, so
-        that a weak real surface still ends the free space. With gates and the 1-D window
-        only gated candidates are tested (the overlap's, and each beam's nearest ones
-        until one passes); otherwise the whole image goes through :func:`cfar_detect`.
+        Features need CFAR and the feature gate; the first return (free-space carving) uses
+        the same CFAR with the lower first-return gate, so that a weak real surface still
+        ends the free space. ``gate="noise"`` (default): the gates are SNRs over this
+        image's own noise floor and CFAR runs on the SNR scale (:mod:`mapper.fusion.gates`),
+        so a change of display gain changes nothing; ``gate="absolute"``: raw grey levels.
+        With gates and the 1-D window only gated candidates are tested (the overlap's, and
+        each beam's nearest ones until one passes), with the SNR transform applied to the
+        cells they gather; otherwise the whole image goes through :func:`cfar_detect`.
         Both give the same detections.
         """
         c = self.config
         args = (c.detector, c.train, c.guard, c.pfa)
-        g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
+        if c.gate == "noise":
+            nf = estimate_noise_floor(
+                x, c.db_per_count, c.snr_floor_db, c.noise_tile, c.noise_quantile
+            )
+            # Gates in grey levels of this image (x > g  <=>  SNR above the gate), for
+            # picking candidates; the CFAR itself sees the SNR scale.
+            g_feat, g_fr = nf.grey_level(c.min_snr_db), nf.grey_level(c.first_return_min_snr_db)
+            transform = nf.to_snr
+        else:
+            g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
+            transform = None
         if g_feat is not None and g_fr is not None and c.window == "1d" and c.detector != "os":
             idx = ovl.flat[x.ravel()[ovl.flat] > g_feat]
             rows, cols = np.divmod(idx, x.shape[1])
-            ok = cfar_test_pixels(x, rows, cols, *args, c.exact)
-            first = first_detections(x, g_fr, *args, c.exact)
+            ok = cfar_test_pixels(x, rows, cols, *args, c.exact, transform)
+            first = first_detections(x, g_fr, *args, c.exact, transform)
             fr = np.where(first >= 0, ranges[np.maximum(first, 0)], np.inf)
             return (rows[ok], cols[ok]), fr
-        det = cfar_detect(x, *args, None, c.window, c.exact, c.os_rank)
+        y = x if transform is None else transform(x)
+        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
         feat = det & ovl.mask
         if g_feat is not None:
             feat &= x > g_feat

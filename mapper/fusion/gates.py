@@ -1,0 +1,171 @@
+"""Detection gates referenced to each image's own noise floor instead of absolute grey levels.
+
+Why: imaging-sonar displays are 8-bit log-compressed (dB) images, so the operator's gain is
+an additive shift of the grey levels. An absolute gate (``FusionConfig.min_intensity = 120``)
+then means a different echo strength at every gain: the same simulated dive 8 dB darker lost
+93 % of its fused points. CFAR's multiplicative threshold ``alpha * mu`` on grey levels is
+not gain-invariant either: a shift ``s`` turns ``g > alpha mu`` into
+``g > alpha mu - (alpha - 1) s``, because the log scale's zero is the display floor.
+
+What this module does, per image:
+
+1. **Noise level.** Fully developed speckle on receiver noise has exponential power, so its
+   dB value has a fixed shape (10 log10 E, E ~ Exp(1)) and only its location moves with
+   the gain. In each tile (``tile`` x ``tile`` pixels) the level ``L`` at which at least
+   half the pixels lie below is found from the tile's histogram, and the noise mean
+   follows from the exponential law: ``a = L - log10(-ln(1 - F(L))) * 10 / db_per_count``,
+   ``F(L)`` the fraction below ``L``. Where the noise is mostly under the display floor
+   (dark gains) ``L`` is the first level above the floor and ``F`` the clipped fraction,
+   so the estimate extrapolates below the display instead of stopping at grey level 0.
+   The image's level is a low quantile (``quantile``) of its tile estimates: tiles full of
+   seabed or structure read high, and only a minority of noise-only tiles is needed.
+2. **SNR image.** Every pixel becomes ``y = max(0, (g - a) * db_per_count + floor_db)``
+   (dB): its level above the noise mean, on a log scale that starts ``floor_db`` below the
+   noise mean. Pixels at the display floor carry the expected ``y`` of noise below it,
+   so a darker display gives the same CFAR background rather than a background of zeros.
+3. **Gates and CFAR** run on ``y``: a feature needs ``y > min_snr_db + floor_db`` (an SNR
+   in dB), the free-space first return ``first_return_min_snr_db``, and CFAR's
+   ``alpha * mu`` compares the cell with its background on the same noise-referenced scale.
+
+A display gain ``G`` moves ``g`` and ``a`` together, so ``y`` and every decision are
+unchanged (up to quantisation and the clipping at both ends of the display). ``db_per_count``
+is the display's compression (dB per grey level: a device setting, like the dB window),
+not the gain. The defaults reproduce the 0 dB simulated display: noise mean 4 dB above the
+62 dB window's floor, feature gate 120 (25.2 dB above the noise), first return 50 (8.2 dB).
+A display gamma is a non-linear remap that this model does not undo; see
+``benchmarks/display_gain.py`` for what it costs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy import special
+
+from mapper.fusion.config import FusionError
+
+#: Speckle noise's power is exponential with unit mean; its dB median lies this far below
+#: the dB of its mean: 10 log10(ln 2).
+_MEDIAN_DB = 10.0 * math.log10(math.log(2.0))
+
+
+@dataclass(frozen=True)
+class NoiseFloor:
+    """The noise floor of one image, in its own grey levels.
+
+    ``level`` is the grey level of the noise's mean power (it can be below 0 on a dark
+    display: it is extrapolated under the floor), ``db_per_count`` the display's dB per grey
+    level, ``floor_db`` where the SNR scale starts (dB below the noise mean) and ``fill_db``
+    the SNR (dB, on that scale) given to pixels at the display floor (grey level 0).
+    """
+
+    level: float
+    db_per_count: float
+    floor_db: float
+    fill_db: float
+
+    def snr_threshold(self, snr_db: float | None) -> float | None:
+        """The SNR-scale value (dB) a pixel must exceed to be ``snr_db`` above the noise."""
+        return None if snr_db is None else float(snr_db) + self.floor_db
+
+    def grey_level(self, snr_db: float | None) -> float | None:
+        """The grey-level gate equivalent to ``snr_db``: ``x > grey_level(s)`` exactly when
+        ``to_snr(x) > snr_threshold(s)`` (for a gate above the floor's fill value)."""
+        if snr_db is None:
+            return None
+        thr = float(snr_db) + self.floor_db
+        if thr < self.fill_db:  # even the display floor passes: everything does
+            return -math.inf
+        return max(self.level + float(snr_db) / self.db_per_count, 0.0)
+
+    def to_snr(self, x: np.ndarray) -> np.ndarray:
+        """Grey levels -> the SNR scale (float32 dB), elementwise (see module docstring)."""
+        y = np.subtract(x, np.float32(self.level), dtype=np.float32)
+        y *= np.float32(self.db_per_count)
+        y += np.float32(self.floor_db)
+        np.maximum(y, np.float32(0.0), out=y)
+        y[np.asarray(x) < 1] = np.float32(self.fill_db)
+        return y
+
+
+@lru_cache(maxsize=16)
+def _tile_index(shape: tuple[int, int], tile: int, step: int) -> tuple[np.ndarray, int]:
+    """Tile id (int32) of each pixel of the ``step``-subsampled image, and the tile count."""
+    n_r, n_b = shape
+    rows = np.arange(0, n_r, step) // tile
+    cols = np.arange(0, n_b, step) // tile
+    n_tc = int(cols.max()) + 1 if cols.size else 1
+    n_t = (int(rows.max()) + 1 if rows.size else 1) * n_tc
+    idx = (rows[:, None] * n_tc + cols[None, :]).astype(np.int32) * 256
+    idx.flags.writeable = False
+    return idx, n_t
+
+
+def _fill_db(clip_db: float, floor_db: float) -> float:
+    """E[max(0, N + floor_db) | N < clip_db], N = 10 log10(E), E ~ Exp(1): the expected SNR
+    (on the clamped scale) of a noise pixel known only to lie under the display floor,
+    which sits ``clip_db`` above the noise mean."""
+    c = 10.0 ** (clip_db / 10.0)
+    lo = 10.0 ** (-floor_db / 10.0)  # below this the clamped value is 0
+    p_below = -math.expm1(-c)
+    if c <= lo or p_below <= 0.0:
+        return 0.0
+    # E[(10 log10 E + floor_db) ; lo < E < c] from int ln(x) e^-x dx = -ln(x) e^-x - E1(x).
+    def part(x: float) -> float:  # int_0^x (ln t) e^-t dt, minus the constant -gamma
+        return -math.log(x) * math.exp(-x) - float(special.exp1(x))
+
+    ln_part = part(c) - part(lo)
+    mass = math.exp(-lo) - math.exp(-c)
+    val = (10.0 / math.log(10.0)) * ln_part + floor_db * mass
+    return max(0.0, val / p_below)
+
+
+def estimate_noise_floor(
+    x: np.ndarray,
+    db_per_count: float = 62.0 / 255.0,
+    floor_db: float = 4.0,
+    tile: int = 64,
+    quantile: float = 0.1,
+    step: int = 2,
+) -> NoiseFloor:
+    """Noise floor of a grey-level image ``x`` (n_ranges, n_beams), uint8 or float 0..255.
+
+    ``step`` subsamples rows and beams for the histograms (speckle grains span about a
+    resolution cell, so every second pixel loses little). See the module docstring.
+    """
+    if not (isinstance(db_per_count, int | float) and 0 < db_per_count < math.inf):
+        raise FusionError(f"db_per_count: must be a positive number of dB (got {db_per_count!r})")
+    if not 0.0 <= quantile <= 1.0:
+        raise FusionError(f"noise_quantile: must lie in [0, 1] (got {quantile!r})")
+    x = np.asarray(x)
+    if x.ndim != 2:
+        raise FusionError(f"image: expected a 2-D array, got shape {x.shape}")
+    k = 10.0 / db_per_count  # grey levels per decade of power
+    sub = x[::step, ::step]
+    if sub.size == 0:
+        return NoiseFloor(0.0, float(db_per_count), float(floor_db), 0.0)
+    if sub.dtype != np.uint8:
+        sub = np.clip(sub, 0, 255).astype(np.uint8)
+    idx, n_t = _tile_index(x.shape, int(tile), int(step))
+    hist = np.bincount((idx + sub).ravel(), minlength=n_t * 256).reshape(n_t, 256)
+    cum = np.cumsum(hist, axis=1)  # cum[:, j] = pixels at or below level j
+    n = cum[:, -1].astype(np.float64)
+    ok = n >= 16  # edge tiles with a handful of pixels say little
+    if not ok.any():
+        ok = n > 0
+    cum, n = cum[ok], n[ok]
+    j = np.argmax(cum >= 0.5 * n[:, None], axis=1)  # the tile's median level
+    L = j + 1.0  # pixels below level L: cum[:, j]
+    F = np.minimum(cum[np.arange(j.size), j] / n, (n - 0.5) / n)  # an all-floor tile: a bound
+    a_tiles = L - k * np.log10(-np.log1p(-F))
+    level = float(np.quantile(a_tiles, quantile))
+    clip_db = (1.0 - level) * db_per_count  # grey level 1, the first above the floor
+    return NoiseFloor(level, float(db_per_count), float(floor_db), _fill_db(clip_db, floor_db))
+
+
+def snr_image(x: np.ndarray, noise: NoiseFloor) -> np.ndarray:
+    """The whole image on the SNR scale: ``noise.to_snr(x)``."""
+    return noise.to_snr(x)
