@@ -40,8 +40,10 @@ def _check_ray(prim, o: np.ndarray, d: np.ndarray) -> None:
     before it, and never below zero on a ray reported as a miss."""
     t = prim.intersect(o[None], d[None])[0]
     scale = 1.0 + np.abs(o).max()
-    if prim.sdf(o[None])[0] < 0:
+    s0 = prim.sdf(o[None])[0]
+    if s0 < 0:
         assert np.isinf(t)  # rays from inside do not hit
+    if s0 <= 1e-9:  # inside, or starting on the surface: no entry to check
         return
     if np.isfinite(t):
         assert t > 0

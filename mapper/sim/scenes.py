@@ -6,13 +6,27 @@ scene is their union. Signed distances are negative inside a solid. Outside all 
 (in the water, where sensors live) the union's distance ``min_i sdf_i`` is exact; inside
 overlapping solids it is the usual lower bound.
 
-The three built-in scenes follow McConnell, Martin & Englot, "Fusing Concurrent Orthogonal
-Wide-aperture Sonar Images for Dense Underwater 3D Reconstruction" (IROS 2020):
+Primitives: :class:`Cylinder` (vertical), :class:`Box` (axis-aligned), :class:`Sphere`
+(buoys; with ``structure=False`` a mound of the seabed), :class:`Capsule` (a segment of
+any direction swept by a radius: mooring lines, chains, slanted poles, pipes) and
+:class:`HalfSpace` (floor, walls, the water surface). A primitive's ``structure`` flag
+says whether it is an obstacle (the ground truth of evaluation) or the background.
+:meth:`Scene.surface_samples` gives points on the structure's surfaces with the primitive
+id and a "thin" flag (at most 5 cm across), and :attr:`Scene.labels` names each primitive,
+so an evaluation can ask a map what it says on each object.
 
-* ``piling``: one 9 cm OD vertical piling in a test tank;
+The first three built-in scenes follow McConnell, Martin & Englot, "Fusing Concurrent
+Orthogonal Wide-aperture Sonar Images for Dense Underwater 3D Reconstruction" (IROS 2020):
+
+* ``piling``: one 9 cm OD vertical piling in a test tank (flat floor);
 * ``bop``: the blowout-preventer mock-up, a 9 cm OD pipe through an 82 x 82 x 45 cm box
-  whose centre is 1.2 m above the pipe's bottom;
-* ``pier``: six pier pilings at the junction of two piers, on a river bed.
+  whose centre is 1.2 m above the pipe's bottom (flat tank floor);
+* ``pier``: six pier pilings at the junction of two piers, on a river bed that slopes and
+  has low mounds.
+
+The fourth, ``mooring``, is what that paper's scenes lack and collision avoidance needs:
+thin lines (1.5-5 cm) from anchor blocks up to buoys, and small objects lying on a sloping
+seabed, where only the vertical sonar sees them.
 
 Pilings stand on the floor and end at the water surface: the part above water is invisible
 to sonar, so the structure mesh (the ground truth for evaluation) is the submerged part.
@@ -775,7 +789,7 @@ MOORINGS = (
 )
 MOORING_MOUNDS = (((4.5, -3.5), 3.0, 0.3), ((-4.5, -2.5), 4.0, 0.4), ((0.5, 4.5), 2.5, 0.25))
 REFLECTIVITY_STRUCTURE = 1.0
-REFLECTIVITY_ROPE = 0.5  # synthetic rope and chain scatter less than steel plate
+REFLECTIVITY_ROPE = 0.5  # synthetic rope scatters less than steel (chain, plate, pipe)
 REFLECTIVITY_FLOOR = 0.35
 REFLECTIVITY_WALL = 0.6
 REFLECTIVITY_SURFACE = 0.3  # the water surface seen from below
@@ -834,8 +848,13 @@ def _mooring_field(seabed: _Seabed) -> list[tuple[Primitive, float, str]]:
             (Box((ax, ay, bottom + size[2] / 2), size), REFLECTIVITY_STRUCTURE, "anchor block")
         )
         buoy = (ax + bx, ay + by, -buoy_depth)
-        label = "mooring chain" if line_d >= 0.045 else "mooring line"
-        out.append((Capsule((ax, ay, top), buoy, line_d / 2), REFLECTIVITY_ROPE, label))
+        chain = line_d >= 0.045  # the thickest is a steel chain, the others rope
+        label, refl = (
+            ("mooring chain", REFLECTIVITY_STRUCTURE)
+            if chain
+            else ("mooring line", REFLECTIVITY_ROPE)
+        )
+        out.append((Capsule((ax, ay, top), buoy, line_d / 2), refl, label))
         out.append((Sphere(buoy, buoy_d / 2, role="buoy"), REFLECTIVITY_STRUCTURE, "buoy"))
 
     def on_floor(x: float, y: float, r: float) -> tuple[float, float, float]:
@@ -857,7 +876,7 @@ def _mooring_field(seabed: _Seabed) -> list[tuple[Primitive, float, str]]:
     )  # fmt: skip
     out.append(
         (Capsule(on_floor(2.7, 1.6, 0.02), on_floor(3.6, -0.6, 0.02), 0.02),
-         REFLECTIVITY_ROPE, "ground chain")
+         REFLECTIVITY_STRUCTURE, "ground chain")
     )  # fmt: skip
     return out
 
