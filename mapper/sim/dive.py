@@ -6,9 +6,19 @@ Concurrent Orthogonal Wide-aperture Sonar Images for Dense Underwater 3D Reconst
 fixed depth), the blowout-preventer mock-up (5 m, level, orbits at several depths) and the
 pier pilings in the field (10 m, level, fixed depth; here looped so it revisits places).
 
-Everything is deterministic given ``spec.seed``: every sensor and every ping draws from its
-own generator seeded by ``(seed, stream[, frame index])``, so frames can be generated in any
-order and a change to one stream leaves the others untouched.
+Everything is deterministic given ``spec.seed``: every sensor, every sensor clock and every
+ping draws from its own generator seeded by ``(seed, stream[, frame index])``, so frames can
+be generated in any order and a change to one stream leaves the others untouched.
+
+Timing follows ``spec.clocks`` (:mod:`mapper.sim.clocks`). The ``"legacy"`` profile (the
+default) is one shared clock: navigation samples at the rig rates from t = 0, horizontal
+pings at ``(k + 0.5) / sonar_rate_hz`` and vertical pings ``vertical_delay_s`` later, every
+stamp the true time, exactly as before independent clocks existed. ``"realistic"`` gives each
+device its own rate, start offset, latency, stamp jitter and lost messages; the two sonars
+ping independently, and the frames are the pings that the log reader's approximate time
+synchroniser pairs (:func:`mapper.logs.reader.match_pairs`, slop ``rig.pair_slop_s``), so a
+recorded dive reads back as the same frames. Each image is rendered at its own sonar's true
+ping time and carries its logged (host) stamp; :class:`SimFrame` keeps both.
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ import numpy as np
 
 from mapper.measurements import DepthSample, DvlSample, ImuSample, PoseSample
 from mapper.rig import Rig, default_rig
+from mapper.sim.clocks import CLOCK_PROFILES, LEGACY, ClockProfile, clock_profile
 from mapper.sim.nav_sensors import ground_truth, simulate_depth, simulate_dvl, simulate_imu
 from mapper.sim.scenes import SCENE_NAMES, Scene, make_scene
 from mapper.sim.sonar_model import ImageModel, PixelTruth, SimError, render
@@ -35,13 +46,17 @@ from mapper.sonar import SonarPair
 # Generator stream ids (the second seed word).
 _STREAM_IMU, _STREAM_DVL, _STREAM_DEPTH = 1, 2, 3
 _STREAM_HORIZONTAL, _STREAM_VERTICAL = 10, 11
+_STREAM_CLOCK = {"imu": 20, "dvl": 21, "depth": 22, "horizontal": 23, "vertical": 24}
 
 
 @dataclass(frozen=True)
 class DiveSpec:
     """What to simulate. ``pitch_deg`` is the sonar pair's grazing angle (positive down);
-    ``preset`` the rig's range preset (``"tank"`` 5 m / 1 cm, ``"field"`` 10 m / 2 cm). The
-    vertical sonar pings ``vertical_delay_s`` after the horizontal one."""
+    ``preset`` the rig's range preset (``"tank"`` 5 m / 1 cm, ``"field"`` 10 m / 2 cm).
+    ``clocks`` is the timing: a profile name (``"legacy"``, ``"realistic"``) or a
+    :class:`~mapper.sim.clocks.ClockProfile`. With ``"legacy"`` the vertical sonar pings
+    ``vertical_delay_s`` after the horizontal one; other profiles set both sonars' clocks
+    (``sonar_rate_hz`` is the horizontal one's nominal rate in the named profiles)."""
 
     scene: str
     trajectory: str
@@ -55,8 +70,22 @@ class DiveSpec:
     walls: bool = False
     surface: bool = True
     ground_truth_rate_hz: float = 50.0
+    clocks: str | ClockProfile = LEGACY
 
     def __post_init__(self) -> None:
+        if isinstance(self.clocks, dict):  # as recorded by dataclasses.asdict in a dive log
+            object.__setattr__(self, "clocks", ClockProfile.from_dict(self.clocks))
+        if isinstance(self.clocks, str):
+            if self.clocks not in CLOCK_PROFILES:
+                raise SimError(
+                    f"clocks: unknown clock profile {self.clocks!r}; choose one of "
+                    f"{list(CLOCK_PROFILES)} or pass a ClockProfile"
+                )
+        elif not isinstance(self.clocks, ClockProfile):
+            raise SimError(
+                f"clocks: expected a profile name or a ClockProfile, got "
+                f"{type(self.clocks).__name__}"
+            )
         if self.scene not in SCENE_NAMES:
             raise SimError(
                 f"scene: unknown scene {self.scene!r}; choose one of {list(SCENE_NAMES)}"
@@ -84,9 +113,11 @@ DIVES: dict[str, DiveSpec] = {
 
 @dataclass
 class SimFrame:
-    """One simulated sonar pair with its truth. ``stamp`` is the horizontal ping time (s);
-    the poses are the true ``T_map_body`` at each sonar's own ping time. The truths are
-    None when the frame was generated with ``truth=False``."""
+    """One simulated sonar pair with its truth. ``stamp`` is the horizontal ping's logged
+    stamp (s, what the pipeline sees; ``pair.vertical.stamp`` the vertical one's);
+    ``true_time_h`` / ``true_time_v`` are each sonar's true ping time (s) and the poses the
+    true ``T_map_body`` there. With the legacy clocks stamps and true times are equal. The
+    truths are None when the frame was generated with ``truth=False``."""
 
     index: int
     stamp: float
@@ -95,6 +126,19 @@ class SimFrame:
     truth_v: PixelTruth | None
     T_map_body_h: np.ndarray
     T_map_body_v: np.ndarray
+    true_time_h: float = math.nan
+    true_time_v: float = math.nan
+
+
+@dataclass(frozen=True)
+class PingSchedule:
+    """The frames' ping times (s), each (n_frames,): true and logged (host) times of the
+    horizontal and the vertical ping of every frame."""
+
+    true_h: np.ndarray
+    stamp_h: np.ndarray
+    true_v: np.ndarray
+    stamp_v: np.ndarray
 
 
 class SimulatedDive:
@@ -111,25 +155,75 @@ class SimulatedDive:
         )
         self.trajectory: Trajectory = make_trajectory(spec.trajectory, self.scene, spec.duration_s)
         seed = int(spec.seed)
+        r = self.rig
+        self.clocks: ClockProfile = (
+            clock_profile(
+                spec.clocks,
+                r.imu.rate_hz,
+                r.dvl.rate_hz,
+                r.pressure.rate_hz,
+                spec.sonar_rate_hz,
+                spec.vertical_delay_s,
+            )
+            if isinstance(spec.clocks, str)
+            else spec.clocks
+        )
+
+        def clock_rng(role: str) -> np.random.Generator:
+            return np.random.default_rng([seed, _STREAM_CLOCK[role]])
+
+        c = self.clocks
         self.imu: list[ImuSample] = simulate_imu(
-            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_IMU])
+            self.trajectory,
+            r,
+            np.random.default_rng([seed, _STREAM_IMU]),
+            c.imu,
+            clock_rng("imu"),
         )
         self.dvl: list[DvlSample] = simulate_dvl(
-            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_DVL])
+            self.trajectory,
+            r,
+            np.random.default_rng([seed, _STREAM_DVL]),
+            c.dvl,
+            clock_rng("dvl"),
         )
         self.depth: list[DepthSample] = simulate_depth(
-            self.trajectory, self.rig, np.random.default_rng([seed, _STREAM_DEPTH])
+            self.trajectory,
+            r,
+            np.random.default_rng([seed, _STREAM_DEPTH]),
+            c.depth,
+            clock_rng("depth"),
         )
+        self.pings: PingSchedule = self._schedule(clock_rng)
         self.ground_truth: list[PoseSample] = ground_truth(
             self.trajectory, spec.ground_truth_rate_hz
         )
 
+    def _schedule(self, clock_rng) -> PingSchedule:
+        spec, c = self.spec, self.clocks
+        if c.is_legacy:
+            # The legacy expression, kept verbatim so that old dives regenerate bit for bit
+            # (offset + k / rate differs from it by float rounding).
+            n = int(math.floor(spec.duration_s * spec.sonar_rate_hz + 1e-9))
+            t = (np.arange(n) + 0.5) / spec.sonar_rate_hz
+            t = t[t + spec.vertical_delay_s <= spec.duration_s]
+            tv = t + spec.vertical_delay_s
+            return PingSchedule(t, t.copy(), tv, tv.copy())
+        from mapper.logs.reader import match_pairs  # lazily: the log reader pulls in rosbags
+
+        h = c.horizontal.sample(spec.duration_s, clock_rng("horizontal"))
+        v = c.vertical.sample(spec.duration_s, clock_rng("vertical"))
+        ih, iv = np.flatnonzero(h.delivered), np.flatnonzero(v.delivered)
+        pairs = match_pairs(h.stamp_s[ih], v.stamp_s[iv], self.rig.pair_slop_s)
+        i = ih[np.array([p[0] for p in pairs], dtype=int)]
+        j = iv[np.array([p[1] for p in pairs], dtype=int)]
+        return PingSchedule(h.true_s[i], h.stamp_s[i], v.true_s[j], v.stamp_s[j])
+
     @property
     def frame_stamps(self) -> np.ndarray:
-        """Horizontal ping times (s): ``(k + 0.5) / sonar_rate_hz`` inside the dive."""
-        n = int(math.floor(self.spec.duration_s * self.spec.sonar_rate_hz + 1e-9))
-        t = (np.arange(n) + 0.5) / self.spec.sonar_rate_hz
-        return t[t + self.spec.vertical_delay_s <= self.spec.duration_s]
+        """Logged horizontal ping stamps (s) of the frames, increasing; with the legacy
+        clocks ``(k + 0.5) / sonar_rate_hz`` inside the dive (also the true times)."""
+        return self.pings.stamp_h
 
     @property
     def n_frames(self) -> int:
@@ -138,11 +232,12 @@ class SimulatedDive:
     def frame(self, index: int, truth: bool = True) -> SimFrame:
         """Frame ``index`` alone (deterministic, independent of any other frame).
         ``truth=False`` skips the per-pixel truth (faster; the images are the same)."""
-        stamps = self.frame_stamps
-        if not 0 <= index < len(stamps):
-            raise SimError(f"index: must be in [0, {len(stamps)}) (got {index})")
-        t_h = float(stamps[index])
-        t_v = t_h + self.spec.vertical_delay_s
+        pings = self.pings
+        if not 0 <= index < len(pings.stamp_h):
+            raise SimError(f"index: must be in [0, {len(pings.stamp_h)}) (got {index})")
+        t_h, t_v = float(pings.true_h[index]), float(pings.true_v[index])
+        s_h, s_v = float(pings.stamp_h[index]), float(pings.stamp_v[index])
+        # each image from its own sonar's pose at its own true ping time
         T_h, T_v = self.trajectory.pose(np.array([t_h, t_v]))
         seed = int(self.spec.seed)
         img_h, truth_h = render(
@@ -150,7 +245,7 @@ class SimulatedDive:
             T_h @ self.rig.T_body_horizontal,
             self.rig.horizontal,
             np.random.default_rng([seed, _STREAM_HORIZONTAL, index]),
-            stamp=t_h,
+            stamp=s_h,
             model=self.image_model,
             truth=truth,
         )
@@ -159,11 +254,11 @@ class SimulatedDive:
             T_v @ self.rig.T_body_vertical,
             self.rig.vertical,
             np.random.default_rng([seed, _STREAM_VERTICAL, index]),
-            stamp=t_v,
+            stamp=s_v,
             model=self.image_model,
             truth=truth,
         )
-        return SimFrame(index, t_h, SonarPair(img_h, img_v), truth_h, truth_v, T_h, T_v)
+        return SimFrame(index, s_h, SonarPair(img_h, img_v), truth_h, truth_v, T_h, T_v, t_h, t_v)
 
     def frames(
         self, progress: bool = False, workers: int = 1, truth: bool = True
