@@ -113,6 +113,7 @@ def _fill_db(clip_db: float, floor_db: float) -> float:
     p_below = -math.expm1(-c)
     if c <= lo or p_below <= 0.0:
         return 0.0
+
     # E[(10 log10 E + floor_db) ; lo < E < c] from int ln(x) e^-x dx = -ln(x) e^-x - E1(x).
     def part(x: float) -> float:  # int_0^x (ln t) e^-t dt, minus the constant -gamma
         return -math.log(x) * math.exp(-x) - float(special.exp1(x))
@@ -169,3 +170,27 @@ def estimate_noise_floor(
 def snr_image(x: np.ndarray, noise: NoiseFloor) -> np.ndarray:
     """The whole image on the SNR scale: ``noise.to_snr(x)``."""
     return noise.to_snr(x)
+
+
+def detect(x: np.ndarray, config, first_return: bool = False) -> np.ndarray:
+    """Bool mask of the gated CFAR detections of a whole grey-level image under ``config``
+    (a :class:`~mapper.fusion.FusionConfig`): the features' gate, or with ``first_return``
+    the free-space gate. The same decisions :class:`~mapper.fusion.OrthogonalFusion` makes
+    inside the overlap, here over the whole image (for inspecting real images)."""
+    from mapper.fusion.cfar import cfar_detect
+
+    xf = np.asarray(x, dtype=np.float32)
+    c = config
+    args = (c.detector, c.train, c.guard, c.pfa, None, c.window, c.exact, c.os_rank)
+    if c.gate == "noise":
+        nf = estimate_noise_floor(
+            xf, c.db_per_count, c.snr_floor_db, c.noise_tile, c.noise_quantile
+        )
+        gate = nf.grey_level(c.first_return_min_snr_db if first_return else c.min_snr_db)
+        det = cfar_detect(nf.to_snr(xf), *args)
+    else:
+        gate = c.first_return_min_intensity if first_return else c.min_intensity
+        det = cfar_detect(xf, *args)
+    if gate is not None:
+        det &= xf > gate
+    return det
