@@ -58,6 +58,20 @@ def _points(points: np.ndarray, name: str = "points") -> np.ndarray:
     return p
 
 
+def _rays_near(o: np.ndarray, d: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the rays o + t d (t >= 0) that pass within ``radius`` of ``center``: the
+    only ones that can meet a solid inside that bounding sphere. A fan of sonar rays
+    misses most small objects, so the exact test runs on few rays."""
+    oc = center - o
+    tc = np.einsum("ij,ij->i", d, oc)
+    dd = np.einsum("ij,ij->i", d, d)
+    occ = np.einsum("ij,ij->i", oc, oc)
+    r2 = radius * radius
+    with np.errstate(invalid="ignore", divide="ignore"):
+        miss2 = occ - np.where(tc > 0, tc * tc / dd, 0.0)  # squared distance to the half-line
+    return np.flatnonzero(miss2 <= r2 * (1 + 1e-9) + 1e-18)
+
+
 # --------------------------------------------------------------------------------------
 # Primitives
 
@@ -186,6 +200,15 @@ class Box:
 
     def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Entry distance t (N,) of rays o + t d (inf where they miss)."""
+        t = np.full(len(o), np.inf)
+        c = np.asarray(self.center, float)
+        idx = _rays_near(o, d, c, 0.5 * float(np.linalg.norm(self.size)))
+        if idx.size:
+            t[idx] = self._slabs(o[idx], d[idx])
+        return t
+
+    def _slabs(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The slab test: entry distance of every ray (inf where it misses)."""
         lo = np.asarray(self.center) - 0.5 * np.asarray(self.size)
         hi = np.asarray(self.center) + 0.5 * np.asarray(self.size)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -409,7 +432,12 @@ class Sphere:
 
     def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Entry distance t (N,) of rays o + t d (inf where they miss or start inside)."""
-        return _sphere_entry(o, d, np.asarray(self.center, float), self.radius)
+        t = np.full(len(o), np.inf)
+        c = np.asarray(self.center, float)
+        idx = _rays_near(o, d, c, self.radius)
+        if idx.size:
+            t[idx] = _sphere_entry(o[idx], d[idx], c, self.radius)
+        return t
 
     def normal_at(self, p: np.ndarray) -> np.ndarray:
         """Outward unit normal (N, 3) at surface points p."""
@@ -482,6 +510,14 @@ class Capsule:
         convex: from outside, its entry is the first of the side hit (axial parameter on
         the segment) and the two spheres' entries, all of which lie in the closed solid."""
         a, b = np.asarray(self.a, float), np.asarray(self.b, float)
+        t_out = np.full(len(o), np.inf)
+        idx = _rays_near(o, d, 0.5 * (a + b), 0.5 * self.length + self.radius)
+        if idx.size:
+            t_out[idx] = self._exact(o[idx], d[idx], a, b)
+        return t_out
+
+    def _exact(self, o: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Entry distance of every ray (inf where it misses or starts inside)."""
         r = self.radius
         ba = b - a
         baba = float(ba @ ba)
