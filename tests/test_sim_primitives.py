@@ -324,3 +324,21 @@ def test_mooring_line_and_floor_object_appear_in_the_sonar_truth():
     assert "crate" in seen_v and "crate" not in seen_h
     assert "floor" in seen_h and "floor" in seen_v
     assert {"ground chain", "pipe"} <= seen_v  # more debris on the floor ahead
+
+
+@pytest.mark.parametrize("name", ["pier", "mooring"])
+def test_level_horizontal_sonar_sees_the_field_seabed_all_along_the_loop(name):
+    rig = default_rig().with_preset("field")
+    scene = make_scene(name)
+    traj = make_trajectory(name, scene, 150.0)
+    p = traj.pose(np.linspace(0.0, 150.0, 300))[:, :3, 3]
+    alt = p[:, 2] - scene.seabed_z(p[:, :2])
+    assert 0.6 < alt.min() and alt.max() < 1.2  # holds about 1 m over the sloping seabed
+    hor = dataclasses.replace(rig.horizontal, n_beams=64)
+    model = ImageModel(n_elevation_rays=16)
+    ground = [i for i, lab in enumerate(scene.labels) if lab in ("floor", "mound")]
+    for t in np.linspace(0.0, 150.0, 8):
+        T = traj.pose(t)[0] @ rig.T_body_horizontal
+        _, truth = render(scene, T, hor, np.random.default_rng(0), model=model)
+        rows = np.flatnonzero(np.isin(truth.surface_id, ground).any(axis=1))
+        assert rows.size and hor.ranges[rows.min()] < 8.5  # the seabed from 8.5 m out at most
