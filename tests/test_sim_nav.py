@@ -13,7 +13,7 @@ from mapper.sim.nav_sensors import (
     simulate_dvl,
     simulate_imu,
 )
-from mapper.sim.scenes import PIER_SEABED_Z, make_scene
+from mapper.sim.scenes import make_scene
 from mapper.sim.trajectories import Trajectory, make_trajectory
 from mapper.transforms import quat_to_matrix
 
@@ -95,8 +95,8 @@ def test_dvl_dropouts_occur_and_are_flagged():
     assert np.std(err) == pytest.approx(rig.dvl.velocity_sigma_mps, rel=0.15)
     alt = np.array([s.altitude for s in dvl])[valid]
     p = traj.pose(t)[:, :3, 3] + R @ np.asarray(rig.dvl.mount.xyz_m)
-    # altitude over the flat seabed, along body -z (small tilt)
-    assert np.abs(alt - (p[:, 2] - PIER_SEABED_Z)).max() < 0.1
+    # altitude over the (gently sloping) seabed below, along body -z (small tilt)
+    assert np.abs(alt - (p[:, 2] - scene.seabed_z(p[:, :2]))).max() < 0.1
 
 
 def test_dropout_mask_rate():
