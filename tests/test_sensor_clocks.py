@@ -255,3 +255,13 @@ def test_dive_spec_clocks_are_checked_and_a_custom_profile_is_used():
     dive = simulate_dive("piling", duration_s=2.0, clocks=custom)
     assert dive.clocks is custom and len(dive.imu) == 201
     np.testing.assert_allclose(dive.pings.true_v - dive.pings.true_h, 0.03, atol=1e-12)
+
+
+def test_poses_recorded_before_the_first_depth_fix_take_its_depth(pier):
+    rig = noise_free_rig(default_rig())
+    clocks = [SensorClock(200.0), SensorClock(5.0), SensorClock(5.0, offset_s=0.15)]
+    n = _dead_reckon(pier, rig, clocks)
+    t, T = n.dead_reckoning()
+    assert t[0] < 0.15  # the IMU was recorded before any depth sample
+    z_true = pier.pose(t)[:, 2, 3]
+    assert np.abs(T[:, 2, 3] - z_true).max() < 2e-3

@@ -356,6 +356,11 @@ class DeadReckoner:
         self._predict_to(t)
         off = float((self.R @ self._r_pressure)[2])
         if not self._depth_init:
+            # z was unknown (0) until now: poses recorded before this first fix (IMU samples
+            # that came before any depth sample) move with it, keeping their relative motion
+            dz = -d - off - float(self.ekf.x[2, 0])
+            for T in self._hist_T:
+                T[2, 3] += dz
             self.ekf.x[2, 0] = -d - off
             self.ekf.P[2, 2] = self.rig.pressure.depth_sigma_m**2
             self._depth_init = True
