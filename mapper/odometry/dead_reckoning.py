@@ -15,6 +15,13 @@ time slice is integrated exactly once whatever the sensors' rates and phases (se
 :meth:`DeadReckoner._predict_to`). DVL readings are
 ``v_dvl = R_body_dvl^T (v_body + w x r_dvl)``; depth readings ``d = -(p + R r_pressure)_z``.
 During DVL dropouts the body velocity is held and its covariance grows.
+
+Time: every navigation stamp gets the rig's ``nav_time_offset_s`` added (one constant for the
+nav clock against the sonar clock); each sensor's stamps must increase, but the sensors may
+run at any rates and phases. Per-device latency (the delay from a sample to its host stamp)
+is not compensated: a DVL velocity stamped 50 ms late is applied 50 ms late. The position is
+unknown (z = 0) until the first depth sample and the velocity zero until the first DVL one;
+poses recorded before the first depth fix are moved to its depth.
 """
 
 from __future__ import annotations
