@@ -116,6 +116,7 @@ def test_no_features_gives_an_empty_cloud():
 
 
 def test_a_weak_surface_still_ends_the_free_space():
+    # The absolute grey-level gates (gate="absolute", kept for reproducing old results).
     rig = default_rig().with_preset("tank")
     h, v = rig.horizontal, rig.vertical
     z = np.zeros((h.n_ranges, h.n_beams), np.uint8)
@@ -123,12 +124,38 @@ def test_a_weak_surface_still_ends_the_free_space():
     img[200:203, 5] = 80  # below the feature gate (120), above the first-return gate (50)
     img[300, 5] = 200
     pair = SonarPair(PolarImage(img, h.ranges, h.bearings), PolarImage(z, v.ranges, v.bearings))
-    c = OrthogonalFusion(rig).process(pair)
+    c = OrthogonalFusion(rig, FusionConfig(gate="absolute")).process(pair)
     assert c.first_return_h[5] == pytest.approx(h.ranges[200])
     assert np.isinf(np.delete(c.first_return_h, 5)).all()
     # The dense path (no first-return gate) agrees on where the surface is.
-    cfg = FusionConfig(first_return_min_intensity=None, min_intensity=None)
+    cfg = FusionConfig(gate="absolute", first_return_min_intensity=None, min_intensity=None)
     assert OrthogonalFusion(rig, cfg).process(pair).first_return_h[5] <= h.ranges[200]
+
+
+@pytest.mark.parametrize("gain_db", [-10.0, 0.0, 5.0])
+def test_a_weak_surface_still_ends_the_free_space_at_any_display_gain(gain_db):
+    # The default noise-referenced gates: a surface 15 dB over the noise (below the 25.5 dB
+    # feature gate, above the 8.5 dB first-return gate) on a speckle background, on a
+    # 62 dB display at three gains.
+    rig = default_rig().with_preset("tank")
+    h, v = rig.horizontal, rig.vertical
+    rng = np.random.default_rng(2)
+    mean = np.full((h.n_ranges, h.n_beams), 10 ** (-5.8))
+    mean[200:203, 5:9] *= 10**1.5
+    power = mean * rng.standard_exponential(mean.shape)
+    q = np.clip((10 * np.log10(power) + gain_db + 62) / 62, 0, 1)
+    img = (q * 255).astype(np.uint8)
+    z = np.zeros_like(img)
+    pair = SonarPair(PolarImage(img, h.ranges, h.bearings), PolarImage(z, v.ranges, v.bearings))
+    c = OrthogonalFusion(rig).process(pair)
+    assert np.all(np.abs(c.first_return_h[5:9] - h.ranges[201]) <= 1.5 * h.range_resolution_m)
+    # Noise-only beams: the 8.5 dB gate passes about 1 in 1200 speckle pixels to CFAR,
+    # about 0.4 per 500-bin beam (as the absolute gate 50 did at 0 dB): most see nothing.
+    assert np.isinf(np.delete(c.first_return_h, range(5, 9))).mean() > 0.5
+    # The dense path (SNR gates, CFAR on the SNR scale over the whole image) agrees.
+    cfg = FusionConfig(window="2d")
+    dense = OrthogonalFusion(rig, cfg).process(pair).first_return_h[5:9]
+    assert np.all(dense <= h.ranges[203])
 
 
 def test_empty_images_give_an_empty_cloud():

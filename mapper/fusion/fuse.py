@@ -150,7 +150,8 @@ class OrthogonalFusion:
             )
             # Gates in grey levels of this image (x > g  <=>  SNR above the gate), for
             # picking candidates; the CFAR itself sees the SNR scale.
-            g_feat, g_fr = nf.grey_level(c.min_snr_db), nf.grey_level(c.first_return_min_snr_db)
+            g_feat = nf.grey_level(c.min_snr_db)
+            g_fr = nf.first_return_gate(c.first_return_min_snr_db)
             transform = nf.to_snr
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity

@@ -66,6 +66,9 @@ class NoiseFloor:
     db_per_count: float
     floor_db: float
     fill_db: float
+    #: (257,) fraction of the quietest quarter of the tiles' pixels at or above each grey
+    #: level (index 256: none): the image's own noise tail, whatever the display mapping.
+    quiet_tail: np.ndarray | None = None
 
     def snr_threshold(self, snr_db: float | None) -> float | None:
         """The SNR-scale value (dB) a pixel must exceed to be ``snr_db`` above the noise."""
@@ -80,6 +83,25 @@ class NoiseFloor:
         if thr < self.fill_db:  # even the display floor passes: everything does
             return -math.inf
         return max(self.level + float(snr_db) / self.db_per_count, 0.0)
+
+    def tail_level(self, fraction: float) -> float:
+        """The grey-level gate that only ``fraction`` of the quiet (noise-only) pixels pass:
+        a rank, so it holds under any monotone display mapping (gain, gamma, dB span)."""
+        if self.quiet_tail is None:
+            return -math.inf
+        level = int(np.argmax(self.quiet_tail <= fraction))  # the tail ends at index 256
+        return level - 0.5  # x > level - 0.5  <=>  x >= level (grey levels are integers)
+
+    def first_return_gate(self, snr_db: float | None) -> float | None:
+        """Gate of the free-space first return: the SNR gate, raised to the noise-tail rank
+        that SNR implies for speckle (P(E > 10^(snr/10)) = exp(-10^(snr/10))) where the
+        image's quiet tail is heavier than the speckle model: a display gamma below 1 or
+        real noise that is not fully developed speckle would otherwise end every beam's free
+        space in the water."""
+        g = self.grey_level(snr_db)
+        if g is None:
+            return None
+        return max(g, self.tail_level(math.exp(-(10.0 ** (float(snr_db) / 10.0)))))
 
     def to_snr(self, x: np.ndarray) -> np.ndarray:
         """Grey levels -> the SNR scale (float32 dB), elementwise (see module docstring)."""
@@ -147,7 +169,7 @@ def estimate_noise_floor(
     k = 10.0 / db_per_count  # grey levels per decade of power
     sub = x[::step, ::step]
     if sub.size == 0:
-        return NoiseFloor(0.0, float(db_per_count), float(floor_db), 0.0)
+        return NoiseFloor(0.0, float(db_per_count), float(floor_db), 0.0, None)
     if sub.dtype != np.uint8:
         sub = np.clip(sub, 0, 255).astype(np.uint8)
     idx, n_t = _tile_index(x.shape, int(tile), int(step))
@@ -162,9 +184,15 @@ def estimate_noise_floor(
     L = j + 1.0  # pixels below level L: cum[:, j]
     F = np.minimum(cum[np.arange(j.size), j] / n, (n - 0.5) / n)  # an all-floor tile: a bound
     a_tiles = L - k * np.log10(-np.log1p(-F))
-    level = float(np.quantile(a_tiles, quantile))
+    # Order statistics without interpolation (np.quantile's overhead is 10x the work here).
+    order = np.argsort(a_tiles)
+    level = float(a_tiles[order[int(quantile * (order.size - 1))]])
     clip_db = (1.0 - level) * db_per_count  # grey level 1, the first above the floor
-    return NoiseFloor(level, float(db_per_count), float(floor_db), _fill_db(clip_db, floor_db))
+    quiet = hist[ok][order[: max(1, order.size // 4)]].sum(axis=0)
+    tail = np.append(np.cumsum(quiet[::-1])[::-1], 0) / max(int(quiet.sum()), 1)
+    return NoiseFloor(
+        level, float(db_per_count), float(floor_db), _fill_db(clip_db, floor_db), tail
+    )
 
 
 def snr_image(x: np.ndarray, noise: NoiseFloor) -> np.ndarray:
@@ -186,7 +214,10 @@ def detect(x: np.ndarray, config, first_return: bool = False) -> np.ndarray:
         nf = estimate_noise_floor(
             xf, c.db_per_count, c.snr_floor_db, c.noise_tile, c.noise_quantile
         )
-        gate = nf.grey_level(c.first_return_min_snr_db if first_return else c.min_snr_db)
+        if first_return:
+            gate = nf.first_return_gate(c.first_return_min_snr_db)
+        else:
+            gate = nf.grey_level(c.min_snr_db)
         det = cfar_detect(nf.to_snr(xf), *args)
     else:
         gate = c.first_return_min_intensity if first_return else c.min_intensity
