@@ -158,6 +158,205 @@ def run_dive(args, config: NavConfig) -> dict:
     }
 
 
+# ---------------------------------------------------------------------- returning dives
+# (name, duration until back at the start (s), loops, constant gyro z bias (deg/s)): biases
+# chosen for 5-15 deg of dead-reckoned heading drift by the return.
+RETURNING = (
+    ("return_2min", 120.0, 1, 0.05),
+    ("return_5min", 300.0, 2, 0.033),
+    ("return_10min", 600.0, 4, 0.025),
+)
+RETURN_OVERSHOOT_S = 25.0  # the vehicle passes its start and carries on this long
+RETURN_PITCH_DEG = 15.0  # sonar pair tilted down: the seabed is in view with the pilings
+
+
+def returning_trajectory(scene, duration_s: float, loops: int, overshoot_s: float):
+    """Loops round the pier field that come back to the start after ``duration_s`` (the
+    built-in pier loop's ellipse, its speed set so ``loops`` laps take ``duration_s``), then
+    ``overshoot_s`` more along the first lap. Built from mapper.sim.trajectories' public
+    :class:`Trajectory`."""
+    from mapper.sim.scenes import structure_center
+    from mapper.sim.trajectories import Trajectory
+
+    c = structure_center(scene)
+    a, b = 8.5, 6.8
+    omega = 2 * np.pi * loops / duration_s
+
+    def position(t):
+        s = np.pi + omega * t
+        z = -3.7 + 0.05 * np.sin(2 * np.pi * t / 19.0 + 0.4)
+        return np.stack([c[0] + a * np.cos(s), c[1] + b * np.sin(s), z], axis=-1)
+
+    def rpy(t):
+        p = position(t)
+        s = np.pi + omega * t
+        look = np.arctan2(c[1] - p[:, 1], c[0] - p[:, 0])
+        base = s + np.pi
+        yaw = base + np.angle(np.exp(1j * (look - base))) + np.deg2rad(5) * np.sin(t * 0.3)
+        roll = np.deg2rad(2.0) * np.sin(2 * np.pi * t / 6.7 + 0.5)
+        pitch = np.deg2rad(1.5) * np.sin(2 * np.pi * t / 8.3 + 1.7)
+        return np.stack([roll, pitch, yaw], axis=-1)
+
+    return Trajectory("returning", float(duration_s + overshoot_s), position, rpy, scene)
+
+
+def nav_rig(rig, perfect: bool):
+    """The rig without a random turn-on gyro bias (the dive adds a known one); ``perfect``:
+    every navigation sensor noise-free (no bias, no dropouts)."""
+    import dataclasses
+
+    imu = dataclasses.replace(rig.imu, gyro_bias_initial_sigma=0.0)
+    if perfect:
+        imu = dataclasses.replace(
+            imu,
+            gyro_noise_density=0.0,
+            accel_noise_density=0.0,
+            gyro_bias_random_walk=0.0,
+            accel_bias_random_walk=0.0,
+            accel_bias_initial_sigma=0.0,
+            orientation_sigma_rad=0.0,
+        )
+        dvl = dataclasses.replace(rig.dvl, velocity_sigma_mps=0.0, dropout_rate_per_s=0.0)
+        pressure = dataclasses.replace(rig.pressure, depth_sigma_m=0.0)
+        return dataclasses.replace(rig, imu=imu, dvl=dvl, pressure=pressure)
+    return dataclasses.replace(rig, imu=imu)
+
+
+def add_gyro_bias(imu: list, bias_rad_s: float) -> list:
+    """A constant gyro bias about body z, in the rates and in the AHRS yaw (which integrates
+    it, as the VN100's does on a level vehicle)."""
+    from scipy.spatial.transform import Rotation
+
+    from mapper.measurements import ImuSample
+
+    t0 = imu[0].stamp
+    out = []
+    for s in imu:
+        q = s.orientation
+        if q is not None:
+            drift = Rotation.from_euler("z", bias_rad_s * (s.stamp - t0))
+            q = (drift * Rotation.from_quat(q)).as_quat()
+        w = s.angular_velocity + np.array([0.0, 0.0, bias_rad_s])
+        out.append(ImuSample(s.stamp, w, s.linear_acceleration, q))
+    return out
+
+
+def sonar_cloud(scene, T_map_body, rig, rng, n_az=40, n_el=40, range_sigma=0.02, ang_sigma=0.3):
+    """Ray-cast cloud of the sonar pair's overlap cone (body frame) with range noise and
+    angular noise (degrees) across the ray, as fused points have."""
+    half_az = rig.vertical.vertical_aperture_rad / 2
+    half_el = rig.horizontal.vertical_aperture_rad / 2
+    az, el = np.meshgrid(np.linspace(-half_az, half_az, n_az), np.linspace(-half_el, half_el, n_el))
+    az, el = az.ravel(), el.ravel()
+    d_s = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    T_ms = T_map_body @ rig.T_body_horizontal
+    d_m = d_s @ T_ms[:3, :3].T
+    o_m = np.broadcast_to(T_ms[:3, 3], d_m.shape)
+    t, _, ids = scene.intersect(np.ascontiguousarray(o_m), d_m)
+    ok = (ids >= 0) & (t <= rig.horizontal.range_m) & (t >= 0.5)
+    n = int(ok.sum())
+    a = np.deg2rad(ang_sigma)
+    az_m = az[ok] + rng.normal(0, a, n)
+    el_m = el[ok] + rng.normal(0, a, n)
+    d_meas = np.stack([np.cos(el_m) * np.cos(az_m), np.cos(el_m) * np.sin(az_m), np.sin(el_m)], 1)
+    p_s = d_meas * (t[ok] + rng.normal(0.0, range_sigma, n))[:, None]
+    return p_s @ rig.T_body_horizontal[:3, :3].T + rig.T_body_horizontal[:3, 3]
+
+
+def _yaw(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+def closure_errors(log: list[dict], traj) -> list[tuple[float, float]]:
+    """(translation m, rotation deg) of each accepted closure's measured relative pose against
+    the true relative pose of its two keyframes."""
+    import gtsam
+
+    out = []
+    for lc in log:
+        Ti, Tj = traj.pose(np.array([lc["stamp_i"], lc["stamp_j"]]))
+        d = gtsam.Pose3.Logmap(gtsam.Pose3(invert(invert(Ti) @ Tj) @ lc["T_ij"]))
+        out.append((float(np.linalg.norm(d[3:])), math.degrees(float(np.linalg.norm(d[:3])))))
+    return out
+
+
+def run_returning(
+    name: str,
+    duration_s: float,
+    loops: int,
+    bias_deg_s: float,
+    config: NavConfig,
+    seed: int,
+    perfect: bool = False,
+) -> dict:
+    """One returning dive: dead reckoning vs the graph, heading at the end, closures checked
+    against the truth."""
+    from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
+    from mapper.sim.scenes import make_scene
+
+    rig = nav_rig(default_rig(), perfect).with_preset("field")
+    rig = rig.with_pitch(math.radians(RETURN_PITCH_DEG))
+    scene = make_scene("pier", floor=True)
+    traj = returning_trajectory(scene, duration_s, loops, RETURN_OVERSHOOT_S)
+    imu = simulate_imu(traj, rig, np.random.default_rng([seed, 1]))
+    imu = add_gyro_bias(imu, 0.0 if perfect else math.radians(bias_deg_s))
+    dvl = simulate_dvl(traj, rig, np.random.default_rng([seed, 2]))
+    depth = simulate_depth(traj, rig, np.random.default_rng([seed, 3]))
+    nav = sorted(imu + dvl + depth, key=lambda s: s.stamp)
+    frame_t = (np.arange(int(traj.duration * 5.0)) + 0.5) / 5.0
+    T_true = traj.pose(frame_t)
+    rng = np.random.default_rng([seed, 4])
+    navigator = Navigator(rig, config)
+    off = rig.nav_time_offset_s
+    placements, i, t_cloud = [], 0, 0.0
+    t0 = time.perf_counter()
+    for k, t in enumerate(frame_t):
+        while i < len(nav) and nav[i].stamp + off <= t:
+            navigator.add_nav(nav[i])
+            i += 1
+        c0 = time.perf_counter()
+        cloud = sonar_cloud(scene, T_true[k], rig, rng) if config.icp else None
+        t_cloud += time.perf_counter() - c0
+        placements.append(navigator.add_frame(float(t), cloud))
+    navigator.finish()
+    wall = time.perf_counter() - t0 - t_cloud
+    kf = {k: T for k, _, T in navigator.keyframes()}
+    T_graph = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in placements])
+    dr_t, dr_T = navigator.dead_reckoning()
+    T_dr = dr_T[np.clip(np.searchsorted(dr_t, frame_t), 0, len(dr_t) - 1)]
+    e_dr = evaluate(frame_t, T_dr, frame_t, T_true)
+    e_g = evaluate(frame_t, T_graph, frame_t, T_true)
+
+    def heading_err(T):  # heading change since the start, against the truth's (deg)
+        d = _yaw(T[0][:3, :3].T @ T[-1][:3, :3]) - _yaw(T_true[0][:3, :3].T @ T_true[-1][:3, :3])
+        return abs(math.degrees((d + math.pi) % (2 * math.pi) - math.pi))
+
+    errs = closure_errors(navigator.loop_log, traj)
+    false = sum(1 for dt, da in errs if dt > 0.3 or da > 3.0)
+    s = navigator.stats
+    return {
+        "name": name,
+        "duration_s": float(duration_s),
+        "ate_dr_m": e_dr.ate_rmse_m,
+        "ate_graph_m": e_g.ate_rmse_m,
+        "ate_ratio": e_g.ate_rmse_m / max(e_dr.ate_rmse_m, 1e-12),
+        "final_heading_err_deg": heading_err(T_graph),
+        "final_heading_err_dr_deg": heading_err(T_dr),
+        "gyro_bias_deg_s": 0.0 if perfect else bias_deg_s,
+        "keyframes": int(s["keyframes"]),
+        "icp_factors": int(s["icp_factors"]),
+        "icp_rejected": int(s["icp_rejected"]),
+        "loop_closures_accepted": int(s["loop_closures"]),
+        "loop_rejected": int(s["loop_rejected"]),
+        "false_loop_closures": int(false),
+        "closure_err_max_m": max((e[0] for e in errs), default=0.0),
+        "closure_err_max_deg": max((e[1] for e in errs), default=0.0),
+        "navigator_s_per_dive_s": wall / traj.duration,
+        "isam2_ms_median": float(s["isam2_ms_median"]),
+        "rejections": {k: v for k, v in s.items() if "rejected_" in k},
+    }
+
+
 def run_scaling(n_keyframes: int, seed: int) -> dict:
     """iSAM2 update time as keyframes 1..n are added to a lawnmower-with-revisits graph with
     odometry, depth, attitude, sequential-ICP-like and loop-closure factors (one loop closure

@@ -4,7 +4,7 @@ Defaults follow the authors' public sonar SLAM on the paper's vehicle (McConnell
 Englot, "Fusing Concurrent Orthogonal Wide-aperture Sonar Images for Dense Underwater 3D
 Reconstruction", IROS 2020): keyframes after >= 1 s and (>= 3 m or >= 30 deg) is their
 policy; we default to a denser 1 m / 15 deg so that consecutive forward-looking sonar clouds
-still overlap, and ICP sigmas of 0.1 m / 0.01 rad as the authors used.
+still overlap. Registration covariances come from the clouds (GICP Hessian), not constants.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ class NavError(MapperError, ValueError):
 _CHOICES = {
     "between": ("dead_reckoning", "imu_preintegration"),
     "robust": ("huber", "cauchy", "none"),
-    "icp_method": ("point_to_plane", "point_to_point"),
+    "icp_method": ("gicp", "point_to_plane", "point_to_point"),
 }
 
 
@@ -44,43 +44,83 @@ class NavConfig:
     # Unary factors per keyframe.
     depth_factor: bool = True
     attitude_factor: bool = True
-    # Sonar registration (Open3D ICP between fused keyframe clouds, body frame).
+    # Sonar registration: Open3D generalized ICP between keyframe clouds (body frame) with
+    # per-point covariances from the sonar geometry (registration.sonar_covariances), coarse to
+    # fine over icp_levels voxel sizes (icp_voxel_m doubled per coarser level, with
+    # correspondence distances icp_max_correspondence_m doubled likewise).
     icp: bool = True
-    icp_method: str = "point_to_plane"
+    icp_method: str = "gicp"
     icp_voxel_m: float = 0.1
-    # A keyframe's cloud for ICP: the frames of the last icp_submap_s seconds merged by dead
-    # reckoning (0 = the keyframe's own frame only).
+    icp_levels: int = 3
+    icp_max_correspondence_m: float = 0.3
+    # A keyframe's own cloud: the frames since the previous keyframe (at most icp_submap_s
+    # seconds of them) placed by dead reckoning, which is cm-accurate over seconds. Own
+    # clouds of different keyframes share no frame, so two registrations never measure the
+    # same points twice.
     icp_submap_s: float = 3.0
-    icp_max_correspondence_m: float = 0.5
-    icp_max_iterations: int = 40
+    icp_max_iterations: int = 30
     icp_min_points: int = 50
-    icp_min_fitness: float = 0.6
+    icp_min_fitness: float = 0.5
     icp_max_rmse_m: float = 0.15
-    # Register each keyframe against this many previous keyframes. Off by default: on
-    # simulated pier dives sequential ICP between sparse fused clouds only added error to
-    # the DVL + IMU + depth odometry (ATE 60 s dive 0.31 vs 0.19 m without; 10-minute dive
-    # 0.28 vs 0.20 m; 5-minute odometry benchmark 0.050 vs 0.046 m); loop closures do the work.
-    icp_sequential: int = 0
-    # ICP information: (sum J^T J / N) * icp_effective_points / icp_sigma_trans_m^2, i.e. the
-    # cloud counts as this many independent points of this noise (see registration.register).
-    icp_sigma_trans_m: float = 0.1
-    icp_effective_points: float = 100.0
-    # ICP result directions with a standard deviation above this (rad / m) are degenerate:
-    # the factor keeps the prior there (registration.observable_part).
+    # Sonar point noise (1 sigma): range (0 = the rig's range resolution), bearing and
+    # elevation (about half the Oculus beam widths).
+    icp_sigma_range_m: float = 0.0
+    icp_sigma_bearing_deg: float = 0.5
+    icp_sigma_elevation_deg: float = 0.5
+    # The Hessian treats points as independent; neighbouring returns share beams and
+    # dead-reckoned placement, so the factor covariance is s^2 H^-1 times this.
+    icp_cov_inflation: float = 100.0
+    # Tukey kernel on the finest level's whitened residuals (sigmas; 0 = L2).
+    icp_kernel_sigmas: float = 0.0
+    # Unobservable directions (registration.observable_directions): sigma above this (m, with
+    # rotations scaled by the cloud radius), or information below this fraction of the
+    # strongest direction. There the factor keeps the graph's prior.
     icp_degenerate_sigma: float = 0.3
-    # Sequential ICP results that move the prior relative pose more than this are rejected.
-    icp_max_correction_m: float = 0.5
-    icp_max_correction_deg: float = 5.0
+    icp_degenerate_ratio: float = 1e-4
+    # Sequential registration: each keyframe's own cloud against a local submap of the own
+    # clouds of this many previous keyframes (placed by the graph), factor to the previous
+    # keyframe (0 = off).
+    icp_sequential: int = 0
+    # Sequential results that move the graph's relative pose more than this are rejected.
+    icp_max_correction_m: float = 0.3
+    icp_max_correction_deg: float = 3.0
     loop_closures: bool = True
     loop_min_separation: int = 8  # keyframes apart
-    loop_max_distance_m: float = 4.0
-    loop_max_yaw_deg: float = 45.0
-    loop_min_overlap: float = 0.3
-    loop_min_fitness: float = 0.6
+    # Candidate search: old keyframes within loop_max_distance_m + loop_search_sigmas x the
+    # current keyframe's horizontal marginal sigma (capped at loop_max_search_m), and within
+    # loop_max_yaw_deg + loop_search_sigmas x its yaw sigma.
+    loop_max_distance_m: float = 3.0
+    loop_search_sigmas: float = 3.0
+    loop_max_search_m: float = 15.0
+    loop_max_yaw_deg: float = 30.0
+    # Registration from a drifted guess: yaw seeds every loop_yaw_step_deg within the
+    # search's yaw window (at most loop_max_yaw_seed_deg), a coarsest level with this
+    # correspondence distance, then the fine levels.
+    loop_yaw_step_deg: float = 8.0
+    loop_max_yaw_seed_deg: float = 24.0
+    loop_coarse_correspondence_m: float = 2.0
+    # Loop submaps: a keyframe's own cloud plus those of this many neighbours on each side.
+    loop_submap_keyframes: int = 5
+    # Fitness over all source points, and over its steep-surface points: the pilings and
+    # walls that fix heading and position (a seabed fits anywhere). On simulated pier dives
+    # closures off by > 3 deg had a steep fitness of 0.76-0.81, good ones 0.93-1.0.
+    loop_min_fitness: float = 0.5
+    loop_min_structure_fitness: float = 0.9
+    # Loop search every this many keyframes while closures wait for PCM support.
+    loop_attempt_every: int = 2
+    # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal
+    # covariance plus the gyro-bias drift.
+    loop_gate_chi2: float = 22.46
+    # Observed directions a loop closure must have (6 = fully constrained).
+    loop_min_rank: int = 5
     loop_max_candidates: int = 2
     # Keyframes between accepted loop closures: sparse rungs keep the Bayes tree thin, so the
     # iSAM2 update stays ~1 ms at 1000 keyframes (a rung at every keyframe costs ~20 ms).
     loop_min_interval: int = 5
+    # PCM (pcm.PairwiseConsistency): chi-square threshold of the 6-DOF cycle error (99 %) and
+    # the number of mutually consistent closures (distinct new keyframes) before the first.
+    loop_pcm_chi2: float = 16.81
+    loop_pcm_min_support: int = 2
     robust: str = "huber"
     robust_k: float = 1.345
     # "Keyframes moved" event thresholds.

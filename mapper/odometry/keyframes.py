@@ -17,7 +17,7 @@ class Keyframe:
     id: int
     stamp: float
     T_dr: np.ndarray
-    cloud: object | None = None  # downsampled Open3D cloud with normals (body frame)
+    cloud: object | None = None  # own SonarCloud: frames since the previous keyframe (body)
     n_points: int = 0
     extra: dict = field(default_factory=dict)
 

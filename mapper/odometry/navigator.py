@@ -18,9 +18,19 @@ import numpy as np
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry.config import NavConfig, NavError
 from mapper.odometry.dead_reckoning import DeadReckoner, NavWarning
+from mapper.odometry.factors import robust
 from mapper.odometry.graph import PoseGraph
 from mapper.odometry.keyframes import Keyframe, KeyframePolicy, relative_motion
-from mapper.odometry.registration import observable_part, overlap, prepare_cloud, register
+from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency
+from mapper.odometry.registration import (
+    Registration,
+    SonarCloud,
+    SonarNoise,
+    body_covariances,
+    constrain_observable,
+    covariance_from_information,
+    register_gicp,
+)
 from mapper.rig import Rig
 from mapper.transforms import invert
 
@@ -65,6 +75,7 @@ class Navigator:
             "icp_rejected": 0,
             "loop_closures": 0,
             "loop_rejected": 0,
+            "loop_attempts": 0,
             "isam2_ms_median": 0.0,
             "isam2_ms_max": 0.0,
         }
@@ -75,7 +86,24 @@ class Navigator:
         self._reported = np.zeros((0, 4, 4))
         self._last_frame = -math.inf
         self._last_loop_kf = -(10**9)
-        self._recent: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        self._last_loop_try = -(10**9)
+        # Frames since the last keyframe: (stamp, T_dr, cloud in that frame's body).
+        self._recent: deque[tuple[float, np.ndarray, SonarCloud]] = deque()
+        self._noise = SonarNoise(
+            config.icp_sigma_range_m or rig.horizontal.range_resolution_m,
+            math.radians(config.icp_sigma_bearing_deg),
+            math.radians(config.icp_sigma_elevation_deg),
+        )
+        self.pcm = PairwiseConsistency(
+            self._odometry_covariance,
+            chi2=config.loop_pcm_chi2,
+            min_support=config.loop_pcm_min_support,
+            min_separation=2 * config.loop_submap_keyframes + 1,
+        )
+        # Accepted loop closures: dicts with the keyframe ids and stamps, the measured
+        # T_i_j, its observed basis and the registration figures (for evaluation).
+        self.loop_log: list[dict] = []
+        self.seq_log: list[dict] = []  # the same for sequential registration factors
         self._warned: set[str] = set()
         self._imu_mode = config.between == "imu_preintegration"
         self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
@@ -150,13 +178,16 @@ class Navigator:
         T_dr = self.dr.pose_at(stamp)
         self.dr.record(stamp)
         if cloud_body is not None and len(cloud_body) and self.config.icp:
-            self._recent.append((stamp, T_dr, np.asarray(cloud_body, dtype=np.float64)))
+            pts = np.asarray(cloud_body, dtype=np.float64)
+            cov = body_covariances(pts, self.rig.T_body_horizontal, self._noise)
+            cloud = SonarCloud(pts, cov).downsampled(self.config.icp_voxel_m)
+            self._recent.append((stamp, T_dr, cloud))
         while self._recent and self._recent[0][0] < stamp - self.config.icp_submap_s:
             self._recent.popleft()
         last = self._kfs[-1] if self._kfs else None
         is_kf = self.policy.is_keyframe(last, stamp, T_dr)
         if is_kf:
-            self._new_keyframe(stamp, T_dr, self._submap(T_dr, cloud_body))
+            self._new_keyframe(stamp, T_dr, self._own_cloud(T_dr))
         kf = self._kfs[-1]
         T_kf_frame = invert(kf.T_dr) @ T_dr
         return FramePlacement(
@@ -180,18 +211,16 @@ class Navigator:
         last = self._kfs[-1] if self._kfs else None
         return self.policy.is_keyframe(last, float(stamp), self.dr.pose_at(float(stamp)))
 
-    def _submap(self, T_dr: np.ndarray, cloud: np.ndarray | None) -> np.ndarray | None:
-        """The clouds of the last ``icp_submap_s`` seconds in this frame's body frame, placed
-        by dead reckoning (cm-accurate over seconds): sparse fused clouds become a submap
-        that ICP can register."""
-        if self.config.icp_submap_s <= 0 or not self._recent:
-            return cloud
+    def _own_cloud(self, T_dr: np.ndarray) -> SonarCloud | None:
+        """The frames since the previous keyframe (at most ``icp_submap_s`` s of them) in this
+        keyframe's body frame, placed by dead reckoning (cm-accurate over seconds): sparse
+        fused clouds become a cloud that registration can use. Consumes the frames."""
+        if not self._recent:
+            return None
         T_inv = invert(T_dr)
-        parts = []
-        for _, T_j, pts in self._recent:
-            T = T_inv @ T_j
-            parts.append(pts @ T[:3, :3].T + T[:3, 3])
-        return np.concatenate(parts)
+        parts = [cl.transformed(T_inv @ T_j) for _, T_j, cl in self._recent]
+        self._recent.clear()
+        return SonarCloud.merge(parts).downsampled(self.config.icp_voxel_m)
 
     # ------------------------------------------------------------------ keyframes
     def _dr_noise(self, dt: float, dist: float) -> gtsam.noiseModel.Base:
@@ -201,7 +230,7 @@ class Navigator:
         tr = c.dr_sigma_trans_min_m + c.dr_sigma_trans_per_m * dist
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, yaw, tr, tr, tr]))
 
-    def _new_keyframe(self, stamp: float, T_dr: np.ndarray, cloud: np.ndarray | None) -> None:
+    def _new_keyframe(self, stamp: float, T_dr: np.ndarray, cloud: SonarCloud | None) -> None:
         c, g = self.config, self.graph
         v_map = T_dr[:3, :3] @ self.dr.velocity_body()
         if not self._kfs:
@@ -249,106 +278,284 @@ class Navigator:
             g.add_attitude(k, T_dr[:3, :3].T @ _UP, max(sig, 1e-4))
         kf = Keyframe(id=k, stamp=stamp, T_dr=T_dr.copy())
         if cloud is not None and len(cloud) >= c.icp_min_points and c.icp:
-            kf.cloud = prepare_cloud(cloud, c.icp_voxel_m)
-            kf.n_points = len(kf.cloud.points)
+            kf.cloud = cloud
+            kf.n_points = len(cloud)
         self._kfs.append(kf)
-        n_loops = (
-            self._registration_factors(kf, g.pose(k)) if kf.n_points >= c.icp_min_points else 0
-        )
-        g.update(extra_iterations=2 if n_loops else 0)
+        if kf.n_points >= c.icp_min_points:
+            self._sequential_factor(kf, g.pose(k))
+        g.update()
+        if kf.n_points >= c.icp_min_points and self._loop_closures(kf):
+            g.update(extra_iterations=2)
         ms = np.asarray(g.update_ms)
         self.stats["keyframes"] = len(self._kfs)
         self.stats["isam2_ms_median"] = float(np.median(ms))
         self.stats["isam2_ms_max"] = float(ms.max())
         self._reported = np.concatenate([self._reported, g.poses()[k : k + 1]])
 
-    def _registration_factors(self, kf: Keyframe, T_init: np.ndarray) -> int:
+    # ------------------------------------------------------------------ registration
+    def _levels(self, coarsest_m: float | None = None) -> list[tuple[float, float]]:
+        """(voxel, max correspondence) pairs, coarse to fine; ``coarsest_m`` prepends a
+        coarser level with that correspondence distance (loop closures from a drifted guess)."""
+        c = self.config
+        n = max(1, int(c.icp_levels))
+        lv = [
+            (c.icp_voxel_m * 2**i, c.icp_max_correspondence_m * 2**i) for i in range(n - 1, -1, -1)
+        ]
+        if coarsest_m is not None and coarsest_m > lv[0][1]:
+            lv.insert(0, (2 * lv[0][0], coarsest_m))
+        return lv
+
+    def _register(
+        self, source: SonarCloud, target: SonarCloud, guess: np.ndarray, levels
+    ) -> Registration:
+        c = self.config
+        return register_gicp(
+            source,
+            target,
+            guess,
+            levels=levels,
+            max_iterations=c.icp_max_iterations,
+            kernel_k=c.icp_kernel_sigmas,
+            cov_inflation=c.icp_cov_inflation,
+            degenerate_sigma_m=c.icp_degenerate_sigma,
+            degenerate_ratio=c.icp_degenerate_ratio,
+        )
+
+    def _submap(self, ids, anchor: int, P: np.ndarray) -> SonarCloud:
+        """Own clouds of keyframes ``ids`` merged in keyframe ``anchor``'s body frame, placed
+        by the graph's current poses ``P``."""
+        T_inv = invert(P[anchor])
+        parts = [
+            self._kfs[i].cloud.transformed(T_inv @ P[i])
+            for i in ids
+            if self._kfs[i].n_points >= self.config.icp_min_points
+        ]
+        return SonarCloud.merge(parts)
+
+    def _reject(self, kind: str, why: str) -> None:
+        self.stats[f"{kind}_rejected"] += 1
+        key = f"{kind}_rejected_{why}"
+        self.stats[key] = self.stats.get(key, 0) + 1
+
+    def _sequential_factor(self, kf: Keyframe, T_init: np.ndarray) -> None:
+        """Register the keyframe's own cloud against the local submap of the previous
+        ``icp_sequential`` keyframes; a factor to the previous keyframe on the observed
+        directions, with the GICP Hessian's covariance."""
         c, g = self.config, self.graph
+        if c.icp_sequential <= 0 or kf.id == 0:
+            return
         P = g.poses()
-        lo = max(0, kf.id - c.icp_sequential)
-        for i in range(lo, kf.id):
-            ki = self._kfs[i]
-            if ki.n_points < c.icp_min_points:
-                continue
-            guess = invert(P[i]) @ T_init
-            r = self._register(kf, ki, guess)
-            T_meas, info, kept = observable_part(guess, r, c.icp_degenerate_sigma)
-            d, a = float(np.linalg.norm(kept[3:])), float(np.linalg.norm(kept[:3]))
-            why = (
-                "fitness"
-                if r.fitness < c.icp_min_fitness
-                else "rmse"
-                if r.inlier_rmse > c.icp_max_rmse_m
-                else "correction"
-                if d > c.icp_max_correction_m or math.degrees(a) > c.icp_max_correction_deg
-                else None
-            )
-            if why is not None:
-                self.stats["icp_rejected"] += 1
-                key = f"icp_rejected_{why}"
-                self.stats[key] = self.stats.get(key, 0) + 1
-                continue
-            noise = gtsam.noiseModel.Gaussian.Information(info)
-            g.add_between(i, kf.id, T_meas, _robust(noise, c))
-            self.stats["icp_factors"] += 1
+        a = kf.id - 1
+        ids = range(max(0, kf.id - c.icp_sequential), kf.id)
+        target = self._submap(ids, a, P)
+        if len(target) < c.icp_min_points:
+            return
+        guess = invert(P[a]) @ T_init
+        r = self._register(kf.cloud, target, guess, self._levels())
+        T_meas, info, kept = constrain_observable(guess, r)
+        d, ang = float(np.linalg.norm(kept[3:])), math.degrees(float(np.linalg.norm(kept[:3])))
+        why = (
+            "fitness"
+            if r.fitness < c.icp_min_fitness
+            else "rmse"
+            if r.inlier_rmse > c.icp_max_rmse_m
+            else "degenerate"
+            if r.observable.shape[1] == 0
+            else "correction"
+            if d > c.icp_max_correction_m or ang > c.icp_max_correction_deg
+            else None
+        )
+        if why is not None:
+            self._reject("icp", why)
+            return
+        g.add_between(a, kf.id, T_meas, _robust(gtsam.noiseModel.Gaussian.Information(info), c))
+        self.stats["icp_factors"] += 1
+        self.seq_log.append(
+            {
+                "stamp_i": self._kfs[a].stamp,
+                "stamp_j": kf.stamp,
+                "T_ij": T_meas,
+                "T_guess": guess,
+                "sigma": np.sqrt(np.diag(covariance_from_information(info))),
+                "rank": int(r.observable.shape[1]),
+                "fitness": r.fitness,
+                "s2": r.residual_variance,
+            }
+        )
+
+    def _odometry_covariance(self, p: int, q: int) -> np.ndarray:
+        """6x6 covariance of the dead-reckoned ``T_p^-1 T_q`` (right perturbation), from the
+        between-factor noise model; yaw grows linearly with time (a gyro bias, not a random
+        walk, is what drifts the heading)."""
+        c = self.config
+        a, b = self._kfs[min(p, q)], self._kfs[max(p, q)]
+        dt = abs(b.stamp - a.stamp)
+        dist = float(np.linalg.norm(b.T_dr[:3, 3] - a.T_dr[:3, 3]))
+        tilt = c.dr_sigma_rot_min_rad + c.dr_sigma_tilt_per_s * dt
+        yaw = c.dr_sigma_rot_min_rad + c.dr_sigma_yaw_per_s * dt
+        tr = c.dr_sigma_trans_min_m + c.dr_sigma_trans_per_m * dist + yaw * dist
+        return np.diag(np.array([tilt, tilt, yaw, tr, tr, tr]) ** 2)
+
+    def _loop_closures(self, kf: Keyframe) -> int:
+        """Search old keyframes within the graph's uncertainty, register, and pass the results
+        through PCM; adds the accepted closures and returns how many."""
+        c, g = self.config, self.graph
         if not c.loop_closures or kf.id <= c.loop_min_separation:
             return 0
-        if kf.id - self._last_loop_kf < c.loop_min_interval:
+        if kf.id - self._last_loop_kf < c.loop_min_interval and not self.pcm.pending:
+            return 0
+        if kf.id - self._last_loop_try < max(1, c.loop_attempt_every):
             return 0
         n_old = kf.id - max(c.loop_min_separation, c.icp_sequential + 1) + 1
         if n_old <= 0:
             return 0
+        P = g.poses()
+        T_k = P[kf.id]
+        # The search window grows with the current keyframe's marginal uncertainty: a drifted
+        # vehicle still finds its start. iSAM2's marginal is in the body frame; rotate it.
+        # Between-keyframe factors model heading error as a random walk, but a gyro bias
+        # drifts it linearly: add the rig's turn-on bias sigma times the time since the
+        # candidate, swinging the loop's extent (``_bias_sigmas``).
+        cov = g.covariance(kf.id)
+        R = T_k[:3, :3]
+        S_t = R @ cov[3:, 3:] @ R.T
+        S_r = R @ cov[:3, :3] @ R.T
         old = P[:n_old]
-        dist = np.linalg.norm(old[:, :3, 3] - T_init[:3, 3], axis=1)
+        stamps = np.array([self._kfs[i].stamp for i in range(n_old)])
+        b_yaw, b_xy = self._bias_sigmas(kf, stamps, P)
+        sig_xy = np.sqrt(max(np.linalg.eigvalsh(S_t[:2, :2]).max(), 0.0) + b_xy**2)
+        sig_yaw = np.sqrt(max(S_r[2, 2], 0.0) + b_yaw**2)
+        radius = np.minimum(
+            c.loop_max_distance_m + c.loop_search_sigmas * sig_xy, c.loop_max_search_m
+        )
+        yaw_win = math.radians(c.loop_max_yaw_deg) + c.loop_search_sigmas * sig_yaw
+        dist = np.linalg.norm(old[:, :2, 3] - T_k[:2, 3], axis=1)
         yaw_old = np.arctan2(old[:, 1, 0], old[:, 0, 0])
-        yaw_new = math.atan2(T_init[1, 0], T_init[0, 0])
+        yaw_new = math.atan2(T_k[1, 0], T_k[0, 0])
         dyaw = np.abs((yaw_old - yaw_new + np.pi) % (2 * np.pi) - np.pi)
         has_cloud = np.array([self._kfs[i].n_points >= c.icp_min_points for i in range(n_old)])
-        ok = (
-            (dist <= c.loop_max_distance_m) & (dyaw <= math.radians(c.loop_max_yaw_deg)) & has_cloud
-        )
-        cand = np.flatnonzero(ok)
+        cand = np.flatnonzero((dist <= radius) & (dyaw <= yaw_win) & has_cloud)
+        if len(cand) == 0:
+            return 0
         cand = cand[np.argsort(dist[cand])][: c.loop_max_candidates]
+        self.stats["loop_attempts"] += 1
+        self._last_loop_try = kf.id
+        m = c.loop_submap_keyframes
+        source = self._submap(range(max(0, kf.id - m), kf.id + 1), kf.id, P)
+        step = math.radians(max(c.loop_yaw_step_deg, 1.0))
+        levels = self._levels(c.loop_coarse_correspondence_m)
         added = 0
-        for i in cand:
-            ki = self._kfs[int(i)]
-            guess = invert(P[i]) @ T_init
-            if (
-                overlap(kf.cloud, ki.cloud, guess, 3 * c.icp_max_correspondence_m)
-                < c.loop_min_overlap
-            ):
-                self.stats["loop_rejected"] += 1
+        for i in (int(x) for x in cand):
+            target = self._submap(range(max(0, i - m), min(n_old, i + m + 1)), i, P)
+            guess = invert(P[i]) @ T_k
+            seed_max = min(c.loop_search_sigmas * sig_yaw[i], math.radians(c.loop_max_yaw_seed_deg))
+            n_seed = int(seed_max // step)
+            seeds = [step * s for s in range(-n_seed, n_seed + 1)]
+            r = self._seeded_register(source, target, guess, seeds, levels)
+            why = (
+                "structure"
+                if r.n_structure < c.icp_min_points
+                else "fitness"
+                if r.fitness < c.loop_min_fitness
+                else "structure_fitness"
+                if r.structure_fitness < c.loop_min_structure_fitness
+                else "rmse"
+                if r.inlier_rmse > c.icp_max_rmse_m
+                else "degenerate"
+                if r.observable.shape[1] < c.loop_min_rank
+                else None
+            )
+            if why is None:
+                # The observed part of the registration, on the guess along the rest.
+                T_meas, info, kept = constrain_observable(guess, r)
+                # Gate on the prior: the correction must be plausible under the graph's
+                # uncertainty (bias drift included) plus the registration's own; an aliased
+                # match is many sigmas out.
+                S = cov + covariance_from_information(info)
+                S[2, 2] += b_yaw[i] ** 2
+                S[3, 3] += b_xy[i] ** 2
+                S[4, 4] += b_xy[i] ** 2
+                if float(kept @ np.linalg.solve(S, kept)) > c.loop_gate_chi2:
+                    why = "gate"
+            if why is not None:
+                self._reject("loop", why)
                 continue
-            r = self._register(kf, ki, guess, coarse_factor=4.0)
-            if r.fitness < c.loop_min_fitness or r.inlier_rmse > c.icp_max_rmse_m:
-                self.stats["loop_rejected"] += 1
-                continue
-            T_meas, info, _ = observable_part(guess, r, c.icp_degenerate_sigma)
-            noise = gtsam.noiseModel.Gaussian.Information(info)
-            g.add_between(int(i), kf.id, T_meas, _robust(noise, c))
-            self.stats["loop_closures"] += 1
-            self._last_loop_kf = kf.id
-            added += 1
+            cand_ = LoopCandidate(
+                i,
+                kf.id,
+                T_meas,
+                covariance_from_information(info),
+                self._kfs[i].T_dr,
+                kf.T_dr,
+                {
+                    "info": info,
+                    "fitness": r.fitness,
+                    "structure_fitness": r.structure_fitness,
+                    "rmse": r.inlier_rmse,
+                    "basis": r.observable,
+                    "sigma": np.sqrt(np.diag(covariance_from_information(info))),
+                },
+            )
+            n_before = self.pcm.rejected
+            for acc in self.pcm.add(cand_):
+                noise = gtsam.noiseModel.Gaussian.Information(acc.info["info"])
+                g.add_between(acc.i, acc.j, acc.T_ij, _robust(noise, c))
+                self.stats["loop_closures"] += 1
+                self._last_loop_kf = kf.id
+                self.loop_log.append(
+                    {
+                        "i": acc.i,
+                        "j": acc.j,
+                        "stamp_i": self._kfs[acc.i].stamp,
+                        "stamp_j": self._kfs[acc.j].stamp,
+                        "T_ij": acc.T_ij.copy(),
+                        "basis": acc.info["basis"],
+                        "fitness": acc.info["fitness"],
+                        "rmse": acc.info["rmse"],
+                        "sigma": acc.info["sigma"],
+                        "structure_fitness": acc.info["structure_fitness"],
+                    }
+                )
+                added += 1
+            if self.pcm.rejected > n_before:
+                self._reject("loop", "pcm")
+            if added:
+                break  # one rung per keyframe keeps the Bayes tree thin
         return added
 
-    # ------------------------------------------------------------------ output
-    def _register(self, kf: Keyframe, ki: Keyframe, guess: np.ndarray, **extra):
-        """ICP of keyframe ``kf``'s cloud onto ``ki``'s with the configured settings."""
-        c = self.config
-        return register(
-            kf.cloud,
-            ki.cloud,
-            guess,
-            method=c.icp_method,
-            max_correspondence_m=c.icp_max_correspondence_m,
-            max_iterations=c.icp_max_iterations,
-            kernel=c.robust,
-            kernel_k=c.icp_max_correspondence_m / 3,
-            sigma_m=c.icp_sigma_trans_m,
-            effective_points=c.icp_effective_points,
-            **extra,
-        )
+    def _bias_sigmas(
+        self, kf: Keyframe, stamps: np.ndarray, P: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Heading (rad) and horizontal position (m) sigmas that a constant gyro bias of the
+        rig's turn-on sigma adds between each old keyframe (``stamps``) and ``kf``: the
+        heading drifts by ``b dt`` and swings the path, up to the loop's extent, with it."""
+        b = self.rig.imu.gyro_bias_initial_sigma
+        dt = np.abs(kf.stamp - stamps)
+        yaw = b * dt
+        n = len(stamps)
+        xy = P[: kf.id + 1, :2, 3]
+        # Extent of the path since each old keyframe: the farthest point from the current one.
+        d = np.linalg.norm(xy - xy[-1], axis=1)
+        extent = np.maximum.accumulate(d[::-1])[::-1][:n]
+        return yaw, yaw * extent
 
+    def _seeded_register(
+        self, source: SonarCloud, target: SonarCloud, guess: np.ndarray, seeds, levels
+    ) -> Registration:
+        """Coarsest level from each yaw seed (rotations of the guess about the source's
+        vertical), keep the best fit, refine it through the finer levels."""
+        best, best_key = None, None
+        for s in seeds:
+            Rz = np.eye(4)
+            Rz[:2, :2] = [[math.cos(s), -math.sin(s)], [math.sin(s), math.cos(s)]]
+            r = self._register(source, target, guess @ Rz, levels[:1])
+            # Ranked by the steep surfaces' fit: the seabed fits at every heading.
+            key = (round(r.structure_fitness, 2), round(r.fitness, 2), -r.inlier_rmse)
+            if best_key is None or key > best_key:
+                best, best_key = r, key
+        return self._register(source, target, best.T_target_source, levels[1:])
+
+    # ------------------------------------------------------------------ output
     def pop_moved_keyframes(self) -> dict[int, np.ndarray]:
         """Keyframes whose pose moved more than the thresholds since last reported (or
         created), with their new ``T_map_body``; marks them reported."""
@@ -390,6 +597,4 @@ class Navigator:
 
 
 def _robust(noise: gtsam.noiseModel.Base, c: NavConfig) -> gtsam.noiseModel.Base:
-    from mapper.odometry.factors import robust
-
     return robust(noise, c.robust, c.robust_k)
