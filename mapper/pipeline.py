@@ -200,9 +200,9 @@ class DivePipeline:
 
     def _fans(self, h: FanGeometry, v: FanGeometry, cloud: FusedCloud) -> list[SonarFan]:
         fans = []
-        for which, geom, first in (
-            ("horizontal", h, cloud.first_return_h),
-            ("vertical", v, cloud.first_return_v),
+        for which, sonar, geom, first in (
+            ("horizontal", self.rig.horizontal, h, cloud.first_return_h),
+            ("vertical", self.rig.vertical, v, cloud.first_return_v),
         ):
             fans.append(
                 SonarFan(
@@ -212,6 +212,8 @@ class DivePipeline:
                     vertical_aperture=geom.vertical_aperture,
                     min_range=geom.min_range,
                     max_range=geom.max_range,
+                    beam_width=sonar.beamwidth_rad,
+                    range_resolution=geom.range_resolution,
                 )
             )
         return fans
@@ -241,17 +243,30 @@ class DivePipeline:
         return cloud, _ms(t0)
 
     def add_pair(
-        self, pair: SonarPair, fused: tuple[FusedCloud, float] | None = None
+        self,
+        pair: SonarPair,
+        fused: tuple[FusedCloud, float] | None = None,
+        T_map_body: np.ndarray | None = None,
     ) -> FrameResult | None:
         """Fuse one concurrent ping pair and place it in the map; None if it came before
         the first IMU sample (counted in ``frames_skipped``). ``fused`` is this pair's
-        :meth:`fuse` result when it was computed ahead."""
+        :meth:`fuse` result when it was computed ahead. With ``T_map_body`` (4, 4) the frame
+        is placed there (e.g. a true pose, to evaluate the map without navigation error)
+        and the pose graph neither sees nor moves it, as in :meth:`add_cloud`."""
         self._check_time(pair.stamp, "pair")
-        if self._waiting_for_navigation():
+        fixed = None if T_map_body is None else self._fixed_pose(T_map_body)
+        if fixed is None and self._waiting_for_navigation():
             return None
         cloud, t_fusion = fused if fused is not None else self.fuse(pair)
         h, v = FanGeometry.of(pair.horizontal), FanGeometry.of(pair.vertical)
-        return self._place_fused(pair.stamp, h, v, cloud, t_fusion)
+        return self._place_fused(pair.stamp, h, v, cloud, t_fusion, fixed)
+
+    @staticmethod
+    def _fixed_pose(T_map_body: np.ndarray) -> np.ndarray:
+        T = np.asarray(T_map_body, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise PipelineError("T_map_body: expected a finite 4x4 transform")
+        return T
 
     def add_fused(self, fused: FusedPair) -> FrameResult | None:
         """Place a pair fused elsewhere (e.g. by :func:`fused_in_process`); the same as
@@ -264,10 +279,18 @@ class DivePipeline:
         )
 
     def _place_fused(
-        self, stamp: float, h: FanGeometry, v: FanGeometry, cloud: FusedCloud, t_fusion: float
+        self,
+        stamp: float,
+        h: FanGeometry,
+        v: FanGeometry,
+        cloud: FusedCloud,
+        t_fusion: float,
+        fixed_pose: np.ndarray | None = None,
     ) -> FrameResult:
         fans = self._fans(h, v, cloud) if self.config.carve else []
-        return self._integrate(stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, None)
+        return self._integrate(
+            stamp, cloud.points, fans, cloud, {"fusion_ms": t_fusion}, fixed_pose
+        )
 
     def add_cloud(
         self, stamp: float, points_body: np.ndarray, T_map_body: np.ndarray | None = None
@@ -279,13 +302,10 @@ class DivePipeline:
         points = np.asarray(points_body)
         if points.ndim != 2 or points.shape[1] != 3:
             raise PipelineError(f"points_body: expected shape (N, 3), got {points.shape}")
-        if T_map_body is not None:
-            T = np.asarray(T_map_body, dtype=np.float64)
-            if T.shape != (4, 4) or not np.isfinite(T).all():
-                raise PipelineError("T_map_body: expected a finite 4x4 transform")
-        if T_map_body is None and self._waiting_for_navigation():
+        fixed = None if T_map_body is None else self._fixed_pose(T_map_body)
+        if fixed is None and self._waiting_for_navigation():
             return None
-        return self._integrate(float(stamp), points.astype(np.float64), [], None, {}, T_map_body)
+        return self._integrate(float(stamp), points.astype(np.float64), [], None, {}, fixed)
 
     def _integrate(
         self,

@@ -64,6 +64,9 @@ class SonarConfig:
     gain_percent: float = field(metadata=_rng(0.0, 100.0))
     topic: str
     mount: Mount
+    # Azimuth width of one beam's main lobe: a detection may lie anywhere in it, so it
+    # bounds what carving may clear beside a detection. Optional in rig files.
+    beamwidth_rad: float = field(default=math.radians(1.0), metadata=_rng(0.0, 0.2, lo_open=True))
 
     @property
     def n_ranges(self) -> int:
@@ -255,6 +258,7 @@ _DEG_KEYS = {
     "horizontal_aperture_deg": "horizontal_aperture_rad",
     "vertical_aperture_deg": "vertical_aperture_rad",
     "orientation_sigma_deg": "orientation_sigma_rad",
+    "beamwidth_deg": "beamwidth_rad",
 }
 
 
@@ -270,6 +274,9 @@ def _section(cls: type, table: dict[str, Any], where: str) -> Any:
             kwargs[name] = _mount(_take(table, "mount", where, dict), f"{where}mount.")
             continue
         kind = {"str": str, "int": int, "float": float, "bool": bool}[str(f.type)]
+        if key not in table and f.default is not dataclasses.MISSING:
+            kwargs[name] = f.default
+            continue
         value = _take(table, key, where, kind)
         if key != name:
             _check_range(value, {"lo": -360.0, "hi": 360.0}, f"{where}{key}")

@@ -283,8 +283,33 @@ def test_snapshot_is_independent():
     assert snap.version < m.version
 
 
+def _conservative_reference(fan, T, margin, keys):
+    """Per-voxel definition of conservative carving, float64, beams by an overlap matrix."""
+    Tms = T @ fan.T_body_sonar
+    p = ((keys + 0.5) * RES - Tms[:3, 3]) @ Tms[:3, :3]
+    rho = np.sqrt(3) / 2 * RES
+    r = np.linalg.norm(p, axis=1)
+    rxy = np.hypot(p[:, 0], p[:, 1])
+    th = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arcsin(p[:, 2] / r)
+    b = fan.bearings
+    hb = 0.5 * np.median(np.diff(b))
+    lobe = max(hb, fan.beam_width / 2)
+    a_th = np.arcsin(np.minimum(1, rho / rxy))
+    a_el = np.arcsin(np.minimum(1, rho / r))
+    lim = np.minimum(fan.first_return, fan.max_range) - fan.range_resolution - margin
+    overlap = np.abs(b[None, :] - th[:, None]) <= (a_th + lobe)[:, None]
+    lim_min = np.where(overlap, lim[None, :], np.inf).min(axis=1)
+    free = (r - rho >= fan.min_range) & (r + rho < lim_min) & (rxy > rho)
+    free &= np.abs(el) + a_el <= fan.vertical_aperture / 2
+    free &= (th - a_th >= b[0] - hb) & (th + a_th <= b[-1] + hb)
+    return free
+
+
 def test_carving_matches_brute_force_definition():
-    """Block-pruned vectorised carving equals the per-voxel definition on the whole box."""
+    """Block-pruned vectorised carving equals the conservative per-voxel definition (the
+    voxel's bounding sphere inside the fan and before the first return of every beam
+    whose lobe overlaps it) on the whole box."""
     from mapper.voxel.carving import carve_fan, fan_bounds
     from mapper.voxel.store import _LOCAL
 
@@ -293,31 +318,58 @@ def test_carving_matches_brute_force_definition():
     first = rng.uniform(1.0, 6.0, len(bearings))
     first[::5] = np.inf
     mount = make_transform(np.array([0.3, 0.0, 0.05]), rpy_to_matrix(np.pi / 2, 0.2, 0.0))
-    fan = SonarFan(mount, bearings, first, np.deg2rad(20), 0.3, 6.0)
-    T = make_transform(np.array([1.0, -2.0, -0.5]), rpy_to_matrix(0.1, 0.3, 0.7))
-    margin = RES
-    got = carve_fan(fan, T, RES, margin)
-    vk = (got.bkeys[:, None, :] << 3) + _LOCAL[None]
-    mine = {tuple(k) for k in vk[got.mask].tolist()}
-    # reference: every voxel of the bounding box, float64, no pruning
-    Tms = T @ fan.T_body_sonar
-    lo, hi = fan_bounds(fan, Tms, 6.0)
-    k0, k1 = np.floor(lo / RES).astype(int), np.floor(hi / RES).astype(int)
-    g = np.stack(
-        np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(k0, k1, strict=True)], indexing="ij"), -1
-    ).reshape(-1, 3)
-    p = ((g + 0.5) * RES - Tms[:3, 3]) @ Tms[:3, :3]
+    for beam_width in (0.0, np.deg2rad(4.0)):
+        fan = SonarFan(
+            mount, bearings, first, np.deg2rad(20), 0.3, 6.0, beam_width, range_resolution=0.02
+        )
+        T = make_transform(np.array([1.0, -2.0, -0.5]), rpy_to_matrix(0.1, 0.3, 0.7))
+        margin = RES
+        got = carve_fan(fan, T, RES, margin)
+        vk = (got.bkeys[:, None, :] << 3) + _LOCAL[None]
+        mine = {tuple(k) for k in vk[got.mask].tolist()}
+        # reference: every voxel of the bounding box, no pruning
+        lo, hi = fan_bounds(fan, T @ fan.T_body_sonar, 6.0)
+        k0, k1 = np.floor(lo / RES).astype(int), np.floor(hi / RES).astype(int)
+        g = np.stack(
+            np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(k0, k1, strict=True)], indexing="ij"),
+            -1,
+        ).reshape(-1, 3)
+        ref = {tuple(k) for k in g[_conservative_reference(fan, T, margin, g)].tolist()}
+        assert len(ref) > 1000
+        assert len(mine ^ ref) <= 1e-3 * len(ref)  # float32 ties on the region's boundary
+
+
+def test_veto_matches_brute_force_definition():
+    """fan_veto flags exactly the voxels whose sphere overlaps the fan and whose widened
+    range interval meets a first return of a beam whose lobe overlaps it."""
+    from mapper.voxel.carving import fan_veto
+
+    rng = np.random.default_rng(5)
+    bearings = np.linspace(np.deg2rad(-65), np.deg2rad(65), 64)
+    first = rng.uniform(1.0, 6.0, len(bearings))
+    first[::3] = np.inf
+    fan = SonarFan(np.eye(4), bearings, first, np.deg2rad(20), 0.3, 6.0, np.deg2rad(2), 0.02)
+    keys = rng.integers(-70, 70, (20000, 3))
+    keys[:, 0] = np.abs(keys[:, 0])
+    keys[:, 2] //= 4
+    got = fan_veto(fan, np.eye(4), (keys + 0.5) * RES, RES, RES)
+    p = (keys + 0.5) * RES
+    rho = np.sqrt(3) / 2 * RES
+    tol = rho + 0.02 + RES
     r = np.linalg.norm(p, axis=1)
+    rxy = np.hypot(p[:, 0], p[:, 1])
     th = np.arctan2(p[:, 1], p[:, 0])
     el = np.arcsin(p[:, 2] / r)
-    hb = 0.5 * np.diff(bearings).mean()
-    beam = np.clip(np.round((th - bearings[0]) / (2 * hb)).astype(int), 0, len(bearings) - 1)
-    lim = np.minimum(first, 6.0)[beam] - margin
-    free = (r >= 0.3) & (r < lim) & (np.abs(el) <= np.deg2rad(10))
-    free &= (th >= bearings[0] - hb) & (th <= bearings[-1] + hb)
-    ref = {tuple(k) for k in g[free].tolist()}
-    assert len(ref) > 1000
-    assert len(mine ^ ref) <= 1e-3 * len(ref)  # float32 ties on the region's boundary
+    a_th = np.arcsin(np.minimum(1, rho / rxy))
+    a_el = np.arcsin(np.minimum(1, rho / r))
+    lobe = max(np.deg2rad(1), 0.5 * np.median(np.diff(bearings)))
+    overlap = np.abs(bearings[None, :] - th[:, None]) <= (a_th + lobe)[:, None]
+    seen = np.isfinite(first)
+    fr_lo = np.where(overlap & seen, first, np.inf).min(axis=1)
+    fr_hi = np.where(overlap & seen, first, -np.inf).max(axis=1)
+    ref = (np.abs(el) - a_el <= np.deg2rad(10)) & (r + tol >= fr_lo) & (r - tol <= fr_hi)
+    assert ref.sum() > 500
+    assert (got != ref).sum() <= 1e-3 * ref.sum()
 
 
 def test_empty_inputs_change_nothing_but_version():

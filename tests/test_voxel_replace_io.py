@@ -282,7 +282,9 @@ def test_summed_contributions_of_a_worker_equal_adding_the_frames():
 
     m, frames = scene_map(seed=6, n_frames=5)
     records = [FrameRecord(i, T, pts, tuple(fans)) for i, T, pts, fans in frames]
-    keys, counts = summed_contributions(records, m.config.resolution, m.config.margin)
+    keys, counts = summed_contributions(
+        records, m.config.resolution, m.config.margin, m.config.veto_depth
+    )
     assert keys.shape == (len(counts), 3) and counts.shape[1:] == (2, 512)
     empty = OccupancyMap(MapConfig(resolution=RES))
     empty._store.add_counts(keys, counts, 1)

@@ -29,20 +29,23 @@ from mapper.sonar import PolarImage, SonarPair
 @dataclass(frozen=True)
 class FanGeometry:
     """What carving needs of one sonar image: its bearings (rad, increasing), vertical
-    aperture (rad) and first and last range bin (m)."""
+    aperture (rad), first and last range bin and the bin width (m)."""
 
     bearings: np.ndarray
     vertical_aperture: float
     min_range: float
     max_range: float
+    range_resolution: float
 
     @classmethod
     def of(cls, image: PolarImage) -> FanGeometry:
+        r = image.ranges
         return cls(
             bearings=image.bearings,
             vertical_aperture=float(image.vertical_aperture),
-            min_range=float(image.ranges[0]),
-            max_range=float(image.ranges[-1]),
+            min_range=float(r[0]),
+            max_range=float(r[-1]),
+            range_resolution=float(np.median(np.diff(r))) if len(r) > 1 else 0.0,
         )
 
 

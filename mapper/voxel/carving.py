@@ -1,18 +1,35 @@
-"""Sonar free-space carving by projective integration.
+"""Sonar free-space carving by projective integration, conservative by construction.
 
 Every dark cell of a sonar image says that the whole elevation arc of that (range, bearing)
 cell is empty: the space-carving idea of Aykin and Guerneve cited in Section II-B of
 McConnell, Martin & Englot, "Fusing Concurrent Orthogonal Wide-aperture Sonar Images for
-Dense Underwater 3D Reconstruction" (IROS 2020). Instead of stepping along rays, we take the
-voxels of the fan's bounding box, express their centres in the sonar frame as (range,
-bearing, elevation) and look the beam up, all vectorised:
+Dense Underwater 3D Reconstruction" (IROS 2020). The map exists for collision avoidance, so
+a voxel is carved only where the image proves the WHOLE voxel empty, never where a
+detection could lie inside it. With the voxel's bounding sphere (centre c, radius
+rho = sqrt(3)/2 * resolution) in the sonar frame, a fan makes a voxel free iff
 
-    free  <=>  min_range <= r < first_return[beam] - margin   (never behind a surface)
-               and |elevation| <= vertical_aperture / 2 and the bearing lies in the fan.
+* the sphere lies inside the fan: min_range <= |c| - rho, every elevation of the sphere
+  within +-vertical_aperture / 2 and every bearing within the outer beams' edges (objects at
+  the aperture edges are never carved by the beams beside them);
+* every beam whose main lobe (half-width ``L = max(beam_width, spacing) / 2``) overlaps the
+  sphere's bearing interval saw nothing before the sphere's far side:
+  ``|c| + rho < first_return[j] - range_resolution - margin`` for all those beams j.
+  A structure thinner than a beam shows in one beam only; that beam alone stops carving
+  over every voxel it may lie in, whatever its neighbours saw.
 
-Elevation is tested without trigonometry (z^2 <= sin^2(a/2) r^2) and ``arctan2`` runs only
-on the voxels that pass the range and elevation tests. The bounding box is aligned to the
-store's 8^3 blocks so the result is produced directly as block masks.
+Each fan votes separately, and a detection vetoes: a frame adds a miss to a voxel that at
+least one of its fans proves empty and in which no detection of ANY fan of the frame may
+lie (:func:`fan_veto`: the sphere overlaps that fan's aperture and its range interval,
+widened by a bin and the margin, meets [R, R + veto_depth] for the first return R of a
+beam whose lobe overlaps it: the object may extend behind its leading edge).
+So an object seen by only one of the two sonars (outside the other's elevation sensitivity,
+too weak in the other's image) is not carved by the other. Voxels holding a fused point get
+a hit and no miss in the same frame (OctoMap's "hit wins within a scan").
+
+The tests run vectorised over the voxels of the fan's bounding box, block-pruned: the 8^3
+blocks are tested with their own bounding sphere first (which contains every voxel's), and
+only the blocks that are neither fully free nor fully out go through the per-voxel test.
+Elevation is tested without trigonometry (sin(a) r_xy - cos(a) |z| >= rho).
 """
 
 from __future__ import annotations
@@ -24,6 +41,7 @@ import numpy as np
 from mapper.voxel.config import MapError, SonarFan
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS, BlockMasks
 
+_SQRT3_2 = float(np.sqrt(3.0) / 2)
 _CHUNK_VOXELS = 65_536  # per pass: the float32 temporaries stay in the core's L2 cache
 _MAX_BOX_BLOCKS = 8_000_000
 
@@ -47,19 +65,50 @@ def fan_bounds(
     return m.min(axis=0) - pad, m.max(axis=0) + pad
 
 
+def _lobe(fan: SonarFan) -> float:
+    """Half-width (rad) of the bearing interval one beam answers for."""
+    half_spacing = _half_beam(fan.bearings) if len(fan.bearings) > 1 else 1e-9
+    return max(half_spacing, 0.5 * fan.beam_width)
+
+
+def _beam_span(
+    lo: np.ndarray, hi: np.ndarray, theta: np.ndarray, bearings: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """First and last beam whose centre lies in ``[lo, hi]`` (rad), by table lookup; an
+    empty span (a gap wider than the lobe in an uneven bearing table) becomes the beam
+    nearest ``theta``."""
+    b = bearings.astype(np.float32)
+    j0 = _beam_of(lo, bearings)
+    j0 += b[j0] < lo
+    j1 = _beam_of(hi, bearings)
+    j1 -= b[j1] > hi
+    n = len(bearings)
+    np.clip(j0, 0, n - 1, out=j0)
+    np.clip(j1, 0, n - 1, out=j1)
+    empty = np.flatnonzero(j0 > j1)
+    if len(empty):
+        near = _beam_of(np.asarray(theta)[empty], bearings)
+        j0[empty] = near
+        j1[empty] = near
+    return j0, j1
+
+
+def _carve_limits(fan: SonarFan, margin: float) -> np.ndarray:
+    """Per beam, the range (m) before which the beam proves space empty (-1: nowhere)."""
+    limit = np.minimum(fan.first_return, fan.max_range) - fan.range_resolution - margin
+    return np.where(limit > fan.min_range, limit, -1.0)
+
+
 def carve_fan(
     fan: SonarFan, T_map_body: np.ndarray, resolution: float, margin: float
 ) -> BlockMasks:
-    """Voxels made free by one sonar fan at body pose ``T_map_body`` (map frame).
-
-    Two levels: the 8^3 blocks of the fan's bounding box are first tested with their
-    bounding sphere against the range, elevation and bearing limits (conservatively),
-    then every voxel of the surviving blocks is tested exactly."""
+    """Voxels one sonar fan proves empty at body pose ``T_map_body`` (map frame), by the
+    conservative test of the module docstring."""
     T = T_map_body @ fan.T_body_sonar
-    limit = np.minimum(fan.first_return, fan.max_range) - margin
-    limit = np.where(limit > fan.min_range, limit, -1.0)
+    limit = _carve_limits(fan, margin)
+    rho_v = _SQRT3_2 * resolution
     reach = float(limit.max())
-    if reach <= fan.min_range:
+    if reach <= fan.min_range + 2 * rho_v:
         return BlockMasks.empty()
     R = T[:3, :3]
     t = T[:3, 3]
@@ -81,6 +130,7 @@ def carve_fan(
     rxy = np.hypot(pc[:, 0], pc[:, 1])
     b = fan.bearings
     half_bw = _half_beam(b) if len(b) > 1 else 1e-9
+    lobe = _lobe(fan)
     half_ap = fan.vertical_aperture / 2
     with np.errstate(invalid="ignore", divide="ignore"):
         ang = np.arcsin(np.minimum(1.0, rho / rc))
@@ -92,13 +142,14 @@ def carve_fan(
     keep &= (rxy <= rho) | (
         (theta + ang_xy >= b[0] - half_bw) & (theta - ang_xy <= b[-1] + half_bw)
     )
-    # Beams a block can reach: nearest beams of its azimuth interval (whole fan if the
-    # block straddles the sonar's z axis); range-min/max over them by sparse tables.
-    edges = (b[1:] + b[:-1]) / 2
+    # Beams whose lobes a block can reach (the whole fan if it straddles the sonar's z
+    # axis); range-min/max over them by sparse tables.
     wide = rxy <= rho
-    j0 = np.where(wide, 0, np.searchsorted(edges, theta - ang_xy))
-    j1 = np.where(wide, len(b) - 1, np.searchsorted(edges, theta + ang_xy))
-    lim_min, lim_max = _range_min_max(limit, j0, j1)
+    j0, j1 = _beam_span(theta - ang_xy - lobe, theta + ang_xy + lobe, theta, b)
+    j0 = np.where(wide, 0, j0)
+    j1 = np.where(wide, len(b) - 1, j1)
+    tables = _SpanTables(limit)
+    lim_min, lim_max = tables.min(j0, j1), tables.max(j0, j1)
     keep &= rc - rho < lim_max
     full = keep & ~wide & (rc > rho)
     full &= rc - rho >= fan.min_range
@@ -111,33 +162,47 @@ def carve_fan(
     bk = bk[part]
     per = max(1, _CHUNK_VOXELS // BLOCK_VOXELS)
     for s0 in range(0, len(bk), per):
-        keys, masks = _carve_blocks(fan, R, t, limit, reach, resolution, bk[s0 : s0 + per])
+        keys, masks = _carve_blocks(fan, R, t, tables, reach, resolution, bk[s0 : s0 + per])
         out_keys.append(keys)
         out_masks.append(masks)
     return BlockMasks(np.concatenate(out_keys), np.concatenate(out_masks))
 
 
-def _range_min_max(
-    values: np.ndarray, j0: np.ndarray, j1: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """min and max of ``values[j0 : j1 + 1]`` for every pair (sparse tables, O(1) each)."""
-    mins, maxs = [values], [values]
-    k = 1
-    while 2 * k <= len(values):
-        mins.append(np.minimum(mins[-1][:-k], mins[-1][k:]))
-        maxs.append(np.maximum(maxs[-1][:-k], maxs[-1][k:]))
-        k *= 2
-    span = np.maximum(j1 - j0 + 1, 1)
-    level = np.floor(np.log2(span)).astype(int)
-    lo = np.empty(len(j0))
-    hi = np.empty(len(j0))
-    for lv in np.unique(level):
-        sel = level == lv
-        w = 1 << lv
-        a, c = j0[sel], j1[sel] - w + 1
-        lo[sel] = np.minimum(mins[lv][a], mins[lv][c])
-        hi[sel] = np.maximum(maxs[lv][a], maxs[lv][c])
-    return lo, hi
+class _SpanTables:
+    """Range-minimum and -maximum of one per-beam array over beam spans ``[j0, j1]``:
+    sparse tables (levels x beams), so each query is two gathers, O(1)."""
+
+    def __init__(self, values: np.ndarray) -> None:
+        v = np.asarray(values, np.float64)
+        mins, maxs = [v], [v]
+        k = 1
+        while 2 * k <= len(v):
+            mins.append(np.minimum(mins[-1][:-k], mins[-1][k:]))
+            maxs.append(np.maximum(maxs[-1][:-k], maxs[-1][k:]))
+            k *= 2
+        n = len(v)
+        self._n = n
+        self._min = np.full((len(mins), n), np.inf)
+        self._max = np.full((len(maxs), n), -np.inf)
+        for lv, (a, c) in enumerate(zip(mins, maxs, strict=True)):
+            self._min[lv, : len(a)] = a
+            self._max[lv, : len(c)] = c
+        self._min = self._min.ravel()
+        self._max = self._max.ravel()
+
+    def _index(self, j0: np.ndarray, j1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        span = np.maximum(j1 - j0 + 1, 1)
+        level = np.log2(span).astype(np.intp)  # floor for positive integers
+        row = level * self._n
+        return row + j0, row + (j1 - (1 << level) + 1)
+
+    def min(self, j0: np.ndarray, j1: np.ndarray) -> np.ndarray:
+        a, c = self._index(j0, j1)
+        return np.minimum(self._min[a], self._min[c])
+
+    def max(self, j0: np.ndarray, j1: np.ndarray) -> np.ndarray:
+        a, c = self._index(j0, j1)
+        return np.maximum(self._max[a], self._max[c])
 
 
 def _half_beam(bearings: np.ndarray) -> float:
@@ -173,6 +238,7 @@ def _beam_of(theta: np.ndarray, bearings: np.ndarray) -> np.ndarray:
     Exact for bearings inside the fan; outside it the index is clipped to a valid beam."""
     if len(bearings) < 2:
         return np.zeros(len(theta), np.intp)
+    theta = np.asarray(theta, np.float32)
     E, lo, inv, lut = _beam_table(np.ascontiguousarray(bearings, np.float64).tobytes())
     c = ((theta - np.float32(lo)) * np.float32(inv)).astype(np.intp)
     np.clip(c, 0, len(lut) - 1, out=c)
@@ -187,7 +253,7 @@ def _carve_blocks(
     fan: SonarFan,
     R: np.ndarray,
     t: np.ndarray,
-    limit: np.ndarray,
+    tables: _SpanTables,
     reach: float,
     res: float,
     bk: np.ndarray,
@@ -198,25 +264,88 @@ def _carve_blocks(
     X = base[:, 0, None] + lr[None, :, 0]
     Y = base[:, 1, None] + lr[None, :, 1]
     Z = base[:, 2, None] + lr[None, :, 2]
-    r2 = X * X
-    r2 += Y * Y
-    z2 = Z * Z
-    r2 += z2
-    s = np.sin(fan.vertical_aperture / 2)
-    cand = r2 < np.float32(reach * reach)
-    if fan.min_range > 0:
-        cand &= r2 >= np.float32(fan.min_range**2)
-    cand &= z2 <= np.float32(s * s) * r2
+    rxy2 = X * X
+    rxy2 += Y * Y
+    r2 = Z * Z
+    r2 += rxy2
+    rv = _SQRT3_2 * res
+    half_ap = fan.vertical_aperture / 2
+    s, c = np.sin(half_ap), np.cos(half_ap)
+    # The sphere inside the fan, by squared distances: r + rho < reach, r - rho >= min
+    # range, and sin(a) r_xy - cos(a) |z| >= rho (its distance to the aperture's edge).
+    cand = r2 < np.float32((reach - rv) ** 2)
+    cand &= r2 >= np.float32((fan.min_range + rv) ** 2)
+    cand &= rxy2 > np.float32(rv * rv)
+    zc = np.abs(Z)
+    zc *= np.float32(c)
+    zc += np.float32(rv)
+    zc *= zc
+    cand &= rxy2 * np.float32(s * s) >= zc
     idx = np.flatnonzero(cand)
     mask = np.zeros(cand.shape, bool)
     if len(idx):
-        theta = np.arctan2(Y.ravel()[idx], X.ravel()[idx])
+        x, y = X.ravel()[idx], Y.ravel()[idx]
+        theta = np.arctan2(y, x)
+        a = np.arcsin(np.minimum(np.float32(1), np.float32(rv) / np.sqrt(rxy2.ravel()[idx])))
         b = fan.bearings
         half_bw = _half_beam(b) if len(b) > 1 else 1e-9
-        inside = (theta >= b[0] - half_bw) & (theta <= b[-1] + half_bw)
-        beam = _beam_of(theta, b)
-        lim2 = np.where(limit > 0, limit * limit, -1.0).astype(np.float32)
-        free = inside & (r2.ravel()[idx] < lim2[beam])
+        inside = (theta - a >= b[0] - half_bw) & (theta + a <= b[-1] + half_bw)
+        lobe = _lobe(fan)
+        j0, j1 = _beam_span(theta - a - lobe, theta + a + lobe, theta, b)
+        r = np.sqrt(r2.ravel()[idx])
+        free = inside & (r + np.float32(rv) < tables.min(j0, j1))
         mask.ravel()[idx[free]] = True
     touched = mask.any(axis=1)
     return bk[touched].astype(np.int32), mask[touched]
+
+
+def fan_veto(
+    fan: SonarFan,
+    T_map_body: np.ndarray,
+    centres_map: np.ndarray,
+    resolution: float,
+    margin: float,
+    depth: float = 0.0,
+) -> np.ndarray:
+    """(M,) bool: the voxels (centres (M, 3), map frame) in which one of this fan's
+    detections may lie, so no fan of the same frame may carve them.
+
+    A voxel is vetoed when its bounding sphere overlaps the fan's aperture and its range
+    interval, widened by one range bin and the margin, meets ``[R, R + depth]`` for the
+    first return R of a beam whose lobe overlaps the sphere's bearings (between the least
+    and the greatest such first return, which is conservative where the beams disagree).
+    ``depth`` (m) covers the object behind its leading edge, which this fan cannot see."""
+    out = np.zeros(len(centres_map), bool)
+    fr = fan.first_return
+    seen = np.isfinite(fr) & (fr <= fan.max_range)
+    if not seen.any() or len(centres_map) == 0:
+        return out
+    T = T_map_body @ fan.T_body_sonar
+    rv = np.float32(_SQRT3_2 * resolution)
+    tol = rv + np.float32(fan.range_resolution + margin)
+    # sonar-frame centres, p = (c - t) R, without BLAS (its threads stall on a busy machine)
+    d = (centres_map - T[:3, 3]).astype(np.float32)
+    R = T[:3, :3].astype(np.float32)
+    x = d[:, 0] * R[0, 0] + d[:, 1] * R[1, 0] + d[:, 2] * R[2, 0]
+    y = d[:, 0] * R[0, 1] + d[:, 1] * R[1, 1] + d[:, 2] * R[2, 1]
+    z = d[:, 0] * R[0, 2] + d[:, 1] * R[1, 2] + d[:, 2] * R[2, 2]
+    rxy = np.sqrt(x * x + y * y)
+    half_ap = fan.vertical_aperture / 2
+    # sphere meets the aperture: its centre within rho of the region |elevation| <= a
+    cand = np.float32(np.cos(half_ap)) * np.abs(z) - np.float32(np.sin(half_ap)) * rxy <= rv
+    idx = np.flatnonzero(cand)
+    r = np.sqrt(rxy[idx] ** 2 + z[idx] ** 2)
+    near_range = (r + tol >= fr[seen].min()) & (r - tol <= fr[seen].max() + depth)
+    idx, r = idx[near_range], r[near_range]
+    if len(idx) == 0:
+        return out
+    theta = np.arctan2(y[idx], x[idx])
+    a = np.arcsin(np.minimum(np.float32(1), rv / np.maximum(rxy[idx], np.float32(1e-9))))
+    b = fan.bearings
+    lobe = _lobe(fan)
+    near = (theta + a >= b[0] - lobe) & (theta - a <= b[-1] + lobe)
+    j0, j1 = _beam_span(theta - a - lobe, theta + a + lobe, theta, b)
+    lo = _SpanTables(np.where(seen, fr, np.inf)).min(j0, j1)
+    hi = _SpanTables(np.where(seen, fr, -np.inf)).max(j0, j1)
+    out[idx] = near & (r + tol >= lo) & (r - tol <= hi + np.float32(depth))
+    return out

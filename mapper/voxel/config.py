@@ -34,8 +34,11 @@ class MapConfig:
 
     ``resolution`` is the voxel edge (m): 0.10 for the field, 0.05 for tank scenes.
     ``max_range`` (m) caps generic point-cloud insertion when the caller passes none.
-    ``carve_margin`` (m) is how far in front of a beam's first return free space stops;
-    ``None`` means one voxel. ``max_box_voxels`` bounds dense box queries.
+    ``carve_margin`` (m) is how far in front of a beam's first return free space stops
+    (beyond the voxel's own extent and a range bin); ``None`` means one voxel.
+    ``veto_depth`` (m) is how far behind its first return one sonar's detection keeps the
+    other sonar from carving: the detection says where an object begins, not how deep it
+    is, so an object seen by one sonar only is not erased behind its leading edge. ``max_box_voxels`` bounds dense box queries.
     ``distance_method`` is the default path of ``OccupancyMap.distance``: "exact" (KD-tree,
     cheap to build per version) or "field" (distance field: ~1.8x faster queries, a 70x
     slower build; see ``OccupancyMap.distance``); the distance field covers
@@ -52,6 +55,7 @@ class MapConfig:
     occupied_threshold: float = 0.5
     max_range: float = 10.0
     carve_margin: float | None = None
+    veto_depth: float = 0.5
     max_box_voxels: int = 2_000_000
     distance_method: str = "exact"
     distance_field_reach: float = 5.0
@@ -82,6 +86,10 @@ class MapConfig:
             np.isfinite(self.carve_margin) and self.carve_margin >= 0
         ):
             raise MapError(f"carve_margin: must be >= 0 m or None, got {self.carve_margin}")
+        if not (isinstance(self.veto_depth, (int, float)) and 0 <= self.veto_depth < 100):
+            raise MapError(
+                f"veto_depth: must be a number of metres in [0, 100), got {self.veto_depth!r}"
+            )
         if not (isinstance(self.max_box_voxels, int) and self.max_box_voxels > 0):
             raise MapError(f"max_box_voxels: must be a positive int, got {self.max_box_voxels!r}")
         if self.distance_method not in DISTANCE_METHODS:
@@ -157,10 +165,13 @@ class SonarFan:
 
     ``T_body_sonar`` (4, 4) is the mount; ``bearings`` (n_beams,) rad, strictly increasing,
     in the sonar frame (about its z axis); ``first_return`` (n_beams,) m is the range of
-    the first bright cell of each beam, ``+inf`` when the beam saw nothing up to
-    ``max_range``. ``vertical_aperture`` (rad) is the full out-of-plane aperture; the arc
-    of each dark cell, |elevation| <= aperture / 2, is free. ``min_range`` and
-    ``max_range`` (m) bound the image.
+    the first detection of each beam, ``+inf`` when the beam saw nothing up to
+    ``max_range``. ``vertical_aperture`` (rad) is the full out-of-plane aperture.
+    ``min_range`` and ``max_range`` (m) bound the image. ``beam_width`` (rad) is the
+    azimuth width of one beam's main lobe (0: the bearing spacing) and
+    ``range_resolution`` (m) the range bin width: a detection may lie anywhere in the lobe
+    of the beam that reported it and within a bin of its range, so both widen what a
+    detection protects from carving (see :mod:`mapper.voxel.carving`).
     """
 
     T_body_sonar: np.ndarray
@@ -169,6 +180,8 @@ class SonarFan:
     vertical_aperture: float
     min_range: float
     max_range: float
+    beam_width: float = 0.0
+    range_resolution: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_body_sonar", _as_transform(self.T_body_sonar, "T_body_sonar"))
@@ -198,6 +211,11 @@ class SonarFan:
                 f"min_range/max_range: need 0 <= min_range < max_range < inf, got "
                 f"{self.min_range}, {self.max_range}"
             )
+        for name in ("beam_width", "range_resolution"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise MapError(f"{name}: must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
         object.__setattr__(self, "bearings", b.astype(np.float64))
         object.__setattr__(self, "first_return", fr.astype(np.float64))
 
@@ -210,6 +228,7 @@ class SonarFan:
         T_body_sonar: np.ndarray,
         vertical_aperture: float,
         threshold: float,
+        beam_width: float = 0.0,
     ) -> SonarFan:
         """Fan of a polar image ``(n_ranges, n_beams)``: first range bin above ``threshold``."""
         img = np.asarray(intensities)
@@ -229,6 +248,8 @@ class SonarFan:
             vertical_aperture=float(vertical_aperture),
             min_range=float(ranges[0]),
             max_range=float(ranges[-1]),
+            beam_width=beam_width,
+            range_resolution=float(np.median(np.diff(ranges))) if len(ranges) > 1 else 0.0,
         )
 
 

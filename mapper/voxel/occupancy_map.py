@@ -196,7 +196,12 @@ class OccupancyMap:
 
     def _contribution(self, rec: FrameRecord, T: np.ndarray):
         return frame_contribution(
-            T, rec.points_body, rec.fans, self.config.resolution, self.config.margin
+            T,
+            rec.points_body,
+            rec.fans,
+            self.config.resolution,
+            self.config.margin,
+            self.config.veto_depth,
         )
 
     def _remove(self, rec: FrameRecord) -> None:
@@ -263,18 +268,18 @@ class OccupancyMap:
         this process carves runs from the back until the two meet, so that neither waits
         for the other when the machine is shared."""
         ctx = multiprocessing.get_context("spawn")
-        res, margin = self.config.resolution, self.config.margin
+        res, margin, depth = self.config.resolution, self.config.margin, self.config.veto_depth
         n_runs = max(4 * processes, min(64, len(records) // 32))
         cuts = np.linspace(0, len(records), n_runs + 1).astype(int)
         runs = [records[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
         with ProcessPoolExecutor(processes - 1, mp_context=ctx) as pool:
-            futures = [pool.submit(summed_contributions, run, res, margin) for run in runs]
+            futures = [pool.submit(summed_contributions, run, res, margin, depth) for run in runs]
             for run, future in zip(reversed(runs), reversed(futures), strict=True):
                 if not future.cancel():  # a worker has it: the rest is theirs
                     break
                 for rec in run:
                     bkeys, hit, miss = frame_contribution(
-                        rec.T_map_body, rec.points_body, rec.fans, res, margin, threads=False
+                        rec.T_map_body, rec.points_body, rec.fans, res, margin, depth, threads=False
                     )
                     self._apply(bkeys, hit, miss, +1)
             for future in futures:

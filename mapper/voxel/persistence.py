@@ -24,7 +24,9 @@ from mapper.voxel.frames import FrameRecord
 from mapper.voxel.store import VoxelStore
 
 MAGIC = b"MAPVOXL\x00"
-FORMAT_VERSION = 1
+# 2: fans carry beam width and range bin, and carving is conservative (a version-1 map's
+# counts came from the old carving, so its frames could not be re-placed exactly).
+FORMAT_VERSION = 2
 _HEADER = struct.Struct("<8sIQ32s")
 
 
@@ -53,8 +55,12 @@ def _payload(m) -> bytes:
         "fan_frame": np.array([i for i, _ in fans], np.int64),
         "fan_T": np.array([f.T_body_sonar for _, f in fans], np.float64).reshape(-1, 4, 4),
         "fan_scalars": np.array(
-            [[f.vertical_aperture, f.min_range, f.max_range] for _, f in fans], np.float64
-        ).reshape(-1, 3),
+            [
+                [f.vertical_aperture, f.min_range, f.max_range, f.beam_width, f.range_resolution]
+                for _, f in fans
+            ],
+            np.float64,
+        ).reshape(-1, 5),
         "fan_nbeams": np.array([len(f.bearings) for _, f in fans], np.int64),
         "fan_bearings": np.concatenate([f.bearings for _, f in fans]) if fans else np.zeros(0),
         "fan_first_return": (
@@ -103,7 +109,8 @@ def load_map(path: Path):
         raise MapError(f"{path}: not a mapper voxel map (bad magic {magic!r})")
     if version != FORMAT_VERSION:
         raise MapError(
-            f"{path}: map format version {version}, this build reads version {FORMAT_VERSION}"
+            f"{path}: map format version {version}, this build reads version {FORMAT_VERSION}; "
+            "rebuild the map from its dive log with `mapper reconstruct`"
         )
     payload = data[_HEADER.size :]
     if len(payload) < length:
@@ -132,9 +139,18 @@ def load_map(path: Path):
     fans_of: dict[int, list[SonarFan]] = {}
     for j, fi in enumerate(a["fan_frame"]):
         s, e = fan_off[j], fan_off[j + 1]
-        ap, lo, hi = a["fan_scalars"][j]
+        ap, lo, hi, bw, dr = a["fan_scalars"][j]
         fans_of.setdefault(int(fi), []).append(
-            SonarFan(a["fan_T"][j], a["fan_bearings"][s:e], a["fan_first_return"][s:e], ap, lo, hi)
+            SonarFan(
+                a["fan_T"][j],
+                a["fan_bearings"][s:e],
+                a["fan_first_return"][s:e],
+                ap,
+                lo,
+                hi,
+                bw,
+                dr,
+            )
         )
     for i, fid in enumerate(a["frame_ids"]):
         pts = np.ascontiguousarray(a["frame_points"][pt_off[i] : pt_off[i + 1]])
