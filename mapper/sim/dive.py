@@ -39,9 +39,9 @@ from mapper.rig import Rig, default_rig
 from mapper.sim.clocks import CLOCK_PROFILES, LEGACY, ClockProfile, clock_profile
 from mapper.sim.nav_sensors import ground_truth, simulate_depth, simulate_dvl, simulate_imu
 from mapper.sim.scenes import SCENE_NAMES, Scene, make_scene
-from mapper.sim.sonar_model import ImageModel, PixelTruth, SimError, render
+from mapper.sim.sonar_model import ImageModel, PixelTruth, SimError, quantise, render_power
 from mapper.sim.trajectories import Trajectory, make_trajectory
-from mapper.sonar import SonarPair
+from mapper.sonar import PolarImage, SonarPair
 
 # Generator stream ids (the second seed word).
 _STREAM_IMU, _STREAM_DVL, _STREAM_DEPTH = 1, 2, 3
@@ -108,6 +108,9 @@ DIVES: dict[str, DiveSpec] = {
     "piling": DiveSpec("piling", "orbit", 120.0, "tank", 20.0),
     "bop": DiveSpec("bop", "orbit_depths", 180.0, "tank", 0.0),
     "pier": DiveSpec("pier", "pier", 360.0, "field", 0.0),
+    # A mooring field (lines of 1.5-5 cm, buoys, anchor blocks and debris on a sloping,
+    # uneven seabed): one loop past it, back to the start.
+    "mooring": DiveSpec("mooring", "mooring", 150.0, "field", 0.0),
 }
 
 
@@ -128,6 +131,48 @@ class SimFrame:
     T_map_body_v: np.ndarray
     true_time_h: float = math.nan
     true_time_v: float = math.nan
+
+
+@dataclass
+class FramePower:
+    """One frame before the display: the logged stamps (s) and detected power (float32
+    (n_ranges, n_beams)) of the horizontal and the vertical ping, their sonars, and the
+    truth of :class:`SimFrame`."""
+
+    index: int
+    stamps: tuple[float, float]
+    powers: tuple[np.ndarray, np.ndarray]
+    sonars: tuple
+    truth_h: PixelTruth | None
+    truth_v: PixelTruth | None
+    T_map_body_h: np.ndarray
+    T_map_body_v: np.ndarray
+    true_time_h: float
+    true_time_v: float
+
+    def displayed(self, model: ImageModel) -> SimFrame:
+        """The frame as the sonars' displays under ``model``'s gain and gamma show it."""
+        images = [
+            PolarImage(
+                quantise(p, model),
+                s.ranges,
+                s.bearings,
+                stamp=t,
+                vertical_aperture=s.vertical_aperture_rad,
+            )
+            for p, s, t in zip(self.powers, self.sonars, self.stamps, strict=True)
+        ]
+        return SimFrame(
+            self.index,
+            self.stamps[0],
+            SonarPair(*images),
+            self.truth_h,
+            self.truth_v,
+            self.T_map_body_h,
+            self.T_map_body_v,
+            self.true_time_h,
+            self.true_time_v,
+        )
 
 
 @dataclass(frozen=True)
@@ -232,33 +277,46 @@ class SimulatedDive:
     def frame(self, index: int, truth: bool = True) -> SimFrame:
         """Frame ``index`` alone (deterministic, independent of any other frame).
         ``truth=False`` skips the per-pixel truth (faster; the images are the same)."""
+        return self.frame_power(index, truth).displayed(self.image_model)
+
+    def frame_power(self, index: int, truth: bool = True) -> FramePower:
+        """Frame ``index`` before the display: each sonar's detected power, so that
+        :meth:`FramePower.displayed` shows the same pings under any display setting."""
         pings = self.pings
         if not 0 <= index < len(pings.stamp_h):
             raise SimError(f"index: must be in [0, {len(pings.stamp_h)}) (got {index})")
         t_h, t_v = float(pings.true_h[index]), float(pings.true_v[index])
-        s_h, s_v = float(pings.stamp_h[index]), float(pings.stamp_v[index])
         # each image from its own sonar's pose at its own true ping time
         T_h, T_v = self.trajectory.pose(np.array([t_h, t_v]))
         seed = int(self.spec.seed)
-        img_h, truth_h = render(
+        power_h, truth_h = render_power(
             self.scene,
             T_h @ self.rig.T_body_horizontal,
             self.rig.horizontal,
             np.random.default_rng([seed, _STREAM_HORIZONTAL, index]),
-            stamp=s_h,
             model=self.image_model,
             truth=truth,
         )
-        img_v, truth_v = render(
+        power_v, truth_v = render_power(
             self.scene,
             T_v @ self.rig.T_body_vertical,
             self.rig.vertical,
             np.random.default_rng([seed, _STREAM_VERTICAL, index]),
-            stamp=s_v,
             model=self.image_model,
             truth=truth,
         )
-        return SimFrame(index, s_h, SonarPair(img_h, img_v), truth_h, truth_v, T_h, T_v, t_h, t_v)
+        return FramePower(
+            index,
+            (float(pings.stamp_h[index]), float(pings.stamp_v[index])),
+            (power_h, power_v),
+            (self.rig.horizontal, self.rig.vertical),
+            truth_h,
+            truth_v,
+            T_h,
+            T_v,
+            t_h,
+            t_v,
+        )
 
     def frames(
         self, progress: bool = False, workers: int = 1, truth: bool = True

@@ -354,6 +354,27 @@ def quantise(power: np.ndarray, model: ImageModel) -> np.ndarray:
     return (q * np.float32(255.0)).astype(np.uint8)
 
 
+def render_power(
+    scene,
+    T_map_sonar: np.ndarray,
+    sonar: SonarConfig,
+    rng: np.random.Generator,
+    model: ImageModel = ImageModel(),
+    truth: bool = True,
+) -> tuple[np.ndarray, PixelTruth | None]:
+    """Steps 1-5 of one ping: the detected power (n_ranges, n_beams) float32 before the
+    display, and its :class:`PixelTruth` (None if ``truth`` is False). Quantising it with
+    :func:`quantise` under several display settings gives the same ping at each of them
+    (same speckle, same noise), which is what a display-gain sweep should compare."""
+    if not isinstance(rng, np.random.Generator):
+        raise SimError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
+    img, pixel_truth = clean_energy(scene, T_map_sonar, sonar, model, truth)
+    res = sonar.range_resolution_m
+    if model.ghost_probability > 0 and rng.random() < model.ghost_probability:
+        _ghost(img, res, model, rng)
+    return detected_power(img, sonar, model, rng), pixel_truth
+
+
 def render(
     scene,
     T_map_sonar: np.ndarray,
@@ -369,15 +390,9 @@ def render(
     increasing, REP 103) and its :class:`PixelTruth` (None if ``truth`` is False; the image
     is the same either way). Deterministic given ``rng``.
     """
-    if not isinstance(rng, np.random.Generator):
-        raise SimError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
-    img, pixel_truth = clean_energy(scene, T_map_sonar, sonar, model, truth)
-    res = sonar.range_resolution_m
-    if model.ghost_probability > 0 and rng.random() < model.ghost_probability:
-        _ghost(img, res, model, rng)
-    out = quantise(detected_power(img, sonar, model, rng), model)
+    power, pixel_truth = render_power(scene, T_map_sonar, sonar, rng, model, truth)
     image = PolarImage(
-        out,
+        quantise(power, model),
         sonar.ranges,
         sonar.bearings,
         stamp=float(stamp),
