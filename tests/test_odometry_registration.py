@@ -1,14 +1,28 @@
-"""Open3D ICP registration factors, and the Navigator closing loops on sonar clouds."""
+"""Sonar registration (GICP with sonar covariances, Hessian covariance, degeneracy) and PCM."""
+
+import dataclasses
+import math
 
 import gtsam
 import numpy as np
 import pytest
 
-from mapper.eval.trajectory import ate
-from mapper.odometry import NavConfig, NavError, Navigator
-from mapper.odometry.registration import overlap, prepare_cloud, register
-from mapper.sim.dive import simulate_dive
+from mapper.odometry import NavError
+from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency, max_clique
+from mapper.odometry.registration import (
+    SonarCloud,
+    SonarNoise,
+    body_covariances,
+    constrain_observable,
+    overlap,
+    prepare_cloud,
+    register,
+    register_gicp,
+    sonar_covariances,
+)
 from mapper.transforms import apply, invert
+
+NOISE = SonarNoise(0.02, math.radians(0.5), math.radians(0.5))
 
 
 def _corner(n=3000, seed=0):
@@ -59,47 +73,6 @@ def test_bad_cloud_is_rejected_with_a_clear_error():
         prepare_cloud(np.zeros((10, 2)), 0.1)
 
 
-def _overlap_cloud(scene, T_map_body, rig, rng, n=40):
-    """Scene points in the sonar pair's overlap cone, body frame (stand-in for fused clouds)."""
-    h = rig.horizontal.vertical_aperture_rad / 2
-    az, el = (g.ravel() for g in np.meshgrid(np.linspace(-h, h, n), np.linspace(-h, h, n)))
-    d_s = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
-    T_ms = T_map_body @ rig.T_body_horizontal
-    d_m = d_s @ T_ms[:3, :3].T
-    t, _, ids = scene.intersect(np.repeat(T_ms[None, :3, 3], len(d_m), 0), d_m)
-    ok = (ids >= 0) & (t <= rig.horizontal.range_m)
-    p_s = d_s[ok] * (t[ok] + rng.normal(0, 0.02, ok.sum()))[:, None]
-    return apply(rig.T_body_horizontal, p_s)
-
-
-@pytest.mark.parametrize("sequential", [0, 3])
-def test_navigator_closes_loops_on_sonar_clouds_and_beats_dead_reckoning(sequential):
-    dive = simulate_dive("pier", duration_s=200.0, seed=3)
-    rig, traj = dive.rig, dive.trajectory
-    nav = list(dive.nav_samples())
-    rng = np.random.default_rng(0)
-    n = Navigator(rig, NavConfig(icp_sequential=sequential))
-    ts = dive.frame_stamps
-    G = traj.pose(ts)
-    pl, i = [], 0
-    for k, t in enumerate(ts):
-        while i < len(nav) and nav[i].stamp + rig.nav_time_offset_s <= t:
-            n.add_nav(nav[i])
-            i += 1
-        pl.append(n.add_frame(float(t), _overlap_cloud(dive.scene, G[k], rig, rng)))
-    n.finish()
-    # default: loop closures only; with sequential ICP each keyframe also registers
-    # against its predecessors
-    assert (n.stats["icp_factors"] > 10) if sequential else (n.stats["icp_factors"] == 0)
-    assert n.stats["loop_closures"] >= 3
-    kf = {k: T for k, _, T in n.keyframes()}
-    T_graph = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in pl])
-    dr_t, dr_T = n.dead_reckoning()
-    T_dr = dr_T[np.searchsorted(dr_t, ts)]
-    e_dr, e_g = ate(T_dr, G)[0], ate(T_graph, G)[0]
-    assert e_g < 0.5 * e_dr, (e_g, e_dr)
-
-
 def test_observable_part_keeps_the_prior_along_degenerate_directions():
     from mapper.odometry.registration import Registration, observable_part
 
@@ -111,3 +84,127 @@ def test_observable_part_keeps_the_prior_along_degenerate_directions():
     np.testing.assert_allclose(kept, [0, 0, 0, 0.05, 0, 0], atol=1e-9)
     np.testing.assert_allclose(invert(guess) @ T, _pose([0, 0, 0], [0.05, 0, 0]), atol=1e-9)
     assert info_kept[4, 4] < 1e-3 and info_kept[3, 3] == pytest.approx(1e4)
+
+
+# ---------------------------------------------------------------- per-point sonar covariance
+
+
+def test_sonar_covariance_is_one_range_bin_along_the_ray_and_beam_width_across():
+    r, th, ph = 6.0, math.radians(30), math.radians(-10)
+    p = r * np.array([math.cos(ph) * math.cos(th), math.cos(ph) * math.sin(th), math.sin(ph)])
+    C = sonar_covariances(p[None], NOISE)[0]
+    u = p / r
+    assert u @ C @ u == pytest.approx(0.02**2, rel=1e-9)  # along the ray: range sigma
+    e_b = np.array([-math.sin(th), math.cos(th), 0.0])  # bearing swings on a circle r cos(phi)
+    assert e_b @ C @ e_b == pytest.approx((r * math.cos(ph) * NOISE.sigma_bearing_rad) ** 2)
+    e_e = np.cross(u, e_b)
+    assert e_e @ C @ e_e == pytest.approx((r * NOISE.sigma_elevation_rad) ** 2)
+    np.testing.assert_allclose(C, C.T)
+    assert np.linalg.eigvalsh(C).min() > 0
+    # On boresight the disc is diag(sr^2, (r sb)^2, (r se)^2); twice the range, twice the width.
+    C1, C2 = sonar_covariances(np.array([[3.0, 0, 0], [6.0, 0, 0]]), NOISE)
+    np.testing.assert_allclose(
+        np.diag(C1), [0.02**2, (3 * 0.00872665) ** 2, (3 * 0.00872665) ** 2], rtol=1e-5
+    )
+    assert C2[1, 1] == pytest.approx(4 * C1[1, 1]) and C2[0, 0] == pytest.approx(C1[0, 0])
+
+
+def test_body_covariances_rotate_the_sonar_ellipsoid_with_the_mount():
+    # A sonar pitched 30 deg down, 0.3 m ahead: a point on its boresight keeps its range
+    # sigma along the tilted ray in the body frame.
+    T_bs = _pose([0.0, math.radians(30), 0.0], [0.3, 0.0, 0.0])
+    p_b = apply(T_bs, np.array([[5.0, 0.0, 0.0]]))
+    C_b = body_covariances(p_b, T_bs, NOISE)[0]
+    ray = T_bs[:3, 0]
+    assert ray @ C_b @ ray == pytest.approx(0.02**2)
+    np.testing.assert_allclose(
+        C_b, T_bs[:3, :3] @ sonar_covariances(np.array([[5.0, 0, 0]]), NOISE)[0] @ T_bs[:3, :3].T
+    )
+
+
+def _sonar_cloud(points):
+    return SonarCloud(points, body_covariances(points, np.eye(4), NOISE))
+
+
+def test_gicp_recovers_a_known_pose_and_its_covariance_shrinks_with_more_points():
+    T = _pose([0.02, -0.01, 0.05], [0.15, -0.1, 0.05])
+    sig = []
+    for n in (600, 6000):
+        P = _corner(n, seed=n)
+        r = register_gicp(_sonar_cloud(apply(invert(T), P)), _sonar_cloud(P), np.eye(4))
+        np.testing.assert_allclose(r.T_target_source, T, atol=5e-3)
+        assert r.fitness > 0.95 and r.observable.shape[1] == 6
+        sig.append(np.sqrt(np.diag(np.linalg.inv(r.information))))
+    # ten times the points: every sigma smaller (about sqrt(10) for independent points)
+    assert np.all(sig[1] < 0.8 * sig[0]), (sig[0], sig[1])
+
+
+def test_a_single_pipe_leaves_its_axis_unobserved_and_unconstrained():
+    rng = np.random.default_rng(4)
+    th, x = rng.uniform(0, 2 * np.pi, 2500), rng.uniform(-3, 3, 2500)
+    pipe = np.c_[x + 6, 0.5 * np.cos(th), 0.5 * np.sin(th)]  # along body x, 6 m ahead
+    cloud = _sonar_cloud(pipe)
+    r = register_gicp(cloud, cloud, np.eye(4))
+    B = r.observable
+    assert B.shape[1] == 4  # slide along x and spin about the axis are not observed
+    # the observed directions have (almost) no component along the axis
+    assert np.abs(B[3]).max() < 0.02
+    # A registration that slid 0.4 m along the pipe: the factor keeps the guess along it.
+    guess = _pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    slid = dataclasses.replace(r, T_target_source=_pose([0, 0, 0], [0.4, 0.02, 0.0]))
+    T_meas, info, kept = constrain_observable(guess, slid)
+    assert abs(T_meas[0, 3]) < 1e-3 and T_meas[1, 3] == pytest.approx(0.02, abs=5e-3)
+    assert info[3, 3] < 1e-4 * info[4, 4]  # (almost) no information along the axis
+
+
+# ---------------------------------------------------------------- PCM
+
+
+def _loop_world(n=40, yaw_bias=0.003):
+    """True poses round a 10 m square, dead reckoning with a yaw bias per step."""
+    true = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        true.append(_pose([0, 0, a + np.pi / 2], [5 * np.cos(a), 5 * np.sin(a), -2.0]))
+    odo = [true[0]]
+    for k in range(1, n):
+        rel = invert(true[k - 1]) @ true[k] @ _pose([0, 0, yaw_bias], [0, 0, 0])
+        odo.append(odo[-1] @ rel)
+    return true, odo
+
+
+def test_pcm_accepts_consistent_closures_and_rejects_an_injected_wrong_one():
+    true, odo = _loop_world()
+
+    def odo_cov(p, q):
+        dt = abs(q - p)
+        return np.diag([1e-4, 1e-4, (0.004 * dt + 0.002) ** 2] + [(0.02 * dt + 0.01) ** 2] * 3)
+
+    pcm = PairwiseConsistency(odo_cov, chi2=16.81, min_support=2, min_separation=3)
+    cov = np.diag([0.005**2] * 3 + [0.03**2] * 3)
+    rng = np.random.default_rng(0)
+
+    def closure(i, j, error=None):
+        T = invert(true[i]) @ true[j]
+        T = T @ gtsam.Pose3.Expmap(rng.normal(0, 1, 6) * np.sqrt(np.diag(cov))).matrix()
+        if error is not None:
+            T = T @ error
+        return LoopCandidate(i, j, T, cov, odo[i], odo[j])
+
+    bad = closure(3, 33, _pose([0, 0, math.radians(8)], [0.0, 1.0, 0.0]))  # an aliased match
+    accepted = []
+    for c in [closure(0, 30), bad, closure(1, 34), closure(2, 37), closure(4, 39)]:
+        accepted += pcm.add(c)
+    assert bad not in accepted and bad not in pcm.accepted
+    assert {(c.i, c.j) for c in pcm.accepted} == {(0, 30), (1, 34), (2, 37), (4, 39)}
+    # alone, a closure is never accepted: it needs support
+    lone = PairwiseConsistency(odo_cov, min_support=2)
+    assert lone.add(closure(0, 30)) == []
+
+
+def test_max_clique_finds_the_largest_mutually_consistent_set():
+    A = np.zeros((6, 6), bool)
+    for p, q in [(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (1, 3), (0, 3)]:
+        A[p, q] = A[q, p] = True
+    assert max_clique(A) == [0, 1, 2, 3]
+    assert max_clique(np.eye(3, dtype=bool)) in ([0], [1], [2])

@@ -543,17 +543,21 @@ class Navigator:
         self, source: SonarCloud, target: SonarCloud, guess: np.ndarray, seeds, levels
     ) -> Registration:
         """Coarsest level from each yaw seed (rotations of the guess about the source's
-        vertical), keep the best fit, refine it through the finer levels."""
-        best, best_key = None, None
+        vertical); the two best fits are refined through the finer levels and the better
+        final fit is kept. Fits rank by the steep surfaces: the seabed fits at every heading,
+        and a guess that is a few degrees off must not win by default."""
+        coarse = []
         for s in seeds:
             Rz = np.eye(4)
             Rz[:2, :2] = [[math.cos(s), -math.sin(s)], [math.sin(s), math.cos(s)]]
-            r = self._register(source, target, guess @ Rz, levels[:1])
-            # Ranked by the steep surfaces' fit: the seabed fits at every heading.
-            key = (round(r.structure_fitness, 2), round(r.fitness, 2), -r.inlier_rmse)
-            if best_key is None or key > best_key:
-                best, best_key = r, key
-        return self._register(source, target, best.T_target_source, levels[1:])
+            coarse.append(self._register(source, target, guess @ Rz, levels[:1]))
+
+        def key(r: Registration) -> tuple:
+            return (round(r.structure_fitness, 2), round(r.fitness, 2), -r.inlier_rmse)
+
+        coarse.sort(key=key, reverse=True)
+        fine = [self._register(source, target, r.T_target_source, levels[1:]) for r in coarse[:2]]
+        return max(fine, key=key)
 
     # ------------------------------------------------------------------ output
     def pop_moved_keyframes(self) -> dict[int, np.ndarray]:
