@@ -24,14 +24,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_results  # noqa: E402
 
-from mapper.sim.dive import simulate_dive  # noqa: E402
+from mapper.sim.dive import DIVES, simulate_dive  # noqa: E402
 from mapper.sim.record import dive_events, write_dive  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default=str(RESULTS / "simulate.json"), help="output JSON")
-    ap.add_argument("--scene", default="pier", choices=["piling", "bop", "pier"])
+    ap.add_argument("--scene", default="pier", choices=sorted(DIVES))
     ap.add_argument("--duration", type=float, default=60.0, help="dive length (s)")
     ap.add_argument("--preset", default="field", choices=["tank", "field"])
     ap.add_argument("--seed", type=int, default=0)

@@ -183,7 +183,7 @@ def test_dive_frames_are_deterministic_and_paired():
         assert (f.truth_h.surface_id == 0).any()  # the piling is in view in every frame
     stamps = [s.stamp for s in dive.nav_samples()]
     assert stamps == sorted(stamps)
-    assert set(DIVES) == {"piling", "bop", "pier"}
+    assert set(DIVES) == {"piling", "bop", "pier", "mooring"}
     with pytest.raises(SimError, match="duraton_s"):
         simulate_dive("piling", duraton_s=3)
     with pytest.raises(SimError, match="spec"):
@@ -211,7 +211,7 @@ def test_speckle_is_fully_developed_with_resolution_cell_grains():
     assert quantise(np.array([[1.0]], np.float32), model)[0, 0] == 255
 
 
-@pytest.mark.parametrize("name", ["piling", "bop", "pier"])
+@pytest.mark.parametrize("name", ["piling", "bop", "pier", "mooring"])
 def test_truth_of_both_sonars_lies_on_the_scene(name):
     """End to end through the rig mounts: each truth pixel, placed with Eq. 1 in its own
     sonar's frame and moved to the map with the frame's pose, lies on a scene surface."""

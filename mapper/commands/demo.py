@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "pose graph and the voxel map, and write a report with figures. With --serve, keep the "
         "gRPC server running on the result.",
     )
-    p.add_argument("--scene", choices=("pier", "piling", "bop"), default="pier")
+    p.add_argument("--scene", choices=("pier", "piling", "bop", "mooring"), default="pier")
     p.add_argument(
         "--duration", type=float, default=60.0, metavar="SECONDS", help="dive length (default 60 s)"
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-SCENES = ("piling", "bop", "pier")
+SCENES = ("piling", "bop", "pier", "mooring")
 
 
 def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.sim.dive import SimFrame, SimulatedDive, simulate_dive
+from mapper.sim.dive import DIVES, SimFrame, SimulatedDive, simulate_dive
 from mapper.sonar import polar_to_cartesian_image
 
 
@@ -56,7 +56,7 @@ def pair_figure(dive: SimulatedDive, frame: SimFrame, path: str | Path, dpi: int
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="figure of one simulated sonar image pair")
-    ap.add_argument("--scene", default="pier", choices=["piling", "bop", "pier"])
+    ap.add_argument("--scene", default="pier", choices=sorted(DIVES))
     ap.add_argument("--time", type=float, default=20.0, help="dive time of the frame (s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
