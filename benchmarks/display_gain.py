@@ -44,6 +44,21 @@ def _first_surface(truth, ranges) -> np.ndarray:
     return np.where(hit.any(0), ranges[hit.argmax(0)], np.inf)
 
 
+def dive_spec(name: str):
+    """The built-in dive, or for a scene without one yet (the mooring field) a level loop at
+    the field preset like the pier's."""
+    from mapper.sim.dive import DIVES, DiveSpec
+
+    return DIVES[name] if name in DIVES else DiveSpec(name, name, 360.0, "field", 0.0)
+
+
+def scene_names() -> list[str]:
+    from mapper.sim.dive import DIVES
+    from mapper.sim.scenes import SCENE_NAMES
+
+    return list(DIVES) + [s for s in SCENE_NAMES if s not in DIVES and s == "mooring"]
+
+
 def run_scene(name: str, n_frames: int, seed: int, displays: list[tuple[float, float]]):
     from mapper.sim.dive import simulate_dive
     from mapper.sim.sonar_model import ImageModel
@@ -51,7 +66,9 @@ def run_scene(name: str, n_frames: int, seed: int, displays: list[tuple[float, f
     rows = []
     for gain, gamma in displays:
         dive = simulate_dive(
-            name, seed=seed, image_model=ImageModel(display_gain_db=gain, display_gamma=gamma)
+            dive_spec(name),
+            seed=seed,
+            image_model=ImageModel(display_gain_db=gain, display_gamma=gamma),
         )
         rig = dive.rig
         idx = np.unique(np.linspace(0, dive.n_frames - 1, n_frames).round().astype(int))
@@ -110,13 +127,11 @@ def run_scene(name: str, n_frames: int, seed: int, displays: list[tuple[float, f
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mapper.sim.dive import DIVES
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default=str(Path(__file__).parent / "results" / "display_gain.json"))
     ap.add_argument("--frames", type=int, default=20, help="frames per scene, spread evenly")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scenes", default=",".join(DIVES))
+    ap.add_argument("--scenes", default=",".join(scene_names()))
     ap.add_argument("--gains", default="-10,-5,0,5")
     ap.add_argument("--gammas", default="0.7,1.4")
     args = ap.parse_args(argv)

@@ -2,9 +2,17 @@
 
 Everything in front of a beam's first return is free. To stay conservative the first return
 is the nearest CFAR detection of the beam over the WHOLE image (not only the overlap), with
-the features' detector but the lower ``first_return_min_intensity`` gate, so that a surface
-too faint to be a feature still ends the free space; a beam with no detection reports +inf.
-On the simulated tank replicas (gate 50) fewer than 0.6 % of the beams with a true surface
+the features' detector but the lower first-return gate, so that a surface too faint to be a
+feature still ends the free space; a beam with no detection reports +inf.
+
+The default gate (``FusionConfig.gate = "noise"``) is an SNR over the image's own noise
+floor, 8.5 dB (``first_return_min_snr_db``), raised where the image's quiet-noise tail is
+heavier than speckle (see :meth:`mapper.fusion.gates.NoiseFloor.first_return_gate`). It lets
+about 1 in 1200 speckle pixels through to CFAR, so at every display gain from -10 to +5 dB
+the median first return on the simulated scenes lies within a few centimetres of the true
+first surface (``benchmarks/display_gain.py``), where the old absolute gate (50 grey levels,
+``gate="absolute"``) put it metres short in the water at +5 dB. On the simulated tank
+replicas at 0 dB (absolute gate 50) fewer than 0.6 % of the beams with a true surface
 reported a first return more than 5 cm beyond it (those surfaces are below the noise).
 """
 

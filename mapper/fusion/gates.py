@@ -105,9 +105,9 @@ class NoiseFloor:
 
     def to_snr(self, x: np.ndarray) -> np.ndarray:
         """Grey levels -> the SNR scale (float32 dB), elementwise (see module docstring)."""
-        y = np.subtract(x, np.float32(self.level), dtype=np.float32)
-        y *= np.float32(self.db_per_count)
-        y += np.float32(self.floor_db)
+        s = np.float32(self.db_per_count)
+        y = np.multiply(x, s, dtype=np.float32)
+        y += np.float32(self.floor_db - self.level * self.db_per_count)
         np.maximum(y, np.float32(0.0), out=y)
         y[np.asarray(x) < 1] = np.float32(self.fill_db)
         return y
