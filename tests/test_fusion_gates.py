@@ -87,5 +87,7 @@ def test_gate_settings_are_checked():
         FusionConfig(noise_quantile=1.5)
     with pytest.raises(FusionError, match="min_snr_db"):
         FusionConfig(min_snr_db=math.inf)
+    with pytest.raises(FusionError, match="8-bit"):
+        estimate_noise_floor(np.full((64, 64), 4000.0, np.float32))
     c = FusionConfig.from_dict({"gate": "absolute", "min_snr_db": 20})
     assert c.gate == "absolute" and c.min_snr_db == 20.0

@@ -60,7 +60,8 @@ class FusionConfig:
       image (the ``noise_quantile`` quantile of per-tile estimates on ``noise_tile`` pixel
       tiles): features need an SNR above ``min_snr_db`` (dB over the noise mean power),
       the per-beam first return used for free-space carving ``first_return_min_snr_db``
-      (kept low so that weak real surfaces still end the free space), and CFAR runs on the
+      (kept low so that weak real surfaces still end the free space; raised to the image's
+      own quiet-noise tail where that is heavier than speckle), and CFAR runs on the
       SNR scale, whose zero lies ``snr_floor_db`` below the noise mean, so its
       ``alpha * mu`` no longer moves with the display gain. ``db_per_count`` is the
       display's log compression (dB per grey level; 62 dB over 255 levels on the simulated

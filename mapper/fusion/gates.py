@@ -27,13 +27,19 @@ What this module does, per image:
    in dB), the free-space first return ``first_return_min_snr_db``, and CFAR's
    ``alpha * mu`` compares the cell with its background on the same noise-referenced scale.
 
+4. **Free-space gate check.** The first-return gate is also raised, where needed, to the grey
+   level that only ``exp(-10^(snr/10))`` of the quietest quarter of the tiles' pixels
+   exceed (the share of speckle that SNR lets through): a rank, so it holds when the
+   display is not linear in dB. Without it a display gamma of 0.7 put the median first
+   return 4 m short, in the water; with it, within 2 cm (``benchmarks/display_gain.py``).
+
 A display gain ``G`` moves ``g`` and ``a`` together, so ``y`` and every decision are
 unchanged (up to quantisation and the clipping at both ends of the display). ``db_per_count``
 is the display's compression (dB per grey level: a device setting, like the dB window),
 not the gain. The defaults reproduce the 0 dB simulated display: noise mean 4 dB above the
 62 dB window's floor, feature gate 120 (25.2 dB above the noise), first return 50 (8.2 dB).
-A display gamma is a non-linear remap that this model does not undo; see
-``benchmarks/display_gain.py`` for what it costs.
+A display gamma is a non-linear remap that the SNR scale does not undo (only the free-space
+gate's rank check covers it); see ``benchmarks/display_gain.py`` for what it costs.
 """
 
 from __future__ import annotations
@@ -171,6 +177,11 @@ def estimate_noise_floor(
     if sub.size == 0:
         return NoiseFloor(0.0, float(db_per_count), float(floor_db), 0.0, None)
     if sub.dtype != np.uint8:
+        if sub.max() > 255.0:
+            raise FusionError(
+                "image: gate='noise' models an 8-bit log display (grey levels 0..255) but the "
+                f"image reaches {float(sub.max()):g}; rescale it to 8 bits or use gate='absolute'"
+            )
         sub = np.clip(sub, 0, 255).astype(np.uint8)
     idx, n_t = _tile_index(x.shape, int(tile), int(step))
     hist = np.bincount((idx + sub).ravel(), minlength=n_t * 256).reshape(n_t, 256)
