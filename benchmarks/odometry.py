@@ -288,16 +288,20 @@ def run_returning(
     config: NavConfig,
     seed: int,
     perfect: bool = False,
+    overshoot_s: float = RETURN_OVERSHOOT_S,
+    rays: int = 40,
 ) -> dict:
     """One returning dive: dead reckoning vs the graph, heading at the end, closures checked
-    against the truth."""
+    against the truth (``rays`` x ``rays`` sonar rays per frame)."""
     from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
     from mapper.sim.scenes import make_scene
 
-    rig = nav_rig(default_rig(), perfect).with_preset("field")
-    rig = rig.with_pitch(math.radians(RETURN_PITCH_DEG))
+    # The sensors are simulated without a random turn-on gyro bias (a known one is added);
+    # the navigator gets the rig as specified, whose bias sigma sizes its loop search.
+    nav_rig_ = default_rig().with_preset("field").with_pitch(math.radians(RETURN_PITCH_DEG))
+    rig = nav_rig(nav_rig_, perfect)
     scene = make_scene("pier", floor=True)
-    traj = returning_trajectory(scene, duration_s, loops, RETURN_OVERSHOOT_S)
+    traj = returning_trajectory(scene, duration_s, loops, overshoot_s)
     imu = simulate_imu(traj, rig, np.random.default_rng([seed, 1]))
     imu = add_gyro_bias(imu, 0.0 if perfect else math.radians(bias_deg_s))
     dvl = simulate_dvl(traj, rig, np.random.default_rng([seed, 2]))
@@ -306,7 +310,7 @@ def run_returning(
     frame_t = (np.arange(int(traj.duration * 5.0)) + 0.5) / 5.0
     T_true = traj.pose(frame_t)
     rng = np.random.default_rng([seed, 4])
-    navigator = Navigator(rig, config)
+    navigator = Navigator(rig if perfect else nav_rig_, config)
     off = rig.nav_time_offset_s
     placements, i, t_cloud = [], 0, 0.0
     t0 = time.perf_counter()
@@ -315,7 +319,7 @@ def run_returning(
             navigator.add_nav(nav[i])
             i += 1
         c0 = time.perf_counter()
-        cloud = sonar_cloud(scene, T_true[k], rig, rng) if config.icp else None
+        cloud = sonar_cloud(scene, T_true[k], rig, rng, rays, rays) if config.icp else None
         t_cloud += time.perf_counter() - c0
         placements.append(navigator.add_frame(float(t), cloud))
     navigator.finish()

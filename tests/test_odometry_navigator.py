@@ -274,3 +274,24 @@ def test_imu_preintegration_mode_runs_and_stays_near_the_truth(dive):
     T = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in pl])
     assert ate(T, traj.pose(ts), "se3")[0] < 0.3
     assert n.graph.with_nav_state
+
+
+# ------------------------------------------------------------------ a returning dive
+
+
+def test_a_short_returning_dive_with_a_biased_gyro_gets_its_loop_closed():
+    """One lap round the pier field (40 s, then 16 s past the start) with a 0.1 deg/s gyro
+    bias: the vehicle finds its start through the drift and PCM-accepted closures pull the
+    trajectory back; every accepted closure is right against the truth."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import odometry as bench  # the benchmark's returning dive, cloud model and truth check
+
+    cfg = NavConfig(loop_submap_keyframes=3)
+    r = bench.run_returning("test", 40.0, 1, 0.1, cfg, seed=1, overshoot_s=16.0, rays=24)
+    assert r["final_heading_err_dr_deg"] > 4.0  # the gyro bias really drifted the heading
+    assert r["loop_closures_accepted"] >= 2
+    assert r["false_loop_closures"] == 0
+    assert r["ate_graph_m"] < 0.5 * r["ate_dr_m"], r

@@ -24,6 +24,7 @@ class NavError(MapperError, ValueError):
 _CHOICES = {
     "between": ("dead_reckoning", "imu_preintegration"),
     "robust": ("huber", "cauchy", "none"),
+    "loop_robust": ("huber", "cauchy", "none"),
     "icp_method": ("gicp", "point_to_plane", "point_to_point"),
 }
 
@@ -100,12 +101,12 @@ class NavConfig:
     loop_max_yaw_seed_deg: float = 24.0
     loop_coarse_correspondence_m: float = 2.0
     # Loop submaps: a keyframe's own cloud plus those of this many neighbours on each side.
-    loop_submap_keyframes: int = 5
+    loop_submap_keyframes: int = 4
     # Fitness over all source points, and over its steep-surface points: the pilings and
     # walls that fix heading and position (a seabed fits anywhere). On simulated pier dives
     # closures off by > 3 deg had a steep fitness of 0.76-0.81, good ones 0.93-1.0.
     loop_min_fitness: float = 0.5
-    loop_min_structure_fitness: float = 0.9
+    loop_min_structure_fitness: float = 0.85
     # Loop search every this many keyframes while closures wait for PCM support.
     loop_attempt_every: int = 2
     # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal
@@ -121,6 +122,9 @@ class NavConfig:
     # the number of mutually consistent closures (distinct new keyframes) before the first.
     loop_pcm_chi2: float = 16.81
     loop_pcm_min_support: int = 2
+    # Kernel on PCM-accepted closures. PCM is the outlier defence; a Huber kernel on a correct
+    # closure that corrects many sigmas of drift weighs it down and under-corrects.
+    loop_robust: str = "none"
     robust: str = "huber"
     robust_k: float = 1.345
     # "Keyframes moved" event thresholds.

@@ -98,7 +98,7 @@ class Navigator:
             self._odometry_covariance,
             chi2=config.loop_pcm_chi2,
             min_support=config.loop_pcm_min_support,
-            min_separation=2 * config.loop_submap_keyframes + 1,
+            min_separation=config.loop_submap_keyframes + 1,  # disjoint source submaps
         )
         # Accepted loop closures: dicts with the keyframe ids and stamps, the measured
         # T_i_j, its observed basis and the registration figures (for evaluation).
@@ -499,7 +499,7 @@ class Navigator:
             n_before = self.pcm.rejected
             for acc in self.pcm.add(cand_):
                 noise = gtsam.noiseModel.Gaussian.Information(acc.info["info"])
-                g.add_between(acc.i, acc.j, acc.T_ij, _robust(noise, c))
+                g.add_between(acc.i, acc.j, acc.T_ij, robust(noise, c.loop_robust, c.robust_k))
                 self.stats["loop_closures"] += 1
                 self._last_loop_kf = kf.id
                 self.loop_log.append(
