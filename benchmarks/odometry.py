@@ -394,6 +394,7 @@ def run_scaling(n_keyframes: int, seed: int) -> dict:
         return T @ gtsam.Pose3.Expmap(rng.normal(0, s, 6)).matrix()
 
     T_est = poses[0]
+    cov_ms: list[float] = []
     for k in range(n_keyframes):
         if k == 0:
             g.add_keyframe(poses[0])
@@ -410,13 +411,82 @@ def run_scaling(n_keyframes: int, seed: int) -> dict:
         g.add_depth(k, -poses[k][2, 3] + rng.normal(0, 0.02), 0.02)
         g.add_attitude(k, poses[k][:3, :3].T @ np.array([0, 0, 1.0]), 0.01)
         g.update()
+        if k % 10 == 0 or k >= n_keyframes - 100:
+            # the loop search reads the newest keyframe's marginal covariance
+            c0 = time.perf_counter()
+            g.covariance(k)
+            cov_ms.append(1e3 * (time.perf_counter() - c0))
     ms = np.asarray(g.update_ms)
     return {
         "isam2_update_ms_median": float(np.median(ms)),
         "isam2_update_ms_median_last100": float(np.median(ms[-100:])),
         "isam2_update_ms_p95": float(np.percentile(ms, 95)),
         "scaling_keyframes": n_keyframes,
+        "marginal_covariance_ms_median_last100": float(np.median(cov_ms[-100:])),
     }
+
+
+def run_returning_set(config: NavConfig, seed: int, names: list[str], sequential: bool) -> dict:
+    """The returning dives (``names``), with ``config`` and, if ``sequential``, once more with
+    sequential registration on, plus the perfect-sensor check on the shortest."""
+    import dataclasses
+
+    out: dict = {"dives": [], "dives_detail": []}
+    for name, dur, loops, bias in RETURNING:
+        if name not in names:
+            continue
+        r = run_returning(name, dur, loops, bias, config, seed)
+        out["dives_detail"].append(r)
+        out["dives"].append(
+            {k: r[k] for k in ("name", "duration_s", "ate_dr_m", "ate_graph_m")}
+            | {"final_heading_err_deg": r["final_heading_err_deg"]}
+        )
+        if sequential:
+            on = dataclasses.replace(config, icp_sequential=max(config.icp_sequential, 3))
+            off = dataclasses.replace(config, icp_sequential=0)
+            r_on = run_returning(name, dur, loops, bias, on, seed)
+            r_off = (
+                r
+                if config.icp_sequential == 0
+                else run_returning(name, dur, loops, bias, off, seed)
+            )
+            out.setdefault("sequential", []).append(
+                {
+                    "name": name,
+                    "ate_on_m": r_on["ate_graph_m"],
+                    "ate_off_m": r_off["ate_graph_m"],
+                    "ratio": r_on["ate_graph_m"] / r_off["ate_graph_m"],
+                    "heading_on_deg": r_on["final_heading_err_deg"],
+                    "heading_off_deg": r_off["final_heading_err_deg"],
+                    "false_loop_closures_on": r_on["false_loop_closures"],
+                    "icp_factors_on": r_on["icp_factors"],
+                }
+            )
+    return out
+
+
+def perfect_sensor_check(config: NavConfig, seed: int) -> dict:
+    """The 2-minute returning dive with noise-free navigation sensors: the graph (sonar
+    factors on) against dead reckoning."""
+    name, dur, loops, bias = RETURNING[0]
+    r = run_returning(name + "_perfect", dur, loops, bias, config, seed, perfect=True)
+    return {
+        "perfect_ate_dr_m": r["ate_dr_m"],
+        "perfect_ate_graph_m": r["ate_graph_m"],
+        "perfect_heading_dr_deg": r["final_heading_err_dr_deg"],
+        "perfect_heading_graph_deg": r["final_heading_err_deg"],
+        "perfect_loop_closures": r["loop_closures_accepted"],
+        "perfect_false_loop_closures": r["false_loop_closures"],
+    }
+
+
+def summarise_returning(res: dict) -> None:
+    """Top-level keys over the returning dives."""
+    det = res.get("dives_detail", [])
+    res["false_loop_closures"] = int(sum(d["false_loop_closures"] for d in det))
+    res["loop_closures_accepted"] = int(sum(d["loop_closures_accepted"] for d in det))
+    seq = res.get("sequential", [])
+    res["sequential_ratio"] = max((s["ratio"] for s in seq), default=None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -445,6 +515,25 @@ def main(argv: list[str] | None = None) -> int:
         help="sonar clouds: ray-cast overlap cone (truth) or simulated images fused by "
         "mapper.fusion (fused; keyframes only, slow)",
     )
+    ap.add_argument(
+        "--returning",
+        default=",".join(r[0] for r in RETURNING),
+        help="comma-separated returning dives to run (biased gyro, back at the start; "
+        "'none' for none)",
+    )
+    ap.add_argument(
+        "--no-sequential-compare",
+        action="store_true",
+        help="skip the returning dives with sequential registration on",
+    )
+    ap.add_argument("--no-perfect", action="store_true", help="skip the perfect-sensor check")
+    ap.add_argument("--no-pier", action="store_true", help="skip the pier dive and iSAM2 timing")
+    ap.add_argument(
+        "--merge",
+        nargs="*",
+        default=None,
+        help="merge these partial JSON results (from runs with --no-... parts) into --json",
+    )
     args = ap.parse_args(argv)
     overrides = {"between": args.between, "icp": not args.no_icp, "loop_closures": not args.no_icp}
     for kv in args.nav:
@@ -453,8 +542,32 @@ def main(argv: list[str] | None = None) -> int:
             json.loads(value) if value[:1] not in "abcdefghijklmnopqrstuvwxyz" else value
         )
     config = NavConfig.from_dict(overrides)
-    res = run_dive(args, config)
-    res.update(run_scaling(args.keyframes, args.seed))
+    if args.merge is not None:
+        res: dict = {}
+        for p in args.merge:
+            part = json.loads(Path(p).read_text())
+            part.pop("machine", None)
+            for k, v in part.items():
+                if isinstance(v, list) and isinstance(res.get(k), list):
+                    res[k] = res[k] + v
+                else:
+                    res[k] = v
+    else:
+        res = {}
+        if not args.no_pier:
+            res.update(run_dive(args, config))
+            res.update(run_scaling(args.keyframes, args.seed))
+        names = [] if args.returning == "none" else args.returning.split(",")
+        if names:
+            res.update(run_returning_set(config, args.seed, names, not args.no_sequential_compare))
+        if not args.no_perfect:
+            res.update(perfect_sensor_check(config, args.seed))
+    summarise_returning(res)
+    if "ate_dr_m" not in res:  # a partial run: JSON only
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2, default=float))
+        print(json.dumps(res, indent=2, default=float))
+        return 0
     rows = [
         ("ATE RMSE, dead reckoning (m)", res["ate_dr_m"], ""),
         ("ATE RMSE, pose graph (m)", res["ate_graph_m"], "<= 50 % of DR"),
@@ -476,6 +589,42 @@ def main(argv: list[str] | None = None) -> int:
         ("Median iSAM2 update, last 100 keyframes (ms)", res["isam2_update_ms_median_last100"], ""),
         ("Navigator CPU s per dive s", res["navigator_s_per_dive_s"], "< 0.2 (5x real time)"),
     ]
+    for d in res.get("dives_detail", []):
+        rows.append(
+            (
+                f"{d['name']} ({d['duration_s']:.0f} s, gyro bias {d['gyro_bias_deg_s']} deg/s):"
+                " ATE DR / graph (m), heading DR / graph (deg), closures accepted / false",
+                f"{d['ate_dr_m']:.3f} / {d['ate_graph_m']:.3f} (ratio {d['ate_ratio']:.2f}), "
+                f"{d['final_heading_err_dr_deg']:.2f} / {d['final_heading_err_deg']:.2f}, "
+                f"{d['loop_closures_accepted']} / {d['false_loop_closures']}",
+                "ratio <= 0.3, heading <= 1, false 0",
+            )
+        )
+    for sq in res.get("sequential", []):
+        rows.append(
+            (
+                f"{sq['name']}: ATE sequential registration on / off (m)",
+                f"{sq['ate_on_m']:.3f} / {sq['ate_off_m']:.3f} (ratio {sq['ratio']:.2f})",
+                "<= 0.9",
+            )
+        )
+    if "perfect_ate_dr_m" in res:
+        rows.append(
+            (
+                "Perfect nav sensors, 2-min returning dive: ATE DR / graph (m), heading (deg)",
+                f"{res['perfect_ate_dr_m']:.4f} / {res['perfect_ate_graph_m']:.4f}, "
+                f"{res['perfect_heading_dr_deg']:.3f} / {res['perfect_heading_graph_deg']:.3f}",
+                "graph within 1 cm / 0.1 deg of DR",
+            )
+        )
+    if "marginal_covariance_ms_median_last100" in res:
+        rows.append(
+            (
+                "marginalCovariance of the newest keyframe, last 100 of 1000 (ms)",
+                res["marginal_covariance_ms_median_last100"],
+                "",
+            )
+        )
     rows = [(name, f"{v:.4f}" if isinstance(v, float) else v, tgt) for name, v, tgt in rows]
     cmd = "python benchmarks/odometry.py " + " ".join(argv if argv is not None else sys.argv[1:])
     notes = [

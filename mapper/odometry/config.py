@@ -107,6 +107,11 @@ class NavConfig:
     # closures off by > 3 deg had a steep fitness of 0.76-0.81, good ones 0.93-1.0.
     loop_min_fitness: float = 0.5
     loop_min_structure_fitness: float = 0.85
+    # A closure must itself be well determined in heading and horizontal position (its GICP
+    # Hessian sigmas, map frame): on simulated pier dives closures off by 4-6 deg had 1.6-1.8
+    # deg / 0.24-0.25 m, good ones about 1.1 deg / 0.12 m.
+    loop_max_sigma_deg: float = 1.5
+    loop_max_sigma_m: float = 0.2
     # Loop search every this many keyframes while closures wait for PCM support.
     loop_attempt_every: int = 2
     # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal

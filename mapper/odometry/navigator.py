@@ -471,11 +471,18 @@ class Navigator:
                 # Gate on the prior: the correction must be plausible under the graph's
                 # uncertainty (bias drift included) plus the registration's own; an aliased
                 # match is many sigmas out.
-                S = cov + covariance_from_information(info)
+                S = cov + covariance_from_information(info)  # prior + registration
                 S[2, 2] += b_yaw[i] ** 2
                 S[3, 3] += b_xy[i] ** 2
                 S[4, 4] += b_xy[i] ** 2
-                if float(kept @ np.linalg.solve(S, kept)) > c.loop_gate_chi2:
+                S_reg = covariance_from_information(info)
+                R_k = T_k[:3, :3]
+                s_yaw = math.sqrt(max((R_k @ S_reg[:3, :3] @ R_k.T)[2, 2], 0.0))
+                S_xy = (R_k @ S_reg[3:, 3:] @ R_k.T)[:2, :2]
+                s_xy = math.sqrt(max(np.linalg.eigvalsh(S_xy).max(), 0.0))
+                if s_yaw > math.radians(c.loop_max_sigma_deg) or s_xy > c.loop_max_sigma_m:
+                    why = "weak"
+                elif float(kept @ np.linalg.solve(S, kept)) > c.loop_gate_chi2:
                     why = "gate"
             if why is not None:
                 self._reject("loop", why)
