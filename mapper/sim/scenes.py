@@ -37,6 +37,7 @@ vertical sonar sees it.
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import asdict, dataclass, field
 from typing import ClassVar
 
@@ -713,19 +714,32 @@ class Scene:
         return np.min([prim.sdf(p) for prim in self.primitives], axis=0)
 
     def intersect(
-        self, origins: np.ndarray, directions: np.ndarray
+        self, origins: np.ndarray, directions: np.ndarray, skip: Collection[int] = ()
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """First hit of rays ``origins + t * directions`` (both (N, 3), directions unit).
 
         Returns ``t`` (N,) in metres (inf on a miss), outward unit ``normals`` (N, 3) and
         ``surface_id`` (N,) int (-1 on a miss). Rays starting inside a solid do not hit it.
+        The primitives whose ids are in ``skip`` are transparent (the sonar model renders
+        thin lines separately); ids keep their meaning.
         """
         o = _points(origins, "origins")
         d = _points(directions, "directions")
         if o.shape != d.shape:
             raise SceneError(f"directions: shape {d.shape} does not match origins {o.shape}")
         n = o.shape[0]
-        ts = np.stack([prim.intersect(o, d) for prim in self.primitives])
+        bad = [i for i in skip if not 0 <= int(i) < len(self.primitives)]
+        if bad:
+            raise SceneError(
+                f"skip: primitive id {bad[0]} out of range [0, {len(self.primitives)})"
+            )
+        skipped = {int(i) for i in skip}
+        ts = np.stack(
+            [
+                np.full(n, np.inf) if i in skipped else prim.intersect(o, d)
+                for i, prim in enumerate(self.primitives)
+            ]
+        )
         ids = np.argmin(ts, axis=0)
         t = ts[ids, np.arange(n)]
         ids = np.where(np.isfinite(t), ids, -1)

@@ -41,6 +41,7 @@ from scipy import ndimage
 
 from mapper.errors import MapperError
 from mapper.rig import SonarConfig
+from mapper.sim.scenes import Capsule, Cylinder
 from mapper.sonar import PolarImage
 
 
@@ -157,6 +158,183 @@ def surface_texture(points: np.ndarray, sigma: float) -> np.ndarray:
     return np.exp(sigma * g - 0.5 * sigma**2)
 
 
+# Thin lines (see clean_energy): below this sine of the angle between a line and a ray the
+# line is seen nearly end-on, its footprint band is ill-defined, and the ray meets the true
+# solid instead.
+_THIN_MIN_SIN = 0.1
+
+
+@dataclass(frozen=True)
+class _ThinLine:
+    """A line thinner than the ray spacing: primitive ``index``, axis from ``a`` (m, map
+    frame) along the unit ``u`` for ``length`` m, ``radius`` m."""
+
+    index: int
+    a: np.ndarray
+    u: np.ndarray
+    length: float
+    radius: float
+
+
+def _thin_lines(scene, limit_m: float) -> list[_ThinLine]:
+    """The scene's lines (capsules, vertical cylinders taller than wide) whose diameter is
+    below ``limit_m``: the largest ray spacing at the farthest range, i.e. lines that
+    somewhere in the image fall between rays."""
+    out = []
+    for i, p in enumerate(scene.primitives):
+        if isinstance(p, Capsule):
+            a, b = np.asarray(p.a, float), np.asarray(p.b, float)
+        elif isinstance(p, Cylinder) and p.z_max - p.z_min > 2 * p.radius:
+            a = np.array([p.center_xy[0], p.center_xy[1], p.z_min])
+            b = np.array([p.center_xy[0], p.center_xy[1], p.z_max])
+        else:
+            continue
+        length = float(np.linalg.norm(b - a))
+        if length > 0 and 2 * p.radius < limit_m:
+            out.append(_ThinLine(i, a, (b - a) / length, length, float(p.radius)))
+    return out
+
+
+def _incidence_mean(m: float) -> float:
+    """Mean of ``cos(incidence)^m`` over the width of a cylinder seen broadside:
+    ``int_0^1 (1 - x^2)^(m/2) dx`` (pi/4 for Lambert's m = 1)."""
+    return math.sqrt(math.pi) * math.gamma(m / 2 + 1) / (2 * math.gamma(m / 2 + 1.5))
+
+
+def _thin_hits(
+    lines: list[_ThinLine],
+    T: np.ndarray,
+    d_s: np.ndarray,
+    theta: np.ndarray,
+    phi: np.ndarray,
+    r_max: float,
+) -> tuple[dict[str, np.ndarray], list[tuple[_ThinLine, np.ndarray]]]:
+    """Footprint hits of the thin ``lines`` for the rays ``d_s`` ((n_k * n_b, 3), sonar
+    frame, sub-ray k major; bearings ``theta`` (n_b,), elevations ``phi`` (n_k,), rad).
+
+    Returns per ray the nearest line's hit: ``t`` (m, inf where none), covered fraction
+    ``f``, sine ``s`` of the line-ray angle, truth elevation ``phi`` (rad, the line's axis)
+    and primitive ``id`` (-1 where none); and, per line, the rays that see it nearly
+    end-on and must meet its true solid instead."""
+    n = d_s.shape[0]
+    n_b = len(theta)
+    dtheta, dphi = float(theta[1] - theta[0]), float(phi[1] - phi[0])
+    out = {
+        "t": np.full(n, np.inf),
+        "f": np.zeros(n),
+        "s": np.zeros(n),
+        "phi": np.zeros(n),
+        "id": np.full(n, -1, dtype=np.int64),
+    }
+    end_on = []
+    R, o = T[:3, :3], T[:3, 3]
+    half = float(phi[-1])
+    for line in lines:
+        # Everything in the sonar frame, relative to the sonar (rays start at 0).
+        a = (line.a - o) @ R
+        u = line.u @ R
+        mid = a + 0.5 * line.length * u
+        # Cull: a ray can see the line only if it passes within the line's half length,
+        # radius and widest footprint band (< (dtheta + dphi) r / 2, see below) of its
+        # middle.
+        reach = 0.5 * line.length + line.radius + 0.5 * (dtheta + dphi) * r_max
+        tm = d_s @ mid
+        miss2 = mid @ mid - np.where(tm > 0, tm * tm, 0.0)
+        idx = np.flatnonzero(miss2 <= reach * reach)
+        if idx.size == 0:
+            continue
+        d = d_s[idx]
+        # Closest points of the ray t d and the axis a + y u (both unit directions).
+        b = d @ u
+        s2 = 1.0 - b * b
+        near_end_on = s2 < _THIN_MIN_SIN**2
+        if near_end_on.any():
+            end_on.append((line, idx[near_end_on]))
+        keep = ~near_end_on
+        idx, d, b, s2 = idx[keep], d[keep], b[keep], s2[keep]
+        da = d @ a
+        ua = float(u @ a)
+        t_c = (da - b * ua) / s2
+        y = (b * da - ua) / s2
+        gap = t_c[:, None] * d - (a + y[:, None] * u)
+        delta2 = np.einsum("ij,ij->i", gap, gap)
+        s = np.sqrt(s2)
+        # The ray's footprint at the line: a rectangle of the beam spacing across bearing
+        # by the sub-ray spacing across elevation; its width across the line's image is
+        # the band of rays whose footprints the line crosses.
+        k, j = idx // n_b, idx % n_b
+        th, ph = theta[j], phi[k]
+        cth, sth, cph, sph = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+        u_th = -sth * u[0] + cth * u[1]
+        u_ph = -sph * (cth * u[0] + sth * u[1]) + cph * u[2]
+        width = t_c * (cph * dtheta * np.abs(u_ph) + dphi * np.abs(u_th)) / s
+        with np.errstate(invalid="ignore", divide="ignore"):
+            band = np.maximum(np.ceil(2 * line.radius / width), 1.0) * width
+            # Within the true silhouette the ray enters the cylinder; beside it, it passes
+            # the line at its closest approach.
+            t_hit = t_c - np.sqrt(np.maximum(line.radius**2 - delta2, 0.0)) / s
+        sees = (
+            (t_c > 0)
+            & (y >= 0)
+            & (y <= line.length)
+            & (4 * delta2 <= band * band)
+            & (t_hit > 1e-6)
+            & (t_hit <= r_max)
+        )
+        sel = idx[sees]
+        nearer = t_hit[sees] < out["t"][sel]
+        sel = sel[nearer]
+        pick = np.flatnonzero(sees)[nearer]
+        q = a + y[pick, None] * u
+        out["t"][sel] = t_hit[pick]
+        out["f"][sel] = 2 * line.radius / band[pick]
+        out["s"][sel] = s[pick]
+        out["phi"][sel] = np.clip(np.arcsin(q[:, 2] / np.linalg.norm(q, axis=1)), -half, half)
+        out["id"][sel] = line.index
+    return out, end_on
+
+
+def _pieces(
+    t: np.ndarray,
+    ids: np.ndarray,
+    hit: np.ndarray,
+    e: np.ndarray,
+    phis: np.ndarray,
+    dphi: float,
+    res: float,
+    jump_factor: float,
+) -> tuple[np.ndarray, ...]:
+    """Step 3 for one layer of hits ((n_k, n_b) ranges ``t`` m, ``ids``, ``hit``, energies
+    ``e`` and truth elevations ``phis`` rad): the strips between consecutive sub-rays on the
+    same surface and the isolated halves, as (range_lo, range_hi (m), elevation_lo,
+    elevation_hi, energy, beam, surface id) per piece."""
+    n_k, n_b = t.shape
+    jump = jump_factor * np.fmax(t[:-1], t[1:]) * dphi + 2 * res
+    with np.errstate(invalid="ignore"):
+        seg = hit[:-1] & hit[1:] & (ids[:-1] == ids[1:]) & (np.abs(t[1:] - t[:-1]) <= jump)
+    # A sub-ray's energy goes half to each neighbouring strip (the trapezoid rule across
+    # the aperture); a half whose strip is broken (another surface, a jump, a miss) stays
+    # at the sub-ray's own range. Halves beyond the aperture edges do not exist.
+    no_left = np.vstack([np.zeros((1, n_b), bool), ~seg])
+    no_right = np.vstack([~seg, np.zeros((1, n_b), bool)])
+    point_e = 0.5 * e * (no_left.astype(float) + no_right)
+    beams = np.broadcast_to(np.arange(n_b), (n_k, n_b))
+    kk, bb = np.nonzero(seg)
+    ta, tb = t[kk, bb], t[kk + 1, bb]
+    swap = tb < ta
+    pa, pb = phis[kk, bb], phis[kk + 1, bb]
+    pk, bk = np.nonzero(hit & (point_e > 0))
+    return (
+        np.concatenate([np.where(swap, tb, ta), t[pk, bk]]),
+        np.concatenate([np.where(swap, ta, tb), t[pk, bk]]),
+        np.concatenate([np.where(swap, pb, pa), phis[pk, bk]]),
+        np.concatenate([np.where(swap, pa, pb), phis[pk, bk]]),
+        np.concatenate([0.5 * (e[kk, bb] + e[kk + 1, bb]), point_e[pk, bk]]),
+        np.concatenate([bb, beams[pk, bk]]),
+        np.concatenate([ids[kk, bb], ids[pk, bk]]),
+    )
+
+
 def clean_energy(
     scene,
     T_map_sonar: np.ndarray,
@@ -165,7 +343,37 @@ def clean_energy(
     truth: bool = True,
 ) -> tuple[np.ndarray, PixelTruth | None]:
     """Noise-free energy image (n_ranges, n_beams) float64 (1 = the 0 dB reference) and the
-    per-pixel truth (None if ``truth`` is False): steps 1-3 of the module docstring."""
+    per-pixel truth (None if ``truth`` is False): steps 1-3 of the module docstring.
+
+    Thin lines. A ray stands for its footprint: the beam spacing ``dtheta`` across bearing
+    by the sub-ray spacing ``dphi`` across elevation. A mooring line thinner than that
+    (2 cm at 7 m against 3.1 x 3.9 cm) would be hit by a ray or not depending on where it
+    falls on the ray grid, and vanish from whole beams; a real beam integrates its whole
+    footprint and returns the area the line presents. So lines (capsules, vertical
+    cylinders) thinner than the largest ray spacing at the farthest range are not ray
+    traced but seen through their footprint: a ray sees a line when the line crosses its
+    footprint, i.e. when the ray passes within half the band width ``w`` of the line's axis,
+    ``w`` being the footprint's extent across the line's image,
+    ``r (cos(phi) dtheta |u_phi| + dphi |u_theta|) / sin(line, ray)`` (``u`` the line's
+    direction), made an integer multiple of itself no narrower than the line. A line's
+    image crosses one footprint per row (or column) of the ray grid, so the number of rays
+    that see it does not depend on where it falls (exactly so for lines along a grid axis,
+    to one footprint per line otherwise). Each such ray carries the covered fraction
+    ``f = 2 radius / w`` of the energy of a surface filling it, with the incidence averaged
+    over the cylinder's width (``sin(line, ray)^m`` times :func:`_incidence_mean`): the
+    expected energy is that of ray tracing the true line, without its aliasing. Adaptive
+    supersampling would also fix it but costs rays in proportion to the line's length and
+    still aliases for lines thinner than the supersampled spacing.
+
+    Shadows: the line hides the fraction ``f`` of the footprint, so the surface a band ray
+    meets behind it (the first hit of the scene without thin lines) keeps ``1 - f`` of its
+    energy, rather than the whole band casting a full shadow; a surface in front of the
+    line hides it. Only the nearest line per ray counts. Lines seen within 6 deg of
+    end-on (a disc, not a line) are ray traced as they are. The truth of a line's pixel is
+    its axis's elevation, so it lies on the line to within half a beam spacing across
+    bearing. Scenes without thin lines, and rays away from them, render exactly as before
+    (bit for bit): the 9 cm piling is thicker than any ray spacing within 10 m.
+    """
     T = _check_pose(T_map_sonar)
     theta = sonar.bearings
     phi = elevation_angles(sonar, model)
@@ -180,8 +388,21 @@ def clean_energy(
     ).reshape(-1, 3)
     d_m = d_s @ T[:3, :3].T
     o_m = np.broadcast_to(T[:3, 3], d_m.shape)
-    t, normals, ids = scene.intersect(o_m, d_m)
     r_max = sonar.ranges[-1] + res
+    dtheta = float(theta[1] - theta[0]) if n_b > 1 else 0.0
+    lines = _thin_lines(scene, max(dtheta, dphi) * r_max) if n_b > 1 else []
+    if lines:
+        t, normals, ids = scene.intersect(o_m, d_m, skip=[ln.index for ln in lines])
+        thin, end_on = _thin_hits(lines, T, d_s, theta, phi, r_max)
+        for line, sel in end_on:
+            prim = scene.primitives[line.index]
+            t_true = prim.intersect(o_m[sel], d_m[sel])
+            front = t_true < t[sel]
+            sel, t_true = sel[front], t_true[front]
+            t[sel], ids[sel] = t_true, line.index
+            normals[sel] = prim.normal_at(o_m[sel] + t_true[:, None] * d_m[sel])
+    else:
+        t, normals, ids = scene.intersect(o_m, d_m)
     hit = (ids >= 0) & (t <= r_max)
     # Energy per sub-ray.
     cos_inc = np.clip(-np.einsum("ij,ij->i", normals, d_m), 0.0, 1.0)
@@ -191,6 +412,12 @@ def clean_energy(
         if model.absorption_db_per_m is not None
         else water_absorption_db_per_m(sonar.frequency_hz)
     )
+
+    def range_gain(r: np.ndarray) -> np.ndarray:
+        # Two-way spreading with the TVG, and the part of absorption the TVG leaves.
+        spread = (r / model.reference_range_m) ** (model.tvg_exponent - model.spreading_exponent)
+        return spread * 10 ** (-2 * alpha * (1 - model.tvg_absorption_fraction) * r / 10)
+
     rr = np.where(hit, t, 1.0) / model.reference_range_m
     gain_db = -2 * alpha * (1 - model.tvg_absorption_fraction) * np.where(hit, t, 0.0)
     spread = rr ** (model.tvg_exponent - model.spreading_exponent)
@@ -211,36 +438,42 @@ def clean_energy(
         * spread[hit]
         * 10 ** (gain_db[hit] / 10)
     )
-    e = e.reshape(n_k, n_b) * (pattern[:, None] * dphi / e_ref)
+    ray_weight = pattern[:, None] * dphi / e_ref
+    e = e.reshape(n_k, n_b) * ray_weight
+    phis = np.broadcast_to(phi[:, None], (n_k, n_b))
+    layers = []
+    if lines:
+        # The nearest line in front of the first other surface; that surface keeps the
+        # part of the footprint the line leaves open.
+        seen = thin["id"] >= 0
+        seen &= thin["t"] < t
+        t_thin = np.where(seen, thin["t"], np.nan).reshape(n_k, n_b)
+        id_thin = np.where(seen, thin["id"], -1).reshape(n_k, n_b)
+        e_thin = np.zeros(t.shape)
+        sid = thin["id"][seen]
+        e_thin[seen] = (
+            refl[sid]
+            * thin["f"][seen]
+            * thin["s"][seen] ** model.incidence_exponent
+            * _incidence_mean(model.incidence_exponent)
+            * range_gain(thin["t"][seen])
+        )
+        e_thin = e_thin.reshape(n_k, n_b) * ray_weight
+        hit_thin = seen.reshape(n_k, n_b)
+        e[hit_thin] *= 1.0 - thin["f"].reshape(n_k, n_b)[hit_thin]
+        phi_thin = thin["phi"].reshape(n_k, n_b)
+        layers.append((t_thin, id_thin, hit_thin, e_thin, phi_thin))
     t = np.where(hit, t, np.nan).reshape(n_k, n_b)
     ids = np.where(hit, ids, -1).reshape(n_k, n_b)
     hit = hit.reshape(n_k, n_b)
-    # Strips between consecutive sub-rays on the same surface.
-    jump = model.jump_factor * np.fmax(t[:-1], t[1:]) * dphi + 2 * res
-    with np.errstate(invalid="ignore"):
-        seg = hit[:-1] & hit[1:] & (ids[:-1] == ids[1:]) & (np.abs(t[1:] - t[:-1]) <= jump)
-    # A sub-ray's energy goes half to each neighbouring strip (the trapezoid rule across
-    # the aperture); a half whose strip is broken (another surface, a jump, a miss) stays
-    # at the sub-ray's own range. Halves beyond the aperture edges do not exist.
-    no_left = np.vstack([np.zeros((1, n_b), bool), ~seg])
-    no_right = np.vstack([~seg, np.zeros((1, n_b), bool)])
-    point_e = 0.5 * e * (no_left.astype(float) + no_right)
-    # Pieces: strips then isolated halves, in continuous bin units u (bin i is [i, i+1)).
-    beams = np.broadcast_to(np.arange(n_b), (n_k, n_b))
-    phis = np.broadcast_to(phi[:, None], (n_k, n_b))
+    # Pieces: strips then isolated halves, in continuous bin units u (bin i is [i, i+1)),
+    # first the surfaces, then the thin lines.
+    layers.insert(0, (t, ids, hit, e, phis))
+    parts = [_pieces(*layer, dphi, res, model.jump_factor) for layer in layers]
+    u_lo, u_hi, ph_lo, ph_hi, energy, beam, sid = (
+        np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts, strict=True)
+    )
     r0 = sonar.ranges[0] - res / 2
-    kk, bb = np.nonzero(seg)
-    ta, tb = t[kk, bb], t[kk + 1, bb]
-    swap = tb < ta
-    pa, pb = phis[kk, bb], phis[kk + 1, bb]
-    pk, bk = np.nonzero(hit & (point_e > 0))
-    u_lo = np.concatenate([np.where(swap, tb, ta), t[pk, bk]])
-    u_hi = np.concatenate([np.where(swap, ta, tb), t[pk, bk]])
-    ph_lo = np.concatenate([np.where(swap, pb, pa), phis[pk, bk]])
-    ph_hi = np.concatenate([np.where(swap, pa, pb), phis[pk, bk]])
-    energy = np.concatenate([0.5 * (e[kk, bb] + e[kk + 1, bb]), point_e[pk, bk]])
-    beam = np.concatenate([bb, beams[pk, bk]])
-    sid = np.concatenate([ids[kk, bb], ids[pk, bk]])
     u_lo = (u_lo - r0) / res
     u_hi = (u_hi - r0) / res
     keep = (u_hi >= 0) & (u_lo < n_r) & (energy > 0)
