@@ -468,7 +468,19 @@ def run_returning_set(config: NavConfig, seed: int, names: list[str], sequential
 def perfect_sensor_check(config: NavConfig, seed: int) -> dict:
     """The 2-minute returning dive with noise-free navigation sensors: the graph (sonar
     factors on) against dead reckoning."""
+    import dataclasses
+
     name, dur, loops, bias = RETURNING[0]
+    # The between-factor noise is configuration (NavConfig.dr_sigma_*), sized for the real
+    # rig; with perfect sensors it is set to what they deliver, as a user of such a rig would.
+    config = dataclasses.replace(
+        config,
+        dr_sigma_trans_min_m=1e-4,
+        dr_sigma_trans_per_m=1e-4,
+        dr_sigma_rot_min_rad=1e-5,
+        dr_sigma_yaw_per_s=1e-5,
+        dr_sigma_tilt_per_s=1e-5,
+    )
     r = run_returning(name + "_perfect", dur, loops, bias, config, seed, perfect=True)
     return {
         "perfect_ate_dr_m": r["ate_dr_m"],

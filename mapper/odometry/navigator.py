@@ -1,5 +1,19 @@
 """The navigation stage: dead reckoning at sensor rate, keyframes in an iSAM2 pose graph with
-depth, attitude, odometry (or IMU preintegration + DVL) and sonar ICP / loop-closure factors.
+depth, attitude, odometry (or IMU preintegration + DVL) and sonar registration factors.
+
+Sonar registration (``registration.register_gicp``): each frame's fused cloud gets per-point
+covariances from the sonar geometry (range bin along the ray, beam width times range across
+it, in the horizontal sonar's frame rotated to the body). A keyframe keeps its *own* cloud:
+the frames since the previous keyframe placed by dead reckoning, so no two keyframes share a
+frame. Sequential registration (off by default, ``icp_sequential``) registers that cloud
+against a local submap of the previous keyframes' own clouds placed by the graph. Loop
+closures search old keyframes within a window that grows with iSAM2's marginal covariance of
+the current keyframe and with the drift a gyro bias of the rig's turn-on sigma can cause;
+register a submap around each from yaw seeds across that window, coarse to fine; keep only
+fits of the steep surfaces (pilings, walls) that are well determined and plausible under the
+prior; and pass them through PCM (``pcm.PairwiseConsistency``), which adds a closure only as
+part of a set of mutually consistent ones. Every factor is restricted to the directions its
+cloud observes, with the GICP Hessian's covariance.
 
 No I/O. Feed navigation samples in time order with :meth:`Navigator.add_nav`, then one call of
 :meth:`Navigator.add_frame` per sonar frame (after the samples up to its stamp).
