@@ -200,9 +200,9 @@ class DivePipeline:
 
     def _fans(self, h: FanGeometry, v: FanGeometry, cloud: FusedCloud) -> list[SonarFan]:
         fans = []
-        for which, sonar, geom, first in (
-            ("horizontal", self.rig.horizontal, h, cloud.first_return_h),
-            ("vertical", self.rig.vertical, v, cloud.first_return_v),
+        for which, sonar, geom, first, runs in (
+            ("horizontal", self.rig.horizontal, h, cloud.first_return_h, cloud.detections_h),
+            ("vertical", self.rig.vertical, v, cloud.first_return_v, cloud.detections_v),
         ):
             fans.append(
                 SonarFan(
@@ -214,6 +214,7 @@ class DivePipeline:
                     max_range=geom.max_range,
                     beam_width=sonar.beamwidth_rad,
                     range_resolution=geom.range_resolution,
+                    detections=runs,
                 )
             )
         return fans

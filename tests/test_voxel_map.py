@@ -393,3 +393,53 @@ def test_far_coordinates_refused_with_the_argument_named():
     assert m.version == 0
     assert m.occupancy(np.array([[1e9, 0.0, 0.0], [0.0, 0.0, 0.0]])).tolist() == [UNKNOWN] * 2
     assert m.distance(np.array([[1e9, 0.0, 0.0]]), unknown_as_occupied=True)[0][0] == 0.0
+
+
+def test_veto_by_every_detection_run():
+    """With detection runs, a voxel is vetoed when a run of a beam whose lobe overlaps it,
+    extended by the veto depth, meets its widened range interval, also behind a beam's
+    first return. Never fewer vetoes than that definition; extra ones only within one range
+    cell of it (the rasterisation)."""
+    from mapper.voxel.carving import fan_veto
+
+    rng = np.random.default_rng(6)
+    bearings = np.linspace(np.deg2rad(-65), np.deg2rad(65), 64)
+    beam = rng.integers(0, 64, 150)
+    r_lo = rng.uniform(0.5, 5.5, 150)
+    runs = np.c_[beam, r_lo, r_lo + rng.uniform(0, 0.3, 150)]
+    first = np.full(64, np.inf)
+    np.minimum.at(first, beam, r_lo)
+    cell, depth = 0.02, 0.4
+    fan = SonarFan(
+        np.eye(4), bearings, first, np.deg2rad(20), 0.3, 6.0, np.deg2rad(2), cell, runs
+    )
+    keys = rng.integers(-70, 70, (20000, 3))
+    keys[:, 0] = np.abs(keys[:, 0])
+    keys[:, 2] //= 4
+    p = (keys + 0.5) * RES
+    got = fan_veto(fan, np.eye(4), p, RES, RES, depth)
+    rho = np.sqrt(3) / 2 * RES
+    tol = rho + cell + RES
+    r = np.linalg.norm(p, axis=1)
+    rxy = np.hypot(p[:, 0], p[:, 1])
+    th = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arcsin(p[:, 2] / r)
+    a_th = np.arcsin(np.minimum(1, rho / rxy))
+    a_el = np.arcsin(np.minimum(1, rho / r))
+    lobe = max(np.deg2rad(1), 0.5 * np.median(np.diff(bearings)))
+    in_ap = np.abs(el) - a_el <= np.deg2rad(10)
+
+    def reference(slack):
+        overlap = np.abs(bearings[runs[:, 0].astype(int)][None, :] - th[:, None])
+        overlap = overlap <= (a_th + lobe)[:, None]
+        meets = (r[:, None] + tol + slack >= runs[None, :, 1]) & (
+            r[:, None] - tol - slack <= runs[None, :, 2] + depth
+        )
+        return in_ap & (overlap & meets).any(axis=1)
+
+    strict, loose = reference(0.0), reference(cell)
+    assert strict.sum() > 500
+    # a detection behind the first return of its beam vetoes too
+    assert (strict & (r - tol > first[np.argmin(np.abs(bearings[None] - th[:, None]), 1)])).any()
+    assert (strict & ~got).sum() <= 1e-3 * strict.sum()
+    assert not (got & ~loose).any()

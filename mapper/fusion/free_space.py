@@ -29,3 +29,28 @@ def first_returns(detections: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     hit = detections.any(axis=0)
     first = detections.argmax(axis=0)
     return np.where(hit, ranges[first], np.inf).astype(np.float64)
+
+
+def detection_runs(detections: np.ndarray, ranges: np.ndarray, merge_gap_m: float) -> np.ndarray:
+    """Every detection of an image as runs along range, ``(K, 3)`` float32 rows
+    ``[beam, r_lo, r_hi]`` (m, bin centres), for the map's veto on carving: what one sonar
+    detected, anywhere in a beam, must not be carved by the other. Runs of one beam closer
+    than ``merge_gap_m`` are merged (speckle inside one echo), which keeps a frame's record
+    small; merging only widens what is protected."""
+    n_r, n_b = detections.shape
+    if n_r == 0 or not detections.any():
+        return np.zeros((0, 3), np.float32)
+    d = np.zeros((n_b, n_r + 2), np.int8)
+    d[:, 1:-1] = detections.T
+    step = np.diff(d, axis=1)
+    beam, start = np.nonzero(step == 1)  # row-major: sorted by beam, then range
+    _, end = np.nonzero(step == -1)  # end is one past the run's last bin
+    res = float(np.median(np.diff(ranges))) if n_r > 1 else 1.0
+    gap = max(0, int(np.floor(merge_gap_m / res)))
+    # a run opens a new group unless it continues the previous run of the same beam
+    new = np.ones(len(beam), bool)
+    new[1:] = (beam[1:] != beam[:-1]) | (start[1:] - end[:-1] > gap)
+    first = np.flatnonzero(new)
+    last = np.r_[first[1:], len(beam)] - 1
+    r = np.asarray(ranges, np.float64)
+    return np.c_[beam[first], r[start[first]], r[end[last] - 1]].astype(np.float32)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapper.fusion.cfar import cfar_detect, cfar_test_pixels, first_detections
+from mapper.fusion.cfar import cfar_detect, cfar_test_pixels
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
@@ -24,7 +24,7 @@ from mapper.fusion.feature_association import (
     normalised_descriptors,
 )
 from mapper.fusion.features import extract_features
-from mapper.fusion.free_space import first_returns
+from mapper.fusion.free_space import detection_runs, first_returns
 from mapper.fusion.gates import estimate_noise_floor
 from mapper.fusion.overlap import (
     ImageOverlap,
@@ -46,7 +46,9 @@ class FusedCloud:
     ``intensity`` is the mean raw intensity of the two matched features, ``cost`` the
     normalised match cost (Eq. 11), ``cluster_h`` / ``cluster_v`` the DBSCAN labels of the
     two features (-1 without clustering). ``first_return_h`` / ``_v`` give each beam's
-    nearest detection over the whole image (m, +inf where the beam saw nothing).
+    nearest detection over the whole image (m, +inf where the beam saw nothing), and
+    ``detections_h`` / ``_v`` every detection as runs ``[beam, r_lo, r_hi]`` (K, 3), for
+    the map's free space.
     """
 
     stamp: float
@@ -59,12 +61,15 @@ class FusedCloud:
     first_return_h: np.ndarray
     first_return_v: np.ndarray
     timings_ms: dict[str, float] = field(default_factory=dict)
+    detections_h: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    detections_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
 
-def _empty_cloud(stamp, fr_h, fr_v, timings) -> FusedCloud:
+def _empty_cloud(stamp, detected_h, detected_v, timings) -> FusedCloud:
+    (fr_h, runs_h), (fr_v, runs_v) = detected_h, detected_v
     z3 = np.zeros((0, 3))
     return FusedCloud(
         stamp=float(stamp),
@@ -77,6 +82,8 @@ def _empty_cloud(stamp, fr_h, fr_v, timings) -> FusedCloud:
         first_return_h=fr_h,
         first_return_v=fr_v,
         timings_ms=timings,
+        detections_h=runs_h,
+        detections_v=runs_v,
     )
 
 
@@ -91,6 +98,9 @@ def _as_float(image: PolarImage, which: str) -> np.ndarray:
     if not np.isfinite(x).all():
         raise FusionError(f"pair.{which}.intensities: contains NaN or inf; clean the image first")
     return x
+
+
+_RUN_MERGE_M = 0.1  # detections of one beam this close form one run (about a voxel)
 
 
 class OrthogonalFusion:
@@ -130,17 +140,17 @@ class OrthogonalFusion:
         return self._geom
 
     def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
-        """Detections inside ``mask`` as (rows, cols), and each beam's first return (m).
+        """Detections inside ``mask`` as (rows, cols), each beam's first return (m) and
+        every detection at the first-return gate as runs (:func:`detection_runs`).
 
         Features need CFAR and the feature gate; the first return (free-space carving) uses
         the same CFAR with the lower first-return gate, so that a weak real surface still
         ends the free space. ``gate="noise"`` (default): the gates are SNRs over this
         image's own noise floor and CFAR runs on the SNR scale (:mod:`mapper.fusion.gates`),
         so a change of display gain changes nothing; ``gate="absolute"``: raw grey levels.
-        With gates and the 1-D window only gated candidates are tested (the overlap's, and
-        each beam's nearest ones until one passes), with the SNR transform applied to the
-        cells they gather; otherwise the whole image goes through :func:`cfar_detect`.
-        Both give the same detections.
+        The whole image goes through :func:`cfar_detect` (the map needs every detection);
+        with a feature gate and the 1-D window the features are the gated overlap
+        candidates tested by :func:`cfar_test_pixels`, the same detections.
         """
         c = self.config
         args = (c.detector, c.train, c.guard, c.pfa)
@@ -156,28 +166,31 @@ class OrthogonalFusion:
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
             transform = None
-        if g_feat is not None and g_fr is not None and c.window == "1d" and c.detector != "os":
+        y = x if transform is None else transform(x)
+        # Every detection at the first-return gate, over the whole image: the map's carving
+        # stops at each beam's first and is vetoed around all of them.
+        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
+        if g_feat is not None and c.window == "1d" and c.detector != "os":
             idx = ovl.flat[x.ravel()[ovl.flat] > g_feat]
             rows, cols = np.divmod(idx, x.shape[1])
             ok = cfar_test_pixels(x, rows, cols, *args, c.exact, transform)
-            first = first_detections(x, g_fr, *args, c.exact, transform)
-            fr = np.where(first >= 0, ranges[np.maximum(first, 0)], np.inf)
-            return (rows[ok], cols[ok]), fr
-        y = x if transform is None else transform(x)
-        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
-        feat = det & ovl.mask
-        if g_feat is not None:
-            feat &= x > g_feat
+            feat = (rows[ok], cols[ok])
+        else:
+            feat_mask = det & ovl.mask
+            if g_feat is not None:
+                feat_mask &= x > g_feat
+            feat = np.nonzero(feat_mask)
         if g_fr is not None:
             det &= x > g_fr
-        return np.nonzero(feat), first_returns(det, ranges)
+        return feat, first_returns(det, ranges), detection_runs(det, ranges, _RUN_MERGE_M)
 
-    def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> np.ndarray:
-        """First returns of one image on its own (+inf everywhere for an empty image)."""
+    def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First returns and detection runs of one image on its own (none for an empty
+        image)."""
         if x.size == 0:
-            return np.full(x.shape[1], np.inf)
+            return np.full(x.shape[1], np.inf), np.zeros((0, 3), np.float32)
         ovl = ImageOverlap(np.zeros(x.shape, bool), 0, 0, np.zeros(0, np.intp))
-        return self._detect(x, ovl, ranges)[1]
+        return self._detect(x, ovl, ranges)[1:]
 
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
@@ -190,20 +203,20 @@ class OrthogonalFusion:
         timings = {"cfar": 0.0, "cluster": 0.0, "associate": 0.0, "fuse": 0.0}
         if xh.size == 0 or xv.size == 0:
             # Nothing to fuse, but the image that has data still bounds its free space.
-            fr_h, fr_v = self._first_only(xh, h.ranges), self._first_only(xv, v.ranges)
-            return _empty_cloud(pair.stamp, fr_h, fr_v, {**timings, "total": 0.0})
+            det_h, det_v = self._first_only(xh, h.ranges), self._first_only(xv, v.ranges)
+            return _empty_cloud(pair.stamp, det_h, det_v, {**timings, "total": 0.0})
         geom = self.geometry(pair)
         check_overlap(geom)
 
-        px_h, fr_h = self._detect(xh, geom.h, h.ranges)
-        px_v, fr_v = self._detect(xv, geom.v, v.ranges)
+        px_h, fr_h, runs_h = self._detect(xh, geom.h, h.ranges)
+        px_v, fr_v, runs_v = self._detect(xv, geom.v, v.ranges)
         fh = extract_features(xh, px_h, h.ranges, h.bearings, c.kernel)
         fv = extract_features(xv, px_v, v.ranges, v.bearings, c.kernel)
         t1 = time.perf_counter()
         timings["cfar"] = (t1 - t0) * 1e3
         if fh.size == 0 or fv.size == 0:
             timings["total"] = timings["cfar"]
-            return _empty_cloud(pair.stamp, fr_h, fr_v, timings)
+            return _empty_cloud(pair.stamp, (fr_h, runs_h), (fr_v, runs_v), timings)
         r_v_al = geom.v_range_h[fv.row, fv.col]  # zero-elevation alignment (paper V-C)
 
         # Clusters and their association -> candidate groups.
@@ -253,4 +266,6 @@ class OrthogonalFusion:
             first_return_h=fr_h,
             first_return_v=fr_v,
             timings_ms=timings,
+            detections_h=runs_h,
+            detections_v=runs_v,
         )

@@ -20,8 +20,10 @@ rho = sqrt(3)/2 * resolution) in the sonar frame, a fan makes a voxel free iff
 Each fan votes separately, and a detection vetoes: a frame adds a miss to a voxel that at
 least one of its fans proves empty and in which no detection of ANY fan of the frame may
 lie (:func:`fan_veto`: the sphere overlaps that fan's aperture and its range interval,
-widened by a bin and the margin, meets [R, R + veto_depth] for the first return R of a
-beam whose lobe overlaps it: the object may extend behind its leading edge).
+widened by a bin and the margin, meets [R, R + veto_depth] for a detection R of a beam
+whose lobe overlaps it: every detection of the image, not only each beam's first, since
+an object behind a nearer one is still there; and the object may extend behind its
+leading edge).
 So an object seen by only one of the two sonars (outside the other's elevation sensitivity,
 too weak in the other's image) is not carved by the other. Voxels holding a fused point get
 a hit and no miss in the same frame (OctoMap's "hit wins within a scan").
@@ -318,8 +320,13 @@ def fan_veto(
     out = np.zeros(len(centres_map), bool)
     fr = fan.first_return
     seen = np.isfinite(fr) & (fr <= fan.max_range)
-    if not seen.any() or len(centres_map) == 0:
+    runs = fan.detections
+    if not (seen.any() or len(runs)) or len(centres_map) == 0:
         return out
+    if len(runs):
+        r_min, r_max = float(runs[:, 1].min()), float(runs[:, 2].max())
+    else:
+        r_min, r_max = float(fr[seen].min()), float(fr[seen].max())
     T = T_map_body @ fan.T_body_sonar
     rv = np.float32(_SQRT3_2 * resolution)
     tol = rv + np.float32(fan.range_resolution + margin)
@@ -335,7 +342,7 @@ def fan_veto(
     cand = np.float32(np.cos(half_ap)) * np.abs(z) - np.float32(np.sin(half_ap)) * rxy <= rv
     idx = np.flatnonzero(cand)
     r = np.sqrt(rxy[idx] ** 2 + z[idx] ** 2)
-    near_range = (r + tol >= fr[seen].min()) & (r - tol <= fr[seen].max() + depth)
+    near_range = (r + tol >= r_min) & (r - tol <= r_max + depth)
     idx, r = idx[near_range], r[near_range]
     if len(idx) == 0:
         return out
@@ -345,7 +352,43 @@ def fan_veto(
     lobe = _lobe(fan)
     near = (theta + a >= b[0] - lobe) & (theta - a <= b[-1] + lobe)
     j0, j1 = _beam_span(theta - a - lobe, theta + a + lobe, theta, b)
+    if len(runs):
+        out[idx] = near & _DetectionTable(fan, depth).any(j0, j1, r - tol, r + tol)
+        return out
     lo = _SpanTables(np.where(seen, fr, np.inf)).min(j0, j1)
     hi = _SpanTables(np.where(seen, fr, -np.inf)).max(j0, j1)
     out[idx] = near & (r + tol >= lo) & (r - tol <= hi + np.float32(depth))
     return out
+
+
+class _DetectionTable:
+    """A fan's detection runs, each extended ``depth`` m behind its far end, rasterised on
+    a (range cell x beam) grid and summed (a summed-area table), so that "is there a
+    detection in beams [j0, j1] between ranges [ra, rb]" takes four lookups per query."""
+
+    def __init__(self, fan: SonarFan, depth: float) -> None:
+        runs = fan.detections
+        self.cell = fan.range_resolution if fan.range_resolution > 0 else 0.02
+        self.r0 = float(fan.min_range)
+        n_c = int(np.ceil((fan.max_range + depth - self.r0) / self.cell)) + 2
+        n_b = len(fan.bearings)
+        beam = runs[:, 0].astype(np.intp)
+        c0 = self._cell(runs[:, 1], n_c)
+        c1 = self._cell(runs[:, 2] + depth, n_c)
+        # every cell of every run: +1 at its start, -1 after its end, summed along range
+        edge = np.zeros((n_c + 1, n_b), np.int32)
+        np.add.at(edge, (c0, beam), 1)
+        np.add.at(edge, (c1 + 1, beam), -1)
+        marked = np.cumsum(edge[:-1], axis=0) > 0
+        self.sat = np.zeros((n_c + 1, n_b + 1), np.int32)
+        self.sat[1:, 1:] = marked.cumsum(axis=0).cumsum(axis=1)
+        self.n_c = n_c
+
+    def _cell(self, r: np.ndarray, n_c: int) -> np.ndarray:
+        return np.clip(np.floor((r - self.r0) / self.cell), 0, n_c - 1).astype(np.intp)
+
+    def any(self, j0: np.ndarray, j1: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+        """(M,) bool: a marked cell in beams [j0, j1] and ranges [ra, rb] (m)."""
+        ca, cb = self._cell(ra, self.n_c), self._cell(rb, self.n_c) + 1
+        S = self.sat
+        return (S[cb, j1 + 1] - S[ca, j1 + 1] - S[cb, j0] + S[ca, j0]) > 0

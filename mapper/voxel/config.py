@@ -171,7 +171,10 @@ class SonarFan:
     azimuth width of one beam's main lobe (0: the bearing spacing) and
     ``range_resolution`` (m) the range bin width: a detection may lie anywhere in the lobe
     of the beam that reported it and within a bin of its range, so both widen what a
-    detection protects from carving (see :mod:`mapper.voxel.carving`).
+    detection protects from carving (see :mod:`mapper.voxel.carving`). ``detections``
+    (K, 3) lists every detection of the image as runs ``[beam index, r_lo, r_hi]`` (m),
+    not only each beam's first: an object behind a nearer one in the same beam still
+    keeps the other sonar from carving it. Empty: the first returns stand for them.
     """
 
     T_body_sonar: np.ndarray
@@ -182,6 +185,7 @@ class SonarFan:
     max_range: float
     beam_width: float = 0.0
     range_resolution: float = 0.0
+    detections: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_body_sonar", _as_transform(self.T_body_sonar, "T_body_sonar"))
@@ -216,6 +220,22 @@ class SonarFan:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise MapError(f"{name}: must be a finite number >= 0, got {v!r}")
             object.__setattr__(self, name, float(v))
+        det = np.zeros((0, 3)) if self.detections is None else self.detections
+        if not isinstance(det, np.ndarray) or det.ndim != 2 or det.shape[1] != 3:
+            raise MapError(
+                f"detections: expected a (K, 3) array of [beam, r_lo, r_hi], got "
+                f"{getattr(det, 'shape', type(det).__name__)}"
+            )
+        if len(det):
+            if not np.isfinite(det).all():
+                raise MapError("detections: contains NaN or inf")
+            beam = det[:, 0]
+            if (beam < 0).any() or (beam >= b.size).any() or (beam != np.round(beam)).any():
+                raise MapError(f"detections: beam indices must be integers in [0, {b.size})")
+            if (det[:, 2] < det[:, 1]).any():
+                raise MapError("detections: every run needs r_lo <= r_hi (m)")
+        # float32: a frame keeps its runs for re-placement (beams and metres are exact enough)
+        object.__setattr__(self, "detections", det.astype(np.float32))
         object.__setattr__(self, "bearings", b.astype(np.float64))
         object.__setattr__(self, "first_return", fr.astype(np.float64))
 

@@ -31,7 +31,10 @@ class FrameRecord:
     fans: tuple[SonarFan, ...]
 
     def nbytes(self) -> int:
-        return int(self.points_body.nbytes + sum(f.bearings.nbytes * 2 + 128 for f in self.fans))
+        return int(
+            self.points_body.nbytes
+            + sum(f.bearings.nbytes * 2 + f.detections.nbytes + 128 for f in self.fans)
+        )
 
 
 def frame_contribution(

@@ -66,6 +66,10 @@ def _payload(m) -> bytes:
         "fan_first_return": (
             np.concatenate([f.first_return for _, f in fans]) if fans else np.zeros(0)
         ),
+        "fan_ndetections": np.array([len(f.detections) for _, f in fans], np.int64),
+        "fan_detections": (
+            np.concatenate([f.detections for _, f in fans]) if fans else np.zeros((0, 3))
+        ),
     }
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -136,6 +140,7 @@ def load_map(path: Path):
     m._last_update_stamp = meta["last_update_stamp"]
     pt_off = np.concatenate([[0], np.cumsum(a["frame_npts"])])
     fan_off = np.concatenate([[0], np.cumsum(a["fan_nbeams"])])
+    det_off = np.concatenate([[0], np.cumsum(a["fan_ndetections"])])
     fans_of: dict[int, list[SonarFan]] = {}
     for j, fi in enumerate(a["fan_frame"]):
         s, e = fan_off[j], fan_off[j + 1]
@@ -150,6 +155,7 @@ def load_map(path: Path):
                 hi,
                 bw,
                 dr,
+                np.ascontiguousarray(a["fan_detections"][det_off[j] : det_off[j + 1]]),
             )
         )
     for i, fid in enumerate(a["frame_ids"]):
