@@ -182,7 +182,8 @@ def estimate_noise_floor(
                 "image: gate='noise' models an 8-bit log display (grey levels 0..255) but the "
                 f"image reaches {float(sub.max()):g}; rescale it to 8 bits or use gate='absolute'"
             )
-        sub = np.clip(sub, 0, 255).astype(np.uint8)
+        # Grey levels from a uint8 image need no clip (the usual case: half the cost).
+        sub = (sub if sub.min() >= 0.0 else np.maximum(sub, 0.0)).astype(np.uint8)
     idx, n_t = _tile_index(x.shape, int(tile), int(step))
     hist = np.bincount((idx + sub).ravel(), minlength=n_t * 256).reshape(n_t, 256)
     cum = np.cumsum(hist, axis=1)  # cum[:, j] = pixels at or below level j
