@@ -267,14 +267,15 @@ def _yaw(R: np.ndarray) -> float:
     return math.atan2(R[1, 0], R[0, 0])
 
 
-def closure_errors(log: list[dict], traj) -> list[tuple[float, float]]:
+def closure_errors(log: list[dict], traj, latency_s: float = 0.0) -> list[tuple[float, float]]:
     """(translation m, rotation deg) of each accepted closure's measured relative pose against
-    the true relative pose of its two keyframes."""
+    the true relative pose of its two keyframes (frames stamped ``latency_s`` after their
+    pings)."""
     import gtsam
 
     out = []
     for lc in log:
-        Ti, Tj = traj.pose(np.array([lc["stamp_i"], lc["stamp_j"]]))
+        Ti, Tj = traj.pose(np.array([lc["stamp_i"], lc["stamp_j"]]) - latency_s)
         d = gtsam.Pose3.Logmap(gtsam.Pose3(invert(invert(Ti) @ Tj) @ lc["T_ij"]))
         out.append((float(np.linalg.norm(d[3:])), math.degrees(float(np.linalg.norm(d[:3])))))
     return out
@@ -290,9 +291,14 @@ def run_returning(
     perfect: bool = False,
     overshoot_s: float = RETURN_OVERSHOOT_S,
     rays: int = 40,
+    clocks: str = "legacy",
 ) -> dict:
     """One returning dive: dead reckoning vs the graph, heading at the end, closures checked
-    against the truth (``rays`` x ``rays`` sonar rays per frame)."""
+    against the truth (``rays`` x ``rays`` sonar rays per frame). ``clocks`` is the
+    simulator's clock profile (:mod:`mapper.sim.clocks`): ``"realistic"`` gives every sensor
+    its own free-running clock with latency and jitter, and the sonar frames the host stamps
+    of the horizontal sonar's clock (the cloud is cast at the true ping time)."""
+    from mapper.sim.clocks import clock_profile
     from mapper.sim.nav_sensors import simulate_depth, simulate_dvl, simulate_imu
     from mapper.sim.scenes import make_scene
 
@@ -302,13 +308,28 @@ def run_returning(
     rig = nav_rig(nav_rig_, perfect)
     scene = make_scene("pier", floor=True)
     traj = returning_trajectory(scene, duration_s, loops, overshoot_s)
-    imu = simulate_imu(traj, rig, np.random.default_rng([seed, 1]))
+    cp = clock_profile(clocks, rig.imu.rate_hz, rig.dvl.rate_hz, rig.pressure.rate_hz, 5.0)
+
+    def crng(k):
+        return np.random.default_rng([seed, 10 + k])
+
+    imu = simulate_imu(traj, rig, np.random.default_rng([seed, 1]), cp.imu, crng(1))
     imu = add_gyro_bias(imu, 0.0 if perfect else math.radians(bias_deg_s))
-    dvl = simulate_dvl(traj, rig, np.random.default_rng([seed, 2]))
-    depth = simulate_depth(traj, rig, np.random.default_rng([seed, 3]))
+    dvl = simulate_dvl(traj, rig, np.random.default_rng([seed, 2]), cp.dvl, crng(2))
+    depth = simulate_depth(traj, rig, np.random.default_rng([seed, 3]), cp.depth, crng(3))
     nav = sorted(imu + dvl + depth, key=lambda s: s.stamp)
-    frame_t = (np.arange(int(traj.duration * 5.0)) + 0.5) / 5.0
-    T_true = traj.pose(frame_t)
+    if clocks == "legacy":
+        true_t = (np.arange(int(traj.duration * 5.0)) + 0.5) / 5.0
+        frame_t = true_t
+    else:
+        ping = cp.horizontal.sample(traj.duration, crng(4))
+        keep = ping.delivered & (ping.true_s > 0.0)
+        true_t, frame_t = ping.true_s[keep], ping.stamp_s[keep]
+        order = np.argsort(frame_t)
+        true_t, frame_t = true_t[order], frame_t[order]
+        ok = np.concatenate([[True], np.diff(frame_t) > 0])
+        true_t, frame_t = true_t[ok], frame_t[ok]
+    T_true = traj.pose(true_t)
     rng = np.random.default_rng([seed, 4])
     navigator = Navigator(rig if perfect else nav_rig_, config)
     off = rig.nav_time_offset_s
@@ -328,6 +349,7 @@ def run_returning(
     T_graph = np.stack([kf[p.keyframe_id] @ p.T_keyframe_frame for p in placements])
     dr_t, dr_T = navigator.dead_reckoning()
     T_dr = dr_T[np.clip(np.searchsorted(dr_t, frame_t), 0, len(dr_t) - 1)]
+    # Estimates at the frames' stamps against the truth at their pings (latency is error).
     e_dr = evaluate(frame_t, T_dr, frame_t, T_true)
     e_g = evaluate(frame_t, T_graph, frame_t, T_true)
 
@@ -335,7 +357,7 @@ def run_returning(
         d = _yaw(T[0][:3, :3].T @ T[-1][:3, :3]) - _yaw(T_true[0][:3, :3].T @ T_true[-1][:3, :3])
         return abs(math.degrees((d + math.pi) % (2 * math.pi) - math.pi))
 
-    errs = closure_errors(navigator.loop_log, traj)
+    errs = closure_errors(navigator.loop_log, traj, float(np.median(frame_t - true_t)))
     false = sum(1 for dt, da in errs if dt > 0.3 or da > 3.0)
     s = navigator.stats
     return {
@@ -347,6 +369,7 @@ def run_returning(
         "final_heading_err_deg": heading_err(T_graph),
         "final_heading_err_dr_deg": heading_err(T_dr),
         "gyro_bias_deg_s": 0.0 if perfect else bias_deg_s,
+        "clocks": clocks,
         "keyframes": int(s["keyframes"]),
         "icp_factors": int(s["icp_factors"]),
         "icp_rejected": int(s["icp_rejected"]),
@@ -426,7 +449,9 @@ def run_scaling(n_keyframes: int, seed: int) -> dict:
     }
 
 
-def run_returning_set(config: NavConfig, seed: int, names: list[str], sequential: bool) -> dict:
+def run_returning_set(
+    config: NavConfig, seed: int, names: list[str], sequential: bool, clocks: str = "legacy"
+) -> dict:
     """The returning dives (``names``), with ``config`` and, if ``sequential``, once more with
     sequential registration on, plus the perfect-sensor check on the shortest."""
     import dataclasses
@@ -435,7 +460,7 @@ def run_returning_set(config: NavConfig, seed: int, names: list[str], sequential
     for name, dur, loops, bias in RETURNING:
         if name not in names:
             continue
-        r = run_returning(name, dur, loops, bias, config, seed)
+        r = run_returning(name, dur, loops, bias, config, seed, clocks=clocks)
         out["dives_detail"].append(r)
         out["dives"].append(
             {k: r[k] for k in ("name", "duration_s", "ate_dr_m", "ate_graph_m")}
@@ -444,7 +469,7 @@ def run_returning_set(config: NavConfig, seed: int, names: list[str], sequential
         if sequential:
             on = dataclasses.replace(config, icp_sequential=max(config.icp_sequential, 3))
             off = dataclasses.replace(config, icp_sequential=0)
-            r_on = run_returning(name, dur, loops, bias, on, seed)
+            r_on = run_returning(name, dur, loops, bias, on, seed, clocks=clocks)
             r_off = (
                 r
                 if config.icp_sequential == 0
@@ -539,6 +564,12 @@ def main(argv: list[str] | None = None) -> int:
         help="skip the returning dives with sequential registration on",
     )
     ap.add_argument("--no-perfect", action="store_true", help="skip the perfect-sensor check")
+    ap.add_argument(
+        "--clocks",
+        default="realistic",
+        choices=["legacy", "realistic"],
+        help="returning dives: the simulator's sensor clock profile",
+    )
     ap.add_argument("--no-pier", action="store_true", help="skip the pier dive and iSAM2 timing")
     ap.add_argument(
         "--merge",
