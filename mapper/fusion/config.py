@@ -92,6 +92,10 @@ class FusionConfig:
       always min-max normalised per image.
     Fusion: ``refine_iterations`` re-aligns the matched vertical feature with the
       horizontal bearing instead of the zero-elevation guess (0 = the paper's alignment).
+      ``consistency`` drops fused points outside either sonar's aperture or whose two ranges
+      differ by more than ``consistency_range_m`` (at least two range bins): wrong
+      associations, the source of gross errors (:mod:`mapper.fusion.consistency`); the
+      paper has no such test, so ``consistency = false`` reproduces it.
     """
 
     detector: str = "soca"
@@ -123,6 +127,8 @@ class FusionConfig:
     range_scale: float | None = 0.5
     range_norm: str = "shared"
     refine_iterations: int = 3
+    consistency: bool = True
+    consistency_range_m: float = 0.05
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> FusionError:
@@ -183,7 +189,9 @@ class FusionConfig:
             raise bad("range_scale", "must be a positive distance in metres or None")
         if not (self.cluster_gate > 0):
             raise bad("cluster_gate", "must be positive (inf disables the gate)")
-        for name in ("exact", "clustering"):
+        if not (0 < self.consistency_range_m < math.inf):
+            raise bad("consistency_range_m", "must be a positive distance in metres")
+        for name in ("exact", "clustering", "consistency"):
             if not isinstance(getattr(self, name), bool):
                 raise bad(name, "must be true or false")
 

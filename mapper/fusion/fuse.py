@@ -18,6 +18,7 @@ from mapper.fusion.cfar import cfar_detect, cfar_test_pixels
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
+from mapper.fusion.consistency import consistent_matches
 from mapper.fusion.feature_association import (
     bijective_match,
     candidate_edges,
@@ -48,7 +49,7 @@ class FusedCloud:
     two features (-1 without clustering). ``first_return_h`` / ``_v`` give each beam's
     nearest detection over the whole image (m, +inf where the beam saw nothing), and
     ``detections_h`` / ``_v`` every detection as runs ``[beam, r_lo, r_hi]`` (K, 3), for
-    the map's free space.
+    the map's free space. ``rejected`` counts matches the consistency checks dropped.
     """
 
     stamp: float
@@ -63,6 +64,7 @@ class FusedCloud:
     timings_ms: dict[str, float] = field(default_factory=dict)
     detections_h: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     detections_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    rejected: int = 0
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -251,6 +253,20 @@ class OrthogonalFusion:
             fv.r[mv], fv.angle[mv], theta, r_h, geom.T_h_v, c.refine_iterations
         )
         p_s = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al).reshape(-1, 3)
+        rejected = 0
+        if c.consistency:
+            tol = max(c.consistency_range_m, 2.0 * float(np.median(np.diff(h.ranges))))
+            keep = consistent_matches(
+                r_h,
+                r_al,
+                p_s,
+                geom.T_h_v,
+                0.5 * h.vertical_aperture,
+                0.5 * v.vertical_aperture,
+                tol,
+            )
+            rejected = int((~keep).sum())
+            p_s, mh, mv, mc = p_s[keep], mh[keep], mv[keep], mc[keep]
         p_b = apply(self.T_body_h, p_s)
         t4 = time.perf_counter()
         timings["fuse"] = (t4 - t3) * 1e3
@@ -268,4 +284,5 @@ class OrthogonalFusion:
             timings_ms=timings,
             detections_h=runs_h,
             detections_v=runs_v,
+            rejected=rejected,
         )
