@@ -213,9 +213,10 @@ def _thin_hits(
     frame, sub-ray k major; bearings ``theta`` (n_b,), elevations ``phi`` (n_k,), rad).
 
     Returns per ray the nearest line's hit: ``t`` (m, inf where none), covered fraction
-    ``f``, sine ``s`` of the line-ray angle, truth elevation ``phi`` (rad, the line's axis)
-    and primitive ``id`` (-1 where none); and, per line, the rays that see it nearly
-    end-on and must meet its true solid instead."""
+    ``f``, sine ``s`` of the line-ray angle, truth elevation ``phi`` (rad, the line's axis),
+    primitive ``id`` (-1 where none), the axis point ``q`` nearest the ray (m, sonar frame)
+    and the line's ``radius`` (m); and, per line, the rays that see it nearly end-on and
+    must meet its true solid instead."""
     n = d_s.shape[0]
     n_b = len(theta)
     dtheta, dphi = float(theta[1] - theta[0]), float(phi[1] - phi[0])
@@ -225,6 +226,8 @@ def _thin_hits(
         "s": np.zeros(n),
         "phi": np.zeros(n),
         "id": np.full(n, -1, dtype=np.int64),
+        "q": np.zeros((n, 3)),
+        "radius": np.zeros(n),
     }
     end_on = []
     R, o = T[:3, :3], T[:3, 3]
@@ -291,6 +294,8 @@ def _thin_hits(
         out["s"][sel] = s[pick]
         out["phi"][sel] = np.clip(np.arcsin(q[:, 2] / np.linalg.norm(q, axis=1)), -half, half)
         out["id"][sel] = line.index
+        out["q"][sel] = q
+        out["radius"][sel] = line.radius
     return out, end_on
 
 
@@ -367,8 +372,10 @@ def clean_energy(
 
     Shadows: the line hides the fraction ``f`` of the footprint, so the surface a band ray
     meets behind it (the first hit of the scene without thin lines) keeps ``1 - f`` of its
-    energy, rather than the whole band casting a full shadow; a surface in front of the
-    line hides it. Only the nearest line per ray counts. Lines seen within 6 deg of
+    energy, rather than the whole band casting a full shadow. The line is hidden when the
+    sight line to its axis (not the band ray, which passes up to half a footprint beside
+    it) meets another surface first: a line inside a buoy is hidden, a chain lying on a
+    seabed at grazing incidence is not. Only the nearest line per ray counts. Lines seen within 6 deg of
     end-on (a disc, not a line) are ray traced as they are. The truth of a line's pixel is
     its axis's elevation, so it lies on the line to within half a beam spacing across
     bearing. Scenes without thin lines, and rays away from them, render exactly as before
@@ -443,10 +450,21 @@ def clean_energy(
     phis = np.broadcast_to(phi[:, None], (n_k, n_b))
     layers = []
     if lines:
-        # The nearest line in front of the first other surface; that surface keeps the
-        # part of the footprint the line leaves open.
+        # A ray sees the nearest line in its band if nothing else hides the line itself:
+        # the sight line to its axis point is clear. Testing the ray would be wrong: the
+        # footprint-wide band reaches past the line, and for a chain lying on a seabed at
+        # grazing incidence the ray half a sub-ray below it meets the seabed in front.
         seen = thin["id"] >= 0
-        seen &= thin["t"] < t
+        cand = np.flatnonzero(seen)
+        if cand.size:
+            q = thin["q"][cand]
+            dist = np.linalg.norm(q, axis=1)
+            sight = (q / dist[:, None]) @ T[:3, :3].T
+            t_sight, _, _ = scene.intersect(o_m[cand], sight, skip=[ln.index for ln in lines])
+            seen[cand[t_sight < dist - thin["radius"][cand]]] = False
+        # The surface the ray meets behind the line keeps the part of its footprint the
+        # line leaves open; a surface the ray meets in front of it stays whole.
+        shadowed = (seen & (thin["t"] < t)).reshape(n_k, n_b)
         t_thin = np.where(seen, thin["t"], np.nan).reshape(n_k, n_b)
         id_thin = np.where(seen, thin["id"], -1).reshape(n_k, n_b)
         e_thin = np.zeros(t.shape)
@@ -460,7 +478,7 @@ def clean_energy(
         )
         e_thin = e_thin.reshape(n_k, n_b) * ray_weight
         hit_thin = seen.reshape(n_k, n_b)
-        e[hit_thin] *= 1.0 - thin["f"].reshape(n_k, n_b)[hit_thin]
+        e[shadowed] *= 1.0 - thin["f"].reshape(n_k, n_b)[shadowed]
         phi_thin = thin["phi"].reshape(n_k, n_b)
         layers.append((t_thin, id_thin, hit_thin, e_thin, phi_thin))
     t = np.where(hit, t, np.nan).reshape(n_k, n_b)
