@@ -28,9 +28,10 @@ What this module does, per image:
    ``alpha * mu`` compares the cell with its background on the same noise-referenced scale.
 
 4. **Free-space gate check.** The first-return gate is also raised, where needed, to the grey
-   level that only ``exp(-10^(snr/10))`` of the quietest quarter of the tiles' pixels
-   exceed (the share of speckle that SNR lets through): a rank, so it holds when the
-   display is not linear in dB. Without it a display gamma of 0.7 put the median first
+   level that only ``exp(-10^(snr/10))`` of the pixels exceed (the share of speckle that SNR
+   lets through), in the median of the quietest quarter of the tiles: a rank, so it holds
+   when the display is not linear in dB, and a median, so echoes in some of those tiles do
+   not lift it (a gate above an echo lets carving erase the object). Without it a display gamma of 0.7 put the median first
    return 4 m short, in the water; with it, within 2 cm (``benchmarks/display_gain.py``).
 
 A display gain ``G`` moves ``g`` and ``a`` together, so ``y`` and every decision are
@@ -72,8 +73,9 @@ class NoiseFloor:
     db_per_count: float
     floor_db: float
     fill_db: float
-    #: (257,) fraction of the quietest quarter of the tiles' pixels at or above each grey
-    #: level (index 256: none): the image's own noise tail, whatever the display mapping.
+    #: (257,) median over the quietest quarter of the tiles of their share of pixels at or
+    #: above each grey level (index 256: none): the image's own noise tail, whatever the
+    #: display mapping, and robust to echoes in a minority of those tiles.
     quiet_tail: np.ndarray | None = None
 
     def snr_threshold(self, snr_db: float | None) -> float | None:
@@ -200,8 +202,14 @@ def estimate_noise_floor(
     order = np.argsort(a_tiles)
     level = float(a_tiles[order[int(quantile * (order.size - 1))]])
     clip_db = (1.0 - level) * db_per_count  # grey level 1, the first above the floor
-    quiet = hist[ok][order[: max(1, order.size // 4)]].sum(axis=0)
-    tail = np.append(np.cumsum(quiet[::-1])[::-1], 0) / max(int(quiet.sum()), 1)
+    # The quiet tiles' noise tail, as the median over those tiles of each one's share of
+    # pixels at or above every level: a tile of the quietest quarter that still holds part
+    # of an echo (a buoy, the seabed's edge) would otherwise lift the free-space gate over
+    # the echoes themselves (seen: gate 193 on a vertical image with a buoy at 190).
+    quiet = order[: max(1, order.size // 4)]
+    hq = hist[ok][quiet]
+    exceed = np.cumsum(hq[:, ::-1], axis=1)[:, ::-1] / n[quiet][:, None]
+    tail = np.append(np.median(exceed, axis=0), 0.0)
     return NoiseFloor(
         level, float(db_per_count), float(floor_db), _fill_db(clip_db, floor_db), tail
     )
