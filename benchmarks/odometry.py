@@ -679,9 +679,21 @@ def main(argv: list[str] | None = None) -> int:
         "`fused` = simulated sonar images through `mapper.fusion` (every "
         f"{args.fused_stride}-th frame and keyframes). ATE after SE(3) alignment at the sonar frame stamps; "
         "depth RMSE unaligned.",
+        "Returning dives: loops round the pier field built in this script (the pier loop's "
+        "ellipse, speed set so the laps end at the start after the stated time, then "
+        f"{RETURN_OVERSHOOT_S:.0f} s past it), sonar pair pitched {RETURN_PITCH_DEG:.0f} deg down "
+        "(seabed in view), 40 x 40 rays per frame over the overlap cone with 2 cm range and "
+        "0.3 deg angular noise, a constant gyro z bias added to the rates and the AHRS yaw "
+        "(the rig's random turn-on bias off; the IMU's bias random walk kept). Heading error: "
+        "heading change from the first to the last frame against the truth's. A closure is "
+        "false when its measured relative pose is > 0.3 m or > 3 deg from the true one. "
+        "Sequential ratio: ATE with `icp_sequential = 3` / ATE with it off, worst dive. "
+        "Perfect sensors: noise-free IMU, DVL and depth, with the between-factor sigmas "
+        "(`dr_sigma_*`) set to 1e-4 m / 1e-5 rad, as for such a rig. Clock profile of each "
+        "dive in `dives_detail[].clocks`.",
         f"Pier dive {res['duration_s']:.0f} s, seed {args.seed}, between={args.between}, "
         f"clouds={args.clouds}. `{cmd}`",
-    ]
+    ] + list(res.get("notes_extra", []))
     md = write_results(
         args.json,
         res,
