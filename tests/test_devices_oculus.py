@@ -175,17 +175,20 @@ def seabed_band(x: np.ndarray, window: int = 31) -> tuple[np.ndarray, np.ndarray
 def test_default_detection_finds_the_seabed_and_little_in_the_water():
     # Measured with the default gates (noise-referenced SNR): features (25.5 dB) find the
     # seabed band on 90-94 % of the beams with 3-6 % of them above it; the free-space
-    # detections (8.5 dB, raised to the image's quiet-noise tail) 90-94 % and 22-25 % (the
-    # seabed's faint leading edge, before the band's half-brightness start). The old
-    # absolute first-return gate put 35-37 % there, some within the first 7 cm (near-field
-    # ring-down).
+    # detections (8.5 dB, raised to the median quiet-tile noise tail) 90-94 % and 33-36 %
+    # (the seabed's faint leading edge, before the band's half-brightness start, and
+    # water-column speckle). The free-space gate errs low on purpose: a gate above an echo
+    # lets carving erase the object, one below it only ends free space early; pooling the
+    # quiet tiles' pixels gave 22-25 % here but lifted the gate over a buoy in simulated
+    # images. The old absolute first-return gate put 35-37 % there, some within the first
+    # 7 cm (near-field ring-down), which must stay empty.
     for p in read_pings(THREE):
         x = p.image
         start, end = seabed_band(x)
         n_r = x.shape[0]
         assert 0.30 < np.median(start) / n_r < 0.45 and 0.55 < np.median(end) / n_r < 0.70
         rows = np.arange(n_r)[:, None]
-        for first_return, in_water_max in ((False, 0.08), (True, 0.30)):
+        for first_return, in_water_max in ((False, 0.08), (True, 0.38)):
             det = detect(x, FusionConfig(), first_return=first_return)
             found = (det & (rows >= start) & (rows < end)).any(axis=0).mean()
             in_water = (det & (rows < start)).sum() / det.sum()
