@@ -262,6 +262,8 @@ def _thin_hits(
         gap = t_c[:, None] * d - (a + y[:, None] * u)
         delta2 = np.einsum("ij,ij->i", gap, gap)
         s = np.sqrt(s2)
+        # The signed offset of the ray from the axis, across the line's image.
+        across = np.einsum("ij,ij->i", gap, np.cross(d, u)) / s
         # The ray's footprint at the line: a rectangle of the beam spacing across bearing
         # by the sub-ray spacing across elevation; its width across the line's image is
         # the band of rays whose footprints the line crosses.
@@ -270,17 +272,24 @@ def _thin_hits(
         cth, sth, cph, sph = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
         u_th = -sth * u[0] + cth * u[1]
         u_ph = -sph * (cth * u[0] + sth * u[1]) + cph * u[2]
-        width = t_c * (cph * dtheta * np.abs(u_ph) + dphi * np.abs(u_th)) / s
+        # Angles (rad): neighbouring beams at elevation ph are this far apart.
+        beam_gap = 2 * np.arcsin(cph * np.sin(0.5 * dtheta))
+        width = (beam_gap * np.abs(u_ph) + dphi * np.abs(u_th)) / s
         with np.errstate(invalid="ignore", divide="ignore"):
-            band = np.maximum(np.ceil(2 * line.radius / width), 1.0) * width
+            band = np.maximum(np.ceil(2 * line.radius / (t_c * width)), 1.0) * width
             # Within the true silhouette the ray enters the cylinder; beside it, it passes
             # the line at its closest approach.
             t_hit = t_c - np.sqrt(np.maximum(line.radius**2 - delta2, 0.0)) / s
+            # The band is half open, in angle: a line exactly between two rays (a
+            # symmetric scene) goes to one of them; rounding to 1e-6 of the band makes
+            # their rounding (and second-order perspective) errors agree.
+            c = np.round(np.arctan2(across, t_c) / band, 6)
         sees = (
             (t_c > 0)
             & (y >= 0)
             & (y <= line.length)
-            & (4 * delta2 <= band * band)
+            & (c >= -0.5)
+            & (c < 0.5)
             & (t_hit > 1e-6)
             & (t_hit <= r_max)
         )
@@ -290,7 +299,7 @@ def _thin_hits(
         pick = np.flatnonzero(sees)[nearer]
         q = a + y[pick, None] * u
         out["t"][sel] = t_hit[pick]
-        out["f"][sel] = 2 * line.radius / band[pick]
+        out["f"][sel] = 2 * line.radius / (t_c[pick] * band[pick])
         out["s"][sel] = s[pick]
         out["phi"][sel] = np.clip(np.arcsin(q[:, 2] / np.linalg.norm(q, axis=1)), -half, half)
         out["id"][sel] = line.index
