@@ -210,7 +210,7 @@ class DivePipeline:
                     bearings=geom.bearings,
                     first_return=first,
                     vertical_aperture=geom.vertical_aperture,
-                    min_range=geom.min_range,
+                    min_range=max(geom.min_range, self.config.fusion.blanking_m),
                     max_range=geom.max_range,
                     beam_width=sonar.beamwidth_rad,
                     range_resolution=geom.range_resolution,

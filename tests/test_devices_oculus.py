@@ -181,7 +181,7 @@ def test_default_detection_finds_the_seabed_and_little_in_the_water():
     # lets carving erase the object, one below it only ends free space early; pooling the
     # quiet tiles' pixels gave 22-25 % here but lifted the gate over a buoy in simulated
     # images. The old absolute first-return gate put 35-37 % there, some within the first
-    # 7 cm (near-field ring-down), which must stay empty.
+    # 7 cm (near-field ring-down), which the 10 cm blanking keeps empty.
     for p in read_pings(THREE):
         x = p.image
         start, end = seabed_band(x)
@@ -189,9 +189,10 @@ def test_default_detection_finds_the_seabed_and_little_in_the_water():
         assert 0.30 < np.median(start) / n_r < 0.45 and 0.55 < np.median(end) / n_r < 0.70
         rows = np.arange(n_r)[:, None]
         for first_return, in_water_max in ((False, 0.08), (True, 0.38)):
-            det = detect(x, FusionConfig(), first_return=first_return)
+            det = detect(x, FusionConfig(), first_return=first_return, ranges=p.ranges_m)
             found = (det & (rows >= start) & (rows < end)).any(axis=0).mean()
             in_water = (det & (rows < start)).sum() / det.sum()
             assert found >= 0.88, (first_return, found)
             assert in_water <= in_water_max, (first_return, in_water)
-        assert not detect(x, FusionConfig(), first_return=True)[:25].any()  # ring-down
+        # ring-down: blanked by range, not hidden under a raised gate
+        assert not detect(x, FusionConfig(), first_return=True, ranges=p.ranges_m)[:25].any()

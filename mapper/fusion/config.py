@@ -96,6 +96,9 @@ class FusionConfig:
       differ by more than ``consistency_range_m`` (at least two range bins): wrong
       associations, the source of gross errors (:mod:`mapper.fusion.consistency`); the
       paper has no such test, so ``consistency = false`` reproduces it.
+    ``blanking_m``: detections nearer than this (m) are dropped, the transducer's
+      near-field ring-down (real Oculus pings ring for the first few centimetres); the
+      map does not carve there either. 0 disables it.
     """
 
     detector: str = "soca"
@@ -129,6 +132,7 @@ class FusionConfig:
     refine_iterations: int = 3
     consistency: bool = True
     consistency_range_m: float = 0.05
+    blanking_m: float = 0.1
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> FusionError:
@@ -189,6 +193,8 @@ class FusionConfig:
             raise bad("range_scale", "must be a positive distance in metres or None")
         if not (self.cluster_gate > 0):
             raise bad("cluster_gate", "must be positive (inf disables the gate)")
+        if not (0 <= self.blanking_m < 10):
+            raise bad("blanking_m", "must be a distance in metres in [0, 10)")
         if not (0 < self.consistency_range_m < math.inf):
             raise bad("consistency_range_m", "must be a positive distance in metres")
         for name in ("exact", "clustering", "consistency"):

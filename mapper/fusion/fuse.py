@@ -172,10 +172,12 @@ class OrthogonalFusion:
         # Every detection at the first-return gate, over the whole image: the map's carving
         # stops at each beam's first and is vetoed around all of them.
         det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
+        blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
+        det[:blank] = False
         if g_feat is not None and c.window == "1d" and c.detector != "os":
             idx = ovl.flat[x.ravel()[ovl.flat] > g_feat]
             rows, cols = np.divmod(idx, x.shape[1])
-            ok = cfar_test_pixels(x, rows, cols, *args, c.exact, transform)
+            ok = cfar_test_pixels(x, rows, cols, *args, c.exact, transform) & (rows >= blank)
             feat = (rows[ok], cols[ok])
         else:
             feat_mask = det & ovl.mask

@@ -220,11 +220,14 @@ def snr_image(x: np.ndarray, noise: NoiseFloor) -> np.ndarray:
     return noise.to_snr(x)
 
 
-def detect(x: np.ndarray, config, first_return: bool = False) -> np.ndarray:
+def detect(
+    x: np.ndarray, config, first_return: bool = False, ranges: np.ndarray | None = None
+) -> np.ndarray:
     """Bool mask of the gated CFAR detections of a whole grey-level image under ``config``
     (a :class:`~mapper.fusion.FusionConfig`): the features' gate, or with ``first_return``
     the free-space gate. The same decisions :class:`~mapper.fusion.OrthogonalFusion` makes
-    inside the overlap, here over the whole image (for inspecting real images)."""
+    inside the overlap, here over the whole image (for inspecting real images). With the
+    image's ``ranges`` (m) the near-field blanking applies too."""
     from mapper.fusion.cfar import cfar_detect
 
     xf = np.asarray(x, dtype=np.float32)
@@ -244,4 +247,6 @@ def detect(x: np.ndarray, config, first_return: bool = False) -> np.ndarray:
         det = cfar_detect(xf, *args)
     if gate is not None:
         det &= xf > gate
+    if ranges is not None:
+        det[: int(np.searchsorted(np.asarray(ranges), c.blanking_m))] = False
     return det
