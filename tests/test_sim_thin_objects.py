@@ -14,8 +14,8 @@ import pytest
 
 from mapper.rig import default_rig
 from mapper.sim.dive import simulate_dive
-from mapper.sim.scenes import Capsule, Cylinder, HalfSpace, Scene, SceneError
-from mapper.sim.sonar_model import ImageModel, clean_energy, elevation_angles
+from mapper.sim.scenes import Capsule, Cylinder, HalfSpace, Scene, SceneError, make_scene
+from mapper.sim.sonar_model import ImageModel, _thin_lines, clean_energy, elevation_angles
 from mapper.sonar import spherical_to_cartesian
 from mapper.transforms import make_transform, rpy_to_matrix
 
@@ -241,3 +241,23 @@ def test_intersect_skip_makes_primitives_transparent():
     np.testing.assert_allclose(n[0], [-1.0, 0.0, 0.0])
     with pytest.raises(SceneError, match="skip"):
         scene.intersect(o, d, skip=[2])
+
+
+@pytest.mark.parametrize("name", ["piling", "bop", "pier"])
+def test_tank_and_pier_scenes_have_no_thin_lines(name):
+    """The 9 cm tank pipe (and the 35 cm pilings) are wider than any ray spacing within
+    the 10 m range of either default sonar, so those scenes render exactly as before."""
+    model = ImageModel()
+    for sonar in (default_rig().horizontal, default_rig().vertical):
+        dphi = float(np.diff(elevation_angles(sonar, model))[0])
+        limit = max(_dtheta(sonar), dphi) * (sonar.ranges[-1] + sonar.range_resolution_m)
+        assert _thin_lines(make_scene(name), limit) == []
+    # the mooring field's lines (1.5-5 cm) are thin, its 10 cm pole and 15 cm pipe not
+    lines = _thin_lines(make_scene("mooring"), limit)
+    assert sorted(make_scene("mooring").labels[ln.index] for ln in lines) == [
+        "ground chain",
+        "mooring chain",
+        "mooring line",
+        "mooring line",
+        "mooring line",
+    ]

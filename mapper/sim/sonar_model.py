@@ -3,7 +3,10 @@
 For one ping of a sonar at ``T_map_sonar`` the model does, per beam (one azimuth per beam):
 
 1. Cast ``n_elevation_rays`` sub-rays across the vertical aperture and keep each ray's
-   first hit on the analytic scene (so objects shadow what lies behind them).
+   first hit on the analytic scene (so objects shadow what lies behind them). Lines
+   thinner than the ray spacing (mooring lines, chains) are not ray traced, which would
+   alias them away between rays, but seen through each ray's footprint with the fraction
+   of it they cover, on top of the surface behind them (see :func:`clean_energy`).
 2. Give each hit the energy ``reflectivity * cos(incidence)^m * b(phi) * dphi``, times the
    two-way spreading ``r^-spreading_exponent`` and absorption ``10^(-2 alpha r / 10)``,
    times the time-varied gain ``r^tvg_exponent * 10^(2 alpha_tvg r / 10)``. ``b`` is the
