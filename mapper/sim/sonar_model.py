@@ -387,11 +387,15 @@ def clean_energy(
     energy, rather than the whole band casting a full shadow. The line is hidden when the
     sight line to its axis (not the band ray, which passes up to half a footprint beside
     it) meets another surface first: a line inside a buoy is hidden, a chain lying on a
-    seabed at grazing incidence is not. Only the nearest line per ray counts. Lines seen within 6 deg of
-    end-on (a disc, not a line) are ray traced as they are. The truth of a line's pixel is
-    its axis's elevation, so it lies on the line to within half a beam spacing across
-    bearing. Scenes without thin lines, and rays away from them, render exactly as before
-    (bit for bit): the 9 cm piling is thicker than any ray spacing within 10 m.
+    seabed at grazing incidence is not; a surface the band ray meets in front of the line
+    then stays whole. Only the nearest line per ray counts.
+
+    Limits: lines seen within 6 deg of end-on (a disc, not a line) are ray traced as they
+    are; the band covers the axis segment, not the capsule's end caps (< pi r / 2L of a
+    line's area). The truth of a line's pixel is its axis's elevation, so it lies on the
+    line to within half a beam spacing across bearing. Scenes without thin lines, and
+    rays away from them, render exactly as before (bit for bit): the 9 cm piling is
+    thicker than any ray spacing within 10 m.
     """
     T = _check_pose(T_map_sonar)
     theta = sonar.bearings
