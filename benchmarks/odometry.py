@@ -602,7 +602,11 @@ def main(argv: list[str] | None = None) -> int:
             res.update(run_scaling(args.keyframes, args.seed))
         names = [] if args.returning == "none" else args.returning.split(",")
         if names:
-            res.update(run_returning_set(config, args.seed, names, not args.no_sequential_compare))
+            res.update(
+                run_returning_set(
+                    config, args.seed, names, not args.no_sequential_compare, args.clocks
+                )
+            )
         if not args.no_perfect:
             res.update(perfect_sensor_check(config, args.seed))
     summarise_returning(res)
