@@ -160,7 +160,11 @@ def sonar_fans(scene, T_map_body: np.ndarray, rig, n_elev: int = 16) -> list[Son
         t = cast(scene, np.broadcast_to(T[:3, 3], dm.shape), dm).reshape(len(b), n_elev).min(axis=1)
         r0, r1 = float(cfg.ranges[0]), float(cfg.ranges[-1])
         fr = np.where(t <= r1, t, np.inf)
-        fans.append(SonarFan(T_bs, b, fr, ap, r0, r1))
+        seen = np.flatnonzero(np.isfinite(fr))
+        runs = np.c_[seen, fr[seen], fr[seen]]  # each beam's first return as its detection
+        fans.append(
+            SonarFan(T_bs, b, fr, ap, r0, r1, cfg.beamwidth_rad, cfg.range_resolution_m, runs)
+        )
     return fans
 
 
