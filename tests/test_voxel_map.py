@@ -410,9 +410,7 @@ def test_veto_by_every_detection_run():
     first = np.full(64, np.inf)
     np.minimum.at(first, beam, r_lo)
     cell, depth = 0.02, 0.4
-    fan = SonarFan(
-        np.eye(4), bearings, first, np.deg2rad(20), 0.3, 6.0, np.deg2rad(2), cell, runs
-    )
+    fan = SonarFan(np.eye(4), bearings, first, np.deg2rad(20), 0.3, 6.0, np.deg2rad(2), cell, runs)
     keys = rng.integers(-70, 70, (20000, 3))
     keys[:, 0] = np.abs(keys[:, 0])
     keys[:, 2] //= 4
