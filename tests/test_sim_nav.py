@@ -9,6 +9,7 @@ from mapper.rig import GRAVITY_M_S2, default_rig
 from mapper.sim.nav_sensors import (
     dropout_mask,
     ground_truth,
+    noise_free_rig,
     simulate_depth,
     simulate_dvl,
     simulate_imu,
@@ -46,18 +47,7 @@ def test_imu_at_rest_measures_plus_g():
 
 
 def test_imu_noise_free_matches_kinematics_on_a_moving_trajectory():
-    rig = default_rig()
-    imu_cfg = dataclasses.replace(
-        rig.imu,
-        gyro_noise_density=0.0,
-        accel_noise_density=0.0,
-        gyro_bias_random_walk=0.0,
-        accel_bias_random_walk=0.0,
-        gyro_bias_initial_sigma=0.0,
-        accel_bias_initial_sigma=0.0,
-        orientation_sigma_rad=0.0,
-    )
-    rig = dataclasses.replace(rig, imu=imu_cfg)
+    rig = noise_free_rig(default_rig())
     traj = make_trajectory("pier", make_scene("pier"), 30.0)
     imu = simulate_imu(traj, rig, np.random.default_rng(0))
     t = np.array([s.stamp for s in imu])

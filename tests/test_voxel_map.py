@@ -339,6 +339,17 @@ def test_carving_matches_brute_force_definition():
         assert len(mine ^ ref) <= 1e-3 * len(ref)  # float32 ties on the region's boundary
 
 
+def _voxel_spheres(p):
+    """Range, bearing, elevation of sonar-frame voxel centres, and the half angles their
+    bounding spheres subtend in bearing and in elevation."""
+    rho = np.sqrt(3) / 2 * RES
+    r = np.linalg.norm(p, axis=1)
+    rxy = np.hypot(p[:, 0], p[:, 1])
+    th = np.arctan2(p[:, 1], p[:, 0])
+    el = np.arcsin(p[:, 2] / r)
+    return r, th, el, np.arcsin(np.minimum(1, rho / rxy)), np.arcsin(np.minimum(1, rho / r))
+
+
 def test_veto_matches_brute_force_definition():
     """fan_veto flags exactly the voxels whose sphere overlaps the fan and whose widened
     range interval meets a first return of a beam whose lobe overlaps it."""
@@ -353,15 +364,9 @@ def test_veto_matches_brute_force_definition():
     keys[:, 0] = np.abs(keys[:, 0])
     keys[:, 2] //= 4
     got = fan_veto(fan, np.eye(4), (keys + 0.5) * RES, RES, RES)
-    p = (keys + 0.5) * RES
     rho = np.sqrt(3) / 2 * RES
     tol = rho + 0.02 + RES
-    r = np.linalg.norm(p, axis=1)
-    rxy = np.hypot(p[:, 0], p[:, 1])
-    th = np.arctan2(p[:, 1], p[:, 0])
-    el = np.arcsin(p[:, 2] / r)
-    a_th = np.arcsin(np.minimum(1, rho / rxy))
-    a_el = np.arcsin(np.minimum(1, rho / r))
+    r, th, el, a_th, a_el = _voxel_spheres((keys + 0.5) * RES)
     lobe = max(np.deg2rad(1), 0.5 * np.median(np.diff(bearings)))
     overlap = np.abs(bearings[None, :] - th[:, None]) <= (a_th + lobe)[:, None]
     seen = np.isfinite(first)
@@ -416,14 +421,8 @@ def test_veto_by_every_detection_run():
     keys[:, 2] //= 4
     p = (keys + 0.5) * RES
     got = fan_veto(fan, np.eye(4), p, RES, RES, depth)
-    rho = np.sqrt(3) / 2 * RES
-    tol = rho + cell + RES
-    r = np.linalg.norm(p, axis=1)
-    rxy = np.hypot(p[:, 0], p[:, 1])
-    th = np.arctan2(p[:, 1], p[:, 0])
-    el = np.arcsin(p[:, 2] / r)
-    a_th = np.arcsin(np.minimum(1, rho / rxy))
-    a_el = np.arcsin(np.minimum(1, rho / r))
+    tol = np.sqrt(3) / 2 * RES + cell + RES
+    r, th, el, a_th, a_el = _voxel_spheres(p)
     lobe = max(np.deg2rad(1), 0.5 * np.median(np.diff(bearings)))
     in_ap = np.abs(el) - a_el <= np.deg2rad(10)
 
