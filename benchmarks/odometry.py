@@ -54,23 +54,6 @@ def make_dive(duration_s: float, seed: int, rig):
         return rig, imu, dvl, depth, traj, scene, (np.arange(int(duration_s * hz)) + 0.5) / hz, None
 
 
-def overlap_cloud(scene, T_map_body, rig, rng, n_az=48, n_el=48, noise_m=0.02):
-    """Surface points seen in the sonar pair's overlap cone, body frame (N, 3)."""
-    half_az = rig.vertical.vertical_aperture_rad / 2  # the vertical sonar's fan width
-    half_el = rig.horizontal.vertical_aperture_rad / 2
-    az, el = np.meshgrid(np.linspace(-half_az, half_az, n_az), np.linspace(-half_el, half_el, n_el))
-    az, el = az.ravel(), el.ravel()
-    d_s = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    T_ms = T_map_body @ rig.T_body_horizontal
-    d_m = d_s @ T_ms[:3, :3].T
-    o_m = np.broadcast_to(T_ms[:3, 3], d_m.shape)
-    t, _, ids = scene.intersect(np.ascontiguousarray(o_m), d_m)
-    ok = (ids >= 0) & (t <= rig.horizontal.range_m) & (t >= 0.5)
-    r = t[ok] + rng.normal(0.0, noise_m, ok.sum())
-    p_s = d_s[ok] * r[:, None]
-    return p_s @ rig.T_body_horizontal[:3, :3].T + rig.T_body_horizontal[:3, 3]
-
-
 def run_dive(args, config: NavConfig) -> dict:
     rig = default_rig()
     if args.pitch_deg is not None:
@@ -105,7 +88,7 @@ def run_dive(args, config: NavConfig) -> dict:
             if k % args.fused_stride == 0 or navigator.is_keyframe_due(float(t)):
                 cloud = fusion.process(dive.frame(k).pair).points
         elif config.icp:
-            cloud = overlap_cloud(scene, T_true[k], rig, rng)
+            cloud = sonar_cloud(scene, T_true[k], rig, rng, 48, 48, ang_sigma=0.0)
         t_cloud += time.perf_counter() - c0
         placements.append(navigator.add_frame(float(t), cloud))
     navigator.finish()
@@ -242,9 +225,10 @@ def add_gyro_bias(imu: list, bias_rad_s: float) -> list:
 
 
 def sonar_cloud(scene, T_map_body, rig, rng, n_az=40, n_el=40, range_sigma=0.02, ang_sigma=0.3):
-    """Ray-cast cloud of the sonar pair's overlap cone (body frame) with range noise and
-    angular noise (degrees) across the ray, as fused points have."""
-    half_az = rig.vertical.vertical_aperture_rad / 2
+    """Ray-cast cloud of the sonar pair's overlap cone (body frame, N x 3): the surface seen
+    by both sonars, with range noise (m) and angular noise (degrees) across the ray, as fused
+    points have; ``ang_sigma=0`` draws range noise only."""
+    half_az = rig.vertical.vertical_aperture_rad / 2  # the vertical sonar's fan width
     half_el = rig.horizontal.vertical_aperture_rad / 2
     az, el = np.meshgrid(np.linspace(-half_az, half_az, n_az), np.linspace(-half_el, half_el, n_el))
     az, el = az.ravel(), el.ravel()
@@ -255,10 +239,14 @@ def sonar_cloud(scene, T_map_body, rig, rng, n_az=40, n_el=40, range_sigma=0.02,
     t, _, ids = scene.intersect(np.ascontiguousarray(o_m), d_m)
     ok = (ids >= 0) & (t <= rig.horizontal.range_m) & (t >= 0.5)
     n = int(ok.sum())
-    a = np.deg2rad(ang_sigma)
-    az_m = az[ok] + rng.normal(0, a, n)
-    el_m = el[ok] + rng.normal(0, a, n)
-    d_meas = np.stack([np.cos(el_m) * np.cos(az_m), np.cos(el_m) * np.sin(az_m), np.sin(el_m)], 1)
+    d_meas = d_s[ok]
+    if ang_sigma > 0:
+        a = np.deg2rad(ang_sigma)
+        az_m = az[ok] + rng.normal(0, a, n)
+        el_m = el[ok] + rng.normal(0, a, n)
+        d_meas = np.stack(
+            [np.cos(el_m) * np.cos(az_m), np.cos(el_m) * np.sin(az_m), np.sin(el_m)], 1
+        )
     p_s = d_meas * (t[ok] + rng.normal(0.0, range_sigma, n))[:, None]
     return p_s @ rig.T_body_horizontal[:3, :3].T + rig.T_body_horizontal[:3, 3]
 
