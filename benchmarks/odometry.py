@@ -188,21 +188,11 @@ def nav_rig(rig, perfect: bool):
     every navigation sensor noise-free (no bias, no dropouts)."""
     import dataclasses
 
-    imu = dataclasses.replace(rig.imu, gyro_bias_initial_sigma=0.0)
+    from mapper.sim.nav_sensors import noise_free_rig
+
     if perfect:
-        imu = dataclasses.replace(
-            imu,
-            gyro_noise_density=0.0,
-            accel_noise_density=0.0,
-            gyro_bias_random_walk=0.0,
-            accel_bias_random_walk=0.0,
-            accel_bias_initial_sigma=0.0,
-            orientation_sigma_rad=0.0,
-        )
-        dvl = dataclasses.replace(rig.dvl, velocity_sigma_mps=0.0, dropout_rate_per_s=0.0)
-        pressure = dataclasses.replace(rig.pressure, depth_sigma_m=0.0)
-        return dataclasses.replace(rig, imu=imu, dvl=dvl, pressure=pressure)
-    return dataclasses.replace(rig, imu=imu)
+        return noise_free_rig(rig)
+    return dataclasses.replace(rig, imu=dataclasses.replace(rig.imu, gyro_bias_initial_sigma=0.0))
 
 
 def add_gyro_bias(imu: list, bias_rad_s: float) -> list:
