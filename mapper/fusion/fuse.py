@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapper.fusion.cfar import cfar_detect, cfar_test_pixels
+from mapper.fusion.cfar import cfar_detect
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
@@ -150,9 +150,9 @@ class OrthogonalFusion:
         ends the free space. ``gate="noise"`` (default): the gates are SNRs over this
         image's own noise floor and CFAR runs on the SNR scale (:mod:`mapper.fusion.gates`),
         so a change of display gain changes nothing; ``gate="absolute"``: raw grey levels.
-        The whole image goes through :func:`cfar_detect` (the map needs every detection);
-        with a feature gate and the 1-D window the features are the gated overlap
-        candidates tested by :func:`cfar_test_pixels`, the same detections.
+        The whole image goes through :func:`cfar_detect` once (the map needs every
+        detection); the features are its detections inside the overlap above the feature
+        gate.
         """
         c = self.config
         args = (c.detector, c.train, c.guard, c.pfa)
@@ -174,16 +174,10 @@ class OrthogonalFusion:
         det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
         blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
         det[:blank] = False
-        if g_feat is not None and c.window == "1d" and c.detector != "os":
-            idx = ovl.flat[x.ravel()[ovl.flat] > g_feat]
-            rows, cols = np.divmod(idx, x.shape[1])
-            ok = cfar_test_pixels(x, rows, cols, *args, c.exact, transform) & (rows >= blank)
-            feat = (rows[ok], cols[ok])
-        else:
-            feat_mask = det & ovl.mask
-            if g_feat is not None:
-                feat_mask &= x > g_feat
-            feat = np.nonzero(feat_mask)
+        feat_mask = det & ovl.mask
+        if g_feat is not None:
+            feat_mask &= x > g_feat
+        feat = np.nonzero(feat_mask)
         if g_fr is not None:
             det &= x > g_fr
         return feat, first_returns(det, ranges), detection_runs(det, ranges, _RUN_MERGE_M)
