@@ -95,7 +95,10 @@ class FusionConfig:
       ``consistency`` drops fused points outside either sonar's aperture or whose two ranges
       differ by more than ``consistency_range_m`` (at least two range bins): wrong
       associations, the source of gross errors (:mod:`mapper.fusion.consistency`); the
-      paper has no such test, so ``consistency = false`` reproduces it.
+      paper has no such test, so ``consistency = false`` reproduces it. With it, points
+      within ``aperture_margin_deg`` of either aperture's edge are dropped too, and so are
+      matches whose vertical cluster holds features at the same range in elevation modes
+      more than ``ambiguity_gap_m`` apart (``None`` disables that test).
     ``blanking_m``: detections nearer than this (m) are dropped, the transducer's
       near-field ring-down (real Oculus pings ring for the first few centimetres); the
       map does not carve there either. 0 disables it.
@@ -132,6 +135,8 @@ class FusionConfig:
     refine_iterations: int = 3
     consistency: bool = True
     consistency_range_m: float = 0.05
+    aperture_margin_deg: float = 0.5
+    ambiguity_gap_m: float | None = 0.25
     blanking_m: float = 0.1
 
     def __post_init__(self) -> None:
@@ -197,6 +202,10 @@ class FusionConfig:
             raise bad("blanking_m", "must be a distance in metres in [0, 10)")
         if not (0 < self.consistency_range_m < math.inf):
             raise bad("consistency_range_m", "must be a positive distance in metres")
+        if not (0 <= self.aperture_margin_deg < 5):
+            raise bad("aperture_margin_deg", "must be an angle in degrees in [0, 5)")
+        if self.ambiguity_gap_m is not None and not (0 < self.ambiguity_gap_m < math.inf):
+            raise bad("ambiguity_gap_m", "must be a positive distance in metres or None")
         for name in ("exact", "clustering", "consistency"):
             if not isinstance(getattr(self, name), bool):
                 raise bad(name, "must be true or false")
@@ -229,6 +238,7 @@ class FusionConfig:
                     "min_snr_db",
                     "first_return_min_snr_db",
                     "range_scale",
+                    "ambiguity_gap_m",
                 )
                 and isinstance(value, int)
                 and not isinstance(value, bool)

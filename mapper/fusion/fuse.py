@@ -18,7 +18,7 @@ from mapper.fusion.cfar import cfar_detect
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
-from mapper.fusion.consistency import consistent_matches
+from mapper.fusion.consistency import consistent_matches, unambiguous_elevations
 from mapper.fusion.feature_association import (
     bijective_match,
     candidate_edges,
@@ -260,7 +260,19 @@ class OrthogonalFusion:
                 0.5 * h.vertical_aperture,
                 0.5 * v.vertical_aperture,
                 tol,
+                np.radians(c.aperture_margin_deg),
             )
+            if c.ambiguity_gap_m is not None:
+                keep &= unambiguous_elevations(
+                    r_h,
+                    fv.angle[mv],
+                    lab_v[mv],
+                    r_v_al,
+                    fv.angle,
+                    lab_v,
+                    c.consistency_range_m,
+                    c.ambiguity_gap_m,
+                )
             rejected = int((~keep).sum())
             p_s, mh, mv, mc = p_s[keep], mh[keep], mv[keep], mc[keep]
         p_b = apply(self.T_body_h, p_s)
