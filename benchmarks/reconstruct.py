@@ -1,5 +1,7 @@
 """End-to-end throughput: a simulated 10-minute pier dive (5 Hz, both sonars) through
-``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms"}``, plus
+``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms",
+"metrics"}`` (``metrics`` holds the map's MAE at the optimised poses, ``mae_cm``, and of the
+same clouds at their true poses, ``true_pose_mae_cm``, and their ratio), plus
 the CPU time of this process and of its children (the fusion process and the rebuild worker)
 and the load average before and after, since a shared machine slows the wall time.
 
@@ -77,7 +79,19 @@ def main() -> int:
         ["CPU, main process (s)", f"{cpu['main_s']:.1f}"],
         ["CPU, fusion and rebuild processes (s)", f"{cpu['children_s']:.1f}"],
         ["1-min load before / after", f"{load_before:.1f} / {load_after:.1f}"],
-    ] + [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in result.stage_ms.items()]
+    ]
+    m = result.metrics
+    if "true_pose_mae_cm" in m:
+        rows += [
+            ["map MAE, optimised poses (cm)", f"{m['mae_cm']:.2f}"],
+            ["map MAE, same clouds at true poses (cm)", f"{m['true_pose_mae_cm']:.2f}"],
+            ["map MAE ratio (target <= 1.5)", f"{m['map_mae_ratio']:.2f}"],
+            [
+                "ATE graph / dead reckoning (m)",
+                f"{m['ate_rmse_m']:.3f} / {m.get('ate_dead_reckoning_m', float('nan')):.3f}",
+            ],
+        ]
+    rows += [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in result.stage_ms.items()]
     md = write_results(
         args.json,
         payload,

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mapper._open3d import o3d
-from mapper.eval.trajectory import evaluate, write_tum
+from mapper.eval.trajectory import evaluate, poses_at, write_tum
 from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog
 from mapper.pipeline import (
@@ -161,13 +161,14 @@ def reconstruct(
     poses = np.array([pipeline.frame_pose(i) for i in ids]).reshape(-1, 4, 4)
     clouds_dir = out / "clouds"
     clouds_dir.mkdir(exist_ok=True)
-    merged, merged_intensity = [], []
+    merged, merged_intensity, body_clouds = [], [], []
     for k, fid in enumerate(ids):
         cloud = pipeline.clouds.get(fid)
         if cloud is None or not len(cloud.points):
             continue
         pts = apply(poses[k], cloud.points)
         merged.append(pts)
+        body_clouds.append((stamps[k], cloud.points))
         merged_intensity.append(cloud.intensity)
         if write_frame_clouds:
             _write_ply(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
@@ -224,6 +225,16 @@ def reconstruct(
                 max_range=rig.horizontal.range_m,
             )
         metrics.update(surface_metrics(eval_points, scene.sdf, reference, radius=0.05))
+        if gt is not None and body_clouds:
+            # The same clouds at their TRUE poses: what navigation costs the map.
+            T_true = poses_at(np.array([t for t, _ in body_clouds]), *gt)
+            at_truth = np.vstack(
+                [apply(T, p) for T, (_, p) in zip(T_true, body_clouds, strict=True)]
+            )
+            m_true = surface_metrics(at_truth, scene.sdf, reference, radius=0.05)
+            metrics["true_pose_mae_cm"] = m_true["mae_cm"]
+            metrics["true_pose_completeness"] = m_true["completeness"]
+            metrics["map_mae_ratio"] = metrics["mae_cm"] / m_true["mae_cm"]
 
     dive_s = float(log.duration)
     stage_ms = pipeline.stage_ms()

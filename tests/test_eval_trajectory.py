@@ -80,3 +80,16 @@ def test_bad_input_raises():
         evaluate(t[::-1], P, t, P)
     with pytest.raises(TrajectoryError, match="align"):
         ate(P, P, "sim3x")
+
+
+def test_poses_at_interpolates_position_and_rotation():
+    from mapper.eval.trajectory import poses_at
+    from mapper.transforms import rpy_to_matrix
+
+    T0, T1 = np.eye(4), np.eye(4)
+    T1[:3, :3] = rpy_to_matrix(0.0, 0.0, 0.4)
+    T1[:3, 3] = [2.0, -1.0, 0.5]
+    P = poses_at(np.array([-1.0, 0.25, 5.0]), np.array([0.0, 1.0]), np.stack([T0, T1]))
+    assert np.allclose(P[0], T0) and np.allclose(P[2], T1)
+    assert np.allclose(P[1][:3, 3], [0.5, -0.25, 0.125])
+    assert np.allclose(P[1][:3, :3], rpy_to_matrix(0.0, 0.0, 0.1))

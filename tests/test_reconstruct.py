@@ -63,6 +63,15 @@ def test_accuracy_is_reported_and_bounded(reconstructed):
     row = next(line for line in report.splitlines() if line.startswith("| mae_cm"))
     mae = float(row.split("|")[2])
     assert math.isfinite(mae) and mae <= MAE_BOUND_CM
+    # The same clouds at their true poses: never worse than the navigated map by much less,
+    # and the ratio the report gives is the quotient of the two.
+    value = {
+        line.split("|")[1].strip(): float(line.split("|")[2])
+        for line in report.splitlines()
+        if line.startswith("| true_pose_mae_cm") or line.startswith("| map_mae_ratio")
+    }
+    assert 0 < value["true_pose_mae_cm"] <= mae * 1.05
+    assert value["map_mae_ratio"] == pytest.approx(mae / value["true_pose_mae_cm"], rel=1e-3)
 
 
 def test_merge_streams_puts_nav_before_a_ping_of_the_same_stamp():

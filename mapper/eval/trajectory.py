@@ -51,6 +51,25 @@ def associate(
     return np.flatnonzero(ok), j[ok]
 
 
+def poses_at(stamps: np.ndarray, stamps_gt: np.ndarray, poses_gt: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ground-truth poses at ``stamps`` (s): positions linear, rotations slerped
+    between the two neighbouring samples; stamps outside the samples take the end ones."""
+    poses_gt = _poses(poses_gt, "poses_gt")
+    tg = _stamps(stamps_gt, len(poses_gt), "stamps_gt")
+    t = np.clip(np.asarray(stamps, float), tg[0], tg[-1])
+    if len(tg) == 1:
+        return np.repeat(poses_gt, len(t), axis=0)
+    j = np.clip(np.searchsorted(tg, t, side="right"), 1, len(tg) - 1)
+    w = (t - tg[j - 1]) / np.maximum(tg[j] - tg[j - 1], 1e-12)
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    p0, p1 = poses_gt[j - 1, :3, 3], poses_gt[j, :3, 3]
+    out[:, :3, 3] = p0 + w[:, None] * (p1 - p0)
+    r0 = Rotation.from_matrix(poses_gt[j - 1, :3, :3])
+    step = (r0.inv() * Rotation.from_matrix(poses_gt[j, :3, :3])).as_rotvec()
+    out[:, :3, :3] = (r0 * Rotation.from_rotvec(w[:, None] * step)).as_matrix()
+    return out
+
+
 def align_se3(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> np.ndarray:
     """4x4 rigid transform ``T`` minimising ``|T est - gt|`` (Umeyama without scale)."""
     mu_e, mu_g = est_xyz.mean(axis=0), gt_xyz.mean(axis=0)
