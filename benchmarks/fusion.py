@@ -22,7 +22,7 @@ thread, which is what the code costs when other jobs share the machine's cores.
 Each fusion configuration runs twice: ``variant="default"`` (FusionConfig defaults: range
 component on a fixed 0.5 m scale, fast candidates drawn among those that can pass) and
 ``variant="paper_literal"`` (``LITERAL``: every component min-max normalised per image,
-fast candidates drawn from the whole cluster). The second is the reading under which the
+fast candidates drawn from the whole cluster, none of our consistency tests). The second is the reading under which the
 paper's key finding, clustering lowering the BOP error several times, appears.
 """
 
@@ -65,7 +65,12 @@ CONFIGS = ("brute_nocluster", "fast_nocluster", "brute_cluster", "fast_cluster")
 #: The most literal reading of the paper's normalisation (Section IV-C): every component,
 #: range included, min-max normalised per image; fast candidates drawn from the whole
 #: cluster. Run beside the defaults because it is what makes clustering matter.
-LITERAL = {"range_scale": None, "range_norm": "per_image", "fast_sampling": "group"}
+LITERAL = {
+    "range_scale": None,
+    "range_norm": "per_image",
+    "fast_sampling": "group",
+    "consistency": False,  # the paper has no consistency tests
+}
 CROP_M = 0.5
 FLOOR_MARGIN_M = 0.1
 

@@ -262,7 +262,9 @@ class OrthogonalFusion:
                 tol,
                 np.radians(c.aperture_margin_deg),
             )
-            if c.ambiguity_gap_m is not None:
+            # The candidates are the matched vertical cluster's: without clusters the whole
+            # overlap is one group, and seabed and structure share every range.
+            if c.ambiguity_gap_m is not None and c.clustering:
                 keep &= unambiguous_elevations(
                     r_h,
                     fv.angle[mv],
