@@ -53,53 +53,73 @@ def test_the_aperture_margin_drops_points_at_the_edge():
     assert kept.tolist() == [True, False]
 
 
-def unambiguous(r_h, el_m, cl_m, r_v, el_v, cl_v, gap=0.25):
-    a = [np.asarray(x, float) for x in (r_h, el_m)]
+def unambiguous(r_h, el_m, cl_m, r_v, el_v, cl_v, n_h=10, gap=0.25):
+    """One horizontal cluster (0) holding ``n_h`` features per match at its range."""
+    r_h = np.asarray(r_h, float)
+    r_all = np.repeat(r_h, n_h) if r_h.size else np.zeros(0)
     return unambiguous_elevations(
-        a[0],
-        np.deg2rad(a[1]),
-        np.asarray(cl_m),
-        np.asarray(r_v, float),
-        np.deg2rad(np.asarray(el_v, float)),
-        np.asarray(cl_v),
-        0.05,
-        gap,
-    )
+        r_h, np.deg2rad(np.asarray(el_m, float)), np.asarray(cl_m), np.zeros(r_h.size, int),
+        np.asarray(r_v, float), np.deg2rad(np.asarray(el_v, float)), np.asarray(cl_v),
+        r_all, np.zeros(r_all.size, int), 0.05, gap,
+    )  # fmt: skip
 
 
-def test_two_elevation_modes_at_the_matched_range_are_ambiguous():
-    # A seabed feature at -4 deg and a line from 0 to 3 deg, one cluster, both at 9.6 m:
-    # the match at 2 deg may be either, so it goes.
+def test_leftovers_of_a_seabed_patch_taking_a_line_are_ambiguous():
+    # The seabed at -4 deg and a line from 0 to 3 deg, one vertical cluster, both at 9.6 m; a
+    # horizontal patch of 10 features at that range took the line's run of 6: it goes.
     el_v = [-4.0, -3.8, 0.0, 0.6, 1.2, 1.8, 2.4, 3.0]
     assert unambiguous([9.6], [2.4], [7], [9.6] * 8, el_v, [7] * 8).tolist() == [False]
 
 
+def test_a_run_as_large_as_the_horizontal_supply_stands():
+    # A pole's branches above and below the sonar: 4 horizontal features at that range (2
+    # per match), each match's run 4 features and itself.
+    el_v = [-3.0, -2.6, -2.2, -1.8, 1.8, 2.2, 2.6, 3.0]
+    kept = unambiguous([9.6, 9.6], [2.2, -2.2], [7, 7], [9.6] * 8, el_v, [7] * 8, n_h=2)
+    assert kept.tolist() == [True, True]
+
+
 def test_one_continuous_run_of_elevations_is_one_surface():
-    # A pole: elevations 0.6 deg apart (10 cm at 9.6 m) are one run, whichever is taken.
+    # A wall: elevations 0.6 deg apart (10 cm at 9.6 m) are one run, whichever is taken.
     el_v = np.arange(0.0, 6.0, 0.6)
     assert unambiguous([9.6], [3.0], [7], [9.6] * el_v.size, el_v, [7] * el_v.size).all()
 
 
 def test_only_the_matched_cluster_and_range_window_count():
-    # The other mode is in another cluster, or 0.2 m further: neither is a candidate.
-    assert unambiguous(
+    # The other run is in another cluster, or 0.2 m further: neither is a candidate.
+    kept = unambiguous(
         [9.6, 9.6], [2.0, 2.0], [7, 8], [9.6, 9.6, 9.8], [2.0, -4.0, -4.0], [7, 9, 8]
-    ).tolist() == [True, True]
+    )
+    assert kept.tolist() == [True, True]
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    st.lists(st.floats(-9.5, 9.5), min_size=1, max_size=30),
-    st.floats(1.0, 20.0),
-    st.integers(0, 29),
-)
-def test_ambiguity_matches_the_widest_gap_by_brute_force(el, r, pick):
-    el = np.asarray(el)
-    pick = pick % el.size
-    got = unambiguous([r], [el[pick]], [0], [r] * el.size, el, [0] * el.size)[0]
-    s = np.sort(np.deg2rad(el))
-    widest = np.max(np.diff(s)) if s.size > 1 else 0.0
-    assert got == (widest * r <= 0.25)
+def brute_force(r_h, el_m, clv_m, clh_m, r_v, el_v, cl_v, r_all, cl_h, tol, gap):
+    ok = np.ones(len(r_h), bool)
+    for i in range(len(r_h)):
+        s = (cl_v == clv_m[i]) & (np.abs(r_v - r_h[i]) <= tol)
+        e = np.sort(np.r_[el_v[s], el_m[i]])
+        runs = np.split(e, np.flatnonzero(np.diff(e) * r_h[i] > gap) + 1)
+        mine = next(x for x in runs if np.any(x == el_m[i]))
+        n_h = np.count_nonzero((cl_h == clh_m[i]) & (np.abs(r_all - r_h[i]) <= tol))
+        ok[i] = not (len(runs) > 1 and n_h > mine.size)
+    return ok
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_ambiguity_matches_a_brute_force_loop(seed):
+    rng = np.random.default_rng(seed)
+    n_v, n_h, m = rng.integers(1, 40), rng.integers(1, 40), rng.integers(1, 15)
+    r_v = rng.choice([5.0, 5.03, 5.08, 9.6], n_v)
+    el_v = np.deg2rad(rng.choice(np.arange(-9.5, 9.6, 0.5), n_v))
+    cl_v = rng.integers(0, 3, n_v)
+    r_all = rng.choice([5.0, 5.03, 5.08, 9.6], n_h)
+    cl_h = rng.integers(0, 3, n_h)
+    pick = rng.integers(0, n_v, m)  # each match's partner is a vertical feature
+    r_h = r_v[pick] + rng.choice([0.0, 0.02], m)
+    args = (r_h, el_v[pick], cl_v[pick], rng.integers(0, 3, m), r_v, el_v, cl_v, r_all, cl_h)
+    got = unambiguous_elevations(*args, 0.05, 0.25)
+    assert got.tolist() == brute_force(*args, 0.05, 0.25).tolist()
 
 
 def test_no_matches_or_no_vertical_features():

@@ -23,13 +23,15 @@ been re-aligned through the extrinsic:
 
 :func:`unambiguous_elevations` is the test of the association itself. A horizontal feature
 says nothing about elevation; its partner's elevation is the point's. When the vertical
-cluster it was matched into holds features at that same range in two elevation modes (say
+cluster it was matched into holds features at that same range in two elevation runs (say
 the seabed below and a mooring line above it), either could be the partner, and the
 descriptors cannot tell: a seabed patch has many horizontal features (one per bearing) and
 few vertical ones (one elevation per range), so once bijective matching has used the
-seabed's vertical features, the rest of the patch takes the line's. One continuous run of
-elevations (a pole, a wall) is one surface and keeps its points; two runs separated by more
-than ``gap_m`` are not.
+seabed's vertical features, the rest of the patch takes the line's. Such a match is dropped
+when its horizontal cluster holds more features at that range than the vertical run it
+took, the sign of those leftovers. One continuous run of elevations (a wall) is one surface,
+and a pole's two branches above and below the sonar each meet as many horizontal features
+as they hold, so both keep their points.
 """
 
 from __future__ import annotations
@@ -65,44 +67,70 @@ def consistent_matches(
     return ok
 
 
+def _windows(key_all: np.ndarray, key_query: np.ndarray, half: float):
+    """Sorted order of ``key_all`` and, per query, the start and length of the window of
+    sorted keys within ``half`` of it."""
+    order = np.argsort(key_all, kind="stable")
+    ks = key_all[order]
+    lo = np.searchsorted(ks, key_query - half, "left")
+    return order, lo, np.searchsorted(ks, key_query + half, "right") - lo
+
+
 def unambiguous_elevations(
     r_h: np.ndarray,
     elev_match: np.ndarray,
-    cluster_match: np.ndarray,
+    cluster_v_match: np.ndarray,
+    cluster_h_match: np.ndarray,
     r_v: np.ndarray,
     elev_v: np.ndarray,
     cluster_v: np.ndarray,
+    r_h_all: np.ndarray,
+    cluster_h: np.ndarray,
     range_tolerance_m: float,
     gap_m: float,
 ) -> np.ndarray:
-    """(M,) bool: matches whose elevation is the only candidate one (module docstring).
+    """(M,) bool: matches whose elevation the vertical cluster does not leave ambiguous.
 
     Match i has horizontal range ``r_h[i]`` (m), its partner's elevation ``elev_match[i]``
-    (rad) and vertical cluster ``cluster_match[i]``; ``r_v`` / ``elev_v`` / ``cluster_v``
-    (N,) are every vertical feature's range in the horizontal frame (m), elevation (rad)
-    and cluster. The candidates of match i are the features of its cluster within
-    ``range_tolerance_m`` of ``r_h[i]``, and its own partner; it is ambiguous when their
-    sorted elevations leave a gap wider than ``gap_m`` at range ``r_h[i]``.
+    (rad) and the two features' clusters; ``r_v`` / ``elev_v`` / ``cluster_v`` are every
+    vertical feature's range in the horizontal frame (m), elevation (rad) and cluster,
+    ``r_h_all`` / ``cluster_h`` every horizontal feature's range and cluster. The
+    candidates of match i are the features of its vertical cluster within
+    ``range_tolerance_m`` of ``r_h[i]``, and its own partner; their sorted elevations split
+    into runs wherever consecutive ones are more than ``gap_m`` apart at range ``r_h[i]``.
+    The match is ambiguous when there is more than one run AND its horizontal cluster holds
+    more features within the range tolerance than the run it took: those are the leftovers
+    of bijective matching described in the module docstring. Where the vertical run is as
+    large as the horizontal supply (a pole's two branches above and below the sonar, say)
+    the match stands.
     """
     m = r_h.size
     if m == 0 or r_v.size == 0:
         return np.ones(m, bool)
-    # One sorted key (cluster, range): each match's candidates are one contiguous window.
-    span = float(max(r_v.max(), r_h.max()) - min(r_v.min(), r_h.min())) + 4 * range_tolerance_m + 1
-    key_v = cluster_v * span + r_v
-    order = np.argsort(key_v, kind="stable")
-    key_sorted, elev_sorted = key_v[order], elev_v[order]
-    key_m = cluster_match * span + r_h
-    lo = np.searchsorted(key_sorted, key_m - range_tolerance_m, "left")
-    n = np.searchsorted(key_sorted, key_m + range_tolerance_m, "right") - lo
+    lo_r = min(r_v.min(), r_h.min(), r_h_all.min())
+    span = float(max(r_v.max(), r_h.max(), r_h_all.max()) - lo_r) + 4 * range_tolerance_m + 1
+    # One sorted key (cluster, range) per image: each match's candidates are one window.
+    order, lo, n = _windows(
+        cluster_v * span + (r_v - lo_r), cluster_v_match * span + (r_h - lo_r), range_tolerance_m
+    )
+    _, _, n_h = _windows(
+        cluster_h * span + (r_h_all - lo_r), cluster_h_match * span + (r_h - lo_r),
+        range_tolerance_m,
+    )  # fmt: skip
     owner = np.repeat(np.arange(m), n)
     offset = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
-    cand = np.r_[elev_sorted[lo[owner] + offset], elev_match]
+    cand = np.r_[elev_v[order][lo[owner] + offset], elev_match]
+    is_self = np.r_[np.zeros(owner.size, bool), np.ones(m, bool)]
     owner = np.r_[owner, np.arange(m)]
     srt = np.lexsort((cand, owner))
-    cand, owner = cand[srt], owner[srt]
-    gap = np.diff(cand)
-    same = owner[1:] == owner[:-1]
-    widest = np.zeros(m)
-    np.maximum.at(widest, owner[1:][same], gap[same])
-    return widest * r_h <= gap_m
+    cand, owner, is_self = cand[srt], owner[srt], is_self[srt]
+    # Run ids: a new run at every owner change and at every gap wider than gap_m.
+    new_run = np.ones(cand.size, bool)
+    new_run[1:] = (owner[1:] != owner[:-1]) | (np.diff(cand) * r_h[owner[1:]] > gap_m)
+    run = np.cumsum(new_run) - 1
+    runs_per_owner = np.bincount(owner[new_run], minlength=m)
+    run_size = np.bincount(run)
+    taken = np.empty(m, np.intp)
+    taken[owner[is_self]] = run[is_self]
+    ambiguous = (runs_per_owner > 1) & (n_h > run_size[taken])
+    return ~ambiguous

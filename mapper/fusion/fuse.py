@@ -269,9 +269,12 @@ class OrthogonalFusion:
                     r_h,
                     fv.angle[mv],
                     lab_v[mv],
+                    lab_h[mh],
                     r_v_al,
                     fv.angle,
                     lab_v,
+                    fh.r,
+                    lab_h,
                     c.consistency_range_m,
                     c.ambiguity_gap_m,
                 )
