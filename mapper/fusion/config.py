@@ -98,7 +98,8 @@ class FusionConfig:
       paper has no such test, so ``consistency = false`` reproduces it. With it, points
       within ``aperture_margin_deg`` of either aperture's edge are dropped too, and, with
       clustering, so are matches whose vertical cluster holds features at the same range in
-      elevation modes more than ``ambiguity_gap_m`` apart (``None`` disables that test).
+      elevation runs more than ``ambiguity_gap_m`` apart while their horizontal cluster holds
+      more features there than the run they took (``None`` disables that test).
     ``blanking_m``: detections nearer than this (m) are dropped, the transducer's
       near-field ring-down (real Oculus pings ring for the first few centimetres); the
       map does not carve there either. 0 disables it.

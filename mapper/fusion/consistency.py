@@ -52,7 +52,8 @@ def consistent_matches(
     range_tolerance_m: float,
     margin: float = 0.0,
 ) -> np.ndarray:
-    """(M,) bool: fused points (M, 3), horizontal sonar frame (m), that pass both checks.
+    """(M,) bool: fused points (M, 3), horizontal sonar frame (m), inside both apertures
+    (less ``margin``) and with agreeing ranges.
 
     ``r_h`` / ``r_v_aligned`` (M,) are the two ranges (m) in the horizontal frame,
     ``T_h_v`` (4, 4) maps the vertical sonar frame to the horizontal one, the half
