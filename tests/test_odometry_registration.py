@@ -12,6 +12,7 @@ from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency, max_clique
 from mapper.odometry.registration import (
     SonarCloud,
     SonarNoise,
+    SurfaceModel,
     body_covariances,
     constrain_observable,
     overlap,
@@ -171,6 +172,60 @@ def _loop_world(n=40, yaw_bias=0.003):
         rel = invert(true[k - 1]) @ true[k] @ _pose([0, 0, yaw_bias], [0, 0, 0])
         odo.append(odo[-1] @ rel)
     return true, odo
+
+
+def _odometry_bench():
+    """The odometry benchmark module: its returning dive and ray-cast cloud model."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import odometry
+
+    return odometry
+
+
+def _pier_submap(scene, traj, rig, t_end, rays, n_kf=4, dt_kf=3.0):
+    """Noise-free overlap-cone clouds of the frames (1 s apart) of ``n_kf`` keyframes ending at
+    ``t_end`` on ``traj``, in the body frame at ``t_end`` (true poses)."""
+    bench, rng = _odometry_bench(), np.random.default_rng(0)
+    T_end = traj.pose(np.array([t_end]))[0]
+    parts = []
+    for t in t_end - np.arange(0.0, n_kf * dt_kf, 1.0):
+        T = traj.pose(np.array([t]))[0]
+        p = bench.sonar_cloud(scene, T, rig, rng, rays, rays, range_sigma=0.0, ang_sigma=0.0)
+        c = SonarCloud(p, body_covariances(p, rig.T_body_horizontal, NOISE)).downsampled(0.1)
+        parts.append(c.transformed(invert(T_end) @ T))
+    return SonarCloud.merge(parts)
+
+
+def test_loop_registration_on_the_pier_field_is_unbiased_in_heading():
+    """A loop closure one lap apart on the pier field (seabed and two pilings in view), from
+    noise-free clouds at the true poses and the true relative pose as the guess: GICP must stay
+    there. With the voxel-sized plane model (sigma 0.1 m along the surface) the two clouds'
+    different sampling of the seabed pulls it along the yaw-lateral valley (2.2 deg
+    here, 0.1 deg with the default model)."""
+    from mapper.rig import default_rig
+    from mapper.sim.scenes import make_scene
+
+    bench = _odometry_bench()
+    rig = default_rig().with_preset("field").with_pitch(math.radians(bench.RETURN_PITCH_DEG))
+    scene = make_scene("pier", floor=True)
+    traj = bench.returning_trajectory(scene, 300.0, 2, 25.0)
+    t_i, t_j = 41.1, 189.5  # the same place, one lap apart
+    target = _pier_submap(scene, traj, rig, t_i + 6.0, 30, n_kf=5)
+    T_tgt = traj.pose(np.array([t_i + 6.0]))[0]
+    source = _pier_submap(scene, traj, rig, t_j, 30)
+    T_true = invert(T_tgt) @ traj.pose(np.array([t_j]))[0]
+    levels = ((0.4, 1.2), (0.2, 0.6), (0.1, 0.3))
+
+    def yaw_error(surface):
+        r = register_gicp(source, target, T_true, levels=levels, surface=surface)
+        E = invert(T_true) @ r.T_target_source
+        return math.degrees(math.atan2(E[1, 0], E[0, 0]))
+
+    assert abs(yaw_error(SurfaceModel())) < 0.2
+    assert abs(yaw_error(SurfaceModel(in_plane_sigma_m=0.0))) > 0.5  # the old plane model
 
 
 def test_pcm_accepts_consistent_closures_and_rejects_an_injected_wrong_one():

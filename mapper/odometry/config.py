@@ -59,6 +59,12 @@ class NavConfig:
     # clouds of different keyframes share no frame, so two registrations never measure the
     # same points twice.
     icp_submap_s: float = 3.0
+    # GICP surface model (registration.SurfaceModel): sigma along the surface (m) and the
+    # normal-estimation radius (in voxels). Loose along the surface: a nearest neighbour's
+    # offset along it is sampling, and the voxel-sized plane model biased loop closures on
+    # simulated pier dives by +0.6 deg (noise-free clouds at true poses; 0.03 deg with this).
+    icp_in_plane_sigma_m: float = 0.8
+    icp_normal_radius_voxels: float = 2.0
     icp_max_iterations: int = 30
     icp_min_points: int = 50
     icp_min_fitness: float = 0.5

@@ -40,6 +40,7 @@ from mapper.odometry.registration import (
     Registration,
     SonarCloud,
     SonarNoise,
+    SurfaceModel,
     body_covariances,
     constrain_observable,
     covariance_from_information,
@@ -107,6 +108,10 @@ class Navigator:
             config.icp_sigma_range_m or rig.horizontal.range_resolution_m,
             math.radians(config.icp_sigma_bearing_deg),
             math.radians(config.icp_sigma_elevation_deg),
+        )
+        self._surface = SurfaceModel(
+            in_plane_sigma_m=config.icp_in_plane_sigma_m,
+            normal_radius_voxels=config.icp_normal_radius_voxels,
         )
         self.pcm = PairwiseConsistency(
             self._odometry_covariance,
@@ -333,6 +338,7 @@ class Navigator:
             cov_inflation=c.icp_cov_inflation,
             degenerate_sigma_m=c.icp_degenerate_sigma,
             degenerate_ratio=c.icp_degenerate_ratio,
+            surface=self._surface,
         )
 
     def _submap(self, ids, anchor: int, P: np.ndarray) -> SonarCloud:

@@ -149,38 +149,66 @@ class SonarCloud:
         mean = sums / counts[:, None]
         return SonarCloud(mean[:, :3], mean[:, 3:].reshape(m, 3, 3))
 
-    def level(self, voxel_m: float, surface_eps: float = 0.05):
-        """Open3D cloud at ``voxel_m`` with GICP covariances (cached): voxel means of the
-        points; per point the voxel's mean sensor covariance plus the local surface spread
-        (neighbourhood covariance regularised to in-plane sigma ``voxel_m`` and normal sigma
-        ``surface_eps * voxel_m``, as GICP's plane model)."""
-        return self.level_arrays(voxel_m, surface_eps)[0]
+    def level(self, voxel_m: float, surface: SurfaceModel | None = None):
+        """Open3D cloud at ``voxel_m`` with GICP covariances (cached); see :meth:`level_arrays`."""
+        return self.level_arrays(voxel_m, surface)[0]
 
-    def level_arrays(self, voxel_m: float, surface_eps: float = 0.05):
-        """``(open3d cloud, points (M, 3), covariances (M, 3, 3), normals (M, 3))`` of
-        :meth:`level` (the arrays kept in numpy for the Hessian)."""
-        key = round(float(voxel_m), 6)
+    def level_arrays(self, voxel_m: float, surface: SurfaceModel | None = None):
+        """``(open3d cloud, points (M, 3), covariances (M, 3, 3), normals (M, 3),
+        information covariances (M, 3, 3))`` at ``voxel_m``: voxel means of the points; per
+        point the voxel's mean sensor covariance plus the surface model's
+        (:class:`SurfaceModel`: thin along the local normal, loose along the surface), which
+        the alignment uses; and the sensor covariance plus a voxel-sized plane, which the
+        Hessian uses (:func:`gicp_hessian` weighs residuals along the normal only, so the
+        looseness in the plane must not leak into it through a neighbour's tilted normal).
+        Cached per voxel size and model."""
+        sm = surface or SurfaceModel()
+        key = (round(float(voxel_m), 6), sm)
         if key in self._levels:
             return self._levels[key]
         ds = self.downsampled(voxel_m)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ds.points))
         n = len(ds)
         C_sensor = ds.covariances
+        h = max(voxel_m, 0.02)
         if n >= 5:
             pcd.estimate_normals(
-                o3d.geometry.KDTreeSearchParamHybrid(radius=2 * max(voxel_m, 0.05), max_nn=15)
+                o3d.geometry.KDTreeSearchParamHybrid(
+                    radius=sm.normal_radius_voxels * max(voxel_m, 0.05), max_nn=15
+                )
             )
             normals = np.asarray(pcd.normals).copy()
-            # h^2 in the plane, (eps h)^2 along the normal: h^2 I - (1 - eps^2) h^2 n n^T.
-            h = max(voxel_m, 0.02)
+            s_in = max(h, sm.in_plane_sigma_m)
             nn = normals[:, :, None] * normals[:, None, :]
-            C = C_sensor + h**2 * (np.eye(3) - (1.0 - surface_eps**2) * nn)
+            thin = (sm.normal_eps * h) ** 2 * nn
+            C = C_sensor + s_in**2 * (np.eye(3) - nn) + thin
+            C_info = C_sensor + h**2 * (np.eye(3) - nn) + thin
         else:
-            C = C_sensor + np.eye(3) * max(voxel_m, 0.02) ** 2
+            C = C_info = C_sensor + np.eye(3) * h**2
             normals = np.tile([1.0, 0.0, 0.0], (n, 1))
         pcd.covariances = o3d.utility.Matrix3dVector(C)
-        self._levels[key] = (pcd, ds.points, C, normals)
+        self._levels[key] = (pcd, ds.points, C, normals, C_info)
         return self._levels[key]
+
+
+@dataclass(frozen=True)
+class SurfaceModel:
+    """GICP's local surface model around each voxel mean: sigma ``normal_eps * voxel`` along
+    the normal (estimated over ``normal_radius_voxels`` voxels) and ``in_plane_sigma_m`` (at
+    least the voxel) along the surface.
+
+    Why loose along the surface: two sonar clouds sample a surface at different points (the ray
+    pattern moves with the vehicle), so the offset of a nearest neighbour along the surface is
+    sampling, not misalignment. GICP's plane model with the voxel size in the plane (Segal et
+    al.) penalises that offset; on pier dives (seabed plus a few pilings) the sampling pattern
+    then pulled every loop closure the same way along the yaw-lateral valley, by +0.6 deg on
+    noise-free clouds at the true poses. Loose in the plane, only the distance along the
+    normal counts, as in :func:`gicp_hessian`.
+    """
+
+    in_plane_sigma_m: float = 0.8
+    normal_eps: float = 0.05
+    normal_radius_voxels: float = 2.0
 
 
 # ---------------------------------------------------------------------- registration
@@ -264,6 +292,7 @@ def register_gicp(
     cov_inflation: float = 1.0,
     degenerate_sigma_m: float = 0.3,
     degenerate_ratio: float = 1e-3,
+    surface: SurfaceModel | None = None,
 ) -> Registration:
     """Multi-resolution GICP of ``source`` onto ``target`` from ``T_init`` (target <- source).
 
@@ -273,14 +302,15 @@ def register_gicp(
     perturbation that GTSAM's ``BetweenFactorPose3`` uses; ``cov_inflation`` accounts for
     errors shared by neighbouring points (the same beam, the same dead-reckoned frame
     placement), which the independent-point Hessian cannot see. ``kernel_k > 0`` puts a Tukey
-    kernel of that many sigmas on the finest level.
+    kernel of that many sigmas on the finest level; ``surface`` is the surface model of both
+    clouds' covariances (:class:`SurfaceModel`).
     """
     T = np.asarray(T_init, dtype=np.float64).copy()
     crit = reg.ICPConvergenceCriteria(max_iteration=int(max_iterations))
     res = None
     src = tgt = None
     for voxel, max_corr in levels:
-        src, tgt = source.level_arrays(voxel), target.level_arrays(voxel)
+        src, tgt = source.level_arrays(voxel, surface), target.level_arrays(voxel, surface)
         if len(src[1]) < 6 or len(tgt[1]) < 6:
             break
         # Open3D whitens GICP residuals, so the kernel width is in sigmas; coarse levels stay
@@ -297,8 +327,8 @@ def register_gicp(
     steep = np.abs(src[3][:, 2]) < math.sqrt(0.5)
     n_steep = int(steep.sum())
     s_fit = float(steep[corr[:, 0]].sum()) / max(n_steep, 1)
-    sp, sc = src[1][corr[:, 0]], src[2][corr[:, 0]]
-    tp, tc, tn = tgt[1][corr[:, 1]], tgt[2][corr[:, 1]], tgt[3][corr[:, 1]]
+    sp, sc = src[1][corr[:, 0]], src[4][corr[:, 0]]
+    tp, tc, tn = tgt[1][corr[:, 1]], tgt[4][corr[:, 1]], tgt[3][corr[:, 1]]
     H_left, s2 = gicp_hessian(sp, sc, tp, tc, tn, T)
     # Residual variance below 1 would mean the covariances were too pessimistic: keep them.
     info_left = H_left / (max(s2, 1.0) * max(cov_inflation, 1e-9))
