@@ -21,6 +21,7 @@ import numpy as np
 
 from mapper.voxel.config import MapConfig, MapError, SonarFan
 from mapper.voxel.frames import FrameRecord
+from mapper.voxel.map_file_checks import check_payload, fan_error
 from mapper.voxel.store import VoxelStore
 
 MAGIC = b"MAPVOXL\x00"
@@ -97,8 +98,7 @@ def save_map(m, path: Path) -> None:
 
 
 def load_map(path: Path):
-    from mapper.voxel.occupancy_map import OccupancyMap
-
+    """Read, verify (header, checksum, then every field) and build a map."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -126,12 +126,29 @@ def load_map(path: Path):
     try:
         z = np.load(io.BytesIO(payload), allow_pickle=False)
         a = {k: z[k] for k in z.files}
-        meta = json.loads(a["meta"].tobytes().decode())
-        config = MapConfig.from_dict(meta["config"])
-    except MapError:
-        raise
+        meta = json.loads(a["meta"].tobytes().decode()) if "meta" in a else None
     except Exception as e:  # a valid checksum over a malformed payload
         raise MapError(f"{path}: malformed map payload ({e})") from e
+    try:
+        meta = check_payload(a, meta)
+        try:
+            config = MapConfig.from_dict(meta["config"])
+        except (MapError, TypeError, ValueError) as e:
+            raise MapError(f"meta.config.{e}") from None
+        return _build(a, meta, config)
+    except MapError as e:
+        # The checksum matched: the bytes are what the writer hashed, so no copy of this
+        # file is better; only the dive log can give the map back.
+        raise MapError(
+            f"{path}: invalid map file: {e}; rebuild the map from its dive log with "
+            "`mapper reconstruct`"
+        ) from None
+
+
+def _build(a: dict[str, np.ndarray], meta: dict, config: MapConfig):
+    """The map of a validated payload (SonarFan raises MapError on a bad fan)."""
+    from mapper.voxel.occupancy_map import OccupancyMap
+
     m = OccupancyMap(config)
     m._store = VoxelStore.from_arrays(a["bkeys"], a["counts"], a["stamps"])
     m._version = int(meta["version"])
@@ -144,9 +161,9 @@ def load_map(path: Path):
     fans_of: dict[int, list[SonarFan]] = {}
     for j, fi in enumerate(a["fan_frame"]):
         s, e = fan_off[j], fan_off[j + 1]
-        ap, lo, hi, bw, dr = a["fan_scalars"][j]
-        fans_of.setdefault(int(fi), []).append(
-            SonarFan(
+        ap, lo, hi, bw, dr = (float(v) for v in a["fan_scalars"][j])
+        try:
+            fan = SonarFan(
                 a["fan_T"][j],
                 a["fan_bearings"][s:e],
                 a["fan_first_return"][s:e],
@@ -157,10 +174,12 @@ def load_map(path: Path):
                 dr,
                 np.ascontiguousarray(a["fan_detections"][det_off[j] : det_off[j + 1]]),
             )
-        )
+        except MapError as err:
+            raise fan_error(j, err) from None
+        fans_of.setdefault(int(fi), []).append(fan)
     for i, fid in enumerate(a["frame_ids"]):
-        pts = np.ascontiguousarray(a["frame_points"][pt_off[i] : pt_off[i + 1]])
+        pts = np.ascontiguousarray(a["frame_points"][pt_off[i] : pt_off[i + 1]], dtype=np.float64)
         m._frames[int(fid)] = FrameRecord(
-            int(fid), a["frame_poses"][i].copy(), pts, tuple(fans_of.get(i, ()))
+            int(fid), a["frame_poses"][i].astype(np.float64), pts, tuple(fans_of.get(i, ()))
         )
     return m
