@@ -50,7 +50,7 @@ def small_map() -> OccupancyMap:
 def valid_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("map") / "valid.vmap"
     small_map().save(path)
-    return path.read_bytes()
+    return path
 
 
 def read_payload(data: bytes) -> tuple[dict[str, np.ndarray], dict]:
@@ -73,7 +73,7 @@ def rewrite(path, arrays: dict[str, np.ndarray], meta: dict | None = None) -> No
 
 def test_rewritten_valid_payload_still_loads(tmp_path, valid_file):
     # The test's own rewrite must not be what the loader objects to.
-    arrays, meta = read_payload(valid_file)
+    arrays, meta = read_payload(valid_file.read_bytes())
     path = tmp_path / "same.vmap"
     rewrite(path, arrays, meta)
     m = OccupancyMap.load(path)
@@ -137,7 +137,7 @@ ARRAY_CORRUPTIONS = {
 @pytest.mark.parametrize("case", sorted(ARRAY_CORRUPTIONS))
 def test_array_field_corruption_is_refused_by_name(tmp_path, valid_file, case):
     field, corrupt = ARRAY_CORRUPTIONS[case]
-    arrays, _ = read_payload(valid_file)
+    arrays, _ = read_payload(valid_file.read_bytes())
     arrays = corrupt({k: v.copy() for k, v in arrays.items()})
     path = tmp_path / "bad.vmap"
     rewrite(path, arrays)
@@ -167,7 +167,7 @@ META_CORRUPTIONS = {
 @pytest.mark.parametrize("case", sorted(META_CORRUPTIONS))
 def test_meta_field_corruption_is_refused_by_name(tmp_path, valid_file, case):
     field, corrupt = META_CORRUPTIONS[case]
-    arrays, meta = read_payload(valid_file)
+    arrays, meta = read_payload(valid_file.read_bytes())
     path = tmp_path / "bad.vmap"
     rewrite(path, arrays, corrupt(meta))
     with pytest.raises(MapError) as e:
@@ -176,7 +176,7 @@ def test_meta_field_corruption_is_refused_by_name(tmp_path, valid_file, case):
 
 
 def test_block_stamp_after_map_version_is_refused(tmp_path, valid_file):
-    arrays, meta = read_payload(valid_file)
+    arrays, meta = read_payload(valid_file.read_bytes())
     arrays["stamps"][0] = meta["version"] + 100
     path = tmp_path / "bad.vmap"
     rewrite(path, arrays)
@@ -191,7 +191,7 @@ def test_block_stamp_after_map_version_is_refused(tmp_path, valid_file):
 def test_random_single_field_corruption_never_loads_silently_wrong(tmp_path, valid_file, data):
     """One element of one array set to an arbitrary value: either the map loads and holds
     exactly that value where it belongs (the value was valid there), or MapError."""
-    arrays, _ = read_payload(valid_file)
+    arrays, _ = read_payload(valid_file.read_bytes())
     name = data.draw(st.sampled_from(sorted(k for k in arrays if k != "meta" and arrays[k].size)))
     a = arrays[name].copy()
     flat = a.reshape(-1)

@@ -187,6 +187,9 @@ def check_fans(a: dict[str, np.ndarray], n_frames: int) -> None:
             f"fan_frame[{j}]: fan names frame index {int(frame[j])}, but the file holds "
             f"{n_frames} frames"
         )
+    if len(frame) > 1 and (np.diff(frame) < 0).any():
+        j = int(np.flatnonzero(np.diff(frame) < 0)[0]) + 1
+        raise MapError(f"fan_frame[{j}]: fans are stored in frame order; this one goes back")
     for j, Tj in enumerate(T):
         _as_transform(Tj, f"fan_T[{j}]")
     if not np.isfinite(scalars).all():
