@@ -21,6 +21,7 @@ import numpy as np
 from PIL import Image
 
 from mapper.logs import schema
+from mapper.logs.bag1_layout import bounded_decompressor, check_layout
 from mapper.logs.codec import (
     ImageDecodeError,
     centideg_to_bearings,
@@ -162,6 +163,17 @@ class LogSummary:
         return "\n".join(lines)
 
 
+def _bound_chunks(bag, chunks: dict[int, tuple[str, int]], label: str) -> None:
+    """Make each compressed chunk of an open rosbags ROS 1 reader decompress to no more
+    than its declared size (and refuse it if it holds another size)."""
+    for pos, chunk in list(bag.chunks.items()):
+        compression, size = chunks[pos]
+        if compression != "none":
+            bag.chunks[pos] = chunk._replace(
+                decompressor=bounded_decompressor(compression, size, label, pos)
+            )
+
+
 def _is_ros2(path: Path) -> bool:
     return path.is_dir() or path.suffix in (".db3", ".mcap")
 
@@ -233,9 +245,14 @@ class DiveLog:
         ]
         ros2 = _is_ros2(paths[0])
         kind = "ROS 2 bag" if ros2 else "ROS 1 bag"
+        # rosbags trusts the index; the record walk refuses lengths and sizes that do not fit
+        # (naming the offset) before anything is read or allocated.
+        layouts = [] if ros2 else [check_layout(p, str(p)) for p in paths]
         try:
             reader = AnyReader(bag_paths, default_typestore=schema.typestore(ros2))
             reader.open()
+            for sub, p, chunks in zip(reader.readers, paths, layouts, strict=False):
+                _bound_chunks(sub, chunks, str(p))
         except Exception as e:  # noqa: BLE001 - any failure here means an unreadable file
             raise LogError(
                 f"{label}: not a readable {kind} ({type(e).__name__}: {e}); the file may be "
@@ -318,6 +335,8 @@ class DiveLog:
                 conn, _, raw = next(it)
             except StopIteration:
                 return
+            except LogError:
+                raise
             except Exception as e:  # noqa: BLE001 - rosbags raises many kinds on bad data
                 raise LogError(
                     f"{self.path}: cannot read messages on {', '.join(topics)} "

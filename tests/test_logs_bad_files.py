@@ -1,0 +1,178 @@
+"""Damaged ROS 1 bags through ``mapper inspect``: one line on stderr naming the offset.
+
+Each test writes a valid bag with the project's writer, damages bytes of one record, and
+runs the CLI as a user would: exit code 2 and one ``mapper: error:`` line that names the
+file and the offset, never a traceback and never a silent success.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from test_logs import ping, small_rig
+
+from mapper.cli import main
+from mapper.logs import DiveLog, DiveLogWriter, LogError
+from mapper.logs.bag1_layout import MAX_CHUNK_BYTES
+from mapper.measurements import ImuSample
+from mapper.sonar import SonarPair
+
+BAD_LENGTHS = (0x7FFFFFFF, 0x80000000, 0xFFFFFFFF)
+
+
+def write_log(path, chunk_compression=None) -> None:
+    rig = small_rig()
+    rng = np.random.default_rng(1)
+    with DiveLogWriter(path, rig, chunk_compression=chunk_compression) as w:
+        for k in range(3):
+            w.write_pair(
+                SonarPair(ping(rig.horizontal, k / 5, rng), ping(rig.vertical, k / 5, rng))
+            )
+        for k in range(10):
+            w.write_imu(ImuSample(k / 20, np.full(3, 0.01), np.array([0, 0, 9.8])))
+
+
+def records(data: bytes, start: int = 13, end: int | None = None) -> list[dict]:
+    """Offset, op, header length and data length of each record from ``start``."""
+    out, pos, end = [], start, len(data) if end is None else end
+    while pos < end:
+        (hl,) = struct.unpack_from("<I", data, pos)
+        header = data[pos + 4 : pos + 4 + hl]
+        (dl,) = struct.unpack_from("<I", data, pos + 4 + hl)
+        op = header[header.find(b"op=") + 3]
+        out.append({"pos": pos, "op": op, "hl": hl, "dl": dl, "header": header})
+        pos += 8 + hl + dl
+    return out
+
+
+def inspect(capsys, path, *extra) -> tuple[int, str, str]:
+    code = main(["inspect", str(path), *extra])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code: int, err: str, *needles: str) -> None:
+    assert code == 2, err
+    assert err.count("\n") == 1 and err.startswith("mapper: error:"), err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "plain.bag"
+    write_log(path)
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("value", BAD_LENGTHS)
+@pytest.mark.parametrize(
+    "where", ["bag header data_len", "chunk header_len", "chunk info data_len", "inner data_len"]
+)
+def test_absurd_record_lengths_are_refused_with_the_offset(tmp_path, capsys, plain, where, value):
+    data = bytearray(plain)
+    recs = records(plain)
+    if where == "bag header data_len":
+        rec, field = recs[0], "data_len"
+    elif where == "chunk header_len":
+        rec, field = next(r for r in recs if r["op"] == 5), "header_len"
+    elif where == "chunk info data_len":
+        rec, field = next(r for r in recs if r["op"] == 6), "data_len"
+    else:  # a message record inside the (uncompressed) chunk
+        chunk = next(r for r in recs if r["op"] == 5)
+        begin = chunk["pos"] + 8 + chunk["hl"]
+        rec = next(r for r in records(plain, begin, begin + chunk["dl"]) if r["op"] == 2)
+        field = "data_len"
+    at = rec["pos"] if field == "header_len" else rec["pos"] + 4 + rec["hl"]
+    struct.pack_into("<I", data, at, value)
+    path = tmp_path / "bad.bag"
+    path.write_bytes(bytes(data))
+    code, out, err = inspect(capsys, path)
+    assert_one_line_error(code, err, str(path), f"offset {rec['pos']}", field, f"{value:#x}")
+    assert out == ""  # refused before anything is printed
+
+
+def test_two_message_records_swapped_in_a_chunk_are_refused(tmp_path, capsys, plain):
+    recs = records(plain)
+    chunk = next(r for r in recs if r["op"] == 5)
+    begin = chunk["pos"] + 8 + chunk["hl"]
+    inner = records(plain, begin, begin + chunk["dl"])
+    k = next(i for i in range(len(inner) - 1) if inner[i]["op"] == inner[i + 1]["op"] == 2)
+    a, b = inner[k], inner[k + 1]
+    end_b = b["pos"] + 8 + b["hl"] + b["dl"]
+    data = plain[: a["pos"]] + plain[b["pos"] : end_b] + plain[a["pos"] : b["pos"]] + plain[end_b:]
+    path = tmp_path / "swapped.bag"
+    path.write_bytes(data)
+    code, _, err = inspect(capsys, path, "--check")
+    assert_one_line_error(code, err, str(path), "index data at offset", "moved")
+
+
+def test_chunk_and_its_index_swapped_are_refused(tmp_path, capsys, plain):
+    recs = records(plain)
+    k = next(i for i, r in enumerate(recs) if r["op"] == 5)
+    a, b = recs[k], recs[k + 1]
+    end_b = b["pos"] + 8 + b["hl"] + b["dl"]
+    data = plain[: a["pos"]] + plain[b["pos"] : end_b] + plain[a["pos"] : b["pos"]] + plain[end_b:]
+    path = tmp_path / "swapped.bag"
+    path.write_bytes(data)
+    code, _, err = inspect(capsys, path)
+    assert_one_line_error(code, err, str(path), f"offset {a['pos']}", "out of order")
+
+
+def _chunk_size_field(data: bytes) -> tuple[int, int]:
+    """(chunk offset, byte offset of its ``size`` value)."""
+    chunk = next(r for r in records(data) if r["op"] == 5)
+    return chunk["pos"], chunk["pos"] + 4 + chunk["header"].find(b"size=") + 5
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+@pytest.mark.parametrize("declared", [0xFFFFFFFF, MAX_CHUNK_BYTES + 1, 0])
+def test_compressed_chunk_declaring_an_absurd_size_is_refused(
+    tmp_path, capsys, compression, declared
+):
+    path = tmp_path / f"{compression}.bag"
+    write_log(path, chunk_compression=compression)
+    data = bytearray(path.read_bytes())
+    chunk_pos, at = _chunk_size_field(bytes(data))
+    struct.pack_into("<I", data, at, declared)
+    path.write_bytes(bytes(data))
+    code, _, err = inspect(capsys, path)
+    assert_one_line_error(code, err, str(path), f"chunk at offset {chunk_pos}", f"{declared:#x}")
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_compressed_chunk_declaring_a_wrong_size_is_refused_when_read(
+    tmp_path, capsys, compression
+):
+    # A plausible but wrong size passes the walk; decompression stops at it and refuses.
+    path = tmp_path / f"{compression}.bag"
+    write_log(path, chunk_compression=compression)
+    data = bytearray(path.read_bytes())
+    chunk_pos, at = _chunk_size_field(bytes(data))
+    (true_size,) = struct.unpack_from("<I", data, at)
+    struct.pack_into("<I", data, at, true_size // 2)
+    path.write_bytes(bytes(data))
+    code, _, err = inspect(capsys, path, "--check")
+    assert_one_line_error(code, err, str(path), f"chunk at offset {chunk_pos}", "declares")
+
+
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_valid_bags_still_read(tmp_path, compression):
+    path = tmp_path / "ok.bag"
+    write_log(path, chunk_compression=compression)
+    with DiveLog.open(path, small_rig()) as log:
+        assert len(list(log.pairs())) == 3 and len(list(log.nav())) == 10
+
+
+def test_unindexed_bag_is_refused_with_what_to_do(tmp_path, plain):
+    data = bytearray(plain)
+    head = records(plain)[0]
+    at = head["pos"] + 4 + head["header"].find(b"index_pos=") + 10
+    struct.pack_into("<Q", data, at, 0)
+    path = tmp_path / "open.bag"
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogError, match="reindex"):
+        DiveLog.open(path, small_rig())
