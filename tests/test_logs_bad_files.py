@@ -8,14 +8,16 @@ file and the offset, never a traceback and never a silent success.
 from __future__ import annotations
 
 import struct
+import zlib
 
 import numpy as np
 import pytest
-from test_logs import ping, small_rig
+from test_logs import oculus_ping_msg, ping, raw_bag, small_rig
 
 from mapper.cli import main
-from mapper.logs import DiveLog, DiveLogWriter, LogError
+from mapper.logs import DiveLog, DiveLogWriter, LogError, schema
 from mapper.logs.bag1_layout import MAX_CHUNK_BYTES
+from mapper.logs.codec import ImageDecodeError, decode_image, encode_image
 from mapper.measurements import ImuSample
 from mapper.sonar import SonarPair
 
@@ -176,3 +178,66 @@ def test_unindexed_bag_is_refused_with_what_to_do(tmp_path, plain):
     path.write_bytes(bytes(data))
     with pytest.raises(LogError, match="reindex"):
         DiveLog.open(path, small_rig())
+
+
+# ----------------------------------------------------------------------------------------
+# ping images whose header declares a huge size: refused before decoding
+
+
+def _patch_png_size(data: bytearray, w: int, h: int) -> int:
+    """Set the first PNG's IHDR to ``w`` x ``h`` with a valid CRC; returns its offset."""
+    at = data.find(b"IHDR")
+    assert at > 0
+    struct.pack_into(">II", data, at + 4, w, h)
+    struct.pack_into(">I", data, at + 17, zlib.crc32(bytes(data[at : at + 17])))
+    return at
+
+
+def test_png_ping_declaring_20000_squared_pixels_is_refused(tmp_path, capsys, plain):
+    data = bytearray(plain)
+    _patch_png_size(data, 20000, 20000)
+    path = tmp_path / "bomb.bag"
+    path.write_bytes(bytes(data))
+    code, _, err = inspect(capsys, path, "--check")
+    assert_one_line_error(code, err, str(path), "ping 0", "20000 x 20000")
+
+
+def test_ping_whose_fields_and_png_both_declare_a_huge_image_is_refused(tmp_path, capsys):
+    rig = small_rig()
+    img = np.zeros((50, 64), np.uint8)
+    png = bytearray(encode_image(img, "png").tobytes())
+    _patch_png_size(png, 20000, 20000)
+    bomb = np.frombuffer(bytes(png), np.uint8)
+    path = tmp_path / "bomb.bag"
+    raw_bag(
+        path,
+        [
+            (rig.horizontal.topic, schema.OCULUS_PING, 0, oculus_ping_msg(img, 0.0)),
+            (
+                rig.vertical.topic,
+                schema.OCULUS_PING,
+                0,
+                oculus_ping_msg(img, 0.0, num_ranges=20000, num_beams=20000, data=bomb),
+            ),
+        ],
+    )
+    code, _, err = inspect(capsys, path, "--check")
+    assert_one_line_error(code, err, str(path), rig.vertical.topic, "20000 x 20000")
+    # the image header alone is enough, whatever the message fields say
+    with pytest.raises(ImageDecodeError, match="20000 x 20000"):
+        decode_image(bomb)
+
+
+def test_jpeg_ping_declaring_a_huge_frame_is_refused(tmp_path, capsys):
+    rig = small_rig()
+    path = tmp_path / "jpeg.bag"
+    rng = np.random.default_rng(1)
+    with DiveLogWriter(path, rig, compression="jpeg") as w:
+        w.write_pair(SonarPair(ping(rig.horizontal, 0.0, rng), ping(rig.vertical, 0.0, rng)))
+    data = bytearray(path.read_bytes())
+    sof = data.find(b"\xff\xc0")
+    assert sof > 0
+    struct.pack_into(">HH", data, sof + 5, 20000, 20000)  # height, width
+    path.write_bytes(bytes(data))
+    code, _, err = inspect(capsys, path, "--check")
+    assert_one_line_error(code, err, str(path), "ping 0", "20000 x 20000")

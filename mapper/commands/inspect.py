@@ -54,7 +54,12 @@ def run(args: argparse.Namespace) -> int:
         n_pairs = 0
         shapes = set()
         for pair in tqdm(
-            log.pairs(args.slop), total=log.n_pairs_estimate, desc="pairs", unit="pair", leave=False
+            log.pairs(args.slop),
+            total=log.n_pairs_estimate,
+            desc="pairs",
+            unit="pair",
+            leave=False,
+            disable=None,  # no bar when stderr is not a terminal: errors stay one line
         ):
             n_pairs += 1
             shapes.add((pair.horizontal.shape, pair.vertical.shape))

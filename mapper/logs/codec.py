@@ -78,10 +78,70 @@ class ImageDecodeError(Exception):
     """Raised by :func:`decode_image`; the reader adds topic and stamp."""
 
 
-def decode_image(data: np.ndarray | bytes) -> np.ndarray:
-    """Compressed JPEG/PNG bytes -> uint8 ``(h, w)``. Colour images are converted to grey."""
+MAX_PING_PIXELS = 1 << 24
+"""Pixels of one ping this reader decodes (16 Mi: an Oculus image of 512 beams has at most
+a few thousand range bins). A header declaring more is refused before decoding."""
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (the ones that carry the image size): C0-CF except DHT (C4),
+# JPG (C8) and DAC (CC).
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def declared_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's start-of-frame header, read without
+    decoding; None if the bytes are neither (the decoder then says what they are)."""
+    if data[:8] == _PNG_SIGNATURE:
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ImageDecodeError("PNG without an IHDR header")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise ImageDecodeError(f"JPEG marker expected at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                break
+            return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(
+                data[i + 5 : i + 7], "big"
+            )
+        if marker == 0xDA:  # start of scan before any frame header
+            break
+        i += 2 + length
+    raise ImageDecodeError("JPEG without a start-of-frame header")
+
+
+def decode_image(data: np.ndarray | bytes, expected: tuple[int, int] | None = None) -> np.ndarray:
+    """Compressed JPEG/PNG bytes -> uint8 ``(h, w)``. Colour images are converted to grey.
+
+    The size in the image's own header is checked first, without decoding: against
+    ``expected`` ``(h, w)`` when given, and against :data:`MAX_PING_PIXELS`, so that a
+    header declaring 20000 x 20000 pixels allocates nothing."""
+    raw = bytes(data)
+    size = declared_size(raw)
+    if size is not None:
+        w, h = size
+        if expected is not None and (h, w) != tuple(expected):
+            raise ImageDecodeError(
+                f"the image header declares {w} x {h} pixels but num_beams x num_ranges say "
+                f"{expected[1]} x {expected[0]}"
+            )
+        if w * h > MAX_PING_PIXELS:
+            raise ImageDecodeError(
+                f"the image header declares {w} x {h} pixels, more than the {MAX_PING_PIXELS} "
+                "a ping may have; not decoded"
+            )
     try:
-        with Image.open(io.BytesIO(bytes(data))) as pil:
+        with Image.open(io.BytesIO(raw)) as pil:
             pil.load()
             if pil.mode == "L":
                 arr = np.asarray(pil)
@@ -91,7 +151,14 @@ def decode_image(data: np.ndarray | bytes) -> np.ndarray:
                 raise ImageDecodeError(f"pixel mode {pil.mode!r} is not 8-bit (expected mono8)")
     except ImageDecodeError:
         raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, zlib.error) as e:
+    except (
+        UnidentifiedImageError,
+        Image.DecompressionBombError,
+        OSError,
+        SyntaxError,
+        ValueError,
+        zlib.error,
+    ) as e:
         raise ImageDecodeError(f"cannot decode the image ({type(e).__name__}: {e})") from None
     return arr
 

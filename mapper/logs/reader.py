@@ -23,6 +23,7 @@ from PIL import Image
 from mapper.logs import schema
 from mapper.logs.bag1_layout import bounded_decompressor, check_layout
 from mapper.logs.codec import (
+    MAX_PING_PIXELS,
     ImageDecodeError,
     centideg_to_bearings,
     decode_image,
@@ -446,8 +447,13 @@ class DiveLog:
         stamp = ns_to_stamp(header_stamp_ns(msg.header))
         where = f"{self.path}: topic {topic}: ping {idx} (stamp {stamp:.6f} s)"
         n_r, n_b = int(msg.num_ranges), int(msg.num_beams)
+        if n_r * n_b > MAX_PING_PIXELS:
+            raise LogError(
+                f"{where}: num_ranges x num_beams = {n_r} x {n_b}, more than the "
+                f"{MAX_PING_PIXELS} pixels a ping may have; the message is corrupt"
+            )
         try:
-            img = decode_image(msg.ping.data)
+            img = decode_image(msg.ping.data, (n_r, n_b))
         except ImageDecodeError as e:
             raise LogError(f"{where}: {e}") from None
         if img.shape != (n_r, n_b):
