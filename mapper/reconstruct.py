@@ -22,11 +22,13 @@ from tqdm import tqdm
 from mapper._open3d import o3d
 from mapper.eval.trajectory import evaluate, poses_at, write_tum
 from mapper.fusion.worker import log_pairs
-from mapper.logs import DiveLog
+from mapper.logs import DiveLog, LogError
+from mapper.logs.preflight import navigation_problems
 from mapper.pipeline import (
     DivePipeline,
     FrameResult,
     PipelineConfig,
+    PipelineError,
     fused_in_process,
     merge_streams,
     prefetched,
@@ -67,13 +69,23 @@ def _poses_from_samples(samples) -> tuple[np.ndarray, np.ndarray]:
     return stamps, poses
 
 
+_EMPTY_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 0\n"
+    "property double x\nproperty double y\nproperty double z\nend_header\n"
+)
+
+
 def _write_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
+    if not len(points):
+        # Open3D refuses to write a cloud without points; an empty result is still a file.
+        path.write_text(_EMPTY_PLY)
+        return
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if intensity is not None and len(intensity):
         g = np.clip(np.asarray(intensity, np.float64) / 255.0, 0, 1)
         pcd.colors = o3d.utility.Vector3dVector(np.repeat(g[:, None], 3, axis=1))
     if not o3d.io.write_point_cloud(str(path), pcd):
-        raise OSError(f"could not write {path}")
+        raise PipelineError(f"{path}: Open3D could not write the cloud; is the folder writable?")
 
 
 def _heading_alignment(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
@@ -121,13 +133,19 @@ def reconstruct(
         and when that is most frames the map is rebuilt from all of them in parallel
         (``rebuild_processes``) instead of being re-carved after every loop closure."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     log = DiveLog.open(log_path, rig)
     if rig is None:
         recorded = recorded_rig(log)
         if recorded is not log.rig:
+            log.close()
             log = DiveLog.open(log_path, recorded)
     rig = log.rig
+    # Before any work: a log the navigation cannot start on would give no frame at all.
+    problems = navigation_problems(log)
+    if problems:
+        log.close()
+        raise LogError(problems[0])
+    out.mkdir(parents=True, exist_ok=True)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     config = dataclasses.replace(
         config or PipelineConfig(), replace_budget_ms=0.0, rebuild_processes=n_proc
@@ -150,10 +168,18 @@ def reconstruct(
         )
     else:
         pairs = log.pairs()
-    stream = prefetched(merge_streams(pairs, log.nav(), rig.nav_time_offset_s))
+    nav = log.nav()
+    nav_dropped = sum(log.dropped.values())
+    stream = prefetched(merge_streams(pairs, nav, rig.nav_time_offset_s))
     frames = run(pipeline, stream, on_frame)
     pipeline.finish()
     bar.close()
+    if frames == 0:
+        raise PipelineError(
+            f"{log_path}: no frame was placed ({pipeline.frames_skipped} sonar pairs came "
+            "before the first IMU sample, the rest found no partner); nothing to write to "
+            f"{out}. `mapper inspect --check {log_path}` shows the topics and their times"
+        )
 
     # Every frame at its final, optimised pose.
     ids = sorted(pipeline.stamps)
@@ -175,7 +201,13 @@ def reconstruct(
     points = np.vstack(merged) if merged else np.zeros((0, 3))
     intensity = np.concatenate(merged_intensity) if merged_intensity else np.zeros(0)
     _write_ply(out / "cloud.ply", points, intensity)
-    pipeline.map.export_mesh(out / "mesh.ply")
+    artefacts = ["clouds/", "cloud.ply", "mesh.ply", MAP_FILE, "trajectory.tum"]
+    notes: dict[str, str] = {}
+    if pipeline.map.stats().get("occupied", 0) > 0:
+        pipeline.map.export_mesh(out / "mesh.ply")
+    else:
+        artefacts.remove("mesh.ply")
+        notes["mesh"] = "not written: no voxel is occupied (no sonar return was placed)"
     pipeline.map.save(out / MAP_FILE)
     write_tum(out / "trajectory.tum", stamps, poses)
     dr_stamps, dr_poses = pipeline.navigator.dead_reckoning()
@@ -263,8 +295,10 @@ def reconstruct(
                 "points": str(len(points)),
                 "dive duration": f"{dive_s:.1f} s",
                 "wall time": f"{wall:.1f} s ({result.realtime_factor:.1f}x real time)",
+                "nav samples dropped": f"{nav_dropped} (implausible values)",
+                **notes,
             },
-            artefacts=["clouds/", "cloud.ply", "mesh.ply", MAP_FILE, "trajectory.tum"],
+            artefacts=artefacts,
         ),
         out,
     )

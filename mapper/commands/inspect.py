@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from mapper.logs import DiveLog, Topics
+    from mapper.logs.preflight import navigation_problems
     from mapper.measurements import DvlSample
     from mapper.rig import load_rig
 
@@ -49,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     path = args.log[0] if len(args.log) == 1 else args.log
     with DiveLog.open(path, rig, topics) as log:
         print(log.summary().table())
+        for problem in navigation_problems(log):
+            print(f"cannot reconstruct: {problem}")
         if not args.check:
             return 0
         n_pairs = 0
@@ -64,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
             n_pairs += 1
             shapes.add((pair.horizontal.shape, pair.vertical.shape))
         n_nav = n_dvl = n_lost = 0
-        for s in log.nav():
+        nav = log.nav()
+        dropped = dict(log.dropped)
+        for s in nav:
             n_nav += 1
             if isinstance(s, DvlSample):
                 n_dvl += 1
@@ -74,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"check: {n_pairs} sonar pairs decoded, shapes {sorted(shapes)}")
         print(f"check: {n_nav} nav samples; DVL {n_dvl}, of which {n_lost} without bottom lock")
         print(f"check: {len(gt)} ground-truth poses; scene: {_scene_name(scene)}")
+        for what, n in sorted(dropped.items()):
+            print(f"check: dropped {n} nav samples ({what})")
     return 0
 
 

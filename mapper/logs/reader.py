@@ -63,6 +63,15 @@ _REQUIRED_FIELDS = {
 }
 
 
+MAX_GYRO_RAD_S = 35.0
+"""rad/s; no vehicle IMU measures more (the VN100's range is 2000 deg/s = 34.9 rad/s)."""
+MAX_ACCEL_M_S2 = 160.0
+"""m/s^2; 16 g, the VN100's accelerometer range."""
+QUAT_NORM_TOLERANCE = 0.01
+"""A logged quaternion whose norm is off by more than this is not a rotation (float32
+rounding and driver normalisation stay far below it); within it, it is renormalised."""
+
+
 def match_pairs(h_stamps: np.ndarray, v_stamps: np.ndarray, slop: float) -> list[tuple[int, int]]:
     """Approximate time synchroniser: pair horizontal ping ``i`` with vertical ping ``j``.
 
@@ -206,6 +215,8 @@ class DiveLog:
         for c in reader.connections:
             self._conns.setdefault(c.topic, []).append(c)
         self._times: dict[str, np.ndarray] | None = None
+        #: Navigation samples :meth:`nav` dropped as implausible: "topic: reason" -> count.
+        self.dropped: dict[str, int] = {}
         self._sonar_stamps: dict[str, np.ndarray] | None = None
 
     # -- opening ---------------------------------------------------------------------------
@@ -530,7 +541,11 @@ class DiveLog:
                 yield SonarPair(horizontal=h, vertical=v)
 
     # -- navigation ------------------------------------------------------------------------
-    def _imu(self, topic: str, idx: int, msg) -> ImuSample:
+    def _drop(self, topic: str, why: str) -> None:
+        key = f"{topic}: {why}"
+        self.dropped[key] = self.dropped.get(key, 0) + 1
+
+    def _imu(self, topic: str, idx: int, msg) -> ImuSample | None:
         stamp = ns_to_stamp(header_stamp_ns(msg.header))
         w = msg.angular_velocity
         a = msg.linear_acceleration
@@ -539,12 +554,27 @@ class DiveLog:
         acc = np.array([a.x, a.y, a.z], dtype=np.float64)
         _finite(topic, idx, stamp, "angular_velocity", gyro)
         _finite(topic, idx, stamp, "linear_acceleration", acc)
+        # A glitched sample (a bit flip, a saturated burst) is what a vehicle's IMU does now
+        # and then: it is dropped and counted, not allowed to end the dive.
+        if np.abs(gyro).max() > MAX_GYRO_RAD_S:
+            self._drop(topic, f"angular_velocity beyond {MAX_GYRO_RAD_S} rad/s")
+            return None
+        if np.abs(acc).max() > MAX_ACCEL_M_S2:
+            self._drop(topic, f"linear_acceleration beyond {MAX_ACCEL_M_S2} m/s^2")
+            return None
         quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
         if msg.orientation_covariance[0] == -1.0 or not quat.any():
             orientation = None
         else:
             _finite(topic, idx, stamp, "orientation", quat)
-            orientation = quat
+            norm = float(np.linalg.norm(quat))
+            if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+                self._drop(
+                    topic,
+                    f"orientation not a unit quaternion (norm off by > {QUAT_NORM_TOLERANCE})",
+                )
+                return None
+            orientation = quat / norm
         return ImuSample(stamp, gyro, acc, orientation)
 
     def _dvl(self, topic: str, idx: int, msg) -> DvlSample:
@@ -585,13 +615,19 @@ class DiveLog:
         merge interleaves topics by stamp, IMU before DVL before depth on ties. A lost DVL
         bottom lock (a velocity sentinel such as -99.999 or -32.768 m/s, or altitude <= 0)
         gives ``DvlSample(valid=False)`` with NaN velocity. Non-finite values are a
-        :class:`LogError` naming topic and stamp.
+        :class:`LogError` naming topic and stamp. IMU samples no IMU can measure (a rate
+        beyond :data:`MAX_GYRO_RAD_S`, a specific force beyond :data:`MAX_ACCEL_M_S2`, an
+        orientation that is not a unit quaternion) are dropped and counted in
+        :attr:`dropped` (``"topic: reason" -> count``, reset by each call).
         """
         t = self.topics
         convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
         streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
+        self.dropped = {}
         for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
-            streams[topic].append(convert[topic](topic, idx, msg))
+            sample = convert[topic](topic, idx, msg)
+            if sample is not None:
+                streams[topic].append(sample)
         return heapq.merge(*streams.values(), key=lambda s: s.stamp)
 
     def ground_truth(self) -> list[PoseSample]:
@@ -604,6 +640,17 @@ class DiveLog:
             pos = np.array([p.x, p.y, p.z], dtype=np.float64)
             quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
             _finite(topic, idx, stamp, "pose", np.r_[pos, quat])
+            norm = float(np.linalg.norm(quat))
+            if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+                # Ground truth is not a vehicle's sensor: a pose without a rotation means the
+                # record is broken, and every accuracy figure would be wrong.
+                raise LogError(
+                    f"{self.path}: topic {topic} (ground truth): message {idx} at stamp "
+                    f"{stamp:.6f} s: pose.pose.orientation has norm {norm:.6g}, not a unit "
+                    "quaternion; repair the ground truth or remove the topic from the log "
+                    "(`rosbag filter`) to reconstruct without accuracy figures"
+                )
+            quat = quat / norm
             lin = msg.twist.twist.linear
             if msg.twist.covariance[0] == -1.0:
                 vel = None
