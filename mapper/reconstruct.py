@@ -36,6 +36,7 @@ from mapper.pipeline import (
 )
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
+from mapper.sim.scene_record import scene_record
 from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
 
 MAP_FILE = "map.vmap"
@@ -100,7 +101,7 @@ def _heading_alignment(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
 def recorded_rig(log: DiveLog) -> Rig:
     """The log's rig with the range preset and sonar pitch that a simulated log records
     beside its scene; the log's own rig when it records none (real recordings: pass --rig)."""
-    record = (log.scene() or {}).get("rig")
+    record = (scene_record(log) or {}).get("rig")
     if not record:
         return log.rig
     rig = log.rig
@@ -237,7 +238,7 @@ def reconstruct(
             metrics["ate_dead_reckoning_m"] = evaluate(
                 *aligned_dr, *gt, align="none", max_dt=0.05
             ).ate_rmse_m
-    scene_dict = log.scene()
+    scene_dict = scene_record(log)
     if scene_dict is not None:
         from mapper.eval.coverage import surface_seen_by_both
         from mapper.eval.surface import surface_metrics

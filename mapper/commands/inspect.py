@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from mapper.logs.preflight import navigation_problems
     from mapper.measurements import DvlSample
     from mapper.rig import load_rig
+    from mapper.sim.scene_record import scene_record
 
     rig = load_rig(args.rig)
     topics = Topics.from_rig(rig)
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                 n_dvl += 1
                 n_lost += not s.valid
         gt = log.ground_truth()
-        scene = log.scene()
+        scene = scene_record(log)
         print(f"check: {n_pairs} sonar pairs decoded, shapes {sorted(shapes)}")
         print(f"check: {n_nav} nav samples; DVL {n_dvl}, of which {n_lost} without bottom lock")
         print(f"check: {len(gt)} ground-truth poses; scene: {_scene_name(scene)}")

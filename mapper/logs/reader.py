@@ -67,6 +67,10 @@ MAX_GYRO_RAD_S = 35.0
 """rad/s; no vehicle IMU measures more (the VN100's range is 2000 deg/s = 34.9 rad/s)."""
 MAX_ACCEL_M_S2 = 160.0
 """m/s^2; 16 g, the VN100's accelerometer range."""
+MAX_SCENE_BYTES = 4 << 20
+"""Bytes of a scene record (JSON); the largest built-in scene needs a few kB."""
+MAX_SCENE_DEPTH = 16
+"""Nesting depth of a scene record; the simulator writes at most 4 (rig matrices)."""
 QUAT_NORM_TOLERANCE = 0.01
 """A logged quaternion whose norm is off by more than this is not a rotation (float32
 rounding and driver normalisation stay far below it); within it, it is renormalised."""
@@ -662,15 +666,52 @@ class DiveLog:
         return out
 
     def scene(self) -> dict | None:
-        """The simulated scene recorded in the log (JSON on the scene topic), or None."""
+        """The simulated scene recorded in the log (JSON on the scene topic), or None.
+
+        The text is bounded before it is parsed (:data:`MAX_SCENE_BYTES`, nesting depth
+        :data:`MAX_SCENE_DEPTH`), so a hostile record cannot exhaust memory or the stack.
+        Its schema is the simulator's (:mod:`mapper.sim.scene_record`)."""
         for topic, idx, msg in self._messages([self.topics.scene]):
-            try:
-                scene = json.loads(msg.data)
-            except json.JSONDecodeError as e:
+            where = f"{self.path}: topic {topic}: message {idx}"
+            text = msg.data
+            if len(text) > MAX_SCENE_BYTES:
                 raise LogError(
-                    f"{self.path}: topic {topic}: message {idx} is not JSON ({e})"
-                ) from None
+                    f"{where}: the scene record is {len(text)} bytes, more than the "
+                    f"{MAX_SCENE_BYTES} a scene needs; it is not a scene record"
+                )
+            depth = _json_depth(text)
+            if depth > MAX_SCENE_DEPTH:
+                raise LogError(
+                    f"{where}: the scene record nests {depth} levels deep, more than the "
+                    f"{MAX_SCENE_DEPTH} a scene has; it is not a scene record"
+                )
+            try:
+                scene = json.loads(text)
+            except (json.JSONDecodeError, RecursionError) as e:
+                raise LogError(f"{where} is not JSON ({e})") from None
             if not isinstance(scene, dict):
-                raise LogError(f"{self.path}: topic {topic}: message {idx} is not a JSON object")
+                raise LogError(f"{where} is not a JSON object")
             return scene
         return None
+
+
+def _json_depth(text: str) -> int:
+    """Deepest nesting of ``[``/``{`` in JSON text, outside strings (no parsing)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
