@@ -83,7 +83,7 @@ def test_one_glitched_imu_sample_is_dropped_and_counted(tmp_path, capsys, glitch
     assert "cannot reconstruct" not in out
     with DiveLog.open(path, RIG) as log:
         imu = list(log.nav())
-        assert len(imu) == 19 and all(np.linalg.norm(s.orientation) == 1.0 for s in imu)
+        assert len(imu) == 19 and all(abs(np.linalg.norm(s.orientation) - 1) < 1e-9 for s in imu)
 
 
 CASES = {

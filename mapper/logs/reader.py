@@ -73,7 +73,7 @@ MAX_SCENE_DEPTH = 16
 """Nesting depth of a scene record; the simulator writes at most 4 (rig matrices)."""
 QUAT_NORM_TOLERANCE = 0.01
 """A logged quaternion whose norm is off by more than this is not a rotation (float32
-rounding and driver normalisation stay far below it); within it, it is renormalised."""
+rounding and driver normalisation stay far below it); within it, it is passed on as recorded."""
 
 
 def match_pairs(h_stamps: np.ndarray, v_stamps: np.ndarray, slop: float) -> list[tuple[int, int]]:
@@ -578,7 +578,7 @@ class DiveLog:
                     f"orientation not a unit quaternion (norm off by > {QUAT_NORM_TOLERANCE})",
                 )
                 return None
-            orientation = quat / norm
+            orientation = quat  # as recorded: a round trip stays bit-exact
         return ImuSample(stamp, gyro, acc, orientation)
 
     def _dvl(self, topic: str, idx: int, msg) -> DvlSample:
@@ -654,7 +654,6 @@ class DiveLog:
                     "quaternion; repair the ground truth or remove the topic from the log "
                     "(`rosbag filter`) to reconstruct without accuracy figures"
                 )
-            quat = quat / norm
             lin = msg.twist.twist.linear
             if msg.twist.covariance[0] == -1.0:
                 vel = None
