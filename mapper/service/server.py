@@ -31,7 +31,6 @@ from typing import Any
 import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from mapper.errors import MapperError
 from mapper.service import convert
@@ -47,6 +46,7 @@ from mapper.service.limits import (
 )
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+from mapper.service.reflection import enable_reflection
 from mapper.service.snapshots import MapStore, MapView
 from mapper.service.timing import StageTimer, client_send_time
 
@@ -690,9 +690,7 @@ class MapperServer:
         pb_grpc.add_MapperServiceServicer_to_server(self.servicer, self._server)
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._server)
-        reflection.enable_server_reflection(
-            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self._server
-        )
+        enable_reflection(self._server, (SERVICE_NAME, health.SERVICE_NAME))
         if self.config.tls_cert or self.config.tls_key:
             from mapper.service.auth import server_credentials
 

@@ -13,19 +13,34 @@ class IngestStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     INGEST_STATUS_ACCEPTED: _ClassVar[IngestStatus]
     INGEST_STATUS_INTEGRATED: _ClassVar[IngestStatus]
     INGEST_STATUS_REJECTED: _ClassVar[IngestStatus]
+    INGEST_STATUS_SKIPPED: _ClassVar[IngestStatus]
+    INGEST_STATUS_DROPPED: _ClassVar[IngestStatus]
 
 class ExportFormat(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     EXPORT_FORMAT_UNSPECIFIED: _ClassVar[ExportFormat]
     EXPORT_FORMAT_MESH_PLY: _ClassVar[ExportFormat]
     EXPORT_FORMAT_POINTS_PLY: _ClassVar[ExportFormat]
+
+class ReplayState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    REPLAY_STATE_NONE: _ClassVar[ReplayState]
+    REPLAY_STATE_RUNNING: _ClassVar[ReplayState]
+    REPLAY_STATE_DONE: _ClassVar[ReplayState]
+    REPLAY_STATE_FAILED: _ClassVar[ReplayState]
 INGEST_STATUS_UNSPECIFIED: IngestStatus
 INGEST_STATUS_ACCEPTED: IngestStatus
 INGEST_STATUS_INTEGRATED: IngestStatus
 INGEST_STATUS_REJECTED: IngestStatus
+INGEST_STATUS_SKIPPED: IngestStatus
+INGEST_STATUS_DROPPED: IngestStatus
 EXPORT_FORMAT_UNSPECIFIED: ExportFormat
 EXPORT_FORMAT_MESH_PLY: ExportFormat
 EXPORT_FORMAT_POINTS_PLY: ExportFormat
+REPLAY_STATE_NONE: ReplayState
+REPLAY_STATE_RUNNING: ReplayState
+REPLAY_STATE_DONE: ReplayState
+REPLAY_STATE_FAILED: ReplayState
 
 class Points(_message.Message):
     __slots__ = ("xyz",)
@@ -222,16 +237,20 @@ class RaycastRequest(_message.Message):
     def __init__(self, origins: _Optional[_Union[Points, _Mapping]] = ..., directions: _Optional[_Union[Points, _Mapping]] = ..., max_range: _Optional[float] = ...) -> None: ...
 
 class RaycastResponse(_message.Message):
-    __slots__ = ("hit", "points", "distance", "map_version")
+    __slots__ = ("hit", "points", "distance", "map_version", "voxel_index", "resolution")
     HIT_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    VOXEL_INDEX_FIELD_NUMBER: _ClassVar[int]
+    RESOLUTION_FIELD_NUMBER: _ClassVar[int]
     hit: bytes
     points: _containers.RepeatedScalarFieldContainer[float]
     distance: _containers.RepeatedScalarFieldContainer[float]
     map_version: int
-    def __init__(self, hit: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., distance: _Optional[_Iterable[float]] = ..., map_version: _Optional[int] = ...) -> None: ...
+    voxel_index: _containers.RepeatedScalarFieldContainer[int]
+    resolution: float
+    def __init__(self, hit: _Optional[bytes] = ..., points: _Optional[_Iterable[float]] = ..., distance: _Optional[_Iterable[float]] = ..., map_version: _Optional[int] = ..., voxel_index: _Optional[_Iterable[int]] = ..., resolution: _Optional[float] = ...) -> None: ...
 
 class ClearBoxRequest(_message.Message):
     __slots__ = ("box_min", "box_max")
@@ -300,7 +319,7 @@ class StatsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class Stats(_message.Message):
-    __slots__ = ("voxels", "occupied_voxels", "frames_integrated", "keyframes", "last_update_stamp", "map_version", "resolution", "bounds_min", "bounds_max", "ingest_queue")
+    __slots__ = ("voxels", "occupied_voxels", "frames_integrated", "keyframes", "last_update_stamp", "map_version", "resolution", "bounds_min", "bounds_max", "ingest_queue", "replay_state", "replay_frames", "replay_error")
     VOXELS_FIELD_NUMBER: _ClassVar[int]
     OCCUPIED_VOXELS_FIELD_NUMBER: _ClassVar[int]
     FRAMES_INTEGRATED_FIELD_NUMBER: _ClassVar[int]
@@ -311,6 +330,9 @@ class Stats(_message.Message):
     BOUNDS_MIN_FIELD_NUMBER: _ClassVar[int]
     BOUNDS_MAX_FIELD_NUMBER: _ClassVar[int]
     INGEST_QUEUE_FIELD_NUMBER: _ClassVar[int]
+    REPLAY_STATE_FIELD_NUMBER: _ClassVar[int]
+    REPLAY_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    REPLAY_ERROR_FIELD_NUMBER: _ClassVar[int]
     voxels: int
     occupied_voxels: int
     frames_integrated: int
@@ -321,7 +343,106 @@ class Stats(_message.Message):
     bounds_min: _containers.RepeatedScalarFieldContainer[float]
     bounds_max: _containers.RepeatedScalarFieldContainer[float]
     ingest_queue: int
-    def __init__(self, voxels: _Optional[int] = ..., occupied_voxels: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., keyframes: _Optional[int] = ..., last_update_stamp: _Optional[float] = ..., map_version: _Optional[int] = ..., resolution: _Optional[float] = ..., bounds_min: _Optional[_Iterable[float]] = ..., bounds_max: _Optional[_Iterable[float]] = ..., ingest_queue: _Optional[int] = ...) -> None: ...
+    replay_state: ReplayState
+    replay_frames: int
+    replay_error: str
+    def __init__(self, voxels: _Optional[int] = ..., occupied_voxels: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., keyframes: _Optional[int] = ..., last_update_stamp: _Optional[float] = ..., map_version: _Optional[int] = ..., resolution: _Optional[float] = ..., bounds_min: _Optional[_Iterable[float]] = ..., bounds_max: _Optional[_Iterable[float]] = ..., ingest_queue: _Optional[int] = ..., replay_state: _Optional[_Union[ReplayState, str]] = ..., replay_frames: _Optional[int] = ..., replay_error: _Optional[str] = ...) -> None: ...
+
+class RigRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class Mount(_message.Message):
+    __slots__ = ("position", "orientation_xyzw")
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_XYZW_FIELD_NUMBER: _ClassVar[int]
+    position: _containers.RepeatedScalarFieldContainer[float]
+    orientation_xyzw: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, position: _Optional[_Iterable[float]] = ..., orientation_xyzw: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class SonarGeometry(_message.Message):
+    __slots__ = ("model", "mount", "horizontal_aperture", "vertical_aperture", "n_beams", "range", "range_resolution", "bearing_sign", "beamwidth")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    MOUNT_FIELD_NUMBER: _ClassVar[int]
+    HORIZONTAL_APERTURE_FIELD_NUMBER: _ClassVar[int]
+    VERTICAL_APERTURE_FIELD_NUMBER: _ClassVar[int]
+    N_BEAMS_FIELD_NUMBER: _ClassVar[int]
+    RANGE_FIELD_NUMBER: _ClassVar[int]
+    RANGE_RESOLUTION_FIELD_NUMBER: _ClassVar[int]
+    BEARING_SIGN_FIELD_NUMBER: _ClassVar[int]
+    BEAMWIDTH_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    mount: Mount
+    horizontal_aperture: float
+    vertical_aperture: float
+    n_beams: int
+    range: float
+    range_resolution: float
+    bearing_sign: int
+    beamwidth: float
+    def __init__(self, model: _Optional[str] = ..., mount: _Optional[_Union[Mount, _Mapping]] = ..., horizontal_aperture: _Optional[float] = ..., vertical_aperture: _Optional[float] = ..., n_beams: _Optional[int] = ..., range: _Optional[float] = ..., range_resolution: _Optional[float] = ..., bearing_sign: _Optional[int] = ..., beamwidth: _Optional[float] = ...) -> None: ...
+
+class ImuGeometry(_message.Message):
+    __slots__ = ("model", "mount", "rate", "publishes_orientation")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    MOUNT_FIELD_NUMBER: _ClassVar[int]
+    RATE_FIELD_NUMBER: _ClassVar[int]
+    PUBLISHES_ORIENTATION_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    mount: Mount
+    rate: float
+    publishes_orientation: bool
+    def __init__(self, model: _Optional[str] = ..., mount: _Optional[_Union[Mount, _Mapping]] = ..., rate: _Optional[float] = ..., publishes_orientation: _Optional[bool] = ...) -> None: ...
+
+class DvlGeometry(_message.Message):
+    __slots__ = ("model", "mount", "rate", "max_speed")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    MOUNT_FIELD_NUMBER: _ClassVar[int]
+    RATE_FIELD_NUMBER: _ClassVar[int]
+    MAX_SPEED_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    mount: Mount
+    rate: float
+    max_speed: float
+    def __init__(self, model: _Optional[str] = ..., mount: _Optional[_Union[Mount, _Mapping]] = ..., rate: _Optional[float] = ..., max_speed: _Optional[float] = ...) -> None: ...
+
+class PressureGeometry(_message.Message):
+    __slots__ = ("model", "mount", "rate", "water_density", "atmospheric_pressure", "depth_sigma")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    MOUNT_FIELD_NUMBER: _ClassVar[int]
+    RATE_FIELD_NUMBER: _ClassVar[int]
+    WATER_DENSITY_FIELD_NUMBER: _ClassVar[int]
+    ATMOSPHERIC_PRESSURE_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SIGMA_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    mount: Mount
+    rate: float
+    water_density: float
+    atmospheric_pressure: float
+    depth_sigma: float
+    def __init__(self, model: _Optional[str] = ..., mount: _Optional[_Union[Mount, _Mapping]] = ..., rate: _Optional[float] = ..., water_density: _Optional[float] = ..., atmospheric_pressure: _Optional[float] = ..., depth_sigma: _Optional[float] = ...) -> None: ...
+
+class Rig(_message.Message):
+    __slots__ = ("name", "nav_time_offset", "pitch", "preset", "horizontal", "vertical", "imu", "dvl", "pressure")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    NAV_TIME_OFFSET_FIELD_NUMBER: _ClassVar[int]
+    PITCH_FIELD_NUMBER: _ClassVar[int]
+    PRESET_FIELD_NUMBER: _ClassVar[int]
+    HORIZONTAL_FIELD_NUMBER: _ClassVar[int]
+    VERTICAL_FIELD_NUMBER: _ClassVar[int]
+    IMU_FIELD_NUMBER: _ClassVar[int]
+    DVL_FIELD_NUMBER: _ClassVar[int]
+    PRESSURE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    nav_time_offset: float
+    pitch: float
+    preset: str
+    horizontal: SonarGeometry
+    vertical: SonarGeometry
+    imu: ImuGeometry
+    dvl: DvlGeometry
+    pressure: PressureGeometry
+    def __init__(self, name: _Optional[str] = ..., nav_time_offset: _Optional[float] = ..., pitch: _Optional[float] = ..., preset: _Optional[str] = ..., horizontal: _Optional[_Union[SonarGeometry, _Mapping]] = ..., vertical: _Optional[_Union[SonarGeometry, _Mapping]] = ..., imu: _Optional[_Union[ImuGeometry, _Mapping]] = ..., dvl: _Optional[_Union[DvlGeometry, _Mapping]] = ..., pressure: _Optional[_Union[PressureGeometry, _Mapping]] = ...) -> None: ...
 
 class WatchRequest(_message.Message):
     __slots__ = ("since_version", "min_interval")

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from mapper.service.proto_gen import mapper_pb2 as mapper_dot_service_dot_proto__gen_dot_mapper__pb2
+from mapper.service.proto_gen import mapper_pb2 as mapper_dot_v1_dot_mapper__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -40,83 +40,88 @@ class MapperServiceStub:
         """
         self.Ingest = channel.stream_stream(
                 '/mapper.v1.MapperService/Ingest',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.IngestRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.IngestAck.FromString,
                 _registered_method=True)
         self.IntegrateCloud = channel.unary_unary(
                 '/mapper.v1.MapperService/IntegrateCloud',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.FusedCloud.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.FusedCloud.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.IngestAck.FromString,
                 _registered_method=True)
         self.QueryOccupancy = channel.unary_unary(
                 '/mapper.v1.MapperService/QueryOccupancy',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.FromString,
                 _registered_method=True)
         self.QueryDistance = channel.unary_unary(
                 '/mapper.v1.MapperService/QueryDistance',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.DistanceRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.DistanceResponse.FromString,
                 _registered_method=True)
         self.StreamDistance = channel.stream_stream(
                 '/mapper.v1.MapperService/StreamDistance',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.DistanceRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.DistanceResponse.FromString,
                 _registered_method=True)
         self.StreamOccupancy = channel.stream_stream(
                 '/mapper.v1.MapperService/StreamOccupancy',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.FromString,
                 _registered_method=True)
         self.QueryGrid = channel.unary_unary(
                 '/mapper.v1.MapperService/QueryGrid',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.GridRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.GridResponse.FromString,
                 _registered_method=True)
         self.Raycast = channel.unary_unary(
                 '/mapper.v1.MapperService/Raycast',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.RaycastRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.RaycastResponse.FromString,
                 _registered_method=True)
         self.ClearBox = channel.unary_unary(
                 '/mapper.v1.MapperService/ClearBox',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearBoxRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.ClearBoxRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
                 _registered_method=True)
         self.ClearSphere = channel.unary_unary(
                 '/mapper.v1.MapperService/ClearSphere',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearSphereRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.ClearSphereRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
                 _registered_method=True)
         self.Reset = channel.unary_unary(
                 '/mapper.v1.MapperService/Reset',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ResetRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.ResetRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
                 _registered_method=True)
         self.Save = channel.unary_unary(
                 '/mapper.v1.MapperService/Save',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.SaveRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.SaveRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
                 _registered_method=True)
         self.Load = channel.unary_unary(
                 '/mapper.v1.MapperService/Load',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.LoadRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.LoadRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
                 _registered_method=True)
         self.Export = channel.unary_stream(
                 '/mapper.v1.MapperService/Export',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportChunk.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.ExportRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.ExportChunk.FromString,
                 _registered_method=True)
         self.GetStats = channel.unary_unary(
                 '/mapper.v1.MapperService/GetStats',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.StatsRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.Stats.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.StatsRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.Stats.FromString,
+                _registered_method=True)
+        self.GetRig = channel.unary_unary(
+                '/mapper.v1.MapperService/GetRig',
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.RigRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.Rig.FromString,
                 _registered_method=True)
         self.WatchUpdates = channel.unary_stream(
                 '/mapper.v1.MapperService/WatchUpdates',
-                request_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.WatchRequest.SerializeToString,
-                response_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdate.FromString,
+                request_serializer=mapper_dot_v1_dot_mapper__pb2.WatchRequest.SerializeToString,
+                response_deserializer=mapper_dot_v1_dot_mapper__pb2.MapUpdate.FromString,
                 _registered_method=True)
 
 
@@ -128,8 +133,11 @@ class MapperServiceServicer:
     """
 
     def Ingest(self, request_iterator, context):
-        """Live ingest: sonar pairs, navigation samples and fused clouds in time order. One ack per
-        message, in order. Frames are integrated by the single map writer. When the client closes
+        """Live ingest: sonar pairs, navigation samples and fused clouds in time order. Send an
+        ImuSample before the first frame (frames before it are SKIPPED). One ack per message,
+        in order; see IngestStatus for what each status means per payload type. A bad message
+        is acked REJECTED and the stream goes on. Frames are integrated by the single map
+        writer. When the client closes
         its side, the server runs the pose graph's final optimisation pass (as `mapper reconstruct`
         does at the end of a log) and re-places what it moved, then closes the stream: a map read
         after the stream ends equals the offline reconstruction of the same messages.
@@ -139,7 +147,8 @@ class MapperServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def IntegrateCloud(self, request, context):
-        """Integrate one already-fused cloud (same as an Ingest message with `cloud`).
+        """Integrate one already-fused cloud (same as an Ingest message with `cloud`; the ack is
+        INTEGRATED, SKIPPED or REJECTED).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -174,8 +183,9 @@ class MapperServiceServicer:
         stream with OK; a request it had not read yet gets no response: the client resends it on
         a new stream (queries do not change the map). A stream that sends nothing during the
         shutdown grace period is cancelled at its end, like any other call still open. Closing
-        the client side ends the stream with OK after the last response. Open streams are limited
-        (RESOURCE_EXHAUSTED naming StreamDistance beyond the limit).
+        the client side ends the stream with OK after the last response. At most 32 open planner
+        streams (StreamDistance and StreamOccupancy together); beyond the limit the call gets
+        RESOURCE_EXHAUSTED naming StreamDistance.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -199,38 +209,44 @@ class MapperServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def Raycast(self, request, context):
-        """Batch raycast against occupied voxels.
+        """Batch raycast against occupied voxels: entry point, distance and voxel of the first hit.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def ClearBox(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Forget the voxels of a box (they become UNKNOWN).
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def ClearSphere(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Forget the voxels of a sphere.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Reset(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Forget the whole map (voxels and frames).
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Save(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Save the live map to a file in the server's map directory (`mapper serve --map-dir`,
+        default "maps" under the server's working directory).
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Load(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Replace the live map with a saved one; its map_version continues above the old one.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -243,7 +259,15 @@ class MapperServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetStats(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Map statistics, the ingest backlog and the replay state.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetRig(self, request, context):
+        """The server's rig: sensor mounts and the parameters it interprets raw samples with.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -260,83 +284,88 @@ def add_MapperServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'Ingest': grpc.stream_stream_rpc_method_handler(
                     servicer.Ingest,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.IngestRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.IngestAck.SerializeToString,
             ),
             'IntegrateCloud': grpc.unary_unary_rpc_method_handler(
                     servicer.IntegrateCloud,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.FusedCloud.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.FusedCloud.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.IngestAck.SerializeToString,
             ),
             'QueryOccupancy': grpc.unary_unary_rpc_method_handler(
                     servicer.QueryOccupancy,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.SerializeToString,
             ),
             'QueryDistance': grpc.unary_unary_rpc_method_handler(
                     servicer.QueryDistance,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.DistanceRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.DistanceResponse.SerializeToString,
             ),
             'StreamDistance': grpc.stream_stream_rpc_method_handler(
                     servicer.StreamDistance,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.DistanceRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.DistanceResponse.SerializeToString,
             ),
             'StreamOccupancy': grpc.stream_stream_rpc_method_handler(
                     servicer.StreamOccupancy,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.SerializeToString,
             ),
             'QueryGrid': grpc.unary_unary_rpc_method_handler(
                     servicer.QueryGrid,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.GridRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.GridResponse.SerializeToString,
             ),
             'Raycast': grpc.unary_unary_rpc_method_handler(
                     servicer.Raycast,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.RaycastRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.RaycastResponse.SerializeToString,
             ),
             'ClearBox': grpc.unary_unary_rpc_method_handler(
                     servicer.ClearBox,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearBoxRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.ClearBoxRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
             ),
             'ClearSphere': grpc.unary_unary_rpc_method_handler(
                     servicer.ClearSphere,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearSphereRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.ClearSphereRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
             ),
             'Reset': grpc.unary_unary_rpc_method_handler(
                     servicer.Reset,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ResetRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.ResetRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
             ),
             'Save': grpc.unary_unary_rpc_method_handler(
                     servicer.Save,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.SaveRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.SaveRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
             ),
             'Load': grpc.unary_unary_rpc_method_handler(
                     servicer.Load,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.LoadRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.LoadRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.SerializeToString,
             ),
             'Export': grpc.unary_stream_rpc_method_handler(
                     servicer.Export,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportChunk.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.ExportRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.ExportChunk.SerializeToString,
             ),
             'GetStats': grpc.unary_unary_rpc_method_handler(
                     servicer.GetStats,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.StatsRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.Stats.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.StatsRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.Stats.SerializeToString,
+            ),
+            'GetRig': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetRig,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.RigRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.Rig.SerializeToString,
             ),
             'WatchUpdates': grpc.unary_stream_rpc_method_handler(
                     servicer.WatchUpdates,
-                    request_deserializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.WatchRequest.FromString,
-                    response_serializer=mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdate.SerializeToString,
+                    request_deserializer=mapper_dot_v1_dot_mapper__pb2.WatchRequest.FromString,
+                    response_serializer=mapper_dot_v1_dot_mapper__pb2.MapUpdate.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -368,8 +397,8 @@ class MapperService:
             request_iterator,
             target,
             '/mapper.v1.MapperService/Ingest',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.FromString,
+            mapper_dot_v1_dot_mapper__pb2.IngestRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.IngestAck.FromString,
             options,
             channel_credentials,
             insecure,
@@ -395,8 +424,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/IntegrateCloud',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.FusedCloud.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.IngestAck.FromString,
+            mapper_dot_v1_dot_mapper__pb2.FusedCloud.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.IngestAck.FromString,
             options,
             channel_credentials,
             insecure,
@@ -422,8 +451,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/QueryOccupancy',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -449,8 +478,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/QueryDistance',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.DistanceRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.DistanceResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -476,8 +505,8 @@ class MapperService:
             request_iterator,
             target,
             '/mapper.v1.MapperService/StreamDistance',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.DistanceResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.DistanceRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.DistanceResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -503,8 +532,8 @@ class MapperService:
             request_iterator,
             target,
             '/mapper.v1.MapperService/StreamOccupancy',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.OccupancyResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.OccupancyRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.OccupancyResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -530,8 +559,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/QueryGrid',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.GridResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.GridRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.GridResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -557,8 +586,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/Raycast',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.RaycastResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.RaycastRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.RaycastResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -584,8 +613,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/ClearBox',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearBoxRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.ClearBoxRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -611,8 +640,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/ClearSphere',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ClearSphereRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.ClearSphereRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -638,8 +667,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/Reset',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ResetRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.ResetRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -665,8 +694,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/Save',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.SaveRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.SaveRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -692,8 +721,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/Load',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.LoadRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdateResponse.FromString,
+            mapper_dot_v1_dot_mapper__pb2.LoadRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdateResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -719,8 +748,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/Export',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.ExportChunk.FromString,
+            mapper_dot_v1_dot_mapper__pb2.ExportRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.ExportChunk.FromString,
             options,
             channel_credentials,
             insecure,
@@ -746,8 +775,35 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/GetStats',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.StatsRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.Stats.FromString,
+            mapper_dot_v1_dot_mapper__pb2.StatsRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.Stats.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetRig(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/mapper.v1.MapperService/GetRig',
+            mapper_dot_v1_dot_mapper__pb2.RigRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.Rig.FromString,
             options,
             channel_credentials,
             insecure,
@@ -773,8 +829,8 @@ class MapperService:
             request,
             target,
             '/mapper.v1.MapperService/WatchUpdates',
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.WatchRequest.SerializeToString,
-            mapper_dot_service_dot_proto__gen_dot_mapper__pb2.MapUpdate.FromString,
+            mapper_dot_v1_dot_mapper__pb2.WatchRequest.SerializeToString,
+            mapper_dot_v1_dot_mapper__pb2.MapUpdate.FromString,
             options,
             channel_credentials,
             insecure,
