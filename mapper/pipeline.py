@@ -192,11 +192,13 @@ class DivePipeline:
     def frames_integrated(self) -> int:
         return len(self._anchor)
 
-    def add_nav(self, sample: NavSample) -> None:
-        """Feed one navigation sample (IMU, DVL or depth), in time order."""
+    def add_nav(self, sample: NavSample) -> str | None:
+        """Feed one navigation sample (IMU, DVL or depth), in time order. Returns None when
+        navigation used it, else why it was dropped (stale stamp, NaN, implausible)."""
         t0 = time.perf_counter()
-        self.navigator.add_nav(sample)
+        dropped = self.navigator.add_nav(sample)
         self.timings["navigation_ms"].append(_ms(t0))
+        return dropped
 
     def _fans(self, h: FanGeometry, v: FanGeometry, cloud: FusedCloud) -> list[SonarFan]:
         fans = []

@@ -358,3 +358,49 @@ def test_proto_and_help_state_every_limit():
         seg = flat.split(flag, 1)[1].split(" --", 1)[0]
         assert f"default {value}" in seg, (flag, seg)
     assert "default maps" in flat
+
+
+# --------------------------------------------------------------------------- in-process
+@pytest.fixture(scope="module")
+def inproc(tmp_path_factory):
+    """A server running the pipeline in its own process (`--no-ingest-process`)."""
+    d = tmp_path_factory.mktemp("contract-inproc")
+    cfg = ServerConfig(address="127.0.0.1:0", map_dir=d, grace=0.5, ingest_process=False)
+    srv = MapperServer(default_rig(), cfg)
+    srv.start()
+    with MapperClient(srv.address, timeout=30.0) as c:
+        yield srv, c
+    srv.stop(grace=0.5)
+
+
+def test_load_continues_versions_in_process(inproc):
+    _, c = inproc
+    c.integrate_cloud(now(), wall_cloud(x=4.0), pose())
+    v_save = c._call("Save", pb.SaveRequest(name="v.map")).map_version
+    c.integrate_cloud(now(), wall_cloud(x=6.0), pose())
+    v_more = c.stats()["map_version"]
+    v_load = c._call("Load", pb.LoadRequest(name="v.map")).map_version
+    assert v_save < v_more < v_load == c.stats()["map_version"]
+    assert c.occupancy([[6.0, 0.0, 0.0]])[0].tolist() == [-1]  # the saved map, not the later
+
+
+def test_replay_of_an_unreadable_log_reports_failed(inproc, tmp_path):
+    import threading
+    import time
+
+    from mapper.service.replay import HEALTH_NAME, Replay
+
+    srv, c = inproc
+    bad = tmp_path / "not-a-bag.bag"
+    bad.write_bytes(b"\x00" * 64)
+    replay = Replay(srv, bad, default_rig(), 0.0, threading.Event())
+    replay.start()
+    replay.join(30)
+    t0 = time.monotonic()
+    while c.stats()["replay_state"] == "running" and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    s = c.stats()
+    assert s["replay_state"] == "failed" and s["replay_error"], s
+    assert str(tmp_path) not in s["replay_error"] and "not-a-bag.bag" in s["replay_error"]
+    assert c.health(HEALTH_NAME) == "NOT_SERVING"
+    assert c.health() == "SERVING"  # the server itself goes on

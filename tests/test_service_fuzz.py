@@ -216,8 +216,11 @@ def test_fuzz_ingest(stub):
                 pb.INGEST_STATUS_ACCEPTED,
                 pb.INGEST_STATUS_INTEGRATED,
                 pb.INGEST_STATUS_REJECTED,
+                pb.INGEST_STATUS_SKIPPED,
+                pb.INGEST_STATUS_DROPPED,
             )
-            assert a.status != pb.INGEST_STATUS_REJECTED or a.error
+            # every status that leaves the message out says why
+            assert a.status in (pb.INGEST_STATUS_ACCEPTED, pb.INGEST_STATUS_INTEGRATED) or a.error
 
     run()
 

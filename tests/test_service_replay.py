@@ -46,9 +46,17 @@ def test_replay_matches_offline_pipeline(dive, tmp_path):
     try:
         c = wait_serving(port, proc)
         t0 = time.monotonic()
-        while c.stats()["frames_integrated"] < n_frames and time.monotonic() - t0 < 120:
+        # a client learns the end of the replay from Stats and from health, not from the log
+        while time.monotonic() - t0 < 120:
+            health = c.health("mapper.replay")  # first: DONE is set before SERVING
+            state = c.stats()["replay_state"]
+            assert health == "NOT_SERVING" or state == "done", (health, state)
+            if state != "running":
+                break
             time.sleep(0.5)
         s = c.stats()
+        assert s["replay_state"] == "done" and s["replay_error"] == "", s
+        assert s["replay_frames"] == n_frames and c.health("mapper.replay") == "SERVING"
         assert s["frames_integrated"] == n_frames, (s, n_frames)
         assert s["occupied_voxels"] == len(ref_occ), (s, len(ref_occ))
         states, _ = c.occupancy(ref_occ)

@@ -4,16 +4,40 @@ from __future__ import annotations
 
 import argparse
 
+_MIB = 1024 * 1024
+
+
+def _limits_epilog() -> str:
+    """The limits without a flag of their own, from ServiceLimits (one source of truth)."""
+    from mapper.service.limits import ServiceLimits
+
+    lim = ServiceLimits()
+    return (
+        "Fixed limits (RESOURCE_EXHAUSTED above them, naming the field): "
+        f"{lim.max_cloud_points:,} points per fused cloud, {lim.max_image_pixels:,} pixels "
+        f"per sonar image, export chunks of {lim.max_chunk_bytes // _MIB} MiB, "
+        f"{lim.max_watchers} open WatchUpdates streams, {lim.max_concurrent_rpcs} concurrent "
+        f"calls; the default distance-query radius is {lim.default_max_distance_m:g} m. "
+        "With --token every MapperService and reflection call needs the metadata "
+        "'authorization: Bearer <token>'; health checks do not. With --replay, "
+        "GetStats.replay_state and the health service 'mapper.replay' say when the log "
+        "is done."
+    )
+
 
 def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from mapper.service.limits import ServiceLimits
+
+    lim = ServiceLimits()
     p = sub.add_parser(
         "serve",
         help="run the gRPC mapping server",
         description=(
             "Serve the occupancy map over gRPC (mapper.v1.MapperService, grpc.health.v1, "
-            "reflection). Frames arrive by the Ingest stream or --replay of a dive log. "
-            "SIGTERM/SIGINT finish in-flight calls, then save the map."
+            "reflection v1 and v1alpha). Frames arrive by the Ingest stream or --replay of a "
+            "dive log. SIGTERM/SIGINT finish in-flight calls, then save the map."
         ),
+        epilog=_limits_epilog(),
     )
     p.add_argument("--address", default="127.0.0.1:50051", help="host:port (default %(default)s)")
     p.add_argument("--rig", default=None, help="rig TOML (default: built-in BlueROV2 Heavy)")
@@ -21,7 +45,10 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="pipeline TOML (default: the paper's settings)")
     p.add_argument("--map", default=None, help="resume from this saved map file")
     p.add_argument(
-        "--map-dir", default="maps", help="directory for Save/Load and snapshots (%(default)s)"
+        "--map-dir",
+        default="maps",
+        help="directory of the Save/Load file names and of the crash-safety snapshot "
+        "(snapshot.map), relative to the working directory (default %(default)s)",
     )
     p.add_argument(
         "--snapshot-interval",
@@ -29,17 +56,65 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=10.0,
         help="seconds between crash-safety snapshots (default %(default)s)",
     )
-    p.add_argument("--replay", default=None, help="dive log (ROS bag) to replay into the map")
     p.add_argument(
-        "--speed", type=float, default=1.0, help="replay speed factor; 0 = as fast as possible"
+        "--replay",
+        default=None,
+        help="dive log (ROS bag) to replay into the map; GetStats.replay_state turns DONE "
+        "and health 'mapper.replay' SERVING when it is done",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="replay speed factor; 0 = as fast as possible (default %(default)s)",
     )
     p.add_argument("--token", default=None, help="require this bearer token (or @FILE)")
     p.add_argument("--tls-cert", default=None, help="PEM server certificate chain (enables TLS)")
     p.add_argument("--tls-key", default=None, help="PEM private key of --tls-cert")
-    p.add_argument("--grace", type=float, default=10.0, help="shutdown grace for calls (s)")
-    p.add_argument("--max-points", type=int, default=None, help="max points per query")
-    p.add_argument("--max-box-voxels", type=int, default=None, help="max voxels per grid query")
-    p.add_argument("--max-message-mb", type=float, default=None, help="max gRPC message (MiB)")
+    p.add_argument(
+        "--grace",
+        type=float,
+        default=10.0,
+        help="shutdown grace for calls, s (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-points",
+        type=int,
+        default=lim.max_points_per_query,
+        help="max points per occupancy/distance query and rays per raycast (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-box-voxels",
+        type=int,
+        default=lim.max_box_voxels,
+        help="max voxels per grid query; the map's own limit applies too (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=lim.max_message_bytes // _MIB,
+        help="max gRPC request/response message, MiB (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-distance",
+        type=float,
+        default=lim.max_distance_m,
+        help=f"max distance-query radius, m (default {lim.max_distance_m:g})",
+    )
+    p.add_argument(
+        "--max-ray-range",
+        type=float,
+        default=lim.max_ray_range_m,
+        help=f"max raycast length, m (default {lim.max_ray_range_m:g})",
+    )
+    p.add_argument(
+        "--max-planner-streams",
+        type=int,
+        default=lim.max_planner_streams,
+        help="max open StreamDistance + StreamOccupancy streams; each holds a server "
+        f"thread, so it must stay below {lim.max_workers - lim.max_watchers} "
+        "(default %(default)s)",
+    )
     p.add_argument(
         "--ingest-process",
         action=argparse.BooleanOptionalAction,
@@ -80,42 +155,6 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     p.set_defaults(func=run)
     return p
-
-
-def _replay(servicer, path: str, rig, speed: float, stop) -> None:
-    import logging
-    import time
-
-    from mapper.logs import DiveLog
-    from mapper.pipeline import merge_streams
-    from mapper.sonar import SonarPair
-
-    log = logging.getLogger("mapper.service")
-    dive = DiveLog.open(path, rig)
-    t_wall0 = time.monotonic()
-    t_log0 = None
-    n = 0
-    last = None
-    for item in merge_streams(dive.pairs(), dive.nav(), dive.rig.nav_time_offset_s):
-        if stop.is_set():
-            break
-        if speed > 0:
-            if t_log0 is None:
-                t_log0 = item.stamp
-            delay = t_wall0 + (item.stamp - t_log0) / speed - time.monotonic()
-            if delay > 0 and stop.wait(delay):
-                break
-        kind = "pair" if isinstance(item, SonarPair) else "nav"
-        last = servicer.submit_item(kind, item)
-        n += kind == "pair"
-        if n and n % 50 == 0 and kind == "pair":
-            log.info("replay: %d frames submitted", n)
-    if last is not None:
-        try:
-            last.result()
-        except Exception as e:  # the stream goes on after a bad message
-            log.warning("replay: last message rejected: %s", e)
-    log.info("replay of %s done: %d frames", path, n)
 
 
 def _limit_query_threads(args: argparse.Namespace) -> dict:
@@ -169,15 +208,15 @@ def run(args: argparse.Namespace) -> int:
             from mapper.reconstruct import recorded_rig
 
             rig = recorded_rig(DiveLog.open(args.replay, rig))
-    limits = ServiceLimits()
-    changes = {}
-    if args.max_points:
-        changes["max_points_per_query"] = args.max_points
-    if args.max_box_voxels:
-        changes["max_box_voxels"] = args.max_box_voxels
-    if args.max_message_mb:
-        changes["max_message_bytes"] = int(args.max_message_mb * 1024 * 1024)
-    limits = dataclasses.replace(limits, **changes)
+    limits = dataclasses.replace(
+        ServiceLimits(),
+        max_points_per_query=args.max_points,
+        max_box_voxels=args.max_box_voxels,
+        max_message_bytes=int(args.max_message_mb * _MIB),
+        max_distance_m=args.max_distance,
+        max_ray_range_m=args.max_ray_range,
+        max_planner_streams=args.max_planner_streams,
+    )
     config = ServerConfig(
         address=args.address,
         map_dir=Path(args.map_dir),
@@ -206,12 +245,9 @@ def run(args: argparse.Namespace) -> int:
     server.start()
     print(f"mapper serve: listening on {server.address}", flush=True)
     if args.replay:
-        threading.Thread(
-            target=_replay,
-            args=(server.servicer, args.replay, rig, args.speed, stop),
-            name="replay",
-            daemon=True,
-        ).start()
+        from mapper.service.replay import Replay
+
+        Replay(server, args.replay, rig, args.speed, stop).start()
     while not stop.wait(0.5):
         pass
     logging.getLogger("mapper.service").info("shutting down: finishing calls, then saving")

@@ -93,6 +93,8 @@ class DeadReckoner:
         self.config = config
         self.stats = stats
         self._warned: set[str] = set()
+        #: Why the latest sample was dropped (None: not dropped); reset by the caller.
+        self.last_drop: str | None = None
         self._offset = float(rig.nav_time_offset_s)
         self._R_body_imu = rig.imu.mount.T_body_sensor[:3, :3].copy()
         self._R_imu_body = self._R_body_imu.T.copy()
@@ -131,6 +133,7 @@ class DeadReckoner:
     # ---------------------------------------------------------------- bookkeeping
     def _drop(self, reason: str, msg: str) -> None:
         self.stats[reason] = self.stats.get(reason, 0) + 1
+        self.last_drop = msg
         if reason not in self._warned:
             self._warned.add(reason)
             warnings.warn(

@@ -139,9 +139,11 @@ class Navigator:
             self._pim_params = p
 
     # ------------------------------------------------------------------ input
-    def add_nav(self, sample: ImuSample | DvlSample | DepthSample) -> None:
+    def add_nav(self, sample: ImuSample | DvlSample | DepthSample) -> str | None:
         """One navigation sample (sensor stamp; the rig's ``nav_time_offset_s`` is added).
-        Duplicate/out-of-order, NaN and implausible samples are dropped and counted."""
+        Duplicate/out-of-order, NaN and implausible samples are dropped and counted.
+        Returns None when the sample was used, else why it was dropped."""
+        self.dr.last_drop = None
         if isinstance(sample, ImuSample):
             t_prev = self.dr.t_imu
             if self.dr.add_imu(sample) and self._pim is not None and t_prev is not None:
@@ -158,6 +160,7 @@ class Navigator:
             raise NavError(
                 f"sample: expected ImuSample, DvlSample or DepthSample, got {type(sample).__name__}"
             )
+        return self.dr.last_drop
 
     def _warn_once(self, key: str, msg: str) -> None:
         self.stats[key] = self.stats.get(key, 0) + 1

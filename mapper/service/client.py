@@ -47,7 +47,9 @@ class IngestResult:
     """One acknowledgement of the ingest stream."""
 
     seq: int
-    status: str  # "accepted" | "integrated" | "rejected"
+    #: "accepted" | "integrated" | "rejected" | "skipped" (a frame before the first IMU
+    #: sample) | "dropped" (a navigation sample the filter did not use); see ``error``
+    status: str
     frame_id: int
     n_points: int
     map_version: int
@@ -59,6 +61,15 @@ _STATUS = {
     pb.INGEST_STATUS_ACCEPTED: "accepted",
     pb.INGEST_STATUS_INTEGRATED: "integrated",
     pb.INGEST_STATUS_REJECTED: "rejected",
+    pb.INGEST_STATUS_SKIPPED: "skipped",
+    pb.INGEST_STATUS_DROPPED: "dropped",
+}
+
+_REPLAY = {
+    pb.REPLAY_STATE_NONE: "none",
+    pb.REPLAY_STATE_RUNNING: "running",
+    pb.REPLAY_STATE_DONE: "done",
+    pb.REPLAY_STATE_FAILED: "failed",
 }
 
 
@@ -216,11 +227,8 @@ class MapperClient:
         g = np.frombuffer(r.states, dtype=np.int8).reshape(r.nx, r.ny, r.nz)
         return g, np.asarray(r.origin, np.float64), float(r.resolution)
 
-    def raycast(
-        self, origins, directions, max_range: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Hit flags (N,) bool, hit points (N, 3) m (NaN on misses), distances (N,) m."""
-        r = self._call(
+    def _raycast(self, origins, directions, max_range: float) -> pb.RaycastResponse:
+        return self._call(
             "Raycast",
             pb.RaycastRequest(
                 origins=_pts(origins, "origins"),
@@ -228,8 +236,25 @@ class MapperClient:
                 max_range=float(max_range),
             ),
         )
+
+    def raycast(
+        self, origins, directions, max_range: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Hit flags (N,) bool, the points (N, 3) m where the rays enter the hit voxels (NaN
+        on misses), distances (N,) m (``max_range`` on misses)."""
+        r = self._raycast(origins, directions, max_range)
         hit = np.frombuffer(r.hit, dtype=np.uint8).astype(bool)
         return hit, _n3(r.points), np.asarray(r.distance, np.float64)
+
+    def raycast_voxels(
+        self, origins, directions, max_range: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`raycast`, plus the index (N, 3) int64 of each hit voxel (its centre is
+        ``(index + 0.5) * resolution``; zeros on misses)."""
+        r = self._raycast(origins, directions, max_range)
+        hit = np.frombuffer(r.hit, dtype=np.uint8).astype(bool)
+        voxels = np.asarray(r.voxel_index, np.int64).reshape(-1, 3)
+        return hit, _n3(r.points), np.asarray(r.distance, np.float64), voxels
 
     def stats(self) -> dict:
         """Map statistics as a dict (see ``mapper.v1.Stats``)."""
@@ -245,7 +270,20 @@ class MapperClient:
             "bounds_min": list(r.bounds_min),
             "bounds_max": list(r.bounds_max),
             "ingest_queue": r.ingest_queue,
+            "replay_state": _REPLAY.get(r.replay_state, "unspecified"),
+            "replay_frames": r.replay_frames,
+            "replay_error": r.replay_error,
         }
+
+    def rig(self) -> dict:
+        """The server's rig (``mapper.v1.Rig``) as a dict: sensor mounts ``T_body_sensor``
+        as ``position`` (m) and ``orientation_xyzw``, sonar geometry (rad, m), rates (Hz)."""
+        from google.protobuf.json_format import MessageToDict
+
+        r = self._call("GetRig", pb.RigRequest())
+        return MessageToDict(
+            r, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+        )
 
     # -- management ------------------------------------------------------------------------
     def clear_box(self, box_min, box_max) -> int:

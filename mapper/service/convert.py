@@ -204,10 +204,18 @@ def dvl_from_proto(msg: pb.DvlSample, field: str) -> DvlSample:
 
 
 def depth_from_proto(msg: pb.DepthSample, field: str) -> DepthSample:
+    """``DepthSample`` -> :class:`~mapper.measurements.DepthSample`. The contract's pressure
+    0 (unknown) becomes NaN, which tells navigation to use ``depth`` instead."""
+    pressure = finite_scalar(msg.pressure, f"{field}.pressure")
+    if pressure < 0:
+        raise RequestError(
+            f"{field}.pressure",
+            f"must be >= 0 Pa (0 = unknown, then depth is used), got {pressure}",
+        )
     return DepthSample(
         stamp=finite_scalar(msg.stamp, f"{field}.stamp"),
         depth=finite_scalar(msg.depth, f"{field}.depth"),
-        pressure=finite_scalar(msg.pressure, f"{field}.pressure"),
+        pressure=pressure if pressure > 0 else float("nan"),
     )
 
 
@@ -237,12 +245,13 @@ def nav_to_request(sample, seq: int = 0) -> pb.IngestRequest:
             ),
         )
     if isinstance(sample, DepthSample):
+        pressure = float(sample.pressure)
         return pb.IngestRequest(
             seq=seq,
             depth=pb.DepthSample(
                 stamp=float(sample.stamp),
                 depth=float(sample.depth),
-                pressure=float(sample.pressure),
+                pressure=pressure if np.isfinite(pressure) else 0.0,  # the contract's unknown
             ),
         )
     raise TypeError(f"sample: expected ImuSample, DvlSample or DepthSample, got {type(sample)}")
@@ -264,3 +273,74 @@ def cloud_from_proto(
     pts = points_from_proto(msg.points_body, f"{field}.points_body", max_points)
     T = pose_from_proto(msg.pose, f"{field}.pose") if msg.HasField("pose") else None
     return stamp, pts, T
+
+
+def mount_to_proto(T_body_sensor: np.ndarray) -> pb.Mount:
+    """A 4x4 ``T_body_sensor`` -> ``Mount`` (position m, unit quaternion xyzw)."""
+    T = np.asarray(T_body_sensor, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_body_sensor: expected shape (4, 4), got {T.shape}")
+    return pb.Mount(position=T[:3, 3].tolist(), orientation_xyzw=matrix_to_quat(T[:3, :3]).tolist())
+
+
+def _sonar_to_proto(rig, which: str) -> pb.SonarGeometry:
+    s = getattr(rig, which)
+    return pb.SonarGeometry(
+        model=s.model,
+        mount=mount_to_proto(rig.sonar_mount(which)),
+        horizontal_aperture=float(s.horizontal_aperture_rad),
+        vertical_aperture=float(s.vertical_aperture_rad),
+        n_beams=int(s.n_beams),
+        range=float(s.range_m),
+        range_resolution=float(s.range_resolution_m),
+        bearing_sign=int(s.bearing_sign),
+        beamwidth=float(s.beamwidth_rad),
+    )
+
+
+def rig_to_proto(rig) -> pb.Rig:
+    """A :class:`~mapper.rig.Rig` -> ``Rig``: the geometry a client needs to feed raw
+    samples (sonar mounts with the pair's pitch, navigation sensor mounts, the pressure
+    sensor's conversion)."""
+    return pb.Rig(
+        name=rig.name,
+        nav_time_offset=float(rig.nav_time_offset_s),
+        pitch=float(rig.pitch_rad),
+        preset=rig.preset,
+        horizontal=_sonar_to_proto(rig, "horizontal"),
+        vertical=_sonar_to_proto(rig, "vertical"),
+        imu=pb.ImuGeometry(
+            model=rig.imu.model,
+            mount=mount_to_proto(rig.imu.mount.T_body_sensor),
+            rate=float(rig.imu.rate_hz),
+            publishes_orientation=bool(rig.imu.publishes_orientation),
+        ),
+        dvl=pb.DvlGeometry(
+            model=rig.dvl.model,
+            mount=mount_to_proto(rig.dvl.mount.T_body_sensor),
+            rate=float(rig.dvl.rate_hz),
+            max_speed=float(rig.dvl.max_speed_mps),
+        ),
+        pressure=pb.PressureGeometry(
+            model=rig.pressure.model,
+            mount=mount_to_proto(rig.pressure.mount.T_body_sensor),
+            rate=float(rig.pressure.rate_hz),
+            water_density=float(rig.pressure.water_density_kg_m3),
+            atmospheric_pressure=float(rig.pressure.atmospheric_pressure_pa),
+            depth_sigma=float(rig.pressure.depth_sigma_m),
+        ),
+    )
+
+
+def hit_voxel_index(
+    hit: np.ndarray, entry: np.ndarray, unit_dirs: np.ndarray, resolution: float
+) -> np.ndarray:
+    """Index (N, 3) int64 of the voxel each ray entered at ``entry`` (N, 3) m along
+    ``unit_dirs``; zeros for misses. The entry point lies on the voxel's boundary, so the
+    voxel is the one a step of a ten-thousandth of a voxel further along the ray is in."""
+    hit = np.asarray(hit, bool)
+    out = np.zeros((len(hit), 3), np.int64)
+    if hit.any():
+        inside = entry[hit] + unit_dirs[hit] * (1e-4 * resolution)
+        out[hit] = np.floor(inside / resolution).astype(np.int64)
+    return out

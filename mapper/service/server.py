@@ -34,7 +34,9 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from mapper.errors import MapperError
 from mapper.service import convert
+from mapper.service.acks import ingest_ack, ingest_job
 from mapper.service.auth import BearerTokenInterceptor
+from mapper.service.export import write_export
 from mapper.service.limits import (
     FAILED_PRECONDITION,
     INVALID_ARGUMENT,
@@ -46,6 +48,8 @@ from mapper.service.limits import (
 )
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+from mapper.service.redact import redact
+from mapper.service.redact import register as register_private_dir
 from mapper.service.reflection import enable_reflection
 from mapper.service.snapshots import MapStore, MapView
 from mapper.service.timing import StageTimer, client_send_time
@@ -63,14 +67,15 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
 
 
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
+    # messages go to clients: server paths are replaced by placeholders (see redact)
     if isinstance(e, RequestError):
-        context.abort(_CODES.get(e.code, grpc.StatusCode.INVALID_ARGUMENT), str(e))
+        context.abort(_CODES.get(e.code, grpc.StatusCode.INVALID_ARGUMENT), redact(str(e)))
     elif isinstance(e, MapperError) and isinstance(e, ValueError):
-        context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, redact(str(e)))
     elif isinstance(e, MapperError):
-        context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        context.abort(grpc.StatusCode.FAILED_PRECONDITION, redact(str(e)))
     log.exception("internal error")
-    context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(e).__name__}: {e}")
+    context.abort(grpc.StatusCode.INTERNAL, redact(f"internal error: {type(e).__name__}: {e}"))
 
 
 def _is_abort(e: BaseException) -> bool:
@@ -168,6 +173,9 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         self.rig = rig
         self.config = config
         self.limits = config.limits
+        self._rig_message = convert.rig_to_proto(rig)
+        #: the ``mapper serve --replay`` in progress (a :class:`~mapper.service.replay.Replay`)
+        self.replay = None
         self._apertures = (
             float(rig.horizontal.vertical_aperture_rad),
             float(rig.vertical.vertical_aperture_rad),
@@ -197,53 +205,13 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return kind, convert.cloud_from_proto(req.cloud, "cloud", self.limits.max_cloud_points)
 
     def submit_item(self, kind: str, payload: Any):
-        """Queue one decoded ingest item on the writer; returns a Future of the ack fields."""
-        store = self.store
-
-        if kind == "pair":
-
-            def job(p):
-                r = p.add_pair(payload)
-                store.note_frame(r)
-                return r
-
-        elif kind == "cloud":
-            stamp, pts, T = payload
-
-            def job(p):
-                r = p.add_cloud(stamp, pts, T)
-                store.note_frame(r)
-                return r
-
-        else:
-
-            def job(p):
-                p.add_nav(payload)
-                return None
-
-        return store.submit(job, mutates=kind in ("pair", "cloud"))
+        """Queue one decoded ingest item on the writer; returns a Future of the job's
+        outcome (see :mod:`mapper.service.acks`)."""
+        job = ingest_job(kind, payload, self.store.note_frame)
+        return self.store.submit(job, mutates=kind in ("pair", "cloud"))
 
     def _ack(self, seq: int, fut) -> pb.IngestAck:
-        try:
-            result = fut.result()
-        except Exception as e:
-            if not isinstance(e, MapperError):
-                log.exception("ingest message %d failed", seq)
-            return pb.IngestAck(
-                seq=seq, status=pb.INGEST_STATUS_REJECTED, error=f"{type(e).__name__}: {e}"
-            )
-        if result is None:
-            return pb.IngestAck(
-                seq=seq, status=pb.INGEST_STATUS_ACCEPTED, map_version=self.store.view.version
-            )
-        return pb.IngestAck(
-            seq=seq,
-            status=pb.INGEST_STATUS_INTEGRATED,
-            frame_id=int(result.frame_id),
-            n_points=int(result.n_points),
-            moved_frames=int(result.moved_frames),
-            map_version=self.store.view.version,
-        )
+        return ingest_ack(seq, fut, lambda: self.store.view.version)
 
     def Ingest(self, request_iterator, context):
         # A reader thread decodes and submits, so the writer can batch messages of a
@@ -458,15 +426,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 RESOURCE_EXHAUSTED,
             )
         view = self._pin(context)
+        res = float(view.map.config.resolution)
         if not len(origins):
-            return pb.RaycastResponse(map_version=view.version)
-        hit, points, distance = view.map.raycast(origins, dirs / norms[:, None], max_range)
+            return pb.RaycastResponse(map_version=view.version, resolution=res)
+        unit = dirs / norms[:, None]
+        hit, points, distance = view.map.raycast(origins, unit, max_range)
         distance = np.where(np.asarray(hit, bool), distance, max_range)  # contract: misses
+        voxels = convert.hit_voxel_index(hit, np.asarray(points, np.float64), unit, res)
         return pb.RaycastResponse(
             hit=np.asarray(hit, bool).astype(np.uint8).tobytes(),
             points=np.asarray(points, np.float64).ravel().tolist(),
             distance=np.asarray(distance, np.float64).tolist(),
             map_version=view.version,
+            voxel_index=voxels.ravel().tolist(),
+            resolution=res,
         )
 
     # -- management ------------------------------------------------------------------------
@@ -504,15 +477,27 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def Save(self, request, context):
         path = self._map_path(request.name)
-        meta = self.store.save(path, timeout=context.time_remaining())
+        try:
+            meta = self.store.save(path, timeout=context.time_remaining())
+        except TimeoutError:  # the call's deadline (an OSError too), not a bad file
+            raise
+        except (MapperError, OSError) as e:
+            raise ServiceError(f"name: cannot save the map as {path.name!r}: {e}") from e
         return pb.MapUpdateResponse(map_version=int(meta["version"]), path=str(path))
 
     @_guard
     def Load(self, request, context):
         path = self._map_path(request.name)
-        if not path.exists():
-            raise RequestError("name", f"no map file {path}", NOT_FOUND)
-        self._write(lambda p: self.store.replace_map(path), context)
+        if not path.is_file():
+            raise RequestError(
+                "name", f"no map file {path.name!r} in the server's map directory", NOT_FOUND
+            )
+        try:
+            self._write(lambda p: self.store.replace_map(path), context)
+        except MapperError as e:
+            raise ServiceError(
+                f"name: {path.name!r} cannot be loaded, the map in use is kept: {e}"
+            ) from e
         return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
 
     @_guard_stream
@@ -530,10 +515,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         view = self._pin(context)
         with tempfile.TemporaryDirectory(prefix="mapper-export-") as tmp:
             path = Path(tmp) / "export.ply"
-            if fmt == pb.EXPORT_FORMAT_MESH_PLY:
-                view.map.export_mesh(path)
-            else:
-                view.map.export_points(path)
+            write_export(view.map, "mesh" if fmt == pb.EXPORT_FORMAT_MESH_PLY else "points", path)
             total = path.stat().st_size
             digest = hashlib.sha256()
             with open(path, "rb") as f:
@@ -559,6 +541,10 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     def GetStats(self, request, context):
         return self.stats_message(self.store.view)
 
+    @_guard
+    def GetRig(self, request, context):
+        return self._rig_message
+
     def stats_message(self, view: MapView) -> pb.Stats:
         s = view.stats
         msg = pb.Stats(
@@ -575,6 +561,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if lo is not None and hi is not None and len(lo) == 3:
             msg.bounds_min.extend(np.asarray(lo, float).tolist())
             msg.bounds_max.extend(np.asarray(hi, float).tolist())
+        if self.replay is not None:
+            self.replay.fill(msg)
         return msg
 
     @_guard_stream
@@ -648,6 +636,7 @@ class MapperServer:
         self.config = config or ServerConfig()
         self.rig = rig
         self.config.map_dir.mkdir(parents=True, exist_ok=True)
+        register_private_dir(self.config.map_dir, "<map-dir>")
         if map_file is not None and not Path(map_file).exists():
             raise ServiceError(f"--map: no such file {map_file}")
         if self.config.ingest_process:

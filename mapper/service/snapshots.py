@@ -443,7 +443,9 @@ class MapStore:
         if hasattr(self._pipeline, "load"):
             self._pipeline.load(path)
         else:
+            before = int(self._pipeline.map.version)
             self._pipeline = self._factory(path)
+            self._pipeline.map.continue_after(before)  # versions never go back
         self._restore_counters(read_meta(path))
         self._epoch += 1
 

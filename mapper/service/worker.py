@@ -110,8 +110,9 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0, env=No
                 p.map.save(*args)
                 value = int(p.map.version)
             elif op == "load":
+                before = int(p.map.version)
                 p = make(*args)
-                value = int(p.map.version)
+                value = p.map.continue_after(before)  # versions never go back
             else:
                 raise ValueError(f"unknown worker op {op!r}")
             conn.send((True, value))

@@ -121,6 +121,16 @@ class OccupancyMap:
         """Map version; increments on every mutation."""
         return self._version
 
+    def continue_after(self, version: int) -> int:
+        """Give this map a version above ``version``, when it replaces a map that was at
+        ``version`` (a load): versions then never go back, and one number names one map.
+        Returns the new version."""
+        if not isinstance(version, (int, np.integer)) or version < 0:
+            raise MapError(f"version: expected a non-negative int, got {version!r}")
+        self._version = max(self._version, int(version)) + 1
+        self._cache.clear()
+        return self._version
+
     def _bump(self) -> int:
         self._version += 1
         self._last_update_stamp = time.time()
