@@ -333,12 +333,21 @@ def test_stats_say_when_no_replay_runs(client):
 # --------------------------------------------------------------------------- limits
 def test_proto_and_help_state_every_limit():
     lim = ServiceLimits()
-    text = (codegen.PROTO_DIR / "mapper.proto").read_text()
+    # the comments as running text (a phrase may wrap onto the next comment line)
+    lines = (codegen.PROTO_DIR / "mapper.proto").read_text().splitlines()
+    text = " ".join(line.strip().removeprefix("//").strip() for line in lines)
     assert f"{lim.max_distance_m:g} m" in text and "RESOURCE_EXHAUSTED" in text
     assert f"{lim.max_ray_range_m:g} m" in text
     assert f"{lim.max_points_per_query:,}" in text
     assert f"{lim.max_message_bytes // (1024 * 1024)} MiB" in text
     assert f"{lim.max_planner_streams} open planner streams" in text
+    assert f"{lim.max_watchers} open WatchUpdates streams" in text
+    assert f"at most {lim.max_ingest_in_flight} messages" in text
+    assert f"{lim.max_cloud_points:,} points per FusedCloud" in text
+    assert f"{lim.max_image_pixels:,} pixels per SonarImage" in text
+    assert f"chunk_size: at most {lim.max_chunk_bytes // (1024 * 1024)} MiB" in text
+    assert f"{lim.max_concurrent_rpcs} concurrent calls" in text
+    assert f"default search radius of {lim.default_max_distance_m:g} m" in text
     assert "authorization: Bearer <token>" in text
     out = subprocess.run(
         [sys.executable, "-m", "mapper.cli", "serve", "--help"],
