@@ -10,6 +10,7 @@ from mapper.odometry.factors import (
     depth_factor,
     dvl_velocity_error,
     dvl_velocity_factor,
+    heading_bias_between_error,
 )
 
 
@@ -94,3 +95,81 @@ def test_depth_factor_pulls_z_to_the_measured_depth():
     vals.insert(X(0), gtsam.Pose3())
     res = gtsam.LevenbergMarquardtOptimizer(g, vals).optimize()
     assert res.atPose3(X(0)).translation()[2] == pytest.approx(-4.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_heading_bias_between_jacobians_match_numerical(seed):
+    Xi, Xj, T = _poses(3, seed)
+    rng = np.random.default_rng(seed)
+    b, dt = float(rng.normal(0, 0.01)), float(rng.uniform(0.5, 5.0))
+    up = rng.normal(0, 0.1, 3) + [0.0, 0.0, 1.0]
+    up /= np.linalg.norm(up)
+    e, Hi, Hj, Hb = heading_bias_between_error(Xi, Xj, b, T, dt, up)
+    ni = _num_jac_pose(lambda P: heading_bias_between_error(P, Xj, b, T, dt, up)[0], Xi)
+    nj = _num_jac_pose(lambda P: heading_bias_between_error(Xi, P, b, T, dt, up)[0], Xj)
+    eps = 1e-6
+    nb = (
+        heading_bias_between_error(Xi, Xj, b + eps, T, dt, up)[0]
+        - heading_bias_between_error(Xi, Xj, b - eps, T, dt, up)[0]
+    ) / (2 * eps)
+    np.testing.assert_allclose(Hi, ni, atol=1e-6)
+    np.testing.assert_allclose(Hj, nj, atol=1e-6)
+    np.testing.assert_allclose(Hb[:, 0], nb, atol=1e-6)
+
+
+def _biased_loop_graph(with_bias: bool, n_loop: int = 40, n_after: int = 15):
+    """Dead reckoning round a circle with a 0.05 deg/s gyro bias (keyframes 3 s apart), one
+    exact closure from keyframe ``n_loop - 1`` to 0, then ``n_after`` keyframes more. Returns
+    the graph, the true poses and the bias (rad/s)."""
+    from mapper.odometry.config import NavConfig
+    from mapper.odometry.graph import PoseGraph
+
+    bias, dt, n = np.radians(0.05), 3.0, n_loop + n_after
+    yaw = np.arange(n) * 2 * np.pi / (n_loop - 1)
+    true = [gtsam.Pose3(gtsam.Rot3.Yaw(a), [5 * np.cos(a), 5 * np.sin(a), -3.0]) for a in yaw]
+    # dead reckoning composes the true increments, each turned by the bias
+    drift = gtsam.Pose3(gtsam.Rot3.Yaw(bias * dt), np.zeros(3))
+    dr = [true[0]]
+    for k in range(1, n):
+        dr.append(dr[-1].compose(true[k - 1].between(true[k])).compose(drift))
+    g = PoseGraph(NavConfig())
+    g.add_keyframe(dr[0].matrix())
+    g.add_prior(0, dr[0].matrix(), np.full(6, 1e-4))
+    if with_bias:
+        g.add_heading_bias(0, 1e-3, 0.0)
+    up = np.array([0.0, 0.0, 1.0])
+    yaw_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 2e-3, 0.01, 0.01, 0.01]))
+    loop = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-3, 0.01, 0.01, 0.01]))
+    for k in range(1, n):
+        T_rel = dr[k - 1].between(dr[k]).matrix()
+        if with_bias:
+            turn = gtsam.Rot3.Yaw(-g.heading_bias(0) * dt).matrix()
+            T_init = T_rel.copy()
+            T_init[:3, :3] = T_rel[:3, :3] @ turn
+            g.add_keyframe(g.pose(k - 1) @ T_init)
+            g.add_between_with_bias(k - 1, k, 0, T_rel, dt, up, yaw_noise)
+        else:
+            g.add_keyframe(g.pose(k - 1) @ T_rel)
+            g.add_between(k - 1, k, T_rel, yaw_noise)
+        if k == n_loop - 1:
+            g.add_between(0, k, true[0].between(true[k]).matrix(), loop)
+        g.update(extra_iterations=3 if k == n_loop - 1 else 0)
+    return g, true, bias
+
+
+def test_a_loop_closure_estimates_the_heading_bias_and_keeps_the_heading_after_it():
+    """With the heading-bias state one closure recovers the bias, and the heading is right
+    all along the loop and after it; without it the heading drifts again after the closure."""
+
+    def heading_errors(g, true):
+        P = g.poses()
+        return [
+            np.degrees(abs(gtsam.Rot3(P[k][:3, :3]).between(true[k].rotation()).ypr()[0]))
+            for k in range(len(true))
+        ]
+
+    g, true, bias = _biased_loop_graph(True)
+    assert abs(g.heading_bias(0) - bias) < 0.05 * bias
+    assert max(heading_errors(g, true)) < 0.05  # dead reckoning ends 8 deg off
+    g0, _, _ = _biased_loop_graph(False)
+    assert heading_errors(g0, true)[-1] > 1.0  # 15 keyframes of bias since the closure

@@ -122,7 +122,8 @@ class NavConfig:
     # deg / 0.24-0.25 m, good ones about 1.1 deg / 0.12 m.
     loop_max_sigma_deg: float = 1.5
     loop_max_sigma_m: float = 0.2
-    # Loop search every this many keyframes while closures wait for PCM support.
+    # Loop search every this many keyframes (every keyframe while closures wait for PCM
+    # support).
     loop_attempt_every: int = 2
     # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal
     # covariance plus the gyro-bias drift.
@@ -151,6 +152,17 @@ class NavConfig:
     dr_sigma_rot_min_rad: float = 0.002
     dr_sigma_yaw_per_s: float = 0.0015
     dr_sigma_tilt_per_s: float = 0.0002
+    # Heading-bias state (dead-reckoning between factors only): the gyro's bias about the
+    # vertical is a graph variable, one per heading_bias_segment_s of the dive joined by the
+    # rig's bias random walk, and each between factor's heading is corrected by it
+    # (factors.heading_bias_between_factor). A loop closure then corrects the bias, not only
+    # the poses of its loop, so the heading stays right after the closure and on the part of
+    # the dive before the loop. The between factors' heading sigma then grows by
+    # dr_sigma_yaw_per_s_with_bias (what remains: gyro noise, the AHRS filter) instead of
+    # dr_sigma_yaw_per_s (which has to cover the unmodelled bias).
+    heading_bias_state: bool = True
+    heading_bias_segment_s: float = 60.0
+    dr_sigma_yaw_per_s_with_bias: float = 0.0002
     # Prior on the first keyframe: [rot (rad), trans (m)].
     prior_sigma_rot_rad: float = 0.001
     prior_sigma_trans_m: float = 0.001

@@ -87,6 +87,64 @@ def attitude_factor(pose_key: int, up_body: np.ndarray, sigma_rad: float) -> gts
     )
 
 
+def heading_bias_between_error(
+    Xi: gtsam.Pose3,
+    Xj: gtsam.Pose3,
+    bias: float,
+    T_rel: gtsam.Pose3,
+    dt: float,
+    up_body: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Error (6,) of a dead-reckoned relative pose ``T_rel`` (``dt`` s long) whose heading
+    drifted by a gyro bias ``bias`` (rad/s) about the vertical, and its Jacobians w.r.t.
+    ``Xi``, ``Xj`` (6x6) and the bias (6x1).
+
+    The attitude that dead reckoning integrates turns by ``bias * dt`` about the map's vertical
+    more than the vehicle did; ``up_body`` is that vertical in keyframe j's body frame, so the
+    true relative pose is ``M = T_rel Exp(-bias dt up_body)`` and ``e = Log(M^-1 Xi^-1 Xj)``
+    (``BetweenFactorPose3``'s error with ``M`` as the measurement). The position increment's
+    own bias error (``bias dt`` times the distance) is second order and left out.
+    """
+    w = -bias * dt * up_body
+    M = T_rel.compose(gtsam.Pose3(gtsam.Rot3.Expmap(w), np.zeros(3)))
+    H_di, H_dj = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    D = Xi.between(Xj, H_di, H_dj)
+    H_m, H_d = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    e = M.localCoordinates(D, H_m, H_d)
+    # M(b + db) = M(b) Exp([-db dt up_body, 0]): right perturbation of the measurement
+    dM = np.zeros((6, 1))
+    dM[:3, 0] = -dt * up_body
+    return e, H_d @ H_di, H_d @ H_dj, np.asfortranarray(H_m @ dM)
+
+
+def heading_bias_between_factor(
+    key_i: int,
+    key_j: int,
+    key_bias: int,
+    T_rel: np.ndarray,
+    dt: float,
+    up_body: np.ndarray,
+    noise: gtsam.noiseModel.Base,
+) -> gtsam.CustomFactor:
+    """Between factor of a dead-reckoned ``T_rel`` (4x4) on (Pose3 i, Pose3 j, the gyro's
+    heading bias as a 1-vector in rad/s); see :func:`heading_bias_between_error`."""
+    T = gtsam.Pose3(np.asarray(T_rel, dtype=np.float64))
+    up = np.asarray(up_body, dtype=np.float64) / np.linalg.norm(up_body)
+    dt = float(dt)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        ki, kj, kb = this.keys()
+        b = float(values.atVector(kb)[0])
+        e, Hi, Hj, Hb = heading_bias_between_error(
+            values.atPose3(ki), values.atPose3(kj), b, T, dt, up
+        )
+        if H is not None:
+            H[0], H[1], H[2] = Hi, Hj, Hb
+        return e
+
+    return gtsam.CustomFactor(noise, [key_i, key_j, key_bias], error)
+
+
 def robust(noise: gtsam.noiseModel.Base, kind: str, k: float) -> gtsam.noiseModel.Base:
     """Wrap a noise model in a Huber or Cauchy M-estimator (``kind='none'`` leaves it)."""
     if kind == "huber":

@@ -1,8 +1,10 @@
 """The 6-DOF iSAM2 pose graph over keyframes (GTSAM 4.3).
 
 Keys: ``X(k)`` Pose3 ``T_map_body`` of keyframe k; in IMU-preintegration mode also ``V(k)``
-(map-frame velocity, m/s) and ``B(k)`` (``imuBias.ConstantBias``). Factors are queued with
-the ``add_*`` methods and handed to iSAM2 by :meth:`update`.
+(map-frame velocity, m/s) and ``B(k)`` (``imuBias.ConstantBias``); with dead-reckoning between
+factors and a heading-bias state, ``G(m)`` (the gyro's heading bias, rad/s, a 1-vector, one per
+segment of the dive). Factors are queued with the ``add_*`` methods and handed to iSAM2 by
+:meth:`update`.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, G, V, X
 
 from mapper.odometry import factors
 from mapper.odometry.config import NavConfig, NavError
@@ -83,6 +85,48 @@ class PoseGraph:
         """Relative pose ``T_i_j = T_map_i^-1 T_map_j`` (odometry, ICP or a loop closure)."""
         self._check(i, j)
         self._graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(T_ij), noise))
+
+    def add_heading_bias(self, m: int, sigma_rad_s: float, prev_sigma_rad_s: float) -> None:
+        """A new heading-bias segment ``G(m)`` (rad/s): for m = 0 a zero-mean prior of sigma
+        ``sigma_rad_s`` (the gyro's turn-on bias); after that a random walk of sigma
+        ``prev_sigma_rad_s`` from ``G(m - 1)``, initialised at its current estimate."""
+        if m == 0:
+            self._values.insert(G(0), np.zeros(1))
+            self._graph.add(
+                gtsam.PriorFactorVector(
+                    G(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad_s)
+                )
+            )
+            return
+        self._values.insert(G(m), self.heading_bias(m - 1) * np.ones(1))
+        self._graph.add(
+            gtsam.BetweenFactorVector(
+                G(m - 1), G(m), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, prev_sigma_rad_s)
+            )
+        )
+
+    def heading_bias(self, m: int) -> float:
+        """Current estimate of the heading-bias segment ``G(m)`` (rad/s)."""
+        if self.estimate.exists(G(m)):
+            return float(self.estimate.atVector(G(m))[0])
+        return float(self._values.atVector(G(m))[0])
+
+    def add_between_with_bias(
+        self,
+        i: int,
+        j: int,
+        m: int,
+        T_ij: np.ndarray,
+        dt: float,
+        up_body: np.ndarray,
+        noise: gtsam.noiseModel.Base,
+    ) -> None:
+        """Dead-reckoned ``T_i_j`` over ``dt`` s whose heading drifted with ``G(m)``
+        (:func:`factors.heading_bias_between_factor`)."""
+        self._check(i, j)
+        self._graph.add(
+            factors.heading_bias_between_factor(X(i), X(j), G(m), T_ij, dt, up_body, noise)
+        )
 
     def add_depth(self, k: int, depth_m: float, sigma_m: float) -> None:
         """Depth (m, positive down) of keyframe k's body origin."""

@@ -125,6 +125,9 @@ class Navigator:
         self.seq_log: list[dict] = []  # the same for sequential registration factors
         self._warned: set[str] = set()
         self._imu_mode = config.between == "imu_preintegration"
+        self._bias_mode = config.heading_bias_state and not self._imu_mode
+        self._bias_segment = -1  # current heading-bias segment G(m) and its start (s)
+        self._bias_segment_t0 = -math.inf
         self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
         self._pim_t: float | None = None
         if self._imu_mode:
@@ -248,7 +251,8 @@ class Navigator:
     def _dr_noise(self, dt: float, dist: float) -> gtsam.noiseModel.Base:
         c = self.config
         tilt = c.dr_sigma_rot_min_rad + c.dr_sigma_tilt_per_s * dt
-        yaw = c.dr_sigma_rot_min_rad + c.dr_sigma_yaw_per_s * dt
+        per_s = c.dr_sigma_yaw_per_s_with_bias if self._bias_mode else c.dr_sigma_yaw_per_s
+        yaw = c.dr_sigma_rot_min_rad + per_s * dt
         tr = c.dr_sigma_trans_min_m + c.dr_sigma_trans_per_m * dist
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, yaw, tr, tr, tr]))
 
@@ -270,6 +274,8 @@ class Navigator:
                 k = g.add_keyframe(T_dr)
             sig = [c.prior_sigma_rot_rad] * 3 + [c.prior_sigma_trans_m] * 3
             g.add_prior(k, T_dr, np.array(sig))
+            if self._bias_mode:
+                self._heading_bias_segment(stamp)
         else:
             prev = self._kfs[-1]
             T_rel = invert(prev.T_dr) @ T_dr
@@ -281,6 +287,17 @@ class Navigator:
                 )
                 k = g.add_keyframe(T_init, v_init=nav.velocity(), bias_init=bias)
                 g.add_imu(prev.id, k, self._pim)
+            elif self._bias_mode:
+                m = self._heading_bias_segment(stamp)
+                dt = stamp - prev.stamp
+                up = T_dr[:3, :3].T @ _UP
+                # the initial guess takes the bias estimated so far out of the heading
+                turn = gtsam.Rot3.Expmap(-g.heading_bias(m) * dt * up).matrix()
+                T_corr = T_rel.copy()
+                T_corr[:3, :3] = T_rel[:3, :3] @ turn
+                k = g.add_keyframe(g.pose(prev.id) @ T_corr)
+                dist, _ = relative_motion(prev.T_dr, T_dr)
+                g.add_between_with_bias(prev.id, k, m, T_rel, dt, up, self._dr_noise(dt, dist))
             else:
                 k = g.add_keyframe(T_init)
                 dist, _ = relative_motion(prev.T_dr, T_dr)
@@ -313,6 +330,21 @@ class Navigator:
         self.stats["isam2_ms_median"] = float(np.median(ms))
         self.stats["isam2_ms_max"] = float(ms.max())
         self._reported = np.concatenate([self._reported, g.poses()[k : k + 1]])
+
+    def _heading_bias_segment(self, stamp: float) -> int:
+        """The heading-bias segment for a keyframe at ``stamp`` (s); opens the first one (the
+        rig's turn-on bias sigma as its prior) or a new one after ``heading_bias_segment_s``
+        (the rig's bias random walk over the segment between them)."""
+        imu = self.rig.imu
+        if self._bias_segment < 0:
+            self.graph.add_heading_bias(0, max(imu.gyro_bias_initial_sigma, 1e-7), 0.0)
+            self._bias_segment, self._bias_segment_t0 = 0, stamp
+        elif stamp - self._bias_segment_t0 >= self.config.heading_bias_segment_s:
+            walk = imu.gyro_bias_random_walk * math.sqrt(stamp - self._bias_segment_t0)
+            self._bias_segment += 1
+            self.graph.add_heading_bias(self._bias_segment, 0.0, max(walk, 1e-7))
+            self._bias_segment_t0 = stamp
+        return self._bias_segment
 
     # ------------------------------------------------------------------ registration
     def _levels(self, coarsest_m: float | None = None) -> list[tuple[float, float]]:
@@ -427,7 +459,9 @@ class Navigator:
             return 0
         if kf.id - self._last_loop_kf < c.loop_min_interval and not self.pcm.pending:
             return 0
-        if kf.id - self._last_loop_try < max(1, c.loop_attempt_every):
+        # While closures wait for PCM support the vehicle is back in known water: search at
+        # every keyframe, so that a short revisit still yields spaced, independent support.
+        if not self.pcm.pending and kf.id - self._last_loop_try < max(1, c.loop_attempt_every):
             return 0
         n_old = kf.id - max(c.loop_min_separation, c.icp_sequential + 1) + 1
         if n_old <= 0:
