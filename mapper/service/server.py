@@ -36,6 +36,7 @@ from grpc_reflection.v1alpha import reflection
 from mapper.errors import MapperError
 from mapper.service import convert
 from mapper.service.auth import BearerTokenInterceptor
+from mapper.service.guards import StampGuard, payload_stamp
 from mapper.service.limits import (
     FAILED_PRECONDITION,
     INVALID_ARGUMENT,
@@ -177,6 +178,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         #: Set on graceful shutdown: open StreamDistance calls end (OK) after their next answer.
         self._closing = threading.Event()
         self.timer = store.timer
+        #: Refuses absurd ingest stamps before they reach (and poison) the pipeline's clock.
+        self.stamps = StampGuard()
 
     # -- ingest ----------------------------------------------------------------------------
     def _decode_ingest(self, req: pb.IngestRequest):
@@ -257,6 +260,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 for req in request_iterator:
                     try:
                         kind, payload = self._decode_ingest(req)
+                        self.stamps.check(payload_stamp(kind, payload), f"{kind}.stamp")
                         fut = self.submit_item(kind, payload)
                     except Exception as e:
                         fut = futures.Future()
@@ -288,6 +292,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def IntegrateCloud(self, request, context):
         payload = convert.cloud_from_proto(request, "cloud", self.limits.max_cloud_points)
+        self.stamps.check(payload_stamp("cloud", payload), "stamp")
         return self._ack(0, self.submit_item("cloud", payload))
 
     # -- queries ---------------------------------------------------------------------------
@@ -490,6 +495,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def Reset(self, request, context):
         self._write(lambda p: p.map.reset(), context)
+        self.stamps.reset()
         return pb.MapUpdateResponse(map_version=self.store.view.version)
 
     def _map_path(self, name: str) -> Path:
@@ -513,6 +519,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not path.exists():
             raise RequestError("name", f"no map file {path}", NOT_FOUND)
         self._write(lambda p: self.store.replace_map(path), context)
+        self.stamps.reset()
         return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
 
     @_guard_stream

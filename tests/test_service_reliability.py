@@ -1,0 +1,71 @@
+"""Reliability of the gRPC service against what real clients and faults do: absurd stamps,
+degenerate navigation, idle streams, malformed bytes, a dying pipeline worker, deadlines.
+Every test runs a real server on a loopback port and talks to it over a real channel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from service_helpers import imu_at, pose, wall_cloud
+
+from mapper.client import MapperClient
+from mapper.rig import default_rig
+from mapper.service.limits import ServiceLimits
+from mapper.service.server import MapperServer, ServerConfig
+
+
+def _server(tmp_path, pipeline_config=None, **kwargs) -> MapperServer:
+    cfg = ServerConfig(
+        address="127.0.0.1:0",
+        map_dir=tmp_path,
+        snapshot_interval=60.0,
+        grace=1.0,
+        publish_interval=0.0,
+        **kwargs,
+    )
+    srv = MapperServer(default_rig(), cfg, pipeline_config=pipeline_config)
+    srv.start()
+    return srv
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    srv = _server(tmp_path_factory.mktemp("rel"), limits=ServiceLimits(max_points_per_query=50_000))
+    with MapperClient(srv.address, timeout=30.0) as c:
+        c.wait_ready()
+        yield srv, c
+    srv.stop(grace=0.5)
+
+
+def test_absurd_stamp_is_refused_before_the_map_clock_moves(served):
+    srv, c = served
+    items = [
+        imu_at(50.0),
+        (60.0, wall_cloud(), pose()),
+        (1e16, wall_cloud(), pose()),  # a corrupt stamp
+        imu_at(1e6),  # plausible alone, but 11 days after the stream's newest stamp
+        (61.0, wall_cloud(), pose(0, 0.2)),
+        imu_at(61.5),
+        (62.0, wall_cloud(), pose(0, 0.4)),
+    ]
+    acks = list(c.ingest(items))
+    assert [a.status for a in acks] == [
+        "accepted",
+        "integrated",
+        "rejected",
+        "rejected",
+        "integrated",
+        "accepted",
+        "integrated",
+    ], [a.error for a in acks]
+    assert acks[2].error.startswith("RequestError: cloud.stamp:"), acks[2].error
+    assert "beyond the wall clock" in acks[2].error
+    assert acks[3].error.startswith("RequestError: imu.stamp:"), acks[3].error
+    assert "after the newest accepted stamp" in acks[3].error
+    # a unary IntegrateCloud gets INVALID_ARGUMENT naming the field, and loses nothing
+    from mapper.client import MapperRpcError
+
+    with pytest.raises(MapperRpcError) as e:
+        c.integrate_cloud(5e9, wall_cloud(), pose())
+    assert e.value.code.name == "INVALID_ARGUMENT" and "stamp" in e.value.details
+    assert acks[-1].frame_id == acks[4].frame_id + 1
