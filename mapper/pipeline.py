@@ -142,6 +142,9 @@ class FrameResult:
     T_map_body: np.ndarray
     timings_ms: dict[str, float]
     cloud: FusedCloud | None = None
+    #: What navigation refused while placing this frame (e.g. pose-graph factors of
+    #: degenerate samples); the frame was still placed, at the last good estimate.
+    notes: tuple[str, ...] = ()
 
 
 def _ms(t0: float) -> float:
@@ -320,6 +323,7 @@ class DivePipeline:
         t0 = time.perf_counter()
         if fixed_pose is None:
             placement = self.navigator.add_frame(stamp, points if len(points) else None)
+            notes = tuple(self.navigator.graph.pop_refused())
             T, keyframe_id, is_keyframe = (
                 placement.T_map_body,
                 placement.keyframe_id,
@@ -327,6 +331,7 @@ class DivePipeline:
             )
         else:  # placed by the caller: the pose graph neither sees nor moves it
             T, keyframe_id, is_keyframe = np.asarray(fixed_pose, np.float64), -1, False
+            notes = ()
         timings["graph_ms"] = _ms(t0)
         frame_id = self._next_frame_id
         self._next_frame_id += 1
@@ -362,6 +367,7 @@ class DivePipeline:
             T_map_body=T,
             timings_ms=timings,
             cloud=cloud,
+            notes=notes,
         )
 
     def _replace_moved(self, budget_ms: float | None = None) -> int:

@@ -69,3 +69,45 @@ def test_absurd_stamp_is_refused_before_the_map_clock_moves(served):
         c.integrate_cloud(5e9, wall_cloud(), pose())
     assert e.value.code.name == "INVALID_ARGUMENT" and "stamp" in e.value.details
     assert acks[-1].frame_id == acks[4].frame_id + 1
+
+
+def test_degenerate_navigation_is_refused_by_the_graph_not_the_server(tmp_path):
+    """IMU preintegration over absurd IMU samples (1e3 rad/s, 1e6 m/s^2) makes GTSAM's
+    linear system indeterminate; before, every frame from then on came back REJECTED with
+    a RuntimeError (the graph half-updated, then "key b1 does not exist")."""
+    import dataclasses
+
+    from mapper.measurements import DvlSample, ImuSample
+    from mapper.pipeline import PipelineConfig
+
+    cfg = PipelineConfig()
+    cfg = dataclasses.replace(
+        cfg, navigation=dataclasses.replace(cfg.navigation, between="imu_preintegration")
+    )
+    srv = _server(tmp_path, pipeline_config=cfg)
+    g, q = np.array([0.0, 0.0, 9.81]), np.array([0.0, 0.0, 0.0, 1.0])
+    items: list = [ImuSample(0.0, np.zeros(3), g, q)]
+    for i in range(1, 7):
+        t = 2.0 * i
+        bad = i in (2, 3)
+        w = np.array([1e3, 0.0, 0.0]) if bad else np.zeros(3)
+        f = np.array([0.0, 0.0, 1e6]) if bad else g
+        items += [ImuSample(t - 0.5, w, f, q), DvlSample(t - 0.4, np.array([0.5, 0, 0]), True)]
+        items.append((t, wall_cloud()))
+    try:
+        with MapperClient(srv.address, timeout=60.0) as c:
+            acks = [a for a in c.ingest(items) if a.seq % 3 == 0 and a.seq]
+            assert [a.status for a in acks] == ["integrated"] * 6, [a.error for a in acks]
+            refused = [a.error for a in acks if a.error]
+            assert refused, "the ack must say what the graph refused"
+            assert all(
+                "pose graph refused" in e and "kept the last good estimate" in e for e in refused
+            )
+            assert "Indeterminate" in refused[0]
+            assert not acks[0].error  # the first, normal keyframe passed
+            # the map answers and the frames are placed at finite poses
+            d = c.distance([[3.0, 0.0, 0.0]])[0]
+            assert np.isfinite(d).all()
+            assert c.stats()["frames_integrated"] == 6
+    finally:
+        srv.stop(grace=0.5)

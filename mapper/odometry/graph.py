@@ -29,7 +29,12 @@ class PoseGraph:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(config.isam2_relinearize_threshold)
         p.relinearizeSkip = int(max(1, config.isam2_relinearize_skip))
+        self._params = p
         self.isam = gtsam.ISAM2(p)
+        # Every factor iSAM2 accepted: what the graph is rebuilt from when an update fails.
+        self._committed = gtsam.NonlinearFactorGraph()
+        #: Messages naming the factors refused since the last :meth:`pop_refused`.
+        self.refused: list[str] = []
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self.n = 0
@@ -107,16 +112,27 @@ class PoseGraph:
 
     # ------------------------------------------------------------------ solving
     def update(self, extra_iterations: int = 0) -> float:
-        """Hand the queued factors to iSAM2; returns the update time (ms, iSAM2 only)."""
+        """Hand the queued factors to iSAM2; returns the update time (ms, iSAM2 only).
+
+        Degenerate input (e.g. an IMU preintegration from absurd samples) can make the
+        linear system indeterminate; GTSAM then throws and leaves iSAM2 half-updated. The
+        queued factors are then refused (see :attr:`refused`), the graph is rebuilt from the
+        accepted ones at the last good estimate, and the new variables are held at their
+        initial guesses by loose priors, so navigation goes on."""
         t0 = time.perf_counter()
-        self.isam.update(self._graph, self._values)
-        for _ in range(extra_iterations):
-            self.isam.update()
+        try:
+            self.isam.update(self._graph, self._values)
+            for _ in range(extra_iterations):
+                self.isam.update()
+            estimate = self.isam.calculateEstimate()
+            self._committed.push_back(self._graph)
+        except RuntimeError as e:
+            estimate = self._refuse(e)
         ms = 1e3 * (time.perf_counter() - t0)
         self.update_ms.append(ms)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        self.estimate = self.isam.calculateEstimate()
+        self.estimate = estimate
         m = gtsam.utilities.extractPose3(self.estimate)
         P = np.zeros((len(m), 4, 4))
         P[:, :3, :3] = m[:, :9].reshape(-1, 3, 3)
@@ -124,6 +140,77 @@ class PoseGraph:
         P[:, 3, 3] = 1.0
         self._poses = P
         return ms
+
+    def pop_refused(self) -> list[str]:
+        """The refusal messages since the last call (and forget them)."""
+        out, self.refused = self.refused, []
+        return out
+
+    def _refuse(self, error: RuntimeError) -> gtsam.Values:
+        """Drop the queued factors after a failed update; returns the new estimate."""
+        reason = " ".join(str(error).split())[:160]
+        keys = [gtsam.Symbol(k).string() for k in self._values.keys()]
+        self.refused.append(
+            f"pose graph refused {self._graph.size()} factor(s) of {', '.join(keys) or 'no new key'}"
+            f" ({type(error).__name__}: {reason}); kept the last good estimate"
+        )
+        for fallback in (self._held_values(True), self._held_values(False)):
+            isam = gtsam.ISAM2(self._params)
+            try:
+                isam.update(self._committed, self.estimate)
+                priors = self._loose_priors(fallback)
+                isam.update(priors, fallback)
+                estimate = isam.calculateEstimate()
+            except RuntimeError:
+                continue
+            self.isam = isam
+            self._committed.push_back(priors)
+            return estimate
+        raise NavError(f"pose graph: cannot recover from {type(error).__name__}: {reason}")
+
+    def _held_values(self, keep_poses: bool) -> gtsam.Values:
+        """The new variables for a refused update: velocity and bias (whose guesses come
+        from the refused input) at the newest good estimate, poses at their dead-reckoning
+        guess (``keep_poses``) or at the newest good pose."""
+        last = {}
+        for key in self.estimate.keys():
+            sym = gtsam.Symbol(key)
+            c, i = chr(sym.chr()), sym.index()
+            if i >= last.get(c, (-1, 0))[0]:
+                last[c] = (i, key)
+        out = gtsam.Values()
+        for key in self._values.keys():
+            c = chr(gtsam.Symbol(key).chr())
+            if c == "x":
+                T = self._values.atPose3(key)
+                if not (keep_poses and np.isfinite(T.matrix()).all()):
+                    T = self.estimate.atPose3(last["x"][1]) if "x" in last else gtsam.Pose3()
+                out.insert(key, T)
+            elif c == "v":
+                v = self.estimate.atVector(last["v"][1]) if "v" in last else np.zeros(3)
+                out.insert(key, np.asarray(v, dtype=np.float64))
+            else:
+                b = self.estimate.atConstantBias(last["b"][1]) if "b" in last else None
+                out.insert(key, b or gtsam.imuBias.ConstantBias())
+        return out
+
+    @staticmethod
+    def _loose_priors(values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+        """Priors that hold new variables near ``values`` (0.5 rad, 10 m, 1 m/s, unit bias)
+        until later factors say better."""
+        g = gtsam.NonlinearFactorGraph()
+        for key in values.keys():
+            c = chr(gtsam.Symbol(key).chr())
+            if c == "x":
+                sig = np.array([0.5] * 3 + [10.0] * 3)
+                g.add(gtsam.PriorFactorPose3(key, values.atPose3(key), diag_noise(sig)))
+            elif c == "v":
+                noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+                g.add(gtsam.PriorFactorVector(key, values.atVector(key), noise))
+            else:
+                noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+                g.add(gtsam.PriorFactorConstantBias(key, values.atConstantBias(key), noise))
+        return g
 
     def poses(self) -> np.ndarray:
         """(K, 4, 4) current estimates of every keyframe in the solved graph."""

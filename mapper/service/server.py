@@ -246,6 +246,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             n_points=int(result.n_points),
             moved_frames=int(result.moved_frames),
             map_version=self.store.view.version,
+            error="; ".join(getattr(result, "notes", ())),
         )
 
     def Ingest(self, request_iterator, context):
