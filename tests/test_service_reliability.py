@@ -4,6 +4,7 @@ Every test runs a real server on a loopback port and talks to it over a real cha
 
 from __future__ import annotations
 
+import grpc
 import numpy as np
 import pytest
 from service_helpers import imu_at, pose, wall_cloud
@@ -111,3 +112,38 @@ def test_degenerate_navigation_is_refused_by_the_graph_not_the_server(tmp_path):
             assert c.stats()["frames_integrated"] == 6
     finally:
         srv.stop(grace=0.5)
+
+
+BAD_BYTES = bytes.fromhex("0affffffff0f")  # field 1, length 2^32 - 1: truncated
+
+
+def _raw(channel: grpc.Channel, method: str, kind: str):
+    ident = dict(request_serializer=lambda b: b, response_deserializer=lambda b: b)
+    return getattr(channel, kind)(f"/mapper.v1.MapperService/{method}", **ident)
+
+
+@pytest.mark.parametrize(
+    "method,kind",
+    [
+        ("QueryDistance", "unary_unary"),
+        ("Save", "unary_unary"),
+        ("Export", "unary_stream"),
+        ("StreamDistance", "stream_stream"),
+        ("StreamOccupancy", "stream_stream"),
+        ("Ingest", "stream_stream"),
+    ],
+)
+def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
+    srv, c = served
+    with grpc.insecure_channel(srv.address) as ch:
+        call = _raw(ch, method, kind)
+        with pytest.raises(grpc.RpcError) as e:
+            if kind == "unary_unary":
+                call(BAD_BYTES, timeout=10)
+            elif kind == "unary_stream":
+                list(call(BAD_BYTES, timeout=10))
+            else:
+                list(call(iter([BAD_BYTES]), timeout=10))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value.details()
+        assert "not a valid mapper.v1." in e.value.details()
+    assert c.health() == "SERVING"

@@ -37,6 +37,7 @@ from mapper.errors import MapperError
 from mapper.service import convert
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.guards import StampGuard, payload_stamp
+from mapper.service.handlers import add_servicer
 from mapper.service.limits import (
     FAILED_PRECONDITION,
     INVALID_ARGUMENT,
@@ -695,7 +696,7 @@ class MapperServer:
             options=lim.grpc_options(),
             maximum_concurrent_rpcs=lim.max_concurrent_rpcs,
         )
-        pb_grpc.add_MapperServiceServicer_to_server(self.servicer, self._server)
+        add_servicer(self.servicer, self._server)  # malformed bytes: INVALID_ARGUMENT
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._server)
         reflection.enable_server_reflection(
