@@ -136,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
     pipeline_env = _limit_query_threads(args)
     import dataclasses
     import logging
+    import os
     import signal
     import threading
     from pathlib import Path
@@ -217,4 +218,14 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("mapper.service").info("shutting down: finishing calls, then saving")
     server.stop()
     print(f"mapper serve: stopped; map saved to {server.store.snapshot_path}", flush=True)
+    stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
+    stuck = [n for n in stuck if n != threading.current_thread().name]
+    if stuck:
+        # the map is saved; a call thread that ignored cancellation would block the
+        # interpreter's exit (it joins its pool threads) for ever
+        logging.getLogger("mapper.service").warning(
+            "exiting with %d call thread(s) still running: %s", len(stuck), ", ".join(stuck[:5])
+        )
+        logging.shutdown()
+        os._exit(0)
     return 0

@@ -61,6 +61,8 @@ _CODES = {
     NOT_FOUND: grpc.StatusCode.NOT_FOUND,
     FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
 }
+#: Seconds after the shutdown grace that stop() waits for gRPC before saving regardless.
+STOP_SLACK_S = 5.0
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
 
 
@@ -745,8 +747,15 @@ class MapperServer:
         self._stopped.set()
         self.health.enter_graceful_shutdown()
         self.servicer._closing.set()
-        ev = self._server.stop(self.config.grace if grace is None else grace)
-        ev.wait()
+        grace = self.config.grace if grace is None else grace
+        ev = self._server.stop(grace)
+        # gRPC cancels the calls still running after the grace; a handler that ignores the
+        # cancellation must not keep the final snapshot from being written.
+        if not ev.wait(grace + STOP_SLACK_S):
+            log.warning(
+                "calls still running %.0f s after the shutdown grace; saving anyway",
+                STOP_SLACK_S,
+            )
         self.store.stop(save=save)
         if self.store.timer is not None:
             self.store.timer.write()

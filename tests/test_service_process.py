@@ -1,0 +1,83 @@
+"""``mapper serve`` as a process: shutdown under hostile streams, restarts that must not
+lose the map, broken snapshots, the memory a large query leaves behind, durable acks."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import grpc
+from service_helpers import free_port, imu_at, pose, serve_subprocess, wait_serving, wall_cloud
+
+BAD_BYTES = bytes.fromhex("0affffffff0f")
+
+
+def _frames(n: int, t0: float = 1.0) -> list:
+    return [imu_at(t0 - 0.5)] + [
+        (t0 + 0.1 * i, wall_cloud(x=2.0 + 0.2 * i, half=0.3), pose(0, 0, -0.2 * i))
+        for i in range(n)
+    ]
+
+
+def _ingest(c, items) -> int:
+    acks = list(c.ingest(items))
+    assert all(a.status in ("accepted", "integrated") for a in acks), [a.error for a in acks]
+    return sum(a.status == "integrated" for a in acks)
+
+
+def _meta(path) -> dict:
+    return json.loads((path.parent / (path.name + ".meta.json")).read_text())
+
+
+def _stop(proc, timeout: float = 60.0) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+    out, _ = proc.communicate(timeout=timeout)
+    return out
+
+
+def test_sigterm_finishes_within_a_bound_whatever_the_streams_do(tmp_path):
+    port = free_port()
+    proc = serve_subprocess(
+        ["--map-dir", str(tmp_path), "--snapshot-interval", "600", "--grace", "1"],
+        port,
+        tmp_path,
+    )
+    hold = threading.Event()
+    calls = []
+    try:
+        c = wait_serving(port, proc)
+        assert _ingest(c, _frames(3)) == 3
+        ch = grpc.insecure_channel(f"127.0.0.1:{port}")
+
+        def requests(first: bytes | None):
+            if first is not None:
+                yield first
+            hold.wait(60)  # the client keeps its side open and says nothing more
+
+        ident = dict(request_serializer=lambda b: b, response_deserializer=lambda b: b)
+        for method, first in (
+            ("StreamDistance", BAD_BYTES),
+            ("StreamOccupancy", BAD_BYTES),
+            ("Ingest", BAD_BYTES),
+            ("StreamDistance", None),
+            ("Ingest", None),
+        ):
+            call = ch.stream_stream(f"/mapper.v1.MapperService/{method}", **ident)
+            calls.append(call(requests(first)))
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        hold.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert took < 15.0, took
+    assert "map saved to" in out
+    assert _meta(tmp_path / "snapshot.map")["frames_integrated"] == 3
