@@ -147,3 +147,53 @@ def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value.details()
         assert "not a valid mapper.v1." in e.value.details()
     assert c.health() == "SERVING"
+
+
+def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
+    """70 silent Ingest streams used to hold all 64 server threads: health and queries
+    timed out for as long as they stayed open."""
+    import threading
+    import time
+
+    srv, c = served
+    limit = srv.config.limits.max_ingest_streams
+    hold = threading.Event()
+
+    def silent():
+        hold.wait(30)
+        return
+        yield
+
+    ch = grpc.insecure_channel(srv.address)
+    try:
+        from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+
+        stub = pb_grpc.MapperServiceStub(ch)
+        calls = [stub.Ingest(silent(), timeout=30) for _ in range(70)]
+        refused = []
+
+        def first(call):
+            try:
+                next(call)
+            except grpc.RpcError as e:
+                refused.append((e.code(), e.details()))
+
+        readers = [threading.Thread(target=first, args=(call,), daemon=True) for call in calls]
+        for t in readers:
+            t.start()
+        deadline = time.monotonic() + 20
+        while len(refused) < 70 - limit and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(refused) == 70 - limit
+        assert all(code == grpc.StatusCode.RESOURCE_EXHAUSTED for code, _ in refused)
+        assert f"already {limit} ingest streams open" in refused[0][1]
+        # the limit's streams are still open, idle; the server answers at once
+        for _ in range(5):
+            t0 = time.monotonic()
+            assert c.health() == "SERVING"
+            c.distance([[1.0, 2.0, 3.0]])
+            c.stats()
+            assert time.monotonic() - t0 < 2.0
+    finally:
+        hold.set()
+        ch.close()

@@ -61,8 +61,12 @@ class ServiceLimits:
     #: Open planner streams (StreamDistance and StreamOccupancy together); each holds a
     #: worker thread while open.
     max_planner_streams: int = 32
-    #: Worker threads of the gRPC server (more than the open watcher and planner streams
-    #: together, so unary calls always find one).
+    #: Open Ingest streams; each holds a worker thread while open (an idle one too).
+    max_ingest_streams: int = 8
+    #: Worker threads that no stream can take: health checks and queries always find one.
+    reserved_workers: int = 8
+    #: Worker threads of the gRPC server (at least the open watcher, planner and ingest
+    #: streams together plus the reserve).
     max_workers: int = 64
 
     def __post_init__(self) -> None:
@@ -71,10 +75,12 @@ class ServiceLimits:
                 raise ServiceError(f"ServiceLimits.{name}: must be > 0, got {value}")
         if self.default_max_distance_m > self.max_distance_m:
             raise ServiceError("ServiceLimits.default_max_distance_m: exceeds max_distance_m")
-        if self.max_watchers + self.max_planner_streams >= self.max_workers:
+        streams = self.max_watchers + self.max_planner_streams + self.max_ingest_streams
+        if streams + self.reserved_workers > self.max_workers:
             raise ServiceError(
-                "ServiceLimits.max_workers: must exceed max_watchers + max_planner_streams "
-                "(each open stream holds a worker thread)"
+                f"ServiceLimits.max_workers: {self.max_workers} is less than max_watchers + "
+                f"max_planner_streams + max_ingest_streams + reserved_workers = "
+                f"{streams + self.reserved_workers} (each open stream holds a worker thread)"
             )
 
     def grpc_options(self) -> list[tuple[str, int]]:

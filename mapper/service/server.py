@@ -178,6 +178,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         )
         self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
         self._planner_streams = threading.BoundedSemaphore(self.limits.max_planner_streams)
+        self._ingest_streams = threading.BoundedSemaphore(self.limits.max_ingest_streams)
         #: Set on graceful shutdown: open StreamDistance calls end (OK) after their next answer.
         self._closing = threading.Event()
         self.timer = store.timer
@@ -253,6 +254,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         )
 
     def Ingest(self, request_iterator, context):
+        # Each open stream holds a gRPC worker thread, idle or not: bounded, so that the
+        # reserve of threads for health and queries is never taken.
+        if not self._ingest_streams.acquire(blocking=False):
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"Ingest: already {self.limits.max_ingest_streams} ingest streams open; "
+                "close one (or send on it) and retry",
+            )
+        try:
+            yield from self._ingest(request_iterator, context)
+        finally:
+            self._ingest_streams.release()
+
+    def _ingest(self, request_iterator, context):
         # A reader thread decodes and submits, so the writer can batch messages of a
         # pipelining client; acks are yielded in request order.
         pending: queue.Queue = queue.Queue(self.limits.max_ingest_in_flight)
