@@ -81,3 +81,78 @@ def test_sigterm_finishes_within_a_bound_whatever_the_streams_do(tmp_path):
     assert took < 15.0, took
     assert "map saved to" in out
     assert _meta(tmp_path / "snapshot.map")["frames_integrated"] == 3
+
+
+def _serve(tmp_path, map_dir, *extra):
+    port = free_port()
+    proc = serve_subprocess(
+        [
+            "--map-dir",
+            str(map_dir),
+            "--snapshot-interval",
+            "600",
+            "--grace",
+            "1",
+            "--no-ingest-process",
+            *extra,
+        ],
+        port,
+        tmp_path,
+    )
+    return proc, wait_serving(port, proc)
+
+
+def test_restart_without_map_resumes_from_the_folder_snapshot(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert _ingest(c, _frames(4)) == 4
+    finally:
+        c.close()
+        _stop(proc)
+    proc, c = _serve(tmp_path, d)  # no --map: used to start empty and overwrite the map
+    try:
+        assert c.stats()["frames_integrated"] == 4
+    finally:
+        c.close()
+        out = _stop(proc)
+    assert "resuming from" in out
+    assert _meta(d / "snapshot.map")["frames_integrated"] == 4
+    proc, c = _serve(tmp_path, d, "--fresh")  # told to: an empty map
+    try:
+        assert c.stats()["frames_integrated"] == 0
+    finally:
+        c.close()
+        _stop(proc)
+    assert _meta(d / "snapshot.map.prev")["frames_integrated"] == 4
+
+
+def test_truncated_snapshot_falls_back_to_the_previous_one(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert _ingest(c, _frames(3)) == 3
+    finally:
+        c.close()
+        _stop(proc)
+    proc, c = _serve(tmp_path, d, "--map", str(d / "snapshot.map"))
+    try:
+        assert _ingest(c, _frames(2, t0=10.0)) == 2
+    finally:
+        c.close()
+        _stop(proc)
+    snap = d / "snapshot.map"
+    data = snap.read_bytes()
+    snap.write_bytes(data[: len(data) // 2])  # the process died while this was written
+    leftover = d / ".snapshot.map.k2j3h4.tmp"  # what an interrupted save leaves
+    leftover.write_bytes(data[:100])
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert c.stats()["frames_integrated"] == 3  # the previous good snapshot
+    finally:
+        c.close()
+        out = _stop(proc)
+    assert f"snapshot {snap} does not load" in out, out
+    assert (d / "snapshot.map.bad").exists()
+    assert not leftover.exists()
+    assert _meta(snap)["frames_integrated"] == 3

@@ -21,7 +21,16 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="pipeline TOML (default: the paper's settings)")
     p.add_argument("--map", default=None, help="resume from this saved map file")
     p.add_argument(
-        "--map-dir", default="maps", help="directory for Save/Load and snapshots (%(default)s)"
+        "--map-dir",
+        default="maps",
+        help="directory for Save/Load and snapshots (%(default)s); without --map the server "
+        "resumes from its snapshot.map (or snapshot.map.prev when that does not load)",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="start an empty map even if --map-dir holds a snapshot (it is replaced at the "
+        "next snapshot; the one before stays as snapshot.map.prev)",
     )
     p.add_argument(
         "--snapshot-interval",
@@ -183,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
         address=args.address,
         map_dir=Path(args.map_dir),
         snapshot_interval=args.snapshot_interval,
+        resume=not args.fresh,
         limits=limits,
         token=read_token(args.token),
         tls_cert=Path(args.tls_cert) if args.tls_cert else None,

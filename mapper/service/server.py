@@ -34,7 +34,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from mapper.errors import MapperError
-from mapper.service import convert
+from mapper.service import convert, startup
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.guards import StampGuard, payload_stamp
 from mapper.service.handlers import add_servicer
@@ -131,6 +131,9 @@ class ServerConfig:
     snapshot_name: str = "snapshot.map"
     #: Seconds between crash-safety snapshots (a crash loses at most this much).
     snapshot_interval: float = 10.0
+    #: Without a map file: start from the map folder's snapshot (False: an empty map that
+    #: replaces it, ``mapper serve --fresh``).
+    resume: bool = True
     limits: ServiceLimits = field(default_factory=ServiceLimits)
     token: str | None = None
     tls_cert: Path | None = None
@@ -695,13 +698,7 @@ class MapperServer:
                 m = OccupancyMap.load(path) if path is not None else None
                 return DivePipeline(rig, pipeline_config, occupancy_map=m)
 
-        self.store = MapStore(
-            factory,
-            map_file,
-            snapshot_path=self.config.map_dir / self.config.snapshot_name,
-            snapshot_interval=self.config.snapshot_interval,
-            publish_interval=self.config.publish_interval,
-        )
+        self.store = self._open_store(factory, map_file)
         if self.config.timing_log is not None:
             self.store.timer = StageTimer(self.config.timing_log)
         self.servicer = MapperServicer(self.store, rig, self.config)
@@ -731,6 +728,48 @@ class MapperServer:
         if not self.port:
             raise ServiceError(f"cannot bind {self.config.address}")
         self._stopped = threading.Event()
+
+    def _open_store(self, factory, map_file: str | Path | None) -> MapStore:
+        """The store on ``map_file``, else on the folder's snapshot (``resume``), else on
+        the previous snapshot when that one does not load, else on an empty map."""
+        cfg = self.config
+        snapshot = cfg.map_dir / cfg.snapshot_name
+        startup.remove_temporaries(cfg.map_dir)
+        if map_file is not None:
+            candidates = [Path(map_file)]
+        elif cfg.resume:
+            candidates = startup.snapshot_candidates(snapshot)
+        else:
+            candidates = []
+            if snapshot.is_file():
+                log.warning("--fresh: starting an empty map; %s will be replaced", snapshot)
+
+        def store(path):
+            return MapStore(
+                factory,
+                path,
+                snapshot_path=snapshot,
+                snapshot_interval=cfg.snapshot_interval,
+                publish_interval=cfg.publish_interval,
+            )
+
+        for path in candidates:
+            try:
+                st = store(path)
+            except MapperError as e:
+                if map_file is not None:
+                    raise
+                bad = startup.set_aside(path)
+                log.warning("snapshot %s does not load (%s); set aside as %s", path, e, bad.name)
+                continue
+            if map_file is None:
+                log.info(
+                    "resuming from %s (%d frames); pass --fresh to start an empty map",
+                    path,
+                    st.view.frames_integrated,
+                )
+            return st
+        return store(None)
 
     @property
     def address(self) -> str:

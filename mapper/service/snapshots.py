@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from mapper.service.limits import ServiceError
+from mapper.service.startup import keep_previous
 
 log = logging.getLogger("mapper.service")
 
@@ -450,6 +451,9 @@ class MapStore:
     # -- persistence -----------------------------------------------------------------------
     def _save_job(self, path: Path):
         def job(p):
+            if path == self.snapshot_path:
+                # the snapshot it replaces stays as .prev, the fallback if this one is lost
+                keep_previous(path)
             saved = p.map.save(path)  # a PipelineWorker returns the version it saved
             frames = int(p.frames_integrated) if hasattr(p, "changes") else len(p.map.frame_ids())
             meta = {
