@@ -12,6 +12,7 @@ from service_helpers import imu_at, pose, wall_cloud
 from mapper.client import MapperClient
 from mapper.rig import default_rig
 from mapper.service.limits import ServiceLimits
+from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.server import MapperServer, ServerConfig
 
 
@@ -197,3 +198,61 @@ def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
     finally:
         hold.set()
         ch.close()
+
+
+def _threads_in(name: str) -> int:
+    import sys
+
+    n = 0
+    for frame in sys._current_frames().values():
+        while frame is not None:
+            if frame.f_code.co_name == name:
+                n += 1
+                break
+            frame = frame.f_back
+    return n
+
+
+def test_long_raycast_stops_when_its_deadline_passes(served):
+    import time
+
+    srv, c = served
+    rng = np.random.default_rng(3)
+    origins = rng.uniform(-5, 5, (20_000, 3))
+    dirs = rng.normal(size=(20_000, 3))
+    from mapper.client import MapperRpcError
+
+    t0 = time.monotonic()
+    with pytest.raises(MapperRpcError) as e:
+        c._call(
+            "Raycast",
+            pb.RaycastRequest(
+                origins=pb.Points(xyz=origins.ravel().tolist()),
+                directions=pb.Points(xyz=dirs.ravel().tolist()),
+                max_range=500.0,
+            ),
+            timeout=1.0,
+        )
+    assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+    # the server stops computing soon after the deadline, not minutes later
+    while _threads_in("Raycast") and time.monotonic() - t0 < 6.0:
+        time.sleep(0.05)
+    assert _threads_in("Raycast") == 0, "the raycast kept running after its deadline"
+    assert c.health() == "SERVING"
+
+
+def test_save_with_a_tiny_deadline_is_deadline_exceeded_never_internal(served, caplog):
+    srv, c = served
+    import logging
+
+    caplog.set_level(logging.ERROR, logger="mapper.service")
+    codes = set()
+    for i in range(20):
+        try:
+            c._call("Save", pb.SaveRequest(name=f"tiny{i}.map"), timeout=0.001 + 0.0001 * i)
+            codes.add("OK")
+        except Exception as e:  # noqa: BLE001 - the code is what is checked
+            codes.add(e.code.name)
+    assert codes <= {"OK", "DEADLINE_EXCEEDED"}, codes
+    assert not [r for r in caplog.records if "internal error" in r.getMessage()]
+    assert c.save("after.map").endswith("after.map")  # the writer is fine afterwards

@@ -34,7 +34,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from mapper.errors import MapperError
-from mapper.service import convert, startup
+from mapper.service import budget, convert, startup
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.guards import StampGuard, payload_stamp
 from mapper.service.handlers import add_servicer
@@ -67,6 +67,10 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
 
 
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
+    if isinstance(e, budget.CallEnded):
+        context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
+    if isinstance(e, TimeoutError):  # waited for the map writer past the deadline
+        context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"deadline passed: {e}")
     if isinstance(e, RequestError):
         context.abort(_CODES.get(e.code, grpc.StatusCode.INVALID_ARGUMENT), str(e))
     elif isinstance(e, MapperError) and isinstance(e, ValueError):
@@ -487,7 +491,15 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         view = self._pin(context)
         if not len(origins):
             return pb.RaycastResponse(map_version=view.version)
-        hit, points, distance = view.map.raycast(origins, dirs / norms[:, None], max_range)
+        unit = dirs / norms[:, None]
+        n = len(origins)
+        hit, points, distance = np.zeros(n, bool), np.empty((n, 3)), np.empty(n)
+
+        def work(sl: slice) -> None:  # chunked: the call's end stops the work
+            hit[sl], points[sl], distance[sl] = view.map.raycast(origins[sl], unit[sl], max_range)
+
+        res = float(view.map.config.resolution)
+        budget.run_chunked(n, budget.rays_per_chunk(max_range, res), context, work)
         distance = np.where(np.asarray(hit, bool), distance, max_range)  # contract: misses
         return pb.RaycastResponse(
             hit=np.asarray(hit, bool).astype(np.uint8).tobytes(),
@@ -497,9 +509,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         )
 
     # -- management ------------------------------------------------------------------------
-    def _write(self, fn, context) -> Any:
-        remaining = context.time_remaining()
-        return self.store.submit(fn).result(timeout=remaining)
+    def _write(self, fn, context, mutates: bool = True) -> Any:
+        """Run ``fn`` on the map writer; past the call's deadline, a job that has not started
+        is withdrawn (nothing changes) and one that has runs to its end."""
+        fut = self.store.submit(fn, mutates=mutates)
+        try:
+            return fut.result(timeout=context.time_remaining())
+        except futures.TimeoutError:
+            if fut.cancel():
+                raise TimeoutError("the map writer was busy; nothing was changed") from None
+            raise TimeoutError("the change is being applied and will complete") from None
 
     @_guard
     def ClearBox(self, request, context):
@@ -532,7 +551,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def Save(self, request, context):
         path = self._map_path(request.name)
-        meta = self.store.save(path, timeout=context.time_remaining())
+        meta = self._write(self.store.save_job(path), context, mutates=False)
         return pb.MapUpdateResponse(map_version=int(meta["version"]), path=str(path))
 
     @_guard

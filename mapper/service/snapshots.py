@@ -260,6 +260,8 @@ class MapStore:
                     batch.append(nxt)
             timer = self.timer
             for fn, mutates, fut in batch:
+                if not fut.set_running_or_notify_cancel():
+                    continue  # withdrawn by its caller (deadline passed) before it ran
                 t0 = time.monotonic()
                 try:
                     held.append((fut, True, fn(self._pipeline)))
@@ -449,7 +451,9 @@ class MapStore:
         self._epoch += 1
 
     # -- persistence -----------------------------------------------------------------------
-    def _save_job(self, path: Path):
+    def save_job(self, path: Path):
+        """A writer job that saves the live map and its counters to ``path``."""
+
         def job(p):
             if path == self.snapshot_path:
                 # the snapshot it replaces stays as .prev, the fallback if this one is lost
@@ -470,7 +474,7 @@ class MapStore:
 
     def save(self, path: str | Path, timeout: float | None = None) -> dict:
         """Save the live map (all integrated writes so far) atomically to ``path``."""
-        return self.submit(self._save_job(Path(path)), mutates=False).result(timeout=timeout)
+        return self.submit(self.save_job(Path(path)), mutates=False).result(timeout=timeout)
 
     def _saver_loop(self) -> None:
         # a fixed cadence: a save starts every interval, however long the previous one took
