@@ -256,3 +256,33 @@ def test_save_with_a_tiny_deadline_is_deadline_exceeded_never_internal(served, c
     assert codes <= {"OK", "DEADLINE_EXCEEDED"}, codes
     assert not [r for r in caplog.records if "internal error" in r.getMessage()]
     assert c.save("after.map").endswith("after.map")  # the writer is fine afterwards
+
+
+def test_health_says_not_serving_while_the_worker_is_dead_and_it_is_restarted(tmp_path):
+    import os
+    import signal
+    import time
+
+    from mapper.service.server import SERVICE_NAME
+
+    srv = _server(tmp_path, ingest_process=True)
+    try:
+        with MapperClient(srv.address, timeout=30.0) as c:
+            items = [imu_at(0.0), (1.0, wall_cloud(), pose()), (1.1, wall_cloud(), pose(0, 0.3))]
+            assert [a.status for a in c.ingest(items)][1:] == ["integrated"] * 2
+            assert c.health(SERVICE_NAME) == "SERVING"
+            os.kill(srv.store._pipeline._proc.pid, signal.SIGKILL)
+            seen, t0 = [], time.monotonic()
+            while time.monotonic() - t0 < 90:
+                seen.append(c.health(SERVICE_NAME))
+                assert c.health() in ("SERVING", "NOT_SERVING")
+                c.distance([[3.0, 0.0, 0.0]])  # queries answer all along
+                if "NOT_SERVING" in seen and seen[-1] == "SERVING":
+                    break
+                time.sleep(0.05)
+            assert "NOT_SERVING" in seen, "health said SERVING with a dead pipeline worker"
+            assert seen[-1] == "SERVING", "the worker was not restarted"
+            acks = list(c.ingest([imu_at(2.0), (2.5, wall_cloud(), pose(0, 0.6))]))
+            assert acks[-1].status == "integrated", acks[-1].error
+    finally:
+        srv.stop(grace=0.5)

@@ -810,7 +810,31 @@ class MapperServer:
         self._server.start()
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        threading.Thread(target=self._watch_pipeline, name="pipeline-watch", daemon=True).start()
         log.info("mapper serving on %s (pid %d)", self.address, os.getpid())
+
+    def _watch_pipeline(self, period: float = 0.5) -> None:
+        """While the pipeline worker is dead the mapper service is NOT_SERVING (ingest would
+        be refused; queries still answer from the last view); it is restarted on the newest
+        snapshot, then SERVING again."""
+        serving, not_serving = (
+            health_pb2.HealthCheckResponse.SERVING,
+            health_pb2.HealthCheckResponse.NOT_SERVING,
+        )
+        while not self._stopped.wait(period):
+            if self.store.pipeline_alive:
+                continue
+            log.error("the pipeline worker died; restarting it on the newest snapshot")
+            self.health.set(SERVICE_NAME, not_serving)
+            try:
+                path = self.store.submit(lambda p: self.store.restart_pipeline()).result(300)
+            except Exception:
+                log.exception("restarting the pipeline worker failed; retrying")
+                continue
+            if self._stopped.is_set():
+                return
+            log.warning("pipeline worker restarted on %s", path or "an empty map")
+            self.health.set(SERVICE_NAME, serving)
 
     def stop(self, grace: float | None = None, save: bool = True) -> None:
         """Graceful stop: refuse new calls, let in-flight calls finish, drain the writer,

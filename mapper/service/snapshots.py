@@ -450,6 +450,34 @@ class MapStore:
         self._restore_counters(read_meta(path))
         self._epoch += 1
 
+    @property
+    def pipeline_alive(self) -> bool:
+        """False once a pipeline worker process has died (an in-process one never does)."""
+        return bool(getattr(self._pipeline, "alive", True))
+
+    def restart_pipeline(self) -> Path | None:
+        """Writer-thread only: replace a dead pipeline by a new one on the newest snapshot
+        that loads (else an empty map); returns the snapshot used. What was integrated after
+        that snapshot is lost, as after a crash of the whole server."""
+        from mapper.errors import MapperError
+        from mapper.service.startup import snapshot_candidates
+
+        close = getattr(self._pipeline, "close", None)
+        if close is not None:
+            close(timeout=1.0)
+        paths = snapshot_candidates(self.snapshot_path) if self.snapshot_path else []
+        for path in [*paths, None]:
+            try:
+                self._pipeline = self._factory(path)
+            except MapperError as e:
+                log.warning("restart: snapshot %s does not load (%s)", path, e)
+                continue
+            self._restore_counters(read_meta(path) if path else {})
+            self._epoch += 1
+            self._buffers = [_Buffer(), _Buffer()]  # the replicas start over on the new map
+            return path
+        raise ServiceError("restart: the pipeline could not be started")
+
     # -- persistence -----------------------------------------------------------------------
     def save_job(self, path: Path):
         """A writer job that saves the live map and its counters to ``path``."""

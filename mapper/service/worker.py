@@ -202,6 +202,11 @@ class PipelineWorker:
         name, msg, is_value = value
         raise (RemoteRejection if is_value else RemoteFailure)(f"{name}: {msg}")
 
+    @property
+    def alive(self) -> bool:
+        """Whether the worker process is running."""
+        return self._proc.is_alive()
+
     # the DivePipeline surface used by the server's jobs
     def add_pair(self, pair):
         return self.call("add_pair", pair)
