@@ -156,3 +156,23 @@ def test_truncated_snapshot_falls_back_to_the_previous_one(tmp_path):
     assert (d / "snapshot.map.bad").exists()
     assert not leftover.exists()
     assert _meta(snap)["frames_integrated"] == 3
+
+
+def test_durable_mode_keeps_every_acknowledged_frame_through_kill_9(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d, "--durable")
+    try:
+        assert _ingest(c, _frames(5)) == 5
+        proc.send_signal(signal.SIGKILL)  # right after the last ack
+        proc.communicate(timeout=30)
+    finally:
+        c.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert _meta(d / "snapshot.map")["frames_integrated"] == 5
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert c.stats()["frames_integrated"] == 5
+    finally:
+        c.close()
+        _stop(proc)

@@ -38,6 +38,13 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=10.0,
         help="seconds between crash-safety snapshots (default %(default)s)",
     )
+    p.add_argument(
+        "--durable",
+        action="store_true",
+        help="save the snapshot (fsynced) before acknowledging each batch of frames, so an "
+        "acknowledged frame survives a crash (default: a crash loses up to one snapshot "
+        "interval of acknowledged frames)",
+    )
     p.add_argument("--replay", default=None, help="dive log (ROS bag) to replay into the map")
     p.add_argument(
         "--speed", type=float, default=1.0, help="replay speed factor; 0 = as fast as possible"
@@ -193,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
         map_dir=Path(args.map_dir),
         snapshot_interval=args.snapshot_interval,
         resume=not args.fresh,
+        durable=args.durable,
         limits=limits,
         token=read_token(args.token),
         tls_cert=Path(args.tls_cert) if args.tls_cert else None,

@@ -135,6 +135,9 @@ class ServerConfig:
     snapshot_name: str = "snapshot.map"
     #: Seconds between crash-safety snapshots (a crash loses at most this much).
     snapshot_interval: float = 10.0
+    #: Save the snapshot after every batch of writes, before acknowledging them (an ack
+    #: then means durable; ``mapper serve --durable``).
+    durable: bool = False
     #: Without a map file: start from the map folder's snapshot (False: an empty map that
     #: replaces it, ``mapper serve --fresh``).
     resume: bool = True
@@ -718,6 +721,7 @@ class MapperServer:
                 return DivePipeline(rig, pipeline_config, occupancy_map=m)
 
         self.store = self._open_store(factory, map_file)
+        self.store.durable = self.config.durable
         if self.config.timing_log is not None:
             self.store.timer = StageTimer(self.config.timing_log)
         self.servicer = MapperServicer(self.store, rig, self.config)

@@ -150,6 +150,9 @@ class MapStore:
         self.snapshot_interval = float(snapshot_interval)
         self.publish_interval = float(publish_interval)
         self.warm_distance = True
+        #: Save (fsynced) after every batch of writes, before its acks: an acknowledged
+        #: frame then survives a crash (``mapper serve --durable``; costs a save per batch).
+        self.durable = False
         #: a :class:`~mapper.service.timing.StageTimer` (diagnosis) or None
         self.timer = None
         self._jobs: queue.Queue = queue.Queue()
@@ -278,6 +281,8 @@ class MapStore:
                     except Exception:
                         log.exception("publishing a map snapshot failed")
                     last_publish = time.monotonic()
+                    if self.durable and self.snapshot_path is not None:
+                        self._save_durably(held)
                 for fut, ok, value in held:
                     if ok:
                         fut.set_result(value)
@@ -286,6 +291,17 @@ class MapStore:
                 held, dirty = [], False
             if item is _STOP:
                 return
+
+    def _save_durably(self, held: list) -> None:
+        """Durable mode: the snapshot holds the batch before anyone is told it is in; if
+        the save fails, the batch's writes are reported as not durable (refused)."""
+        try:
+            self.save_job(self.snapshot_path)(self._pipeline)
+            self._saved_version = (self._view.epoch, self._view.version)
+        except Exception as e:
+            log.exception("durable snapshot to %s failed", self.snapshot_path)
+            err = ServiceError(f"integrated but not saved (durable mode): {e}")
+            held[:] = [(fut, False, err) if ok else (fut, ok, v) for fut, ok, v in held]
 
     def _changes(self, since: int) -> dict:
         p = self._pipeline
