@@ -176,3 +176,32 @@ def test_durable_mode_keeps_every_acknowledged_frame_through_kill_9(tmp_path):
     finally:
         c.close()
         _stop(proc)
+
+
+def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
+    """Measured on this machine: the server kept +140 MB after one 10^6-point distance query
+    and +197 MB after two (Python floats per value); now about +55 MB, flat."""
+    import numpy as np
+
+    proc, c = _serve(tmp_path, tmp_path / "maps")
+
+    def rss_mb() -> float:
+        with open(f"/proc/{proc.pid}/statm") as f:
+            return int(f.read().split()[1]) * 4096 / 2**20
+
+    try:
+        _ingest(c, _frames(2))
+        pts = np.random.default_rng(0).uniform(-10, 10, (1_000_000, 3))
+        small = c.distance(pts[:1000])[0]
+        time.sleep(0.5)
+        before = rss_mb()
+        c.timeout = 120
+        for _ in range(2):
+            d = c.distance(pts)[0]
+        time.sleep(1.0)
+        grown = rss_mb() - before
+        assert d.shape == (1_000_000,) and np.allclose(d[:1000], small)
+        assert grown < 100, f"the server kept {grown:.0f} MB after two 10^6-point queries"
+    finally:
+        c.close()
+        _stop(proc)

@@ -34,7 +34,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from mapper.errors import MapperError
-from mapper.service import budget, convert, startup
+from mapper.service import budget, convert, packed, startup
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.guards import StampGuard, payload_stamp
 from mapper.service.handlers import add_servicer
@@ -61,6 +61,8 @@ _CODES = {
     NOT_FOUND: grpc.StatusCode.NOT_FOUND,
     FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
 }
+#: Values (or points) from which a request is read and answered through wire bytes.
+_PACKED_MIN_VALUES = 30_000
 #: Seconds after the shutdown grace that stop() waits for gRPC before saving regardless.
 STOP_SLACK_S = 5.0
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
@@ -335,7 +337,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return view
 
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
-        return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        n_values = len(msg.xyz)
+        if n_values < _PACKED_MIN_VALUES or n_values % 3:
+            return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        # large: read the wire bytes (no Python float per value), the same checks
+        if n_values // 3 > self.limits.max_points_per_query:
+            return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        xyz = packed.doubles_field(msg, 1)
+        return convert.array_from_repeated(
+            xyz, f"{field}.xyz", bound=convert.MAX_COORDINATE_M
+        ).reshape(-1, 3)
 
     def _occupancy_answer(self, request: pb.OccupancyRequest, pin) -> pb.OccupancyResponse:
         """The one implementation of an occupancy query (QueryOccupancy, StreamOccupancy):
@@ -373,8 +384,37 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             )
         return pts, md, bool(request.unknown_as_occupied)
 
+    def _large_distance_answer(self, view, pts, md, unknown_as_occupied, context):
+        """A large distance query in chunks (bounded temporaries; the call's end stops it),
+        its response built from wire bytes; the freed memory goes back to the OS."""
+        n = len(pts)
+        dist, grad, nearest = np.empty(n), np.empty((n, 3)), np.empty((n, 3))
+
+        def work(sl: slice) -> None:
+            dist[sl], grad[sl], nearest[sl] = view.map.distance(
+                pts[sl], max_distance=md, unknown_as_occupied=unknown_as_occupied
+            )
+
+        budget.run_chunked(n, budget.POINTS_PER_CHUNK, context, work)
+        data = b"".join(
+            (
+                packed.doubles_bytes(1, dist),
+                packed.doubles_bytes(2, grad.ravel()),
+                packed.doubles_bytes(3, nearest.ravel()),
+            )
+        )
+        response = pb.DistanceResponse.FromString(data)
+        response.map_version = view.version
+        if context is not None:
+            context.add_callback(packed.give_back_memory)
+        return response
+
     def _distance_answer(
-        self, request: pb.DistanceRequest, pin, client_send: float = float("nan")
+        self,
+        request: pb.DistanceRequest,
+        pin,
+        client_send: float = float("nan"),
+        context: grpc.ServicerContext | None = None,
     ) -> pb.DistanceResponse:
         """The one implementation of a distance query: validate ``request``, read the view
         that ``pin()`` returns (one consistent map version), build the response. Records the
@@ -387,16 +427,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         t2 = time.monotonic() if timer is not None else 0.0
-        dist, grad, nearest = view.map.distance(
-            pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
-        )
-        t3 = time.monotonic() if timer is not None else 0.0
-        response = pb.DistanceResponse(
-            distance=np.asarray(dist, np.float64).tolist(),
-            gradient=np.asarray(grad, np.float64).ravel().tolist(),
-            nearest=np.asarray(nearest, np.float64).ravel().tolist(),
-            map_version=view.version,
-        )
+        if len(pts) < _PACKED_MIN_VALUES:
+            dist, grad, nearest = view.map.distance(
+                pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
+            )
+            t3 = time.monotonic() if timer is not None else 0.0
+            response = pb.DistanceResponse(
+                distance=np.asarray(dist, np.float64).tolist(),
+                gradient=np.asarray(grad, np.float64).ravel().tolist(),
+                nearest=np.asarray(nearest, np.float64).ravel().tolist(),
+                map_version=view.version,
+            )
+        else:
+            response = self._large_distance_answer(view, pts, md, unknown_as_occupied, context)
+            t3 = time.monotonic() if timer is not None else 0.0
         if timer is not None:
             timer.call((client_send, t0, t1, t2, t3, time.monotonic()))
         return response
@@ -404,7 +448,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def QueryDistance(self, request, context):
         client_send = client_send_time(context) if self.timer is not None else float("nan")
-        return self._distance_answer(request, lambda: self._pin(context), client_send)
+        return self._distance_answer(request, lambda: self._pin(context), client_send, context)
 
     def _answer_stream(self, method: str, request_iterator, answer):
         """A planner stream: ``answer(request, pin)`` for each request, in order, each on the

@@ -1,0 +1,78 @@
+"""Repeated-double fields <-> numpy without a Python float per value.
+
+Reading ``msg.xyz`` or assigning ``.tolist()`` makes one Python float object (24 bytes, plus
+an 8-byte list slot) per value: a 10^6-point query then costs hundreds of MB of small
+objects that the allocator keeps after the call. Here the values travel as the protobuf wire
+bytes of packed ``repeated double`` fields (little-endian float64), parsed and built by numpy.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+import numpy as np
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _read_varint(buf: bytes, i: int) -> tuple[int, int]:
+    shift = n = 0
+    while True:
+        b = buf[i]
+        i += 1
+        n |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return n, i
+        shift += 7
+
+
+def doubles_field(msg, number: int) -> np.ndarray:
+    """The values of the packed ``repeated double`` field ``number`` of ``msg`` (a message
+    whose other fields are absent), as a read-only float64 array."""
+    raw = msg.SerializeToString()  # upb always writes repeated doubles packed
+    parts, i = [], 0
+    while i < len(raw):
+        key, i = _read_varint(raw, i)
+        size, i = _read_varint(raw, i)  # packed fields are length-delimited
+        if key == (number << 3) | 2:
+            parts.append(np.frombuffer(raw, "<f8", size // 8, i))
+        i += size
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def doubles_bytes(number: int, values: np.ndarray) -> bytes:
+    """Wire bytes of a packed ``repeated double`` field ``number`` holding ``values``."""
+    data = np.ascontiguousarray(values, dtype="<f8").tobytes()
+    if not data:
+        return b""
+    return _varint((number << 3) | 2) + _varint(len(data)) + data
+
+
+_libc = None
+
+
+def give_back_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
+    global _libc
+    if _libc is None:
+        name = ctypes.util.find_library("c")
+        try:
+            _libc = ctypes.CDLL(name) if name else False
+        except OSError:
+            _libc = False
+    trim = getattr(_libc, "malloc_trim", None) if _libc else None
+    if trim is not None:
+        trim(0)
