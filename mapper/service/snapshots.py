@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from mapper.service.limits import ServiceError
+from mapper.service.startup import keep_previous
 
 log = logging.getLogger("mapper.service")
 
@@ -149,6 +150,9 @@ class MapStore:
         self.snapshot_interval = float(snapshot_interval)
         self.publish_interval = float(publish_interval)
         self.warm_distance = True
+        #: Save (fsynced) after every batch of writes, before its acks: an acknowledged
+        #: frame then survives a crash (``mapper serve --durable``; costs a save per batch).
+        self.durable = False
         #: a :class:`~mapper.service.timing.StageTimer` (diagnosis) or None
         self.timer = None
         self._jobs: queue.Queue = queue.Queue()
@@ -259,6 +263,8 @@ class MapStore:
                     batch.append(nxt)
             timer = self.timer
             for fn, mutates, fut in batch:
+                if not fut.set_running_or_notify_cancel():
+                    continue  # withdrawn by its caller (deadline passed) before it ran
                 t0 = time.monotonic()
                 try:
                     held.append((fut, True, fn(self._pipeline)))
@@ -275,6 +281,8 @@ class MapStore:
                     except Exception:
                         log.exception("publishing a map snapshot failed")
                     last_publish = time.monotonic()
+                    if self.durable and self.snapshot_path is not None:
+                        self._save_durably(held)
                 for fut, ok, value in held:
                     if ok:
                         fut.set_result(value)
@@ -283,6 +291,17 @@ class MapStore:
                 held, dirty = [], False
             if item is _STOP:
                 return
+
+    def _save_durably(self, held: list) -> None:
+        """Durable mode: the snapshot holds the batch before anyone is told it is in; if
+        the save fails, the batch's writes are reported as not durable (refused)."""
+        try:
+            self.save_job(self.snapshot_path)(self._pipeline)
+            self._saved_version = (self._view.epoch, self._view.version)
+        except Exception as e:
+            log.exception("durable snapshot to %s failed", self.snapshot_path)
+            err = ServiceError(f"integrated but not saved (durable mode): {e}")
+            held[:] = [(fut, False, err) if ok else (fut, ok, v) for fut, ok, v in held]
 
     def _changes(self, since: int) -> dict:
         p = self._pipeline
@@ -449,9 +468,42 @@ class MapStore:
         self._restore_counters(read_meta(path))
         self._epoch += 1
 
+    @property
+    def pipeline_alive(self) -> bool:
+        """False once a pipeline worker process has died (an in-process one never does)."""
+        return bool(getattr(self._pipeline, "alive", True))
+
+    def restart_pipeline(self) -> Path | None:
+        """Writer-thread only: replace a dead pipeline by a new one on the newest snapshot
+        that loads (else an empty map); returns the snapshot used. What was integrated after
+        that snapshot is lost, as after a crash of the whole server."""
+        from mapper.errors import MapperError
+        from mapper.service.startup import snapshot_candidates
+
+        close = getattr(self._pipeline, "close", None)
+        if close is not None:
+            close(timeout=1.0)
+        paths = snapshot_candidates(self.snapshot_path) if self.snapshot_path else []
+        for path in [*paths, None]:
+            try:
+                self._pipeline = self._factory(path)
+            except MapperError as e:
+                log.warning("restart: snapshot %s does not load (%s)", path, e)
+                continue
+            self._restore_counters(read_meta(path) if path else {})
+            self._epoch += 1
+            self._buffers = [_Buffer(), _Buffer()]  # the replicas start over on the new map
+            return path
+        raise ServiceError("restart: the pipeline could not be started")
+
     # -- persistence -----------------------------------------------------------------------
-    def _save_job(self, path: Path):
+    def save_job(self, path: Path):
+        """A writer job that saves the live map and its counters to ``path``."""
+
         def job(p):
+            if path == self.snapshot_path:
+                # the snapshot it replaces stays as .prev, the fallback if this one is lost
+                keep_previous(path)
             saved = p.map.save(path)  # a PipelineWorker returns the version it saved
             frames = int(p.frames_integrated) if hasattr(p, "changes") else len(p.map.frame_ids())
             meta = {
@@ -468,7 +520,7 @@ class MapStore:
 
     def save(self, path: str | Path, timeout: float | None = None) -> dict:
         """Save the live map (all integrated writes so far) atomically to ``path``."""
-        return self.submit(self._save_job(Path(path)), mutates=False).result(timeout=timeout)
+        return self.submit(self.save_job(Path(path)), mutates=False).result(timeout=timeout)
 
     def _saver_loop(self) -> None:
         # a fixed cadence: a save starts every interval, however long the previous one took

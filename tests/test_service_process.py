@@ -1,0 +1,207 @@
+"""``mapper serve`` as a process: shutdown under hostile streams, restarts that must not
+lose the map, broken snapshots, the memory a large query leaves behind, durable acks."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import grpc
+from service_helpers import free_port, imu_at, pose, serve_subprocess, wait_serving, wall_cloud
+
+BAD_BYTES = bytes.fromhex("0affffffff0f")
+
+
+def _frames(n: int, t0: float = 1.0) -> list:
+    return [imu_at(t0 - 0.5)] + [
+        (t0 + 0.1 * i, wall_cloud(x=2.0 + 0.2 * i, half=0.3), pose(0, 0, -0.2 * i))
+        for i in range(n)
+    ]
+
+
+def _ingest(c, items) -> int:
+    acks = list(c.ingest(items))
+    assert all(a.status in ("accepted", "integrated") for a in acks), [a.error for a in acks]
+    return sum(a.status == "integrated" for a in acks)
+
+
+def _meta(path) -> dict:
+    return json.loads((path.parent / (path.name + ".meta.json")).read_text())
+
+
+def _stop(proc, timeout: float = 60.0) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+    out, _ = proc.communicate(timeout=timeout)
+    return out
+
+
+def test_sigterm_finishes_within_a_bound_whatever_the_streams_do(tmp_path):
+    port = free_port()
+    proc = serve_subprocess(
+        ["--map-dir", str(tmp_path), "--snapshot-interval", "600", "--grace", "1"],
+        port,
+        tmp_path,
+    )
+    hold = threading.Event()
+    calls = []
+    try:
+        c = wait_serving(port, proc)
+        assert _ingest(c, _frames(3)) == 3
+        ch = grpc.insecure_channel(f"127.0.0.1:{port}")
+
+        def requests(first: bytes | None):
+            if first is not None:
+                yield first
+            hold.wait(60)  # the client keeps its side open and says nothing more
+
+        ident = dict(request_serializer=lambda b: b, response_deserializer=lambda b: b)
+        for method, first in (
+            ("StreamDistance", BAD_BYTES),
+            ("StreamOccupancy", BAD_BYTES),
+            ("Ingest", BAD_BYTES),
+            ("StreamDistance", None),
+            ("Ingest", None),
+        ):
+            call = ch.stream_stream(f"/mapper.v1.MapperService/{method}", **ident)
+            calls.append(call(requests(first)))
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        hold.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert took < 15.0, took
+    assert "map saved to" in out
+    assert _meta(tmp_path / "snapshot.map")["frames_integrated"] == 3
+
+
+def _serve(tmp_path, map_dir, *extra):
+    port = free_port()
+    proc = serve_subprocess(
+        [
+            "--map-dir",
+            str(map_dir),
+            "--snapshot-interval",
+            "600",
+            "--grace",
+            "1",
+            "--no-ingest-process",
+            *extra,
+        ],
+        port,
+        tmp_path,
+    )
+    return proc, wait_serving(port, proc)
+
+
+def test_restart_without_map_resumes_from_the_folder_snapshot(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert _ingest(c, _frames(4)) == 4
+    finally:
+        c.close()
+        _stop(proc)
+    proc, c = _serve(tmp_path, d)  # no --map: used to start empty and overwrite the map
+    try:
+        assert c.stats()["frames_integrated"] == 4
+    finally:
+        c.close()
+        out = _stop(proc)
+    assert "resuming from" in out
+    assert _meta(d / "snapshot.map")["frames_integrated"] == 4
+    proc, c = _serve(tmp_path, d, "--fresh")  # told to: an empty map
+    try:
+        assert c.stats()["frames_integrated"] == 0
+    finally:
+        c.close()
+        _stop(proc)
+    assert _meta(d / "snapshot.map.prev")["frames_integrated"] == 4
+
+
+def test_truncated_snapshot_falls_back_to_the_previous_one(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert _ingest(c, _frames(3)) == 3
+    finally:
+        c.close()
+        _stop(proc)
+    proc, c = _serve(tmp_path, d, "--map", str(d / "snapshot.map"))
+    try:
+        assert _ingest(c, _frames(2, t0=10.0)) == 2
+    finally:
+        c.close()
+        _stop(proc)
+    snap = d / "snapshot.map"
+    data = snap.read_bytes()
+    snap.write_bytes(data[: len(data) // 2])  # the process died while this was written
+    leftover = d / ".snapshot.map.k2j3h4.tmp"  # what an interrupted save leaves
+    leftover.write_bytes(data[:100])
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert c.stats()["frames_integrated"] == 3  # the previous good snapshot
+    finally:
+        c.close()
+        out = _stop(proc)
+    assert f"snapshot {snap} does not load" in out, out
+    assert (d / "snapshot.map.bad").exists()
+    assert not leftover.exists()
+    assert _meta(snap)["frames_integrated"] == 3
+
+
+def test_durable_mode_keeps_every_acknowledged_frame_through_kill_9(tmp_path):
+    d = tmp_path / "maps"
+    proc, c = _serve(tmp_path, d, "--durable")
+    try:
+        assert _ingest(c, _frames(5)) == 5
+        proc.send_signal(signal.SIGKILL)  # right after the last ack
+        proc.communicate(timeout=30)
+    finally:
+        c.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert _meta(d / "snapshot.map")["frames_integrated"] == 5
+    proc, c = _serve(tmp_path, d)
+    try:
+        assert c.stats()["frames_integrated"] == 5
+    finally:
+        c.close()
+        _stop(proc)
+
+
+def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
+    """Measured on this machine: the server kept +140 MB after one 10^6-point distance query
+    and +197 MB after two (Python floats per value); now about +55 MB, flat."""
+    import numpy as np
+
+    proc, c = _serve(tmp_path, tmp_path / "maps")
+
+    def rss_mb() -> float:
+        with open(f"/proc/{proc.pid}/statm") as f:
+            return int(f.read().split()[1]) * 4096 / 2**20
+
+    try:
+        _ingest(c, _frames(2))
+        pts = np.random.default_rng(0).uniform(-10, 10, (1_000_000, 3))
+        small = c.distance(pts[:1000])[0]
+        time.sleep(0.5)
+        before = rss_mb()
+        c.timeout = 120
+        for _ in range(2):
+            d = c.distance(pts)[0]
+        time.sleep(1.0)
+        grown = rss_mb() - before
+        assert d.shape == (1_000_000,) and np.allclose(d[:1000], small)
+        assert grown < 100, f"the server kept {grown:.0f} MB after two 10^6-point queries"
+    finally:
+        c.close()
+        _stop(proc)
