@@ -48,13 +48,28 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--map-dir",
         default="maps",
         help="directory of the Save/Load file names and of the crash-safety snapshot "
-        "(snapshot.map), relative to the working directory (default %(default)s)",
+        "(snapshot.map), relative to the working directory (default %(default)s); without "
+        "--map the server resumes from its snapshot.map (or snapshot.map.prev when that does "
+        "not load)",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="start an empty map even if --map-dir holds a snapshot (it is replaced at the "
+        "next snapshot; the one before stays as snapshot.map.prev)",
     )
     p.add_argument(
         "--snapshot-interval",
         type=float,
         default=10.0,
         help="seconds between crash-safety snapshots (default %(default)s)",
+    )
+    p.add_argument(
+        "--durable",
+        action="store_true",
+        help="save the snapshot (fsynced) before acknowledging each batch of frames, so an "
+        "acknowledged frame survives a crash (default: a crash loses up to one snapshot "
+        "interval of acknowledged frames)",
     )
     p.add_argument(
         "--replay",
@@ -175,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
     pipeline_env = _limit_query_threads(args)
     import dataclasses
     import logging
+    import os
     import signal
     import threading
     from pathlib import Path
@@ -221,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
         address=args.address,
         map_dir=Path(args.map_dir),
         snapshot_interval=args.snapshot_interval,
+        resume=not args.fresh,
+        durable=args.durable,
         limits=limits,
         token=read_token(args.token),
         tls_cert=Path(args.tls_cert) if args.tls_cert else None,
@@ -253,4 +271,14 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("mapper.service").info("shutting down: finishing calls, then saving")
     server.stop()
     print(f"mapper serve: stopped; map saved to {server.store.snapshot_path}", flush=True)
+    stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
+    stuck = [n for n in stuck if n != threading.current_thread().name]
+    if stuck:
+        # the map is saved; a call thread that ignored cancellation would block the
+        # interpreter's exit (it joins its pool threads) for ever
+        logging.getLogger("mapper.service").warning(
+            "exiting with %d call thread(s) still running: %s", len(stuck), ", ".join(stuck[:5])
+        )
+        logging.shutdown()
+        os._exit(0)
     return 0

@@ -107,4 +107,6 @@ def ingest_ack(seq: int, fut: Future, version: Callable[[], int]) -> pb.IngestAc
         n_points=int(result.n_points),
         moved_frames=int(result.moved_frames),
         map_version=version(),
+        # what the pipeline refused on the way (a graph update GTSAM could not solve)
+        error=redact("; ".join(getattr(result, "notes", ()))),
     )

@@ -33,10 +33,12 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from mapper.errors import MapperError
-from mapper.service import convert
+from mapper.service import budget, convert, packed, startup
 from mapper.service.acks import ingest_ack, ingest_job
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.export import write_export
+from mapper.service.guards import StampGuard, payload_stamp
+from mapper.service.handlers import add_servicer
 from mapper.service.limits import (
     FAILED_PRECONDITION,
     INVALID_ARGUMENT,
@@ -63,11 +65,19 @@ _CODES = {
     NOT_FOUND: grpc.StatusCode.NOT_FOUND,
     FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
 }
+#: Values (or points) from which a request is read and answered through wire bytes.
+_PACKED_MIN_VALUES = 30_000
+#: Seconds after the shutdown grace that stop() waits for gRPC before saving regardless.
+STOP_SLACK_S = 5.0
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
 
 
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     # messages go to clients: server paths are replaced by placeholders (see redact)
+    if isinstance(e, budget.CallEnded):
+        context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
+    if isinstance(e, TimeoutError):  # waited for the map writer past the deadline
+        context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"deadline passed: {e}")
     if isinstance(e, RequestError):
         context.abort(_CODES.get(e.code, grpc.StatusCode.INVALID_ARGUMENT), redact(str(e)))
     elif isinstance(e, MapperError) and isinstance(e, ValueError):
@@ -132,6 +142,12 @@ class ServerConfig:
     snapshot_name: str = "snapshot.map"
     #: Seconds between crash-safety snapshots (a crash loses at most this much).
     snapshot_interval: float = 10.0
+    #: Save the snapshot after every batch of writes, before acknowledging them (an ack
+    #: then means durable; ``mapper serve --durable``).
+    durable: bool = False
+    #: Without a map file: start from the map folder's snapshot (False: an empty map that
+    #: replaces it, ``mapper serve --fresh``).
+    resume: bool = True
     limits: ServiceLimits = field(default_factory=ServiceLimits)
     token: str | None = None
     tls_cert: Path | None = None
@@ -182,9 +198,12 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         )
         self._watchers = threading.BoundedSemaphore(self.limits.max_watchers)
         self._planner_streams = threading.BoundedSemaphore(self.limits.max_planner_streams)
+        self._ingest_streams = threading.BoundedSemaphore(self.limits.max_ingest_streams)
         #: Set on graceful shutdown: open StreamDistance calls end (OK) after their next answer.
         self._closing = threading.Event()
         self.timer = store.timer
+        #: Refuses absurd ingest stamps before they reach (and poison) the pipeline's clock.
+        self.stamps = StampGuard()
 
     # -- ingest ----------------------------------------------------------------------------
     def _decode_ingest(self, req: pb.IngestRequest):
@@ -214,6 +233,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return ingest_ack(seq, fut, lambda: self.store.view.version)
 
     def Ingest(self, request_iterator, context):
+        # Each open stream holds a gRPC worker thread, idle or not: bounded, so that the
+        # reserve of threads for health and queries is never taken.
+        if not self._ingest_streams.acquire(blocking=False):
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"Ingest: already {self.limits.max_ingest_streams} ingest streams open; "
+                "close one (or send on it) and retry",
+            )
+        try:
+            yield from self._ingest(request_iterator, context)
+        finally:
+            self._ingest_streams.release()
+
+    def _ingest(self, request_iterator, context):
         # A reader thread decodes and submits, so the writer can batch messages of a
         # pipelining client; acks are yielded in request order.
         pending: queue.Queue = queue.Queue(self.limits.max_ingest_in_flight)
@@ -225,6 +258,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 for req in request_iterator:
                     try:
                         kind, payload = self._decode_ingest(req)
+                        self.stamps.check(payload_stamp(kind, payload), f"{kind}.stamp")
                         fut = self.submit_item(kind, payload)
                     except Exception as e:
                         fut = futures.Future()
@@ -256,6 +290,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def IntegrateCloud(self, request, context):
         payload = convert.cloud_from_proto(request, "cloud", self.limits.max_cloud_points)
+        self.stamps.check(payload_stamp("cloud", payload), "stamp")
         return self._ack(0, self.submit_item("cloud", payload))
 
     # -- queries ---------------------------------------------------------------------------
@@ -269,7 +304,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         return view
 
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
-        return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        n_values = len(msg.xyz)
+        if n_values < _PACKED_MIN_VALUES or n_values % 3:
+            return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        # large: read the wire bytes (no Python float per value), the same checks
+        if n_values // 3 > self.limits.max_points_per_query:
+            return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
+        xyz = packed.doubles_field(msg, 1)
+        return convert.array_from_repeated(
+            xyz, f"{field}.xyz", bound=convert.MAX_COORDINATE_M
+        ).reshape(-1, 3)
 
     def _occupancy_answer(self, request: pb.OccupancyRequest, pin) -> pb.OccupancyResponse:
         """The one implementation of an occupancy query (QueryOccupancy, StreamOccupancy):
@@ -307,8 +351,37 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             )
         return pts, md, bool(request.unknown_as_occupied)
 
+    def _large_distance_answer(self, view, pts, md, unknown_as_occupied, context):
+        """A large distance query in chunks (bounded temporaries; the call's end stops it),
+        its response built from wire bytes; the freed memory goes back to the OS."""
+        n = len(pts)
+        dist, grad, nearest = np.empty(n), np.empty((n, 3)), np.empty((n, 3))
+
+        def work(sl: slice) -> None:
+            dist[sl], grad[sl], nearest[sl] = view.map.distance(
+                pts[sl], max_distance=md, unknown_as_occupied=unknown_as_occupied
+            )
+
+        budget.run_chunked(n, budget.POINTS_PER_CHUNK, context, work)
+        data = b"".join(
+            (
+                packed.doubles_bytes(1, dist),
+                packed.doubles_bytes(2, grad.ravel()),
+                packed.doubles_bytes(3, nearest.ravel()),
+            )
+        )
+        response = pb.DistanceResponse.FromString(data)
+        response.map_version = view.version
+        if context is not None:
+            context.add_callback(packed.give_back_memory)
+        return response
+
     def _distance_answer(
-        self, request: pb.DistanceRequest, pin, client_send: float = float("nan")
+        self,
+        request: pb.DistanceRequest,
+        pin,
+        client_send: float = float("nan"),
+        context: grpc.ServicerContext | None = None,
     ) -> pb.DistanceResponse:
         """The one implementation of a distance query: validate ``request``, read the view
         that ``pin()`` returns (one consistent map version), build the response. Records the
@@ -321,16 +394,20 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         t2 = time.monotonic() if timer is not None else 0.0
-        dist, grad, nearest = view.map.distance(
-            pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
-        )
-        t3 = time.monotonic() if timer is not None else 0.0
-        response = pb.DistanceResponse(
-            distance=np.asarray(dist, np.float64).tolist(),
-            gradient=np.asarray(grad, np.float64).ravel().tolist(),
-            nearest=np.asarray(nearest, np.float64).ravel().tolist(),
-            map_version=view.version,
-        )
+        if len(pts) < _PACKED_MIN_VALUES:
+            dist, grad, nearest = view.map.distance(
+                pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
+            )
+            t3 = time.monotonic() if timer is not None else 0.0
+            response = pb.DistanceResponse(
+                distance=np.asarray(dist, np.float64).tolist(),
+                gradient=np.asarray(grad, np.float64).ravel().tolist(),
+                nearest=np.asarray(nearest, np.float64).ravel().tolist(),
+                map_version=view.version,
+            )
+        else:
+            response = self._large_distance_answer(view, pts, md, unknown_as_occupied, context)
+            t3 = time.monotonic() if timer is not None else 0.0
         if timer is not None:
             timer.call((client_send, t0, t1, t2, t3, time.monotonic()))
         return response
@@ -338,7 +415,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def QueryDistance(self, request, context):
         client_send = client_send_time(context) if self.timer is not None else float("nan")
-        return self._distance_answer(request, lambda: self._pin(context), client_send)
+        return self._distance_answer(request, lambda: self._pin(context), client_send, context)
 
     def _answer_stream(self, method: str, request_iterator, answer):
         """A planner stream: ``answer(request, pin)`` for each request, in order, each on the
@@ -430,7 +507,13 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(origins):
             return pb.RaycastResponse(map_version=view.version, resolution=res)
         unit = dirs / norms[:, None]
-        hit, points, distance = view.map.raycast(origins, unit, max_range)
+        n = len(origins)
+        hit, points, distance = np.zeros(n, bool), np.empty((n, 3)), np.empty(n)
+
+        def work(sl: slice) -> None:  # chunked: the call's end stops the work
+            hit[sl], points[sl], distance[sl] = view.map.raycast(origins[sl], unit[sl], max_range)
+
+        budget.run_chunked(n, budget.rays_per_chunk(max_range, res), context, work)
         distance = np.where(np.asarray(hit, bool), distance, max_range)  # contract: misses
         voxels = convert.hit_voxel_index(hit, np.asarray(points, np.float64), unit, res)
         return pb.RaycastResponse(
@@ -443,9 +526,16 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         )
 
     # -- management ------------------------------------------------------------------------
-    def _write(self, fn, context) -> Any:
-        remaining = context.time_remaining()
-        return self.store.submit(fn).result(timeout=remaining)
+    def _write(self, fn, context, mutates: bool = True) -> Any:
+        """Run ``fn`` on the map writer; past the call's deadline, a job that has not started
+        is withdrawn (nothing changes) and one that has runs to its end."""
+        fut = self.store.submit(fn, mutates=mutates)
+        try:
+            return fut.result(timeout=context.time_remaining())
+        except futures.TimeoutError:
+            if fut.cancel():
+                raise TimeoutError("the map writer was busy; nothing was changed") from None
+            raise TimeoutError("the change is being applied and will complete") from None
 
     @_guard
     def ClearBox(self, request, context):
@@ -463,6 +553,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard
     def Reset(self, request, context):
         self._write(lambda p: p.map.reset(), context)
+        self.stamps.reset()
         return pb.MapUpdateResponse(map_version=self.store.view.version)
 
     def _map_path(self, name: str) -> Path:
@@ -478,7 +569,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     def Save(self, request, context):
         path = self._map_path(request.name)
         try:
-            meta = self.store.save(path, timeout=context.time_remaining())
+            meta = self._write(self.store.save_job(path), context, mutates=False)
         except TimeoutError:  # the call's deadline (an OSError too), not a bad file
             raise
         except (MapperError, OSError) as e:
@@ -498,6 +589,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             raise ServiceError(
                 f"name: {path.name!r} cannot be loaded, the map in use is kept: {e}"
             ) from e
+        self.stamps.reset()
         return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
 
     @_guard_stream
@@ -658,13 +750,8 @@ class MapperServer:
                 m = OccupancyMap.load(path) if path is not None else None
                 return DivePipeline(rig, pipeline_config, occupancy_map=m)
 
-        self.store = MapStore(
-            factory,
-            map_file,
-            snapshot_path=self.config.map_dir / self.config.snapshot_name,
-            snapshot_interval=self.config.snapshot_interval,
-            publish_interval=self.config.publish_interval,
-        )
+        self.store = self._open_store(factory, map_file)
+        self.store.durable = self.config.durable
         if self.config.timing_log is not None:
             self.store.timer = StageTimer(self.config.timing_log)
         self.servicer = MapperServicer(self.store, rig, self.config)
@@ -676,7 +763,7 @@ class MapperServer:
             options=lim.grpc_options(),
             maximum_concurrent_rpcs=lim.max_concurrent_rpcs,
         )
-        pb_grpc.add_MapperServiceServicer_to_server(self.servicer, self._server)
+        add_servicer(self.servicer, self._server)  # malformed bytes: INVALID_ARGUMENT
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._server)
         enable_reflection(self._server, (SERVICE_NAME, health.SERVICE_NAME))
@@ -692,6 +779,48 @@ class MapperServer:
         if not self.port:
             raise ServiceError(f"cannot bind {self.config.address}")
         self._stopped = threading.Event()
+
+    def _open_store(self, factory, map_file: str | Path | None) -> MapStore:
+        """The store on ``map_file``, else on the folder's snapshot (``resume``), else on
+        the previous snapshot when that one does not load, else on an empty map."""
+        cfg = self.config
+        snapshot = cfg.map_dir / cfg.snapshot_name
+        startup.remove_temporaries(cfg.map_dir)
+        if map_file is not None:
+            candidates = [Path(map_file)]
+        elif cfg.resume:
+            candidates = startup.snapshot_candidates(snapshot)
+        else:
+            candidates = []
+            if snapshot.is_file():
+                log.warning("--fresh: starting an empty map; %s will be replaced", snapshot)
+
+        def store(path):
+            return MapStore(
+                factory,
+                path,
+                snapshot_path=snapshot,
+                snapshot_interval=cfg.snapshot_interval,
+                publish_interval=cfg.publish_interval,
+            )
+
+        for path in candidates:
+            try:
+                st = store(path)
+            except MapperError as e:
+                if map_file is not None:
+                    raise
+                bad = startup.set_aside(path)
+                log.warning("snapshot %s does not load (%s); set aside as %s", path, e, bad.name)
+                continue
+            if map_file is None:
+                log.info(
+                    "resuming from %s (%d frames); pass --fresh to start an empty map",
+                    path,
+                    st.view.frames_integrated,
+                )
+            return st
+        return store(None)
 
     @property
     def address(self) -> str:
@@ -713,7 +842,31 @@ class MapperServer:
         self._server.start()
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        threading.Thread(target=self._watch_pipeline, name="pipeline-watch", daemon=True).start()
         log.info("mapper serving on %s (pid %d)", self.address, os.getpid())
+
+    def _watch_pipeline(self, period: float = 0.5) -> None:
+        """While the pipeline worker is dead the mapper service is NOT_SERVING (ingest would
+        be refused; queries still answer from the last view); it is restarted on the newest
+        snapshot, then SERVING again."""
+        serving, not_serving = (
+            health_pb2.HealthCheckResponse.SERVING,
+            health_pb2.HealthCheckResponse.NOT_SERVING,
+        )
+        while not self._stopped.wait(period):
+            if self.store.pipeline_alive:
+                continue
+            log.error("the pipeline worker died; restarting it on the newest snapshot")
+            self.health.set(SERVICE_NAME, not_serving)
+            try:
+                path = self.store.submit(lambda p: self.store.restart_pipeline()).result(300)
+            except Exception:
+                log.exception("restarting the pipeline worker failed; retrying")
+                continue
+            if self._stopped.is_set():
+                return
+            log.warning("pipeline worker restarted on %s", path or "an empty map")
+            self.health.set(SERVICE_NAME, serving)
 
     def stop(self, grace: float | None = None, save: bool = True) -> None:
         """Graceful stop: refuse new calls, let in-flight calls finish, drain the writer,
@@ -723,8 +876,15 @@ class MapperServer:
         self._stopped.set()
         self.health.enter_graceful_shutdown()
         self.servicer._closing.set()
-        ev = self._server.stop(self.config.grace if grace is None else grace)
-        ev.wait()
+        grace = self.config.grace if grace is None else grace
+        ev = self._server.stop(grace)
+        # gRPC cancels the calls still running after the grace; a handler that ignores the
+        # cancellation must not keep the final snapshot from being written.
+        if not ev.wait(grace + STOP_SLACK_S):
+            log.warning(
+                "calls still running %.0f s after the shutdown grace; saving anyway",
+                STOP_SLACK_S,
+            )
         self.store.stop(save=save)
         if self.store.timer is not None:
             self.store.timer.write()
