@@ -173,3 +173,35 @@ def test_a_loop_closure_estimates_the_heading_bias_and_keeps_the_heading_after_i
     assert max(heading_errors(g, true)) < 0.05  # dead reckoning ends 8 deg off
     g0, _, _ = _biased_loop_graph(False)
     assert heading_errors(g0, true)[-1] > 1.0  # 15 keyframes of bias since the closure
+
+
+def test_a_failed_update_with_a_heading_bias_segment_recovers():
+    """A heading-bias segment whose first factor leaves a pose unconstrained makes iSAM2
+    throw; the graph refuses the factors, keeps going, and names what it refused."""
+    from mapper.odometry.config import NavConfig
+    from mapper.odometry.graph import PoseGraph
+
+    g = PoseGraph(NavConfig())
+    g.add_keyframe(np.eye(4))
+    g.add_prior(0, np.eye(4), np.full(6, 1e-3))
+    g.add_heading_bias(0, 1e-3, 0.0)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.full(6, 0.01))
+    up, T = np.array([0.0, 0.0, 1.0]), np.eye(4)
+    T[0, 3] = 1.0
+    for k in range(1, 4):
+        g.add_keyframe(g.pose(k - 1) @ T)
+        g.add_between_with_bias(k - 1, k, 0, T, 1.0, up, noise)
+        g.update()
+    g.add_heading_bias(1, 0.0, 1e-4)
+    g.add_keyframe(g.pose(3) @ T)  # no factor on it
+    g.update()
+    g.add_keyframe(g.pose(4) @ T)
+    g.add_between_with_bias(4, 5, 1, T, 1.0, up, noise)
+    g.update()
+    refused = g.pop_refused()
+    assert refused and "kept the last good estimate" in refused[0]
+    np.testing.assert_allclose(g.poses()[-1][:3, 3], [5.0, 0.0, 0.0], atol=1e-6)
+    g.add_keyframe(g.pose(5) @ T)
+    g.add_between_with_bias(5, 6, 1, T, 1.0, up, noise)
+    g.update()
+    assert not g.pop_refused()  # later factors are accepted again

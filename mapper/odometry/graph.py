@@ -233,6 +233,9 @@ class PoseGraph:
             elif c == "v":
                 v = self.estimate.atVector(last["v"][1]) if "v" in last else np.zeros(3)
                 out.insert(key, np.asarray(v, dtype=np.float64))
+            elif c == "g":
+                g = self.estimate.atVector(last["g"][1]) if "g" in last else np.zeros(1)
+                out.insert(key, np.asarray(g, dtype=np.float64))
             else:
                 b = self.estimate.atConstantBias(last["b"][1]) if "b" in last else None
                 out.insert(key, b or gtsam.imuBias.ConstantBias())
@@ -240,8 +243,8 @@ class PoseGraph:
 
     @staticmethod
     def _loose_priors(values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
-        """Priors that hold new variables near ``values`` (0.5 rad, 10 m, 1 m/s, unit bias)
-        until later factors say better."""
+        """Priors that hold new variables near ``values`` (0.5 rad, 10 m, 1 m/s, unit IMU
+        bias, 0.01 rad/s heading bias) until later factors say better."""
         g = gtsam.NonlinearFactorGraph()
         for key in values.keys():
             c = chr(gtsam.Symbol(key).chr())
@@ -250,6 +253,9 @@ class PoseGraph:
                 g.add(gtsam.PriorFactorPose3(key, values.atPose3(key), diag_noise(sig)))
             elif c == "v":
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+                g.add(gtsam.PriorFactorVector(key, values.atVector(key), noise))
+            elif c == "g":  # heading bias, rad/s
+                noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.01)
                 g.add(gtsam.PriorFactorVector(key, values.atVector(key), noise))
             else:
                 noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
