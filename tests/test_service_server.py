@@ -219,7 +219,8 @@ def test_clear_reset_save_load(server, client, ingested):
     v2 = client.clear_box([6.5, -2, -2], [7.5, 2, 2])
     assert v2 > v and client.occupancy([[7.0, 0.8, 0.0]])[0][0] == -1
     path = client.save("before-reset.map")
-    assert Path(path).exists()
+    assert path == "before-reset.map"  # a name in the map directory, never a server path
+    assert (server.config.map_dir / path).exists()
     before = client.distance([[2.0, 0.0, 0.0]])
     client.reset()
     assert client.stats()["occupied_voxels"] == 0

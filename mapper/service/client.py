@@ -305,7 +305,8 @@ class MapperClient:
         return self._call("Reset", pb.ResetRequest()).map_version
 
     def save(self, name: str = "") -> str:
-        """Save on the server (a file name in its map directory); returns the server path."""
+        """Save on the server as ``name`` in its map directory (empty: the snapshot); returns
+        the file name."""
         return self._call("Save", pb.SaveRequest(name=name)).path
 
     def load(self, name: str = "") -> int:

@@ -574,7 +574,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             raise
         except (MapperError, OSError) as e:
             raise ServiceError(f"name: cannot save the map as {path.name!r}: {e}") from e
-        return pb.MapUpdateResponse(map_version=int(meta["version"]), path=str(path))
+        return pb.MapUpdateResponse(map_version=int(meta["version"]), path=path.name)
 
     @_guard
     def Load(self, request, context):
@@ -590,7 +590,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"name: {path.name!r} cannot be loaded, the map in use is kept: {e}"
             ) from e
         self.stamps.reset()
-        return pb.MapUpdateResponse(map_version=self.store.view.version, path=str(path))
+        return pb.MapUpdateResponse(map_version=self.store.view.version, path=path.name)
 
     @_guard_stream
     def Export(self, request, context):
