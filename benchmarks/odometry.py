@@ -609,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
         (
             f"Median iSAM2 update, {res['scaling_keyframes']} keyframes (ms)",
             res["isam2_update_ms_median"],
-            "<= 10",
+            "<= 2",
         ),
         ("Median iSAM2 update, last 100 keyframes (ms)", res["isam2_update_ms_median_last100"], ""),
         ("Navigator CPU s per dive s", res["navigator_s_per_dive_s"], "< 0.2 (5x real time)"),

@@ -86,11 +86,10 @@ class NavConfig:
     icp_degenerate_ratio: float = 1e-4
     # Sequential registration: each keyframe's own cloud against a local submap of the own
     # clouds of this many previous keyframes (placed by the graph), factor to the previous
-    # keyframe (0 = off). Off by default: on the returning biased-gyro dives it raised the ATE
-    # (2-minute dive: 0.071 m on vs 0.062 m off, ratio 1.15, benchmarks/odometry.py). Over one
-    # keyframe the DVL + AHRS odometry is better than the narrow (20 x 20 deg) overlap cone
-    # can register: with perfect navigation the registration alone was off by 0.6-0.8 deg in
-    # yaw (projected on its observed directions), against 0.08 deg for dead reckoning.
+    # keyframe (0 = off). Off by default: on the returning biased-gyro dives it does not lower
+    # the ATE (2-minute dive 0.028 m on vs 0.028 m off, 5-minute 0.045 vs 0.039 m,
+    # benchmarks/odometry.py). Over a few keyframes the DVL + AHRS odometry, its heading bias
+    # estimated, is better than the narrow (20 x 20 deg) overlap cone can register.
     icp_sequential: int = 0
     # Sequential results that move the graph's relative pose more than this are rejected.
     icp_max_correction_m: float = 0.3

@@ -1,6 +1,10 @@
 """The navigation stage: dead reckoning at sensor rate, keyframes in an iSAM2 pose graph with
 depth, attitude, odometry (or IMU preintegration + DVL) and sonar registration factors.
 
+The odometry factors carry the gyro's heading bias as a graph variable (one per
+``heading_bias_segment_s``), so a loop closure corrects the drift rate, not only the poses of
+its loop: the heading stays right after the closure and on the dive before the loop.
+
 Sonar registration (``registration.register_gicp``): each frame's fused cloud gets per-point
 covariances from the sonar geometry (range bin along the ray, beam width times range across
 it, in the horizontal sonar's frame rotated to the body). A keyframe keeps its *own* cloud:
