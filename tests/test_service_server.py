@@ -7,7 +7,6 @@ requests get documented codes naming the field; bearer-token auth.
 from __future__ import annotations
 
 import subprocess
-from pathlib import Path
 
 import grpc
 import numpy as np
