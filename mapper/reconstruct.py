@@ -297,6 +297,7 @@ def reconstruct(
                 "dive duration": f"{dive_s:.1f} s",
                 "wall time": f"{wall:.1f} s ({result.realtime_factor:.1f}x real time)",
                 "nav samples dropped": f"{nav_dropped} (implausible values)",
+                **navigation_summary(pipeline.navigator),
                 **notes,
             },
             artefacts=artefacts,
@@ -304,3 +305,22 @@ def reconstruct(
         out,
     )
     return result
+
+
+def navigation_summary(navigator) -> dict[str, str]:
+    """Report lines a pilot reads to judge the navigation: keyframes, loop closures accepted
+    and rejected (by reason), and the gyro heading bias the graph estimated."""
+    s = navigator.stats
+    why = {
+        k.removeprefix("loop_rejected_"): v for k, v in s.items() if k.startswith("loop_rejected_")
+    }
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(why.items()))
+    out = {
+        "keyframes": str(int(s["keyframes"])),
+        "loop closures": f"{int(s['loop_closures'])} accepted, {int(s['loop_rejected'])} rejected"
+        + (f" ({reasons})" if reasons else ""),
+    }
+    b = navigator.heading_bias()
+    if b is not None:
+        out["gyro heading bias (estimated)"] = f"{math.degrees(b):+.4f} deg/s"
+    return out

@@ -72,6 +72,11 @@ def test_accuracy_is_reported_and_bounded(reconstructed):
     }
     assert 0 < value["true_pose_mae_cm"] <= mae * 1.05
     assert value["map_mae_ratio"] == pytest.approx(mae / value["true_pose_mae_cm"], rel=1e-3)
+    # what a pilot reads to judge the navigation
+    lines = {line.split("|")[1].strip(): line for line in report.splitlines() if "|" in line}
+    assert int(lines["keyframes"].split("|")[2]) > 0
+    assert "accepted" in lines["loop closures"]
+    assert "deg/s" in lines["gyro heading bias (estimated)"]
 
 
 def test_merge_streams_puts_nav_before_a_ping_of_the_same_stamp():

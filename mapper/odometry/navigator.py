@@ -645,6 +645,13 @@ class Navigator:
         Q[moved] = P[moved]
         return {int(i): P[i].copy() for i in moved}
 
+    def heading_bias(self) -> float | None:
+        """The graph's current estimate of the gyro's heading bias (rad/s, newest segment),
+        or None when the heading-bias state is off or no keyframe exists yet."""
+        if not self._bias_mode or self._bias_segment < 0:
+            return None
+        return self.graph.heading_bias(self._bias_segment)
+
     def keyframe_pose(self, keyframe_id: int) -> np.ndarray:
         """Current ``T_map_body`` (4x4) of a keyframe."""
         return self.graph.pose(int(keyframe_id)).copy()
