@@ -87,6 +87,15 @@ def attitude_factor(pose_key: int, up_body: np.ndarray, sigma_rad: float) -> gts
     )
 
 
+def heading_corrected(
+    T_rel: gtsam.Pose3, bias: float, dt: float, up_body: np.ndarray
+) -> gtsam.Pose3:
+    """The dead-reckoned relative pose ``T_rel`` (``dt`` s) with the turn a heading bias
+    ``bias`` (rad/s) about ``up_body`` (the map's vertical in the end frame) taken out:
+    ``T_rel Exp(-bias dt up_body)``."""
+    return T_rel.compose(gtsam.Pose3(gtsam.Rot3.Expmap(-bias * dt * up_body), np.zeros(3)))
+
+
 def heading_bias_between_error(
     Xi: gtsam.Pose3,
     Xj: gtsam.Pose3,
@@ -101,12 +110,11 @@ def heading_bias_between_error(
 
     The attitude that dead reckoning integrates turns by ``bias * dt`` about the map's vertical
     more than the vehicle did; ``up_body`` is that vertical in keyframe j's body frame, so the
-    true relative pose is ``M = T_rel Exp(-bias dt up_body)`` and ``e = Log(M^-1 Xi^-1 Xj)``
+    true relative pose is ``M`` (:func:`heading_corrected`) and ``e = Log(M^-1 Xi^-1 Xj)``
     (``BetweenFactorPose3``'s error with ``M`` as the measurement). The position increment's
     own bias error (``bias dt`` times the distance) is second order and left out.
     """
-    w = -bias * dt * up_body
-    M = T_rel.compose(gtsam.Pose3(gtsam.Rot3.Expmap(w), np.zeros(3)))
+    M = heading_corrected(T_rel, bias, dt, up_body)
     H_di, H_dj = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
     D = Xi.between(Xj, H_di, H_dj)
     H_m, H_d = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")

@@ -18,6 +18,10 @@ from gtsam.symbol_shorthand import B, G, V, X
 from mapper.odometry import factors
 from mapper.odometry.config import NavConfig, NavError
 
+# Loose-prior sigmas of the vector-valued variables after a refused update: velocity (m/s)
+# and heading bias (rad/s).
+_VECTOR_SIGMA = {"v": 0.1, "g": 0.01}
+
 
 def diag_noise(sigmas: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
@@ -230,12 +234,13 @@ class PoseGraph:
                 if not (keep_poses and np.isfinite(T.matrix()).all()):
                     T = self.estimate.atPose3(last["x"][1]) if "x" in last else gtsam.Pose3()
                 out.insert(key, T)
-            elif c == "v":
-                v = self.estimate.atVector(last["v"][1]) if "v" in last else np.zeros(3)
+            elif c in _VECTOR_SIGMA:  # velocity, heading bias
+                v = (
+                    self.estimate.atVector(last[c][1])
+                    if c in last
+                    else np.zeros(len(self._values.atVector(key)))
+                )
                 out.insert(key, np.asarray(v, dtype=np.float64))
-            elif c == "g":
-                g = self.estimate.atVector(last["g"][1]) if "g" in last else np.zeros(1)
-                out.insert(key, np.asarray(g, dtype=np.float64))
             else:
                 b = self.estimate.atConstantBias(last["b"][1]) if "b" in last else None
                 out.insert(key, b or gtsam.imuBias.ConstantBias())
@@ -251,12 +256,10 @@ class PoseGraph:
             if c == "x":
                 sig = np.array([0.5] * 3 + [10.0] * 3)
                 g.add(gtsam.PriorFactorPose3(key, values.atPose3(key), diag_noise(sig)))
-            elif c == "v":
-                noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
-                g.add(gtsam.PriorFactorVector(key, values.atVector(key), noise))
-            elif c == "g":  # heading bias, rad/s
-                noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.01)
-                g.add(gtsam.PriorFactorVector(key, values.atVector(key), noise))
+            elif c in _VECTOR_SIGMA:
+                v = values.atVector(key)
+                noise = gtsam.noiseModel.Isotropic.Sigma(len(v), _VECTOR_SIGMA[c])
+                g.add(gtsam.PriorFactorVector(key, v, noise))
             else:
                 noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
                 g.add(gtsam.PriorFactorConstantBias(key, values.atConstantBias(key), noise))

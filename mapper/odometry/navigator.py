@@ -36,7 +36,7 @@ import numpy as np
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry.config import NavConfig, NavError
 from mapper.odometry.dead_reckoning import DeadReckoner, NavWarning
-from mapper.odometry.factors import robust
+from mapper.odometry.factors import heading_corrected, robust
 from mapper.odometry.graph import PoseGraph
 from mapper.odometry.keyframes import Keyframe, KeyframePolicy, relative_motion
 from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency
@@ -296,10 +296,8 @@ class Navigator:
                 dt = stamp - prev.stamp
                 up = T_dr[:3, :3].T @ _UP
                 # the initial guess takes the bias estimated so far out of the heading
-                turn = gtsam.Rot3.Expmap(-g.heading_bias(m) * dt * up).matrix()
-                T_corr = T_rel.copy()
-                T_corr[:3, :3] = T_rel[:3, :3] @ turn
-                k = g.add_keyframe(g.pose(prev.id) @ T_corr)
+                T_corr = heading_corrected(gtsam.Pose3(T_rel), g.heading_bias(m), dt, up)
+                k = g.add_keyframe(g.pose(prev.id) @ T_corr.matrix())
                 dist, _ = relative_motion(prev.T_dr, T_dr)
                 g.add_between_with_bias(prev.id, k, m, T_rel, dt, up, self._dr_noise(dt, dist))
             else:
