@@ -180,7 +180,8 @@ def test_durable_mode_keeps_every_acknowledged_frame_through_kill_9(tmp_path):
 
 def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
     """Measured on this machine: the server kept +140 MB after one 10^6-point distance query
-    and +197 MB after two (Python floats per value); now about +55 MB, flat."""
+    and +197 MB after two (Python floats per value); +40 to +137 MB once the floats were gone
+    (glibc's sliding mmap threshold kept freed arrays on the heap); now +1 to +4 MB."""
     import numpy as np
 
     proc, c = _serve(tmp_path, tmp_path / "maps")
@@ -201,7 +202,7 @@ def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
         time.sleep(1.0)
         grown = rss_mb() - before
         assert d.shape == (1_000_000,) and np.allclose(d[:1000], small)
-        assert grown < 100, f"the server kept {grown:.0f} MB after two 10^6-point queries"
+        assert grown < 30, f"the server kept {grown:.0f} MB after two 10^6-point queries"
     finally:
         c.close()
         _stop(proc)

@@ -62,10 +62,11 @@ def doubles_bytes(number: int, values: np.ndarray) -> bytes:
 
 
 _libc = None
+_M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+_LARGE_BLOCK_BYTES = 1 << 20
 
 
-def give_back_memory() -> None:
-    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
+def _glibc():
     global _libc
     if _libc is None:
         name = ctypes.util.find_library("c")
@@ -73,6 +74,22 @@ def give_back_memory() -> None:
             _libc = ctypes.CDLL(name) if name else False
         except OSError:
             _libc = False
-    trim = getattr(_libc, "malloc_trim", None) if _libc else None
+    return _libc or None
+
+
+def map_large_blocks_directly() -> None:
+    """Serve every heap block of 1 MB or more by its own ``mmap`` (glibc; a no-op elsewhere).
+
+    glibc raises its mmap threshold each time a large block is freed, so after the first big
+    query the next ones' arrays come from the heap and fragment it; a fixed threshold gives
+    each large array back to the OS the moment it is freed."""
+    mallopt = getattr(_glibc(), "mallopt", None)
+    if mallopt is not None:
+        mallopt(_M_MMAP_THRESHOLD, _LARGE_BLOCK_BYTES)
+
+
+def give_back_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
+    trim = getattr(_glibc(), "malloc_trim", None)
     if trim is not None:
         trim(0)

@@ -727,6 +727,7 @@ class MapperServer:
     ) -> None:
         self.config = config or ServerConfig()
         self.rig = rig
+        packed.map_large_blocks_directly()
         self.config.map_dir.mkdir(parents=True, exist_ok=True)
         register_private_dir(self.config.map_dir, "<map-dir>")
         if map_file is not None and not Path(map_file).exists():
