@@ -26,7 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import write_results  # noqa: E402
 
-from mapper.eval.trajectory import evaluate, write_tum  # noqa: E402
+from mapper.eval.trajectory import (  # noqa: E402
+    count_false_closures,
+    evaluate,
+    loop_closure_errors,
+    write_tum,
+)
 from mapper.odometry import NavConfig, Navigator  # noqa: E402
 from mapper.rig import default_rig  # noqa: E402
 from mapper.transforms import invert  # noqa: E402
@@ -245,20 +250,6 @@ def _yaw(R: np.ndarray) -> float:
     return math.atan2(R[1, 0], R[0, 0])
 
 
-def closure_errors(log: list[dict], traj, latency_s: float = 0.0) -> list[tuple[float, float]]:
-    """(translation m, rotation deg) of each accepted closure's measured relative pose against
-    the true relative pose of its two keyframes (frames stamped ``latency_s`` after their
-    pings)."""
-    import gtsam
-
-    out = []
-    for lc in log:
-        Ti, Tj = traj.pose(np.array([lc["stamp_i"], lc["stamp_j"]]) - latency_s)
-        d = gtsam.Pose3.Logmap(gtsam.Pose3(invert(invert(Ti) @ Tj) @ lc["T_ij"]))
-        out.append((float(np.linalg.norm(d[3:])), math.degrees(float(np.linalg.norm(d[:3])))))
-    return out
-
-
 def run_returning(
     name: str,
     duration_s: float,
@@ -335,8 +326,8 @@ def run_returning(
         d = _yaw(T[0][:3, :3].T @ T[-1][:3, :3]) - _yaw(T_true[0][:3, :3].T @ T_true[-1][:3, :3])
         return abs(math.degrees((d + math.pi) % (2 * math.pi) - math.pi))
 
-    errs = closure_errors(navigator.loop_log, traj, float(np.median(frame_t - true_t)))
-    false = sum(1 for dt, da in errs if dt > 0.3 or da > 3.0)
+    errs = loop_closure_errors(navigator.loop_log, traj.pose, float(np.median(frame_t - true_t)))
+    false = count_false_closures(errs)
     s = navigator.stats
     return {
         "name": name,
@@ -354,8 +345,8 @@ def run_returning(
         "loop_closures_accepted": int(s["loop_closures"]),
         "loop_rejected": int(s["loop_rejected"]),
         "false_loop_closures": int(false),
-        "closure_err_max_m": max((e[0] for e in errs), default=0.0),
-        "closure_err_max_deg": max((e[1] for e in errs), default=0.0),
+        "closure_err_max_m": float(errs[:, 0].max(initial=0.0)),
+        "closure_err_max_deg": float(errs[:, 1].max(initial=0.0)),
         "navigator_s_per_dive_s": wall / traj.duration,
         "isam2_ms_median": float(s["isam2_ms_median"]),
         "rejections": {k: v for k, v in s.items() if "rejected_" in k},
@@ -451,7 +442,7 @@ def run_returning_set(
             r_off = (
                 r
                 if config.icp_sequential == 0
-                else run_returning(name, dur, loops, bias, off, seed)
+                else run_returning(name, dur, loops, bias, off, seed, clocks=clocks)
             )
             out.setdefault("sequential", []).append(
                 {
@@ -463,6 +454,23 @@ def run_returning_set(
                     "heading_off_deg": r_off["final_heading_err_deg"],
                     "false_loop_closures_on": r_on["false_loop_closures"],
                     "icp_factors_on": r_on["icp_factors"],
+                }
+            )
+            # The same dive as one that never comes back: loop closures off, so sequential
+            # registration is the only sonar information.
+            no_loop_on = dataclasses.replace(on, loop_closures=False)
+            no_loop_off = dataclasses.replace(off, loop_closures=False)
+            n_on = run_returning(name, dur, loops, bias, no_loop_on, seed, clocks=clocks)
+            n_off = run_returning(name, dur, loops, bias, no_loop_off, seed, clocks=clocks)
+            out.setdefault("sequential_no_loops", []).append(
+                {
+                    "name": name,
+                    "ate_on_m": n_on["ate_graph_m"],
+                    "ate_off_m": n_off["ate_graph_m"],
+                    "ratio": n_on["ate_graph_m"] / n_off["ate_graph_m"],
+                    "heading_on_deg": n_on["final_heading_err_deg"],
+                    "heading_off_deg": n_off["final_heading_err_deg"],
+                    "icp_factors_on": n_on["icp_factors"],
                 }
             )
     return out
@@ -502,6 +510,8 @@ def summarise_returning(res: dict) -> None:
     res["loop_closures_accepted"] = int(sum(d["loop_closures_accepted"] for d in det))
     seq = res.get("sequential", [])
     res["sequential_ratio"] = max((s["ratio"] for s in seq), default=None)
+    no_loops = res.get("sequential_no_loops", [])
+    res["sequential_ratio_no_loops"] = max((s["ratio"] for s in no_loops), default=None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -631,6 +641,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{sq['name']}: ATE sequential registration on / off (m)",
                 f"{sq['ate_on_m']:.3f} / {sq['ate_off_m']:.3f} (ratio {sq['ratio']:.2f})",
                 "<= 0.9",
+            )
+        )
+    for sq in res.get("sequential_no_loops", []):
+        rows.append(
+            (
+                f"{sq['name']}, loop closures off: ATE sequential on / off (m), heading (deg)",
+                f"{sq['ate_on_m']:.3f} / {sq['ate_off_m']:.3f} (ratio {sq['ratio']:.2f}), "
+                f"{sq['heading_on_deg']:.2f} / {sq['heading_off_deg']:.2f}",
+                "",
             )
         )
     if "perfect_ate_dr_m" in res:

@@ -20,7 +20,13 @@ import numpy as np
 from tqdm import tqdm
 
 from mapper._open3d import o3d
-from mapper.eval.trajectory import evaluate, poses_at, write_tum
+from mapper.eval.trajectory import (
+    count_false_closures,
+    evaluate,
+    loop_closure_errors,
+    poses_at,
+    write_tum,
+)
 from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog, LogError
 from mapper.logs.preflight import navigation_problems
@@ -238,6 +244,12 @@ def reconstruct(
             metrics["ate_dead_reckoning_m"] = evaluate(
                 *aligned_dr, *gt, align="none", max_dt=0.05
             ).ate_rmse_m
+        closures = pipeline.navigator.loop_log
+        errs = loop_closure_errors(closures, lambda t: poses_at(t, *gt))
+        metrics["loop_closures_accepted"] = float(len(closures))
+        metrics["loop_closures_false"] = float(count_false_closures(errs))
+        metrics["loop_closure_err_max_m"] = float(errs[:, 0].max(initial=0.0))
+        metrics["loop_closure_err_max_deg"] = float(errs[:, 1].max(initial=0.0))
     scene_dict = scene_record(log)
     if scene_dict is not None:
         from mapper.eval.coverage import surface_seen_by_both

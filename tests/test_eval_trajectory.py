@@ -93,3 +93,35 @@ def test_poses_at_interpolates_position_and_rotation():
     assert np.allclose(P[0], T0) and np.allclose(P[2], T1)
     assert np.allclose(P[1][:3, 3], [0.5, -0.25, 0.125])
     assert np.allclose(P[1][:3, :3], rpy_to_matrix(0.0, 0.0, 0.1))
+
+
+def test_loop_closure_errors_measure_each_closure_against_the_truth():
+    from mapper.eval.trajectory import count_false_closures, loop_closure_errors, poses_at
+    from mapper.transforms import rpy_to_matrix
+
+    t, P, _ = _traj()
+
+    def truth(stamps):
+        return poses_at(stamps, t, P)
+
+    Ti, Tj = truth(np.array([2.0, 17.0]))
+    exact = np.linalg.solve(Ti, Tj)
+    off = np.eye(4)  # 0.2 m and 4 deg of error in keyframe j's frame
+    off[:3, :3] = rpy_to_matrix(0.0, 0.0, np.radians(4.0))
+    off[:3, 3] = [0.2, 0.0, 0.0]
+    shifted = np.eye(4)
+    shifted[:3, 3] = [0.0, 0.5, 0.0]
+    closures = [
+        {"stamp_i": 2.0, "stamp_j": 17.0, "T_ij": exact},
+        {"stamp_i": 2.0, "stamp_j": 17.0, "T_ij": exact @ off},
+        {"stamp_i": 2.0, "stamp_j": 17.0, "T_ij": exact @ shifted},
+    ]
+    e = loop_closure_errors(closures, truth)
+    assert e.shape == (3, 2)
+    assert np.allclose(e[0], 0.0, atol=1e-9)
+    assert np.allclose(e[1], [0.2, 4.0]) and np.allclose(e[2], [0.5, 0.0], atol=1e-9)
+    assert count_false_closures(e) == 2
+    assert count_false_closures(e[:1]) == 0
+    # a latency shifts the truth: the exact closure of the stamps is then off
+    assert loop_closure_errors(closures[:1], truth, latency_s=0.5)[0].max() > 0.01
+    assert loop_closure_errors([], truth).shape == (0, 2)

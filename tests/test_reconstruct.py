@@ -77,6 +77,10 @@ def test_accuracy_is_reported_and_bounded(reconstructed):
     assert int(lines["keyframes"].split("|")[2]) > 0
     assert "accepted" in lines["loop closures"]
     assert "deg/s" in lines["gyro heading bias (estimated)"]
+    # with ground truth in the log, every accepted closure is checked against it
+    accepted = int(lines["loop closures"].split("|")[2].split()[0])
+    assert float(lines["loop_closures_accepted"].split("|")[2]) == accepted
+    assert float(lines["loop_closures_false"].split("|")[2]) == 0
 
 
 def test_merge_streams_puts_nav_before_a_ping_of_the_same_stamp():

@@ -6,6 +6,7 @@ Poses are ``(N, 4, 4) T_map_body``; stamps float seconds. Pure numpy, no I/O exc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -159,6 +160,39 @@ def evaluate(
     d = np.linalg.norm(e[:, :3, 3] @ T[:3, :3].T + T[:3, 3] - g[:, :3, 3], axis=1)
     rt, rr = rpe(e, g, rpe_delta)
     return TrajectoryErrors(a, float(d.max()), rt, rr, depth_rmse(e, g), len(ie), T)
+
+
+#: A loop closure whose measured relative pose is this far from the true one is wrong.
+FALSE_CLOSURE_M = 0.3
+FALSE_CLOSURE_DEG = 3.0
+
+
+def loop_closure_errors(
+    closures: list[dict],
+    true_poses: Callable[[np.ndarray], np.ndarray],
+    latency_s: float = 0.0,
+) -> np.ndarray:
+    """(N, 2) error of each accepted loop closure against the truth: translation (m) and
+    rotation (deg) of its measured relative pose ``T_ij`` (keyframe i to j, body frames)
+    against the true one between the two keyframes' stamps (``stamp_i``, ``stamp_j``, s).
+    ``true_poses(stamps)`` gives the true (N, 4, 4) poses, e.g. ``lambda t: poses_at(t,
+    stamps_gt, poses_gt)``, taken ``latency_s`` before the stamps (frames stamped after their
+    pings). A closure
+    is false when either exceeds ``FALSE_CLOSURE_M`` / ``FALSE_CLOSURE_DEG``."""
+    out = np.zeros((len(closures), 2))
+    for k, lc in enumerate(closures):
+        t = np.array([lc["stamp_i"], lc["stamp_j"]], float) - latency_s
+        Ti, Tj = true_poses(t)
+        true_ij = np.linalg.solve(Ti, Tj)
+        d = np.linalg.solve(true_ij, np.asarray(lc["T_ij"], float))
+        out[k] = np.linalg.norm(d[:3, 3]), np.degrees(_rot_angle(d[None, :3, :3])[0])
+    return out
+
+
+def count_false_closures(errors: np.ndarray) -> int:
+    """How many rows of :func:`loop_closure_errors` are false closures."""
+    e = np.asarray(errors, float).reshape(-1, 2)
+    return int(np.count_nonzero((e[:, 0] > FALSE_CLOSURE_M) | (e[:, 1] > FALSE_CLOSURE_DEG)))
 
 
 def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
