@@ -6,7 +6,8 @@ is no second implementation of this loop. Per sonar frame it runs, in order:
 1. per-frame fusion of the orthogonal pair into a body-frame cloud (:mod:`mapper.fusion`);
 2. the pose graph, which places the frame relative to a keyframe (:mod:`mapper.odometry`);
 3. the voxel map: occupied evidence from the cloud, free space carved from both images, and
-   re-placement of every frame whose keyframe the graph moved (:mod:`mapper.voxel`).
+   re-placement of every frame whose keyframe the graph moved (:mod:`mapper.voxel`); with
+   ``PipelineConfig.defer_map`` (offline) this waits for :meth:`DivePipeline.finish`.
 
 The stages never import each other; they meet here. Inputs must arrive in time order (nav
 samples up to a ping's stamp before the ping): :func:`merge_streams` does that for logs.
@@ -74,6 +75,13 @@ class PipelineConfig:
     (:meth:`OccupancyMap.move_frames`; 1 keeps it in this process). A budget of 0 defers
     all re-placement to :meth:`DivePipeline.finish` (offline work, with no live map to
     keep current).
+
+    With ``defer_map`` the map is built once in :meth:`DivePipeline.finish` from every frame
+    at its final pose; nobody may read the map before then (:attr:`DivePipeline.map`
+    refuses). Frames are placed in the pose graph as they come, but none is carved twice:
+    offline, the live map would be thrown away by the re-placement at the end. The
+    frames are added as in a rebuild, in ``rebuild_processes`` processes; integer counts
+    make the map the same as integrating them one by one at those poses.
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -84,6 +92,7 @@ class PipelineConfig:
     replace_budget_ms: float = 10.0
     replace_tolerance_m: float | None = None
     rebuild_processes: int = 1
+    defer_map: bool = False
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
@@ -182,6 +191,8 @@ class DivePipeline:
         self._placed: dict[int, np.ndarray] = {}
         self._pending: dict[int, np.ndarray] = {}
         self._pending_kf: dict[int, np.ndarray] = {}  # moved keyframes, re-placement deferred
+        # With defer_map: body points and fans of the frames the map has not seen yet.
+        self._deferred: dict[int, tuple[np.ndarray, tuple[SonarFan, ...]]] = {}
         tol = self.config.replace_tolerance_m
         self._tolerance = self._map.config.resolution / 2 if tol is None else tol
         self._reach = max(rig.horizontal.range_m, rig.vertical.range_m)
@@ -189,10 +200,18 @@ class DivePipeline:
 
     @property
     def map(self) -> OccupancyMap:
+        """The voxel map. With ``defer_map`` it is refused while frames wait for
+        :meth:`finish`: it would lack them, and nothing should act on such a map."""
+        if self._deferred:
+            raise PipelineError(
+                f"map: {len(self._deferred)} frames wait for finish() (defer_map is set); "
+                "call finish() before reading the map"
+            )
         return self._map
 
     @property
     def frames_integrated(self) -> int:
+        """Frames placed by this pipeline (in the map, or waiting for it with ``defer_map``)."""
         return len(self._anchor)
 
     def add_nav(self, sample: NavSample) -> str | None:
@@ -339,12 +358,16 @@ class DivePipeline:
         self._next_frame_id += 1
 
         t0 = time.perf_counter()
-        self._map.integrate_frame(frame_id, T, points, fans)
+        if self.config.defer_map:
+            self._deferred[frame_id] = (points, tuple(fans))
+        else:
+            self._map.integrate_frame(frame_id, T, points, fans)
         timings["map_ms"] = _ms(t0)
         if fixed_pose is None:
             self._anchor[frame_id] = (placement.keyframe_id, placement.T_keyframe_frame)
             self._frames_of[placement.keyframe_id].append(frame_id)
-            self._placed[frame_id] = T
+            if frame_id not in self._deferred:
+                self._placed[frame_id] = T
         else:
             self._anchor[frame_id] = (-1, T)
         self.stamps[frame_id] = stamp
@@ -386,7 +409,8 @@ class DivePipeline:
             self._pending_kf.clear()
         for kf, T_map_kf in moved.items():
             for fid in self._frames_of.get(kf, ()):
-                self._pending[fid] = T_map_kf @ self._anchor[fid][1]
+                if fid in self._placed:  # not deferred (defer_map): the map holds it
+                    self._pending[fid] = T_map_kf @ self._anchor[fid][1]
         if not self._pending:
             return 0
         ids = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
@@ -419,9 +443,15 @@ class DivePipeline:
 
     @property
     def frames_pending_replacement(self) -> int:
-        """Frames the graph moved that the map has not re-placed yet."""
-        deferred = {fid for kf in self._pending_kf for fid in self._frames_of.get(kf, ())}
-        return len(deferred | self._pending.keys())
+        """Frames the graph moved that the map has not re-placed yet, and with ``defer_map``
+        the frames waiting for :meth:`finish`: those whose current pose the map lacks."""
+        deferred = {
+            fid
+            for kf in self._pending_kf
+            for fid in self._frames_of.get(kf, ())
+            if fid in self._placed
+        }
+        return len(deferred | self._pending.keys()) + len(self._deferred)
 
     def frame_pose(self, frame_id: int) -> np.ndarray:
         """Current ``T_map_body`` of an integrated frame."""
@@ -429,11 +459,25 @@ class DivePipeline:
         return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
 
     def finish(self) -> None:
-        """Final optimisation, then re-place every frame still pending (its time is
-        recorded as the ``finish_ms`` stage)."""
+        """Final optimisation, then re-place every frame still pending and, with
+        ``defer_map``, integrate the deferred frames at their final poses in one bulk call
+        (its time is recorded as the ``finish_ms`` stage)."""
         t0 = time.perf_counter()
         self.navigator.finish()
+        # Before the deferred frames join the map: what the graph reported moving is then
+        # applied to the frames already in it only, and the new ones go in at their
+        # current poses, which already hold every move.
         self._replace_moved()
+        if self._deferred:
+            frames = {
+                fid: (self.frame_pose(fid), pts, fans)
+                for fid, (pts, fans) in self._deferred.items()
+            }
+            self._map.integrate_frames(frames, processes=self.config.rebuild_processes)
+            self._placed.update(
+                (fid, T) for fid, (T, _, _) in frames.items() if self._anchor[fid][0] >= 0
+            )
+            self._deferred.clear()
         self.timings["finish_ms"].append(_ms(t0))
 
     def stage_ms(self) -> dict[str, float]:

@@ -125,14 +125,14 @@ def reconstruct(
     """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts.
 
     Offline, nobody reads the map while the dive is read, so the work is arranged for
-    throughput on ``processes`` cores (default: up to two) with the same result:
+    throughput on ``processes`` cores (default: up to two):
       * with ``fusion_process`` the sonar images are decoded and fused in a child process
-        (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation, the
-        pose graph and the map, frame by frame in the same order;
-      * re-placement of frames the graph moves waits for the end of the dive
-        (``replace_budget_ms=0``): each moved frame is re-placed once, at its final pose,
-        and when that is most frames the map is rebuilt from all of them in parallel
-        (``rebuild_processes``) instead of being re-carved after every loop closure."""
+        (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation and the
+        pose graph, frame by frame in the same order;
+      * the map waits for the end of the dive (``defer_map``, ``replace_budget_ms=0``):
+        every frame is carved once, at its final pose, with the frames shared among
+        ``rebuild_processes`` processes, instead of being carved live and then again when
+        the graph moves it. Nothing here reads the map before ``pipeline.finish()``."""
     out = Path(out_dir)
     log = DiveLog.open(log_path, rig)
     if rig is None:
@@ -149,7 +149,10 @@ def reconstruct(
     out.mkdir(parents=True, exist_ok=True)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     config = dataclasses.replace(
-        config or PipelineConfig(), replace_budget_ms=0.0, rebuild_processes=n_proc
+        config or PipelineConfig(),
+        replace_budget_ms=0.0,
+        rebuild_processes=n_proc,
+        defer_map=True,
     )
     pipeline = DivePipeline(rig, config)
 

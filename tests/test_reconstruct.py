@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+import mapper.voxel.occupancy_map as om
 from mapper._open3d import o3d
 from mapper.cli import main
 from mapper.eval.trajectory import read_tum
+from mapper.odometry import NavConfig
 from mapper.pipeline import DivePipeline, PipelineConfig, PipelineError, merge_streams
 from mapper.sim.dive import simulate_dive
 from mapper.sim.record import write_dive
@@ -140,3 +143,63 @@ def test_deferred_replacement_catches_up_at_finish():
     for fid in moved:
         expected = shifted @ pipe._anchor[fid][1]
         np.testing.assert_allclose(pipe.map.frame_pose(fid), expected, atol=1e-12)
+
+
+def _voxel_counts(m: OccupancyMap) -> dict[tuple[int, int, int], tuple[int, int]]:
+    """Every voxel with evidence -> (hits, misses), whatever the block allocation."""
+    from mapper.voxel.store import _LOCAL
+
+    changes = m.export_changes(0)
+    keys, counts = changes["keys"], changes["counts"]
+    b, v = np.nonzero(counts.sum(axis=1) > 0)
+    vk = (keys[b] << 3) + _LOCAL[v]
+    return dict(zip(map(tuple, vk.tolist()), map(tuple, counts[b, :, v].tolist()), strict=True))
+
+
+def test_deferred_map_equals_the_map_re_placed_at_finish(monkeypatch):
+    """With defer_map every frame is carved once, at finish, at its final pose: the map then
+    equals the one integrated live and re-placed at finish. Moves are reported and
+    re-placed whatever their size here, so that the live map ends at the final poses too."""
+    monkeypatch.setattr(om, "_MIN_FRAMES_PER_PROCESS", 4)  # a short dive, still two processes
+    dive = simulate_dive("pier", duration_s=4.0, seed=3)
+    nav = NavConfig(moved_threshold_m=0.0, moved_threshold_deg=0.0)
+    live_config = PipelineConfig(
+        navigation=nav, replace_budget_ms=0.0, replace_tolerance_m=0.0, rebuild_processes=2
+    )
+    live = DivePipeline(dive.rig, live_config)
+    deferred = DivePipeline(dive.rig, dataclasses.replace(live_config, defer_map=True))
+    frames = [f.pair for f in dive.frames(truth=False)]
+    placed = {}
+    for item in merge_streams(frames, dive.nav_samples()):
+        if not hasattr(item, "horizontal"):
+            live.add_nav(item)
+            deferred.add_nav(item)
+            continue
+        fused = live.fuse(item)  # pure: the same cloud for both
+        a, b = live.add_pair(item, fused), deferred.add_pair(item, fused)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.frame_id == b.frame_id and np.array_equal(a.T_map_body, b.T_map_body)
+            assert "map_ms" in b.timings_ms
+            placed[a.frame_id] = a.T_map_body
+    n = len(placed)
+    assert n >= 10 and deferred.frames_integrated == live.frames_integrated == n
+    # nothing may read a map that lacks the frames
+    assert deferred.frames_pending_replacement == n
+    with pytest.raises(PipelineError, match="finish"):
+        deferred.map  # noqa: B018
+
+    live.finish()
+    deferred.finish()
+    assert deferred.frames_pending_replacement == live.frames_pending_replacement == 0
+    # the graph moved frames after they were placed, so the live map had to re-place them
+    assert sum(not np.array_equal(live.frame_pose(i), T) for i, T in placed.items()) > 0
+    counts = _voxel_counts(live.map)
+    assert len(counts) > 1000
+    assert _voxel_counts(deferred.map) == counts
+    assert deferred.map.stats()["occupied"] == live.map.stats()["occupied"] > 100
+    assert deferred.map.stats()["free"] == live.map.stats()["free"]
+    assert deferred.map.frame_ids() == live.map.frame_ids() == sorted(placed)
+    for fid in placed:
+        np.testing.assert_array_equal(deferred.frame_pose(fid), live.frame_pose(fid))
+        np.testing.assert_array_equal(deferred.map.frame_pose(fid), deferred.frame_pose(fid))

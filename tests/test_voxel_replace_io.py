@@ -289,3 +289,84 @@ def test_summed_contributions_of_a_worker_equal_adding_the_frames():
     empty = OccupancyMap(MapConfig(resolution=RES))
     empty._store.add_counts(keys, counts, 1)
     assert canonical(empty) == canonical(m)
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_integrate_frames_equals_integrating_one_by_one(processes, monkeypatch):
+    """The bulk call gives the same integer counts as integrate_frame on each frame, in this
+    process or summed in a worker process (the rebuild's path)."""
+    import mapper.voxel.occupancy_map as om
+
+    one_by_one, frames = scene_map(seed=7, n_frames=6)
+    # a frame with non-finite rows: dropped and counted in both
+    i, T, pts, fans = frames[2]
+    bad = np.vstack([pts, [[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]]])
+    frames[2] = (i, T, bad, fans)
+    one_by_one.integrate_frame(i, T, bad, fans)
+    # a few frames are enough to start a worker (the threshold guards a rebuild's cost)
+    monkeypatch.setattr(om, "_MIN_FRAMES_PER_PROCESS", 2)
+    calls = []
+    real = OccupancyMap._add_in_processes
+    monkeypatch.setattr(
+        OccupancyMap,
+        "_add_in_processes",
+        lambda self, recs, n: (calls.append(len(recs)), real(self, recs, n))[1],
+    )
+    bulk = OccupancyMap(MapConfig(resolution=RES))
+    version = bulk.version
+    n = bulk.integrate_frames({i: (T, p, f) for i, T, p, f in frames}, processes=processes)
+    assert n == len(frames)
+    assert calls == ([len(frames)] if processes > 1 else [])
+    ref = canonical(one_by_one)
+    assert len(ref) > 1000
+    assert canonical(bulk) == ref
+    assert bulk.version > version
+    assert bulk.frame_ids() == one_by_one.frame_ids()
+    for i, T, *_ in frames:
+        np.testing.assert_array_equal(bulk.frame_pose(i), T)
+    assert bulk.stats()["dropped_points"] == one_by_one.stats()["dropped_points"] == 2
+    for which in ("occupied_points", "free_points"):  # in block order, which may differ
+        got, want = getattr(bulk, which)(), getattr(one_by_one, which)()
+        assert len(want) > 100
+        np.testing.assert_array_equal(np.unique(got, axis=0), np.unique(want, axis=0))
+    # frames re-placed later behave as if integrated one by one
+    T_new = make_transform(np.array([0.3, 0.1, 0.0]), rpy_to_matrix(0, 0.3, 0.2))
+    bulk.move_frames({0: T_new})
+    one_by_one.move_frames({0: T_new})
+    assert canonical(bulk) == canonical(one_by_one)
+
+
+def test_integrate_frames_replaces_existing_ids_and_checks_every_frame_first():
+    m, frames = scene_map(seed=8, n_frames=3)
+    rng = np.random.default_rng(2)
+    T_new = make_transform(rng.normal(0, 0.3, 3), rpy_to_matrix(0, 0.3, 0.1))
+    _, _, pts, fans = frames[1]
+    assert m.integrate_frames({1: (T_new, pts, fans)}) == 1
+    fresh = OccupancyMap(MapConfig(resolution=RES))
+    for i, T, p, f in frames:
+        fresh.integrate_frame(i, T_new if i == 1 else T, p, f)
+    assert canonical(m) == canonical(fresh)
+    assert m.integrate_frames({}) == 0
+
+    ok = (np.eye(4), pts, fans)
+    before, version = canonical(m), m.version
+    for bad, name in [
+        ({5: ok, 6: (np.eye(3), pts, fans)}, "T_map_body"),
+        ({5: ok, 6: (np.eye(4), pts.tolist(), fans)}, "points_body"),
+        ({5: ok, 6: (np.eye(4), pts, [object()])}, "fans[0]"),
+        ({5: ok, "a": ok}, "frame_id"),
+        ({5: ok, 6: (np.eye(4), pts + 1e9, fans)}, "points_body"),
+        ({5: ok, 6: (np.eye(4), pts)}, "frames[6]"),
+        ([ok], "frames"),
+    ]:
+        with pytest.raises(MapError) as e:
+            m.integrate_frames(bad)
+        assert name in str(e.value)
+        # the message is integrate_frame's, where it has one
+        if name not in ("frames", "frames[6]"):
+            fid, (T, p, f) = list(bad.items())[-1]
+            with pytest.raises(MapError) as single:
+                OccupancyMap(MapConfig(resolution=RES)).integrate_frame(fid, T, p, f)
+            assert str(e.value) == str(single.value)
+        # nothing was added, not even the good frame before the bad one
+        assert canonical(m) == before and m.version == version and 5 not in m.frame_ids()

@@ -1,6 +1,6 @@
 """The occupancy map facade: the one object the pipeline, the server and the exporters use.
 
-Thread-safety: the map is single-writer. Mutating calls (``integrate_frame``,
+Thread-safety: the map is single-writer. Mutating calls (``integrate_frame(s)``,
 ``move_frames``, ``remove_frame``, ``insert_pointcloud``, ``clear_*``, ``reset``) must come
 from one thread, and readers must not query the live object while it is being written
 (Open3D's tensor API does not release or rely on the GIL). Readers take ``snapshot()``: a
@@ -176,26 +176,16 @@ class OccupancyMap:
         miss per voxel carved free by the fans. The frame is kept for re-placement; an
         existing ``frame_id`` is replaced."""
         t0 = time.perf_counter()
-        if not isinstance(frame_id, (int, np.integer)):
-            raise MapError(f"frame_id: expected an int, got {type(frame_id).__name__}")
-        frame_id = int(frame_id)
-        T = _as_transform(T_map_body, "T_map_body")
-        pts, n_bad = _check_points(points_body, "points_body", allow_nonfinite=True)
-        fans = tuple(fans)
-        for i, f in enumerate(fans):
-            if not isinstance(f, SonarFan):
-                raise MapError(f"fans[{i}]: expected a SonarFan, got {type(f).__name__}")
-        self._check_range(pts @ T[:3, :3].T + T[:3, 3], "points_body")  # before mutating
-        if frame_id in self._frames:
-            self._remove(self._frames.pop(frame_id))
-        rec = FrameRecord(frame_id, T, np.array(pts, dtype=np.float64, order="C"), fans)
-        bkeys, hit, miss = self._contribution(rec, T)
+        rec, n_bad = self._frame_record(frame_id, T_map_body, points_body, fans)
+        if rec.frame_id in self._frames:
+            self._remove(self._frames.pop(rec.frame_id))
+        bkeys, hit, miss = self._contribution(rec, rec.T_map_body)
         self._bump()
         self._apply(bkeys, hit, miss, +1)
-        self._frames[frame_id] = rec
+        self._frames[rec.frame_id] = rec
         self._dropped += n_bad
         return FrameStats(
-            frame_id,
+            rec.frame_id,
             int(len(points_body)),
             n_bad,
             0,
@@ -203,6 +193,63 @@ class OccupancyMap:
             int(miss.sum()),
             time.perf_counter() - t0,
         )
+
+    def integrate_frames(
+        self,
+        frames: Mapping[int, tuple[np.ndarray, np.ndarray, Sequence[SonarFan]]],
+        processes: int = 1,
+    ) -> int:
+        """Integrate many frames ``{frame_id: (T_map_body (4, 4), points_body (N, 3) body
+        frame m, fans)}`` at once; returns how many. Integer counts make the map the same
+        as :meth:`integrate_frame` on each in turn; each frame is checked as there, and
+        all of them before any is added. The contributions are added as in a rebuild
+        (:meth:`move_frames`): summed in ``processes`` processes when there are enough
+        frames and this process is not a daemon."""
+        if not isinstance(frames, Mapping):
+            raise MapError(
+                "frames: expected a mapping frame_id -> (T_map_body, points_body, fans), "
+                f"got {type(frames).__name__}"
+            )
+        records, n_bad = [], 0
+        for fid, frame in frames.items():
+            if not isinstance(frame, Sequence) or len(frame) != 3:
+                raise MapError(
+                    f"frames[{fid}]: expected a tuple (T_map_body, points_body, fans), "
+                    f"got {type(frame).__name__}"
+                )
+            rec, bad = self._frame_record(fid, *frame)
+            records.append(rec)
+            n_bad += bad
+        if not records:
+            return 0
+        for rec in records:
+            if rec.frame_id in self._frames:
+                self._remove(self._frames.pop(rec.frame_id))
+        self._bump()
+        self._add_frames(records, processes)
+        self._dropped += n_bad
+        return len(records)
+
+    def _frame_record(
+        self,
+        frame_id: object,
+        T_map_body: object,
+        points_body: object,
+        fans: Sequence[SonarFan],
+    ) -> tuple[FrameRecord, int]:
+        """One frame checked (errors name the argument) and kept as a record with its finite
+        points; also how many non-finite rows were dropped. Mutates nothing."""
+        if not isinstance(frame_id, (int, np.integer)):
+            raise MapError(f"frame_id: expected an int, got {type(frame_id).__name__}")
+        T = _as_transform(T_map_body, "T_map_body")
+        pts, n_bad = _check_points(points_body, "points_body", allow_nonfinite=True)
+        fans = tuple(fans)
+        for i, f in enumerate(fans):
+            if not isinstance(f, SonarFan):
+                raise MapError(f"fans[{i}]: expected a SonarFan, got {type(f).__name__}")
+        self._check_range(pts @ T[:3, :3].T + T[:3, 3], "points_body")
+        rec = FrameRecord(int(frame_id), T, np.array(pts, dtype=np.float64, order="C"), fans)
+        return rec, n_bad
 
     def _contribution(self, rec: FrameRecord, T: np.ndarray):
         return frame_contribution(
@@ -252,12 +299,7 @@ class OccupancyMap:
                 FrameRecord(fid, checked.get(fid, rec.T_map_body), rec.points_body, rec.fans)
                 for fid, rec in self._frames.items()
             ]
-            if _can_start_workers(processes, len(records)):
-                self._add_in_processes(records, int(processes))
-            else:
-                for rec in records:
-                    self._apply(*self._contribution(rec, rec.T_map_body), +1)
-            self._frames.update((rec.frame_id, rec) for rec in records)
+            self._add_frames(records, processes)
             return len(checked)
         moved = 0
         for fid, T in checked.items():
@@ -269,6 +311,17 @@ class OccupancyMap:
             self._frames[fid] = new
             moved += 1
         return moved
+
+    def _add_frames(self, records: list[FrameRecord], processes: int) -> None:
+        """Add the contributions of ``records``, each at its own pose, and keep them: in
+        ``processes`` processes when that is worth it (the same integer counts). The caller
+        has bumped the version and removed any earlier evidence of these frames."""
+        if _can_start_workers(processes, len(records)):
+            self._add_in_processes(records, int(processes))
+        else:
+            for rec in records:
+                self._apply(*self._contribution(rec, rec.T_map_body), +1)
+        self._frames.update((rec.frame_id, rec) for rec in records)
 
     def _add_in_processes(self, records: list[FrameRecord], processes: int) -> None:
         """Add the contributions of ``records`` with ``processes - 1`` spawned workers.
