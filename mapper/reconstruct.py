@@ -126,9 +126,10 @@ def reconstruct(
 
     Offline, nobody reads the map while the dive is read, so the work is arranged for
     throughput on ``processes`` cores (default: up to two):
-      * with ``fusion_process`` the sonar images are decoded and fused in a child process
-        (:func:`~mapper.pipeline.fused_in_process`) while this one runs navigation and the
-        pose graph, frame by frame in the same order;
+      * with ``fusion_process`` the sonar images are decoded and fused in ``processes``
+        child processes (:func:`~mapper.pipeline.fused_in_process`, each taking every
+        ``processes``-th pair) while this one runs navigation and the pose graph, frame by
+        frame in the same order;
       * the map waits for the end of the dive (``defer_map``, ``replace_budget_ms=0``):
         every frame is carved once, at its final pose, with the frames shared among
         ``rebuild_processes`` processes, instead of being carved live and then again when
@@ -167,8 +168,13 @@ def reconstruct(
         bar.set_postfix(points=n_points, refresh=False)
 
     if fusion_process and n_proc > 1:
+        # With the map deferred this process runs only navigation and the pose graph while
+        # the dive is read, so fusion may have every core.
         pairs = fused_in_process(
-            rig, pipeline.config.fusion, functools.partial(log_pairs, str(log_path), rig)
+            rig,
+            pipeline.config.fusion,
+            functools.partial(log_pairs, str(log_path), rig),
+            workers=n_proc if pipeline.config.defer_map else 1,
         )
     else:
         pairs = log.pairs()

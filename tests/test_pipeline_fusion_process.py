@@ -4,15 +4,17 @@ order, as fusing in this process, and the pipeline places them identically."""
 from __future__ import annotations
 
 import functools
+import multiprocessing
 
 import numpy as np
 import pytest
 
 from mapper.fusion import FusionError, OrthogonalFusion
 from mapper.fusion.worker import log_pairs
-from mapper.logs import DiveLog
+from mapper.logs import DiveLog, LogError
 from mapper.pipeline import (
     DivePipeline,
+    FanGeometry,
     FusedPair,
     PipelineConfig,
     fused_in_process,
@@ -41,6 +43,26 @@ def _pairs_then_fail(log_path: str, rig, n_good: int):
 
 def _failing_pairs(log_path: str, rig, n_good: int):
     return _pairs_then_fail(log_path, rig, n_good)
+
+
+def _part_fails(log_path: str, rig, n_good: int, failing: int, part):
+    """Worker ``failing``'s part raises after ``n_good`` of its pairs; the others read on."""
+    for i, pair in enumerate(DiveLog.open(log_path, rig).pairs(part=part)):
+        if part[0] == failing and i == n_good:
+            raise ValueError(f"bad ping in part {part}")
+        yield pair
+
+
+def _failing_part(log_path: str, rig, n_good: int, failing: int, part):
+    return _part_fails(log_path, rig, n_good, failing, part)
+
+
+def _part_exits(log_path: str, rig, failing: int, part):
+    if part[0] == failing:
+        import os
+
+        os._exit(3)
+    return log_pairs(log_path, rig, part=part)
 
 
 def test_child_process_fuses_exactly_as_this_process(bag_and_rig):
@@ -110,3 +132,86 @@ def _exit_hard():
     import os
 
     os._exit(3)
+
+
+def test_log_parts_interleave_back_to_every_pair(bag_and_rig):
+    bag, rig = bag_and_rig
+    log = DiveLog.open(bag, rig)
+    every = [p.stamp for p in log.pairs()]
+    assert len(every) > 10
+    for n in (1, 2, 3):
+        parts = [[p.stamp for p in log.pairs(part=(k, n))] for k in range(n)]
+        assert [len(p) for p in parts] == [len(every[k::n]) for k in range(n)]
+        merged = [parts[i % n][i // n] for i in range(len(every))]
+        assert merged == every
+    with pytest.raises(LogError, match="part"):
+        log.pairs(part=(2, 2))
+
+
+def test_log_parts_decode_only_their_own_pings(bag_and_rig, monkeypatch):
+    bag, rig = bag_and_rig
+    log = DiveLog.open(bag, rig)
+    n_all = len(list(log.pairs()))
+    decoded = []
+    real = DiveLog._ping_to_image
+    monkeypatch.setattr(
+        DiveLog, "_ping_to_image", lambda self, *a: (decoded.append(a[2:]), real(self, *a))[1]
+    )
+    n_part = len(list(log.pairs(part=(1, 2))))
+    assert n_part == n_all // 2
+    assert len(decoded) == 2 * n_part  # one horizontal and one vertical ping per pair
+
+
+def test_two_workers_fuse_exactly_as_this_process_in_order(bag_and_rig):
+    bag, rig = bag_and_rig
+    pairs = list(DiveLog.open(bag, rig).pairs())
+    fusion = OrthogonalFusion(rig)
+    got = list(
+        fused_in_process(
+            rig, fusion.config, functools.partial(log_pairs, str(bag), rig), workers=2, depth=4
+        )
+    )
+    assert [item.stamp for item in got] == [pair.stamp for pair in pairs]
+    # an odd count: worker 0 has one more pair, and worker 1's end marker ends the stream
+    assert len(got) > 10 and len(got) % 2 == 1
+    for item, pair in zip(got, pairs, strict=True):
+        ref = fusion.process(pair)
+        np.testing.assert_array_equal(item.cloud.points, ref.points)
+        np.testing.assert_array_equal(item.cloud.first_return_h, ref.first_return_h)
+        np.testing.assert_array_equal(item.cloud.first_return_v, ref.first_return_v)
+        np.testing.assert_array_equal(
+            item.vertical.bearings, FanGeometry.of(pair.vertical).bearings
+        )
+        assert item.horizontal.max_range == pair.horizontal.ranges[-1]
+
+
+@pytest.mark.parametrize("failing", [0, 1])
+def test_an_error_in_either_worker_is_raised_at_its_pair(bag_and_rig, failing):
+    bag, rig = bag_and_rig
+    stamps = [p.stamp for p in DiveLog.open(bag, rig).pairs()]
+    open_pairs = functools.partial(_failing_part, str(bag), rig, 1, failing)
+    it = fused_in_process(rig, PipelineConfig().fusion, open_pairs, workers=2)
+    # the failing worker's second pair is pair 2 + failing: every pair before it arrives
+    got = [next(it).stamp for _ in range(2 + failing)]
+    assert got == stamps[: 2 + failing]
+    with pytest.raises(ValueError, match=rf"bad ping in part \({failing}, 2\)"):
+        next(it)
+
+
+def test_a_worker_that_dies_is_reported_and_closing_stops_both(bag_and_rig):
+    bag, rig = bag_and_rig
+    open_pairs = functools.partial(_part_exits, str(bag), rig, 1)
+    it = fused_in_process(rig, PipelineConfig().fusion, open_pairs, workers=2)
+    assert isinstance(next(it), FusedPair)  # from worker 0
+    with pytest.raises(
+        FusionError, match=r"fusion worker 1 of 2 exited unexpectedly \(exit code 3"
+    ):
+        next(it)
+    it = fused_in_process(
+        rig, PipelineConfig().fusion, functools.partial(log_pairs, str(bag), rig), workers=2
+    )
+    assert isinstance(next(it), FusedPair)
+    it.close()  # joins or terminates both children; must not hang
+    assert not [p for p in multiprocessing.active_children() if p.name.startswith("mapper-fu")]
+    with pytest.raises(FusionError, match="workers"):
+        next(fused_in_process(rig, PipelineConfig().fusion, _exit_hard, workers=0))

@@ -1,9 +1,9 @@
-"""Fusion in a child process, for offline work on two cores.
+"""Fusion in child processes, for offline work on two cores.
 
 :func:`fused_in_process` reads sonar pairs (through a picklable callable, e.g.
-:func:`log_pairs`) and fuses them in a spawned child process, handing back
+:func:`log_pairs`) and fuses them in one or more spawned child processes, handing back
 :class:`FusedPair` items in order: the pair's stamp and fan geometry with its fused cloud,
-without the images. The child imports only the fusion and the log reader, so it starts
+without the images. The children import only the fusion and the log reader, so they start
 quickly, and neither image decoding nor fusion competes with the caller's map for one
 interpreter lock. Each cloud is exactly what :class:`OrthogonalFusion` gives in-process.
 """
@@ -72,20 +72,22 @@ class FusedPair:
         )
 
 
-def log_pairs(log_path: str, rig: Rig) -> Iterator[SonarPair]:
-    """The sonar pairs of the log at ``log_path`` read with ``rig`` (picklable as a
-    ``functools.partial``, for :func:`fused_in_process`)."""
+def log_pairs(log_path: str, rig: Rig, part: tuple[int, int] | None = None) -> Iterator[SonarPair]:
+    """The sonar pairs of the log at ``log_path`` read with ``rig``, or with ``part=(k, n)``
+    only pairs ``k, k + n, ...`` (see :meth:`DiveLog.pairs`); picklable as a
+    ``functools.partial``, for :func:`fused_in_process`."""
     from mapper.logs import DiveLog
 
-    return DiveLog.open(log_path, rig).pairs()
+    return DiveLog.open(log_path, rig).pairs(part=part)
 
 
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> None:
-    """Child process of :func:`fused_in_process`: read, fuse, send in order."""
+def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, part, out, stop) -> None:
+    """Child process of :func:`fused_in_process`: read (its ``part`` of the pairs, or all
+    of them when ``part`` is None), fuse, send in order."""
 
     def send(msg) -> bool:
         while not stop.is_set():
@@ -98,7 +100,8 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> Non
 
     try:
         fusion = OrthogonalFusion(rig, config)
-        for pair in prefetched(open_pairs(), depth=8, stop=stop):
+        pairs = open_pairs() if part is None else open_pairs(part=part)
+        for pair in prefetched(pairs, depth=8, stop=stop):
             t0 = time.perf_counter()
             cloud = fusion.process(pair)
             if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):
@@ -115,48 +118,71 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, out, stop) -> Non
 def fused_in_process(
     rig: Rig,
     config: FusionConfig,
-    open_pairs: Callable[[], Iterable[SonarPair]],
+    open_pairs: Callable[..., Iterable[SonarPair]],
     depth: int = 32,
+    workers: int = 1,
 ) -> Iterator[FusedPair]:
-    """Read and fuse sonar pairs in a child process, in order, ``depth`` pairs ahead.
+    """Read and fuse sonar pairs in ``workers`` child processes, in order, ``depth`` pairs
+    ahead.
 
     ``open_pairs`` (picklable, e.g. a ``functools.partial`` of a module-level function)
-    returns the pairs when called in the child, so that neither log decoding nor fusion
-    competes with the map for this process's interpreter lock. Each item equals
-    ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``. An exception
-    in the child is re-raised here; closing the iterator stops the child. The child is
-    spawned, so a calling script needs the usual ``if __name__ == "__main__":`` guard, and a
+    returns the pairs when called in a child, so that neither log decoding nor fusion
+    competes with the caller for this process's interpreter lock. With one worker it is
+    called without arguments. With ``n > 1`` workers, worker ``k`` calls
+    ``open_pairs(part=(k, n))`` and must get pairs ``k, k + n, k + 2n, ...`` of the same
+    fixed list (as :func:`log_pairs` does), which are merged back round-robin: pair ``i``
+    comes from worker ``i % n``, and the first worker to run out ends the stream.
+
+    Each item equals ``FusedPair.of(pair, OrthogonalFusion(rig, config).process(pair), ms)``.
+    An exception in any child is re-raised here, at its pair; a child that dies is reported
+    with its exit code; closing the iterator stops every child. The children are spawned,
+    so a calling script needs the usual ``if __name__ == "__main__":`` guard, and a
     daemonic process (which may not have children) cannot use this.
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise FusionError(f"workers: expected an int >= 1, got {workers!r}")
+    n = workers
     ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
-    out = ctx.Queue(maxsize=depth)
     stop = ctx.Event()
-    proc = ctx.Process(
-        target=_fusion_worker,
-        args=(rig, config, open_pairs, out, stop),
-        name="mapper-fusion",
-        daemon=True,
-    )
-    proc.start()
+    # One queue per worker, so that the merge reads each pair from where it must come.
+    queues = [ctx.Queue(maxsize=max(1, -(-depth // n))) for _ in range(n)]
+    procs = [
+        ctx.Process(
+            target=_fusion_worker,
+            args=(rig, config, open_pairs, None if n == 1 else (k, n), queues[k], stop),
+            name="mapper-fusion" if n == 1 else f"mapper-fusion-{k}",
+            daemon=True,
+        )
+        for k in range(n)
+    ]
     try:
+        for proc in procs:
+            proc.start()
+        k = 0
         while True:
             try:
-                kind, payload = out.get(timeout=1.0)
+                kind, payload = queues[k].get(timeout=1.0)
             except queue.Empty:
-                if not proc.is_alive():
+                if not procs[k].is_alive():
+                    which = "" if n == 1 else f" {k} of {n}"
                     raise FusionError(
-                        f"fusion worker exited unexpectedly (exit code {proc.exitcode})"
+                        f"fusion worker{which} exited unexpectedly (exit code {procs[k].exitcode})"
                     ) from None
                 continue
             if kind == "item":
                 yield payload
+                k = (k + 1) % n
             elif kind == "end":
                 return
             else:
                 raise payload
     finally:
         stop.set()
-        proc.join(timeout=5)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join()
+        deadline = time.monotonic() + 5.0
+        for proc in procs:
+            if proc.pid is not None:
+                proc.join(timeout=max(0.0, deadline - time.monotonic()))
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()

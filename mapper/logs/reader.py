@@ -31,7 +31,7 @@ from mapper.logs.codec import (
     ns_to_stamp,
     ranges_from_resolution,
 )
-from mapper.logs.errors import LogError
+from mapper.logs.errors import LogArgumentError, LogError
 from mapper.logs.schema import Topics, ros1_name
 from mapper.measurements import DepthSample, DvlSample, ImuSample, NavSample, PoseSample
 from mapper.rig import Rig, SonarConfig, default_rig
@@ -513,15 +513,29 @@ class DiveLog:
             vertical_aperture=v.vertical_aperture,
         )
 
-    def pairs(self, slop: float | None = None) -> Iterator[SonarPair]:
+    def pairs(
+        self, slop: float | None = None, part: tuple[int, int] | None = None
+    ) -> Iterator[SonarPair]:
         """Horizontal/vertical pings paired by header stamp (:func:`match_pairs`, slop
         ``rig.pair_slop_s`` by default), in horizontal ping order. Pings without a partner
         are dropped. If the two images differ in shape, the vertical one is resized to the
-        horizontal's (:meth:`_resize_like`)."""
+        horizontal's (:meth:`_resize_like`).
+
+        ``part=(k, n)`` gives only pairs ``k, k + n, k + 2n, ...`` of that list, for ``n``
+        readers sharing a log; the other pings are not decoded."""
         slop = self.rig.pair_slop_s if slop is None else float(slop)
+        if part is not None and not (
+            isinstance(part, tuple)
+            and len(part) == 2
+            and all(isinstance(x, int) for x in part)
+            and 0 <= part[0] < part[1]
+        ):
+            raise LogArgumentError(f"part: expected (k, n) with integers 0 <= k < n, got {part!r}")
         th, tv = self.topics.horizontal, self.topics.vertical
         stamps = self._sonar_index()
         matched = match_pairs(stamps[th], stamps[tv], slop)
+        if part is not None:
+            matched = matched[part[0] :: part[1]]
         return self._iter_pairs(matched)
 
     def _iter_pairs(self, matched: list[tuple[int, int]]) -> Iterator[SonarPair]:
