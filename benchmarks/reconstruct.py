@@ -2,7 +2,7 @@
 ``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms",
 "metrics"}`` (``metrics`` holds the map's MAE at the optimised poses, ``mae_cm``, and of the
 same clouds at their true poses, ``true_pose_mae_cm``, and their ratio), plus
-the CPU time of this process and of its children (the fusion process and the rebuild worker)
+the CPU time of this process and of its children (the fusion processes and the rebuild worker)
 and the load average before and after, since a shared machine slows the wall time.
 
 The simulated log is cached under ``benchmarks/results/cache/`` (simulation is not part of the
@@ -100,18 +100,18 @@ def main() -> int:
         f"Reconstruction throughput: {args.scene} dive",
         notes=[
             (
-                "Work split (same frames, same order, same map as one process): the sonar "
-                "images are decoded and fused in a child process (fusion_ms is measured there) "
-                "while the main process runs navigation, the pose graph and the map (map_ms: "
-                "points plus carving of both fans); re-placement of frames moved by the pose "
-                "graph waits for the end of the dive (replace_ms is only the bookkeeping) and "
-                "finish_ms, the final optimisation plus the rebuild of the map from every frame "
-                "at its final pose, is shared with one worker process."
+                "Work split (same frames, same order as one process): the sonar images are "
+                "decoded and fused in one child process per core, taking turns (fusion_ms is "
+                "measured there, per pair and worker), while the main process runs navigation "
+                "and the pose graph; the map waits for the end of the dive (map_ms and "
+                "replace_ms are only the bookkeeping) and finish_ms, the final optimisation "
+                "plus the map built once from every frame at its final pose, is shared with "
+                "one worker process."
             )
             if args.processes != 1
             else (
-                "One process (--processes 1): fusion one frame ahead on a thread, re-placement "
-                "deferred to finish_ms, which rebuilds the map from every frame here."
+                "One process (--processes 1): fusion one frame ahead on a thread; the map is "
+                "built in finish_ms, from every frame at its final pose."
             )
         ],
     )
