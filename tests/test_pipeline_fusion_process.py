@@ -185,9 +185,12 @@ def test_two_workers_fuse_exactly_as_this_process_in_order(bag_and_rig):
         assert item.horizontal.max_range == pair.horizontal.ranges[-1]
 
 
-@pytest.mark.parametrize("failing", [0, 1])
-def test_an_error_in_either_worker_is_raised_at_its_pair(bag_and_rig, failing):
+def test_an_error_in_the_second_worker_is_raised_at_its_pair(bag_and_rig):
+    # worker 1 fails while worker 0 still has pairs to hand over: the merge must deliver
+    # every pair before the failing one, then raise (the first worker's failure is the
+    # one-worker case, test_an_error_in_the_child_is_raised_in_the_parent)
     bag, rig = bag_and_rig
+    failing = 1
     stamps = [p.stamp for p in DiveLog.open(bag, rig).pairs()]
     open_pairs = functools.partial(_failing_part, str(bag), rig, 1, failing)
     it = fused_in_process(rig, PipelineConfig().fusion, open_pairs, workers=2)
