@@ -172,8 +172,12 @@ class NavConfig:
     use_imu_orientation: bool = True
     # Complementary filter of the IMU's orientation output with its gyro (s; 0 = raw output).
     attitude_smoothing_tau_s: float = 1.0
-    # iSAM2.
+    # iSAM2 relinearizes a variable whose update exceeds these: rotations and every other
+    # variable (rad, m/s, bias units), and pose translations (m). A translation enters the
+    # factors almost linearly, so 5 cm costs nothing measurable and keeps the update at
+    # 1000 keyframes under 2 ms (2.6 ms with 0.01 m; benchmarks/odometry.py).
     isam2_relinearize_threshold: float = 0.01
+    isam2_relinearize_threshold_m: float = 0.05
     isam2_relinearize_skip: int = 1
     # Decimation of the stored dead-reckoning trajectory (s between stored poses; 0 = all).
     dr_history_dt_s: float = 0.05

@@ -27,13 +27,25 @@ def diag_noise(sigmas: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))
 
 
+def _relinearize_thresholds(config: NavConfig) -> gtsam.ISAM2ThresholdMap:
+    """Per variable type (X pose, V velocity, B IMU bias, G heading bias): iSAM2 needs an
+    entry for every type in the graph."""
+    r, m = config.isam2_relinearize_threshold, config.isam2_relinearize_threshold_m
+    thresholds = gtsam.ISAM2ThresholdMap()
+    thresholds.insert(("x", np.array([r, r, r, m, m, m])))  # Pose3 tangent: rotation first
+    thresholds.insert(("v", np.full(3, r)))
+    thresholds.insert(("b", np.full(6, r)))
+    thresholds.insert(("g", np.full(1, r)))
+    return thresholds
+
+
 class PoseGraph:
     """iSAM2 over keyframe poses; all poses are 4x4 ``T_map_body`` numpy arrays."""
 
     def __init__(self, config: NavConfig) -> None:
         self.config = config
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(config.isam2_relinearize_threshold)
+        p.setRelinearizeThreshold(_relinearize_thresholds(config))
         p.relinearizeSkip = int(max(1, config.isam2_relinearize_skip))
         self._params = p
         self.isam = gtsam.ISAM2(p)
