@@ -173,9 +173,11 @@ class NavConfig:
     # Complementary filter of the IMU's orientation output with its gyro (s; 0 = raw output).
     attitude_smoothing_tau_s: float = 1.0
     # iSAM2 relinearizes a variable whose update exceeds these: rotations and every other
-    # variable (rad, m/s, bias units), and pose translations (m). A translation enters the
-    # factors almost linearly, so 5 cm costs nothing measurable and keeps the update at
-    # 1000 keyframes under 2 ms (2.6 ms with 0.01 m; benchmarks/odometry.py).
+    # variable (rad, m/s, bias units), and pose translations (m). With 5 cm the update at
+    # 1000 keyframes takes 1.6 ms median (2.6-3.5 ms with 0.01 m), and the returning dives'
+    # ATE and heading move by at most 0.2 mm / 0.05 deg; with sequential registration and no
+    # loop closure the 2-minute dive ends 0.095 m off instead of 0.064 m
+    # (benchmarks/odometry.py).
     isam2_relinearize_threshold: float = 0.01
     isam2_relinearize_threshold_m: float = 0.05
     isam2_relinearize_skip: int = 1
