@@ -445,16 +445,7 @@ def run_returning_set(
                 else run_returning(name, dur, loops, bias, off, seed, clocks=clocks)
             )
             out.setdefault("sequential", []).append(
-                {
-                    "name": name,
-                    "ate_on_m": r_on["ate_graph_m"],
-                    "ate_off_m": r_off["ate_graph_m"],
-                    "ratio": r_on["ate_graph_m"] / r_off["ate_graph_m"],
-                    "heading_on_deg": r_on["final_heading_err_deg"],
-                    "heading_off_deg": r_off["final_heading_err_deg"],
-                    "false_loop_closures_on": r_on["false_loop_closures"],
-                    "icp_factors_on": r_on["icp_factors"],
-                }
+                _on_off(name, r_on, r_off) | {"false_loop_closures_on": r_on["false_loop_closures"]}
             )
             # The same dive as one that never comes back: loop closures off, so sequential
             # registration is the only sonar information.
@@ -462,18 +453,21 @@ def run_returning_set(
             no_loop_off = dataclasses.replace(off, loop_closures=False)
             n_on = run_returning(name, dur, loops, bias, no_loop_on, seed, clocks=clocks)
             n_off = run_returning(name, dur, loops, bias, no_loop_off, seed, clocks=clocks)
-            out.setdefault("sequential_no_loops", []).append(
-                {
-                    "name": name,
-                    "ate_on_m": n_on["ate_graph_m"],
-                    "ate_off_m": n_off["ate_graph_m"],
-                    "ratio": n_on["ate_graph_m"] / n_off["ate_graph_m"],
-                    "heading_on_deg": n_on["final_heading_err_deg"],
-                    "heading_off_deg": n_off["final_heading_err_deg"],
-                    "icp_factors_on": n_on["icp_factors"],
-                }
-            )
+            out.setdefault("sequential_no_loops", []).append(_on_off(name, n_on, n_off))
     return out
+
+
+def _on_off(name: str, on: dict, off: dict) -> dict:
+    """ATE and heading of one dive with sequential registration on and off."""
+    return {
+        "name": name,
+        "ate_on_m": on["ate_graph_m"],
+        "ate_off_m": off["ate_graph_m"],
+        "ratio": on["ate_graph_m"] / off["ate_graph_m"],
+        "heading_on_deg": on["final_heading_err_deg"],
+        "heading_off_deg": off["final_heading_err_deg"],
+        "icp_factors_on": on["icp_factors"],
+    }
 
 
 def perfect_sensor_check(config: NavConfig, seed: int) -> dict:
