@@ -180,7 +180,7 @@ def reconstruct(
             rig,
             pipeline.config.fusion,
             functools.partial(log_pairs, str(log_path), rig),
-            workers=n_proc if pipeline.config.defer_map else 1,
+            workers=n_proc,
         )
     else:
         pairs = log.pairs()

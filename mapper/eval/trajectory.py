@@ -177,8 +177,7 @@ def loop_closure_errors(
     against the true one between the two keyframes' stamps (``stamp_i``, ``stamp_j``, s).
     ``true_poses(stamps)`` gives the true (N, 4, 4) poses, e.g. ``lambda t: poses_at(t,
     stamps_gt, poses_gt)``, taken ``latency_s`` before the stamps (frames stamped after their
-    pings). A closure
-    is false when either exceeds ``FALSE_CLOSURE_M`` / ``FALSE_CLOSURE_DEG``."""
+    pings). A closure is false when either exceeds ``FALSE_CLOSURE_M`` / ``FALSE_CLOSURE_DEG``."""
     out = np.zeros((len(closures), 2))
     for k, lc in enumerate(closures):
         t = np.array([lc["stamp_i"], lc["stamp_j"]], float) - latency_s
