@@ -18,39 +18,75 @@ reported a first return more than 5 cm beyond it (those surfaces are below the n
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _beam_runs(det, gap):
+    """First row per beam (-1: none) and the beam-major runs ``[beam, lo, hi]`` (rows) of
+    ``det``; a run of a beam joins the previous one where at most ``gap`` rows lie between
+    them. Compiled: a column scan of the bool image, where the array form took a transpose,
+    a difference and two ``nonzero`` passes (about 4 ms per image)."""
+    n_r, n_b = det.shape
+    first = np.full(n_b, -1, np.int64)
+    out = np.empty(((n_r + 1) // 2 * n_b, 3), np.int64)
+    k = 0
+    for j in range(n_b):
+        i = 0
+        opened = False
+        while i < n_r:
+            if not det[i, j]:
+                i += 1
+                continue
+            start = i
+            while i < n_r and det[i, j]:
+                i += 1
+            if first[j] < 0:
+                first[j] = start
+            if opened and start - out[k - 1, 2] - 1 <= gap:
+                out[k - 1, 2] = i - 1
+            else:
+                out[k, 0] = j
+                out[k, 1] = start
+                out[k, 2] = i - 1
+                k += 1
+                opened = True
+    return first, out[:k]
+
+
+def beam_detections(
+    detections: np.ndarray, ranges: np.ndarray, merge_gap_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each beam's first return and every detection as runs, in one scan of the bool image
+    ``detections`` (n_ranges, n_beams) with bin-centre ``ranges`` (m).
+
+    * first returns: (n_beams,) float64 range (m) of each beam's first detection; +inf
+      where there is none;
+    * runs: ``(K, 3)`` float32 rows ``[beam, r_lo, r_hi]`` (m, bin centres), for the map's
+      veto on carving: what one sonar detected, anywhere in a beam, must not be carved by
+      the other. Runs of one beam closer than ``merge_gap_m`` are merged (speckle inside
+      one echo), which keeps a frame's record small; merging only widens what is
+      protected.
+    """
+    n_r, n_b = detections.shape
+    if n_r == 0:
+        return np.full(n_b, np.inf), np.zeros((0, 3), np.float32)
+    res = float(np.median(np.diff(ranges))) if n_r > 1 else 1.0
+    gap = max(0, int(np.floor(merge_gap_m / res)))
+    first, runs = _beam_runs(np.ascontiguousarray(detections, bool), gap)
+    r = np.asarray(ranges, np.float64)
+    fr = np.where(first >= 0, r[np.maximum(first, 0)], np.inf).astype(np.float64)
+    if not len(runs):
+        return fr, np.zeros((0, 3), np.float32)
+    return fr, np.c_[runs[:, 0], r[runs[:, 1]], r[runs[:, 2]]].astype(np.float32)
 
 
 def first_returns(detections: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     """(n_beams,) range (m) of each beam's first detection; +inf where there is none."""
-    n_r, n_b = detections.shape
-    if n_r == 0:
-        return np.full(n_b, np.inf)
-    hit = detections.any(axis=0)
-    first = detections.argmax(axis=0)
-    return np.where(hit, ranges[first], np.inf).astype(np.float64)
+    return beam_detections(detections, ranges, 0.0)[0]
 
 
 def detection_runs(detections: np.ndarray, ranges: np.ndarray, merge_gap_m: float) -> np.ndarray:
-    """Every detection of an image as runs along range, ``(K, 3)`` float32 rows
-    ``[beam, r_lo, r_hi]`` (m, bin centres), for the map's veto on carving: what one sonar
-    detected, anywhere in a beam, must not be carved by the other. Runs of one beam closer
-    than ``merge_gap_m`` are merged (speckle inside one echo), which keeps a frame's record
-    small; merging only widens what is protected."""
-    n_r, n_b = detections.shape
-    if n_r == 0 or not detections.any():
-        return np.zeros((0, 3), np.float32)
-    d = np.zeros((n_b, n_r + 2), np.int8)
-    d[:, 1:-1] = detections.T
-    step = np.diff(d, axis=1)
-    beam, start = np.nonzero(step == 1)  # row-major: sorted by beam, then range
-    _, end = np.nonzero(step == -1)  # end is one past the run's last bin
-    res = float(np.median(np.diff(ranges))) if n_r > 1 else 1.0
-    gap = max(0, int(np.floor(merge_gap_m / res)))
-    # a run opens a new group unless it continues the previous run of the same beam
-    new = np.ones(len(beam), bool)
-    new[1:] = (beam[1:] != beam[:-1]) | (start[1:] - end[:-1] > gap)
-    first = np.flatnonzero(new)
-    last = np.r_[first[1:], len(beam)] - 1
-    r = np.asarray(ranges, np.float64)
-    return np.c_[beam[first], r[start[first]], r[end[last] - 1]].astype(np.float32)
+    """Every detection of an image as ``[beam, r_lo, r_hi]`` runs (:func:`beam_detections`)."""
+    return beam_detections(detections, ranges, merge_gap_m)[1]

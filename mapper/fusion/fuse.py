@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapper.fusion.cfar import cfar_detect
+from mapper.fusion.cfar_scan import SCAN_DETECTORS, scan_image
 from mapper.fusion.cluster_association import associate_clusters, cluster_descriptors
 from mapper.fusion.clustering import cluster_two_images
 from mapper.fusion.config import FusionConfig, FusionError
@@ -25,7 +26,7 @@ from mapper.fusion.feature_association import (
     normalised_descriptors,
 )
 from mapper.fusion.features import extract_features
-from mapper.fusion.free_space import detection_runs, first_returns
+from mapper.fusion.free_space import beam_detections
 from mapper.fusion.gates import estimate_noise_floor
 from mapper.fusion.overlap import (
     ImageOverlap,
@@ -143,16 +144,17 @@ class OrthogonalFusion:
 
     def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
         """Detections inside ``mask`` as (rows, cols), each beam's first return (m) and
-        every detection at the first-return gate as runs (:func:`detection_runs`).
+        every detection at the first-return gate as runs (:func:`beam_detections`).
 
         Features need CFAR and the feature gate; the first return (free-space carving) uses
         the same CFAR with the lower first-return gate, so that a weak real surface still
         ends the free space. ``gate="noise"`` (default): the gates are SNRs over this
         image's own noise floor and CFAR runs on the SNR scale (:mod:`mapper.fusion.gates`),
         so a change of display gain changes nothing; ``gate="absolute"``: raw grey levels.
-        The whole image goes through :func:`cfar_detect` once (the map needs every
-        detection); the features are its detections inside the overlap above the feature
-        gate.
+        The whole image is tested once (the map needs every detection), by the compiled
+        :func:`~mapper.fusion.cfar_scan.scan_image` for 1-D CA/SOCA/GOCA and by
+        :func:`cfar_detect` otherwise; the features are its detections inside the overlap
+        above the feature gate.
         """
         c = self.config
         args = (c.detector, c.train, c.guard, c.pfa)
@@ -168,19 +170,26 @@ class OrthogonalFusion:
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
             transform = None
-        y = x if transform is None else transform(x)
-        # Every detection at the first-return gate, over the whole image: the map's carving
-        # stops at each beam's first and is vetoed around all of them.
-        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
         blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
-        det[:blank] = False
-        feat_mask = det & ovl.mask
-        if g_feat is not None:
-            feat_mask &= x > g_feat
-        feat = np.nonzero(feat_mask)
-        if g_fr is not None:
-            det &= x > g_fr
-        return feat, first_returns(det, ranges), detection_runs(det, ranges, _RUN_MERGE_M)
+        if c.window == "1d" and c.detector in SCAN_DETECTORS:
+            snr = None if c.gate != "noise" else nf.snr_scale()
+            s = scan_image(
+                x, c.detector, c.train, c.guard, c.pfa, c.exact, snr, blank, g_fr, g_feat, ovl.mask
+            )
+            feat, det = (s.feat_rows, s.feat_cols), s.detections
+        else:
+            y = x if transform is None else transform(x)
+            # Every detection at the first-return gate, over the whole image: the map's
+            # carving stops at each beam's first and is vetoed around all of them.
+            det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
+            det[:blank] = False
+            feat_mask = det & ovl.mask
+            if g_feat is not None:
+                feat_mask &= x > g_feat
+            feat = np.nonzero(feat_mask)
+            if g_fr is not None:
+                det &= x > g_fr
+        return (feat, *beam_detections(det, ranges, _RUN_MERGE_M))
 
     def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First returns and detection runs of one image on its own (none for an empty

@@ -47,8 +47,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
+import numba
 import numpy as np
 from scipy import special
 
@@ -57,6 +57,16 @@ from mapper.fusion.config import FusionError
 #: Speckle noise's power is exponential with unit mean; its dB median lies this far below
 #: the dB of its mean: 10 log10(ln 2).
 _MEDIAN_DB = 10.0 * math.log10(math.log(2.0))
+
+
+@dataclass(frozen=True)
+class SnrScale:
+    """Grey level ``x`` -> SNR (dB): ``max(0, x * scale + offset)`` in float32, and ``fill``
+    where ``x < 1`` (the display floor)."""
+
+    scale: np.float32
+    offset: np.float32
+    fill: np.float32
 
 
 @dataclass(frozen=True)
@@ -111,27 +121,43 @@ class NoiseFloor:
             return None
         return max(g, self.tail_level(math.exp(-(10.0 ** (float(snr_db) / 10.0)))))
 
+    def snr_scale(self) -> SnrScale:
+        """The float32 constants of :meth:`to_snr`."""
+        return SnrScale(
+            np.float32(self.db_per_count),
+            np.float32(self.floor_db - self.level * self.db_per_count),
+            np.float32(self.fill_db),
+        )
+
     def to_snr(self, x: np.ndarray) -> np.ndarray:
         """Grey levels -> the SNR scale (float32 dB), elementwise (see module docstring)."""
-        s = np.float32(self.db_per_count)
-        y = np.multiply(x, s, dtype=np.float32)
-        y += np.float32(self.floor_db - self.level * self.db_per_count)
+        k = self.snr_scale()
+        y = np.multiply(x, k.scale, dtype=np.float32)
+        y += k.offset
         np.maximum(y, np.float32(0.0), out=y)
-        y[np.asarray(x) < 1] = np.float32(self.fill_db)
+        y[np.asarray(x) < 1] = k.fill
         return y
 
 
-@lru_cache(maxsize=16)
-def _tile_index(shape: tuple[int, int], tile: int, step: int) -> tuple[np.ndarray, int]:
-    """Tile id (int32) of each pixel of the ``step``-subsampled image, and the tile count."""
-    n_r, n_b = shape
-    rows = np.arange(0, n_r, step) // tile
-    cols = np.arange(0, n_b, step) // tile
-    n_tc = int(cols.max()) + 1 if cols.size else 1
-    n_t = (int(rows.max()) + 1 if rows.size else 1) * n_tc
-    idx = (rows[:, None] * n_tc + cols[None, :]).astype(np.int32) * 256
-    idx.flags.writeable = False
-    return idx, n_t
+@numba.njit(cache=True, nogil=True)
+def _tile_histograms(x, tile, step, n_tc, n_t):
+    """Grey-level histograms (n_t, 256) of the ``tile`` x ``tile`` tiles of ``x``, over the
+    pixels of every ``step``-th row and beam, and the largest value seen. Levels are
+    truncated to integers and negatives count as 0, as ``astype(np.uint8)`` of the clipped
+    image does. Compiled: one read per pixel, where ``np.bincount`` of tile-offset levels
+    needed three passes and a temporary."""
+    hist = np.zeros((n_t, 256), np.int64)
+    vmax = -np.inf
+    for i in range(0, x.shape[0], step):
+        base = (i // tile) * n_tc
+        for j in range(0, x.shape[1], step):
+            v = x[i, j]
+            if v > vmax:
+                vmax = v
+            level = int(v) if v > 0 else 0
+            if level <= 255:
+                hist[base + j // tile, level] += 1
+    return hist, vmax
 
 
 def _fill_db(clip_db: float, floor_db: float) -> float:
@@ -175,19 +201,19 @@ def estimate_noise_floor(
     if x.ndim != 2:
         raise FusionError(f"image: expected a 2-D array, got shape {x.shape}")
     k = 10.0 / db_per_count  # grey levels per decade of power
-    sub = x[::step, ::step]
-    if sub.size == 0:
+    if x.size == 0:
         return NoiseFloor(0.0, float(db_per_count), float(floor_db), 0.0, None)
-    if sub.dtype != np.uint8:
-        if sub.max() > 255.0:
-            raise FusionError(
-                "image: gate='noise' models an 8-bit log display (grey levels 0..255) but the "
-                f"image reaches {float(sub.max()):g}; rescale it to 8 bits or use gate='absolute'"
-            )
-        # Grey levels from a uint8 image need no clip (the usual case: half the cost).
-        sub = (sub if sub.min() >= 0.0 else np.maximum(sub, 0.0)).astype(np.uint8)
-    idx, n_t = _tile_index(x.shape, int(tile), int(step))
-    hist = np.bincount((idx + sub).ravel(), minlength=n_t * 256).reshape(n_t, 256)
+    tile, step = int(tile), int(step)
+    n_tc = (x.shape[1] - 1) // step * step // tile + 1
+    n_t = ((x.shape[0] - 1) // step * step // tile + 1) * n_tc
+    if x.dtype != np.uint8:
+        x = np.asarray(x, np.float32)
+    hist, vmax = _tile_histograms(x, tile, step, n_tc, n_t)
+    if vmax > 255.0:
+        raise FusionError(
+            "image: gate='noise' models an 8-bit log display (grey levels 0..255) but the "
+            f"image reaches {float(vmax):g}; rescale it to 8 bits or use gate='absolute'"
+        )
     cum = np.cumsum(hist, axis=1)  # cum[:, j] = pixels at or below level j
     n = cum[:, -1].astype(np.float64)
     ok = n >= 16  # edge tiles with a handful of pixels say little
