@@ -222,6 +222,9 @@ class DiveLog:
         #: Navigation samples :meth:`nav` dropped as implausible: "topic: reason" -> count.
         self.dropped: dict[str, int] = {}
         self._sonar_stamps: dict[str, np.ndarray] | None = None
+        # the decoded navigation streams and their drop counts, kept after the first read:
+        # a reconstruction's preflight and its pipeline both walk them
+        self._nav: tuple[list[list[NavSample]], dict[str, int]] | None = None
 
     # -- opening ---------------------------------------------------------------------------
     @classmethod
@@ -636,17 +639,22 @@ class DiveLog:
         :class:`LogError` naming topic and stamp. IMU samples no IMU can measure (a rate
         beyond :data:`MAX_GYRO_RAD_S`, a specific force beyond :data:`MAX_ACCEL_M_S2`, an
         orientation that is not a unit quaternion) are dropped and counted in
-        :attr:`dropped` (``"topic: reason" -> count``, reset by each call).
+        :attr:`dropped` (``"topic: reason" -> count``). The file is decoded once; later
+        calls replay the same samples.
         """
-        t = self.topics
-        convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
-        streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
-        self.dropped = {}
-        for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
-            sample = convert[topic](topic, idx, msg)
-            if sample is not None:
-                streams[topic].append(sample)
-        return heapq.merge(*streams.values(), key=lambda s: s.stamp)
+        if self._nav is None:
+            t = self.topics
+            convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
+            streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
+            self.dropped = {}
+            for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
+                sample = convert[topic](topic, idx, msg)
+                if sample is not None:
+                    streams[topic].append(sample)
+            self._nav = (list(streams.values()), dict(self.dropped))
+        lists, dropped = self._nav
+        self.dropped = dict(dropped)
+        return heapq.merge(*lists, key=lambda s: s.stamp)
 
     def ground_truth(self) -> list[PoseSample]:
         """Ground-truth ``T_map_body`` poses (map-frame velocity), [] if the log has none."""
