@@ -11,16 +11,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from mapper.logs import DiveLog, DiveLogWriter
-from mapper.measurements import DepthSample, DvlSample, ImuSample
-from mapper.rig import default_rig
-from mapper.sonar import PolarImage, SonarPair
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import machine  # noqa: E402
+
+from mapper.logs import DiveLog, DiveLogWriter  # noqa: E402
+from mapper.measurements import DepthSample, DvlSample, ImuSample  # noqa: E402
+from mapper.rig import default_rig  # noqa: E402
+from mapper.sonar import PolarImage, SonarPair  # noqa: E402
 
 
 def sonar_like(rng: np.random.Generator, n_r: int, n_b: int) -> np.ndarray:
@@ -91,6 +96,8 @@ def main() -> None:
         "read_pairs_wall_s": t_pairs,
         "read_all_wall_s": t_read,
     }
+    out["machine"] = machine()
+    out["reference_kernel_ms"] = out["machine"]["reference_kernel_ms"]
     print(json.dumps(out, indent=2))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import machine  # noqa: E402
 
 from mapper.odometry import NavConfig  # noqa: E402
 from mapper.odometry.dead_reckoning import DeadReckoner  # noqa: E402
@@ -112,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="also write the result here")
     a = ap.parse_args(argv)
     r = run(a.duration, a.imu_hz, a.dvl_hz, a.dvl_offset, a.depth_hz, a.depth_offset, a.reckoner)
+    r["machine"] = machine()
+    r["reference_kernel_ms"] = r["machine"]["reference_kernel_ms"]
     text = json.dumps(r, indent=2)
     print(text)
     if a.json:
