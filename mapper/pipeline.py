@@ -29,7 +29,8 @@ import numpy as np
 
 from mapper.errors import MapperError
 from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
-from mapper.fusion.worker import FanGeometry, FusedPair, fused_in_process
+from mapper.fusion.fused_pair import FanGeometry, FusedPair
+from mapper.fusion_process import fused_in_process, log_pairs
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry import NavConfig, Navigator
 from mapper.prefetch import prefetched
@@ -47,6 +48,7 @@ __all__ = [
     "PipelineConfig",
     "PipelineError",
     "fused_in_process",
+    "log_pairs",
     "merge_streams",
     "prefetched",
     "run",

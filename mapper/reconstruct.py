@@ -27,7 +27,6 @@ from mapper.eval.trajectory import (
     poses_at,
     write_tum,
 )
-from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog, LogError
 from mapper.logs.preflight import navigation_problems
 from mapper.pipeline import (
@@ -36,6 +35,7 @@ from mapper.pipeline import (
     PipelineConfig,
     PipelineError,
     fused_in_process,
+    log_pairs,
     merge_streams,
     prefetched,
     run,

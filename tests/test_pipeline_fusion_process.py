@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from mapper.fusion import FusionError, OrthogonalFusion
-from mapper.fusion.worker import log_pairs
 from mapper.logs import DiveLog, LogError
 from mapper.pipeline import (
     DivePipeline,
@@ -18,6 +17,7 @@ from mapper.pipeline import (
     FusedPair,
     PipelineConfig,
     fused_in_process,
+    log_pairs,
     merge_streams,
     run,
 )

@@ -1,7 +1,7 @@
 """Orthogonal sonar fusion (McConnell, Martin & Englot, IROS 2020) and the single-sonar
 baseline (Westman & Kaess, IROS 2019). Pure per-frame code: no I/O, never imports the
-simulator, the odometry or the voxel map. :mod:`mapper.fusion.worker` runs the same fusion
-in a child process for offline work (reading pairs through a callable it is handed).
+simulator, the odometry or the voxel map. :mod:`mapper.fusion_process`, beside the
+pipeline, runs the same fusion in child processes for offline work.
 """
 
 from mapper.fusion.baseline import BaselineCloud, BaselineConfig, WestmanKaessBaseline

@@ -1,11 +1,14 @@
-"""Fusion in child processes, for offline work on two cores.
+"""Fusion in child processes, for offline work on two cores: the pipeline's runner.
 
 :func:`fused_in_process` reads sonar pairs (through a picklable callable, e.g.
 :func:`log_pairs`) and fuses them in one or more spawned child processes, handing back
-:class:`FusedPair` items in order: the pair's stamp and fan geometry with its fused cloud,
-without the images. The children import only the fusion and the log reader, so they start
-quickly, and neither image decoding nor fusion competes with the caller's map for one
-interpreter lock. Each cloud is exactly what :class:`OrthogonalFusion` gives in-process.
+:class:`~mapper.fusion.fused_pair.FusedPair` items in order: the pair's stamp and fan
+geometry with its fused cloud, without the images. The children import only the fusion and
+the log reader, so they start quickly, and neither image decoding nor fusion competes with
+the caller's map for one interpreter lock. Each cloud is exactly what
+:class:`OrthogonalFusion` gives in-process. This is the one place where fusion meets I/O
+(the log), so it lives beside the pipeline, which re-exports it; :mod:`mapper.fusion`
+stays per-frame code.
 """
 
 from __future__ import annotations
@@ -15,61 +18,13 @@ import pickle
 import queue
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
-
-import numpy as np
 
 from mapper.fusion.config import FusionConfig, FusionError
-from mapper.fusion.fuse import FusedCloud, OrthogonalFusion
+from mapper.fusion.fuse import OrthogonalFusion
+from mapper.fusion.fused_pair import FusedPair
 from mapper.prefetch import prefetched
 from mapper.rig import Rig
-from mapper.sonar import PolarImage, SonarPair
-
-
-@dataclass(frozen=True)
-class FanGeometry:
-    """What carving needs of one sonar image: its bearings (rad, increasing), vertical
-    aperture (rad), first and last range bin and the bin width (m)."""
-
-    bearings: np.ndarray
-    vertical_aperture: float
-    min_range: float
-    max_range: float
-    range_resolution: float
-
-    @classmethod
-    def of(cls, image: PolarImage) -> FanGeometry:
-        r = image.ranges
-        return cls(
-            bearings=image.bearings,
-            vertical_aperture=float(image.vertical_aperture),
-            min_range=float(r[0]),
-            max_range=float(r[-1]),
-            range_resolution=float(np.median(np.diff(r))) if len(r) > 1 else 0.0,
-        )
-
-
-@dataclass(frozen=True)
-class FusedPair:
-    """A sonar pair after fusion, without its images: everything
-    :meth:`DivePipeline.add_fused` needs to place it (stamp in s, the two images' fan
-    geometry, the fused cloud and the fusion time in ms)."""
-
-    stamp: float
-    horizontal: FanGeometry
-    vertical: FanGeometry
-    cloud: FusedCloud
-    fusion_ms: float
-
-    @classmethod
-    def of(cls, pair: SonarPair, cloud: FusedCloud, fusion_ms: float) -> FusedPair:
-        return cls(
-            float(pair.stamp),
-            FanGeometry.of(pair.horizontal),
-            FanGeometry.of(pair.vertical),
-            cloud,
-            float(fusion_ms),
-        )
+from mapper.sonar import SonarPair
 
 
 def log_pairs(log_path: str, rig: Rig, part: tuple[int, int] | None = None) -> Iterator[SonarPair]:
