@@ -271,6 +271,7 @@ def test_health_says_not_serving_while_the_worker_is_dead_and_it_is_restarted(tm
             items = [imu_at(0.0), (1.0, wall_cloud(), pose()), (1.1, wall_cloud(), pose(0, 0.3))]
             assert [a.status for a in c.ingest(items)][1:] == ["integrated"] * 2
             assert c.health(SERVICE_NAME) == "SERVING"
+            served = c.stats()["map_version"]
             os.kill(srv.store._pipeline._proc.pid, signal.SIGKILL)
             seen, t0 = [], time.monotonic()
             while time.monotonic() - t0 < 90:
@@ -282,7 +283,12 @@ def test_health_says_not_serving_while_the_worker_is_dead_and_it_is_restarted(tm
                 time.sleep(0.05)
             assert "NOT_SERVING" in seen, "health said SERVING with a dead pipeline worker"
             assert seen[-1] == "SERVING", "the worker was not restarted"
+            # restarted on an empty map (no snapshot yet): its version goes on above the
+            # last one served, so no version number names two maps
+            restarted = c.stats()["map_version"]
+            assert restarted > served, (served, restarted)
             acks = list(c.ingest([imu_at(2.0), (2.5, wall_cloud(), pose(0, 0.6))]))
             assert acks[-1].status == "integrated", acks[-1].error
+            assert acks[-1].map_version > restarted
     finally:
         srv.stop(grace=0.5)

@@ -476,13 +476,18 @@ class MapStore:
     def restart_pipeline(self) -> Path | None:
         """Writer-thread only: replace a dead pipeline by a new one on the newest snapshot
         that loads (else an empty map); returns the snapshot used. What was integrated after
-        that snapshot is lost, as after a crash of the whole server."""
+        that snapshot is lost, as after a crash of the whole server; the map version goes
+        on above the last one served."""
         from mapper.errors import MapperError
         from mapper.service.startup import snapshot_candidates
 
         close = getattr(self._pipeline, "close", None)
         if close is not None:
             close(timeout=1.0)
+        # The snapshot (or the empty map) is older than what was published: without this
+        # its version would be reused for a different map (a planner cache keyed by
+        # version would be misled), as once after Load.
+        served = int(self._view.version)
         paths = snapshot_candidates(self.snapshot_path) if self.snapshot_path else []
         for path in [*paths, None]:
             try:
@@ -490,6 +495,10 @@ class MapStore:
             except MapperError as e:
                 log.warning("restart: snapshot %s does not load (%s)", path, e)
                 continue
+            if hasattr(self._pipeline, "continue_after"):  # a PipelineWorker
+                self._pipeline.continue_after(served)
+            else:
+                self._pipeline.map.continue_after(served)
             self._restore_counters(read_meta(path) if path else {})
             self._epoch += 1
             self._buffers = [_Buffer(), _Buffer()]  # the replicas start over on the new map

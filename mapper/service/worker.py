@@ -113,6 +113,8 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0, env=No
                 before = int(p.map.version)
                 p = make(*args)
                 value = p.map.continue_after(before)  # versions never go back
+            elif op == "continue_after":
+                value = p.map.continue_after(*args)
             else:
                 raise ValueError(f"unknown worker op {op!r}")
             conn.send((True, value))
@@ -233,6 +235,11 @@ class PipelineWorker:
 
     def load(self, path: str | Path) -> None:
         self.call("load", str(path))
+
+    def continue_after(self, version: int) -> int:
+        """Give the worker's map a version above ``version`` (see
+        ``OccupancyMap.continue_after``); returns the new version."""
+        return int(self.call("continue_after", int(version)))
 
     def close(self, timeout: float = 30.0) -> None:
         if self._proc.is_alive():
