@@ -123,19 +123,26 @@ def _raw(channel: grpc.Channel, method: str, kind: str):
     return getattr(channel, kind)(f"/mapper.v1.MapperService/{method}", **ident)
 
 
-@pytest.mark.parametrize(
-    "method,kind",
-    [
-        ("QueryDistance", "unary_unary"),
-        ("Save", "unary_unary"),
-        ("Export", "unary_stream"),
-        ("StreamDistance", "stream_stream"),
-        ("StreamOccupancy", "stream_stream"),
-        ("Ingest", "stream_stream"),
-    ],
-)
-def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
+_KIND = {
+    (False, False): "unary_unary",
+    (False, True): "unary_stream",
+    (True, False): "stream_unary",
+    (True, True): "stream_stream",
+}
+METHODS = [
+    (m.name, _KIND[m.client_streaming, m.server_streaming])
+    for m in pb.DESCRIPTOR.services_by_name["MapperService"].methods
+]
+
+
+@pytest.mark.parametrize("method,kind", METHODS, ids=[m for m, _ in METHODS])
+def test_malformed_request_bytes_get_invalid_argument(served, method, kind, caplog):
+    """All 16 methods: INVALID_ARGUMENT naming the message type, never INTERNAL, and no
+    traceback in the server's log per call (gRPC's own decoding logged one)."""
+    import logging
+
     srv, c = served
+    caplog.set_level(logging.WARNING)
     with grpc.insecure_channel(srv.address) as ch:
         call = _raw(ch, method, kind)
         with pytest.raises(grpc.RpcError) as e:
@@ -143,11 +150,15 @@ def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
                 call(BAD_BYTES, timeout=10)
             elif kind == "unary_stream":
                 list(call(BAD_BYTES, timeout=10))
+            elif kind == "stream_unary":
+                call(iter([BAD_BYTES]), timeout=10)
             else:
                 list(call(iter([BAD_BYTES]), timeout=10))
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value.details()
         assert "not a valid mapper.v1." in e.value.details()
     assert c.health() == "SERVING"
+    logged = [r for r in caplog.records if r.exc_info or r.levelno >= logging.ERROR]
+    assert not logged, [r.getMessage() for r in logged]
 
 
 def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
