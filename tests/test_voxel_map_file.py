@@ -150,6 +150,18 @@ def test_array_field_corruption_is_refused_by_name(tmp_path, valid_file, case):
 
 META_CORRUPTIONS = {
     "negative version": ("version", lambda m: {**m, "version": -3}),
+    # loaded before, then every answer failed: protobuf's uint64 map_version cannot hold it
+    "version beyond 2^64": ("version", lambda m: {**m, "version": 2**70}),
+    "dropped beyond 2^64": ("dropped", lambda m: {**m, "dropped": 2**70}),
+    # a boolean is an int to Python: true was a map of 1 m voxels
+    "boolean resolution": (
+        "resolution",
+        lambda m: {**m, "config": {**m["config"], "resolution": True}},
+    ),
+    "boolean box limit": (
+        "max_box_voxels",
+        lambda m: {**m, "config": {**m["config"], "max_box_voxels": True}},
+    ),
     "text version": ("version", lambda m: {**m, "version": "12"}),
     "reset after version": ("reset_version", lambda m: {**m, "reset_version": m["version"] + 1}),
     "negative dropped": ("dropped", lambda m: {**m, "dropped": -1}),

@@ -62,6 +62,12 @@ class MapConfig:
     distance_field_max_bytes: int = 1 << 30
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            # JSON and TOML booleans are ints to Python: `resolution = true` would be a map
+            # of 1 m voxels, silently
+            if f.name != "distance_method" and isinstance(v, bool):
+                raise MapError(f"{f.name}: expected a number, got the boolean {v!r}")
         if not (np.isfinite(self.resolution) and self.resolution > 0):
             raise MapError(
                 f"resolution: must be a positive number of metres, got {self.resolution}"

@@ -73,10 +73,16 @@ def _counts_add_up(counts_name: str, counts: np.ndarray, data_name: str, n_data:
         )
 
 
+MAX_COUNTER = 1 << 53
+"""Versions and counters stay below 2^53: a writer counts them up by one per change, so no
+real map gets near it, and beyond it they are neither int64 block stamps to count on nor
+exact in a JavaScript client (uint64 read as a double)."""
+
+
 def _non_negative_int(meta: dict, key: str) -> int:
     v = meta[key]
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        raise MapError(f"meta.{key}: expected an integer >= 0, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < MAX_COUNTER:
+        raise MapError(f"meta.{key}: expected an integer in [0, 2^53), got {v!r}")
     return v
 
 
