@@ -341,6 +341,8 @@ def test_proto_and_help_state_every_limit():
     assert f"{lim.max_points_per_query:,}" in text
     assert f"{lim.max_message_bytes // (1024 * 1024)} MiB" in text
     assert f"{lim.max_planner_streams} open planner streams" in text
+    assert f"{lim.max_ingest_streams} open Ingest streams" in text
+    assert f"keeps {lim.reserved_workers} threads that no stream can take" in text
     assert f"{lim.max_watchers} open WatchUpdates streams" in text
     assert f"at most {lim.max_ingest_in_flight} messages" in text
     assert f"{lim.max_cloud_points:,} points per FusedCloud" in text
@@ -367,6 +369,25 @@ def test_proto_and_help_state_every_limit():
         seg = flat.split(flag, 1)[1].split(" --", 1)[0]
         assert f"default {value}" in seg, (flag, seg)
     assert "default maps" in flat
+    assert f"{lim.max_ingest_streams} open Ingest streams" in flat
+    assert f"keeps {lim.reserved_workers} threads that no stream can take" in flat
+
+
+def test_more_planner_streams_get_their_threads_and_keep_the_reserve():
+    """The help once said the limit "must stay below 48" while ServiceLimits refused
+    anything above 32: raising it left no room for the reserve of threads."""
+    import argparse
+
+    from mapper.commands import serve
+
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers())
+    lim = serve.limits_from_args(parser.parse_args(["serve", "--max-planner-streams", "40"]))
+    assert lim.max_planner_streams == 40
+    streams = lim.max_watchers + lim.max_planner_streams + lim.max_ingest_streams
+    assert lim.max_workers - streams == ServiceLimits().reserved_workers
+    default = serve.limits_from_args(parser.parse_args(["serve"]))
+    assert default == ServiceLimits()
 
 
 # --------------------------------------------------------------------------- in-process

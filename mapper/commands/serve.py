@@ -16,8 +16,11 @@ def _limits_epilog() -> str:
         "Fixed limits (RESOURCE_EXHAUSTED above them, naming the field): "
         f"{lim.max_cloud_points:,} points per fused cloud, {lim.max_image_pixels:,} pixels "
         f"per sonar image, export chunks of {lim.max_chunk_bytes // _MIB} MiB, "
-        f"{lim.max_watchers} open WatchUpdates streams, {lim.max_concurrent_rpcs} concurrent "
-        f"calls; the default distance-query radius is {lim.default_max_distance_m:g} m. "
+        f"{lim.max_ingest_streams} open Ingest streams, {lim.max_watchers} open WatchUpdates "
+        f"streams, {lim.max_concurrent_rpcs} concurrent calls; the server keeps "
+        f"{lim.reserved_workers} threads that no stream can take (health checks and unary "
+        "calls always answer); the default distance-query radius is "
+        f"{lim.default_max_distance_m:g} m. "
         "With --token every MapperService and reflection call needs the metadata "
         "'authorization: Bearer <token>'; health checks do not. With --replay, "
         "GetStats.replay_state and the health service 'mapper.replay' say when the log "
@@ -127,8 +130,8 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         type=int,
         default=lim.max_planner_streams,
         help="max open StreamDistance + StreamOccupancy streams; each holds a server "
-        f"thread, so it must stay below {lim.max_workers - lim.max_watchers} "
-        "(default %(default)s)",
+        "thread, and the thread pool grows with this limit so that the threads no stream "
+        "can take stay free (default %(default)s)",
     )
     p.add_argument(
         "--ingest-process",
@@ -186,9 +189,32 @@ def _limit_query_threads(args: argparse.Namespace) -> dict:
     return {"OMP_NUM_THREADS": None}
 
 
+def limits_from_args(args: argparse.Namespace):
+    """The server's :class:`~mapper.service.limits.ServiceLimits` from the ``--max-*``
+    flags."""
+    import dataclasses
+
+    from mapper.service.limits import ServiceLimits
+
+    base = ServiceLimits()
+    # Each open stream holds a thread of the gRPC pool: a higher stream limit gets the
+    # threads it needs on top of the reserve, instead of eating into the reserve (or being
+    # refused by ServiceLimits).
+    streams = base.max_watchers + args.max_planner_streams + base.max_ingest_streams
+    return dataclasses.replace(
+        base,
+        max_points_per_query=args.max_points,
+        max_box_voxels=args.max_box_voxels,
+        max_message_bytes=int(args.max_message_mb * _MIB),
+        max_distance_m=args.max_distance,
+        max_ray_range_m=args.max_ray_range,
+        max_planner_streams=args.max_planner_streams,
+        max_workers=max(base.max_workers, streams + base.reserved_workers),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     pipeline_env = _limit_query_threads(args)
-    import dataclasses
     import logging
     import os
     import signal
@@ -197,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
 
     from mapper.rig import load_rig
     from mapper.service.auth import read_token
-    from mapper.service.limits import ServiceError, ServiceLimits
+    from mapper.service.limits import ServiceError
     from mapper.service.server import MapperServer, ServerConfig
 
     logging.basicConfig(
@@ -224,15 +250,7 @@ def run(args: argparse.Namespace) -> int:
             from mapper.reconstruct import recorded_rig
 
             rig = recorded_rig(DiveLog.open(args.replay, rig))
-    limits = dataclasses.replace(
-        ServiceLimits(),
-        max_points_per_query=args.max_points,
-        max_box_voxels=args.max_box_voxels,
-        max_message_bytes=int(args.max_message_mb * _MIB),
-        max_distance_m=args.max_distance,
-        max_ray_range_m=args.max_ray_range,
-        max_planner_streams=args.max_planner_streams,
-    )
+    limits = limits_from_args(args)
     config = ServerConfig(
         address=args.address,
         map_dir=Path(args.map_dir),

@@ -136,11 +136,12 @@ class MapperServiceServicer:
         """Live ingest: sonar pairs, navigation samples and fused clouds in time order. Send an
         ImuSample before the first frame (frames before it are SKIPPED). One ack per message,
         in order; see IngestStatus for what each status means per payload type. A bad message
-        is acked REJECTED and the stream goes on. Frames are integrated by the single map
-        writer. When the client closes
-        its side, the server runs the pose graph's final optimisation pass (as `mapper reconstruct`
-        does at the end of a log) and re-places what it moved, then closes the stream: a map read
-        after the stream ends equals the offline reconstruction of the same messages.
+        is acked REJECTED and the stream goes on. At most 8 Ingest streams are open at once
+        (RESOURCE_EXHAUSTED naming Ingest beyond): close a stream that has nothing to send.
+        Frames are integrated by the single map writer. When the client closes its side, the
+        server runs the pose graph's final optimisation pass (as `mapper reconstruct` does at
+        the end of a log) and re-places what it moved, then closes the stream: a map read after
+        the stream ends equals the offline reconstruction of the same messages.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
