@@ -13,6 +13,7 @@ from test_logs import ping, small_rig
 
 from mapper.cli import main
 from mapper.logs import DiveLog, DiveLogWriter
+from mapper.logs.preflight import navigation_problems
 from mapper.measurements import DepthSample, ImuSample, PoseSample
 from mapper.sonar import SonarPair
 
@@ -108,6 +109,23 @@ def test_unusable_navigation_is_flagged_and_refused_before_work(tmp_path, capsys
     code, out, err = run_cli(capsys, "reconstruct", path, "--out", out_dir, "--quiet")
     assert_one_line_error(code, err, str(path), *needles)
     assert not out_dir.exists()  # refused before any work
+
+
+def test_a_single_imu_sample_is_not_called_a_backwards_clock(tmp_path, capsys):
+    # inspect said "stamps run backwards (0 of 1 samples are not later than an earlier
+    # one ...)" and reconstruct refused a log the pipeline can place frames with
+    path = tmp_path / "one-imu.bag"
+    rng = np.random.default_rng(1)
+    with DiveLogWriter(path, RIG) as w:
+        for k in range(2):
+            w.write_pair(
+                SonarPair(ping(RIG.horizontal, k / 5, rng), ping(RIG.vertical, k / 5, rng))
+            )
+        w.write_imu(ImuSample(0.0, np.zeros(3), np.array([0, 0, 9.8]), LEVEL))
+    with DiveLog.open(path, RIG) as log:
+        assert navigation_problems(log) == []
+    code, out, err = run_cli(capsys, "inspect", path)
+    assert code == 0 and "cannot reconstruct" not in out, out
 
 
 @pytest.mark.parametrize("q", [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0]])

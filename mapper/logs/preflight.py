@@ -48,7 +48,9 @@ def navigation_problems(log: DiveLog) -> list[str]:
         ]
     problems = []
     in_order = int(np.count_nonzero(stamps > np.maximum.accumulate(np.r_[-np.inf, stamps[:-1]])))
-    if in_order < max(2, MIN_IMU_IN_ORDER * stamps.size):
+    # One sample in order is an attitude to place frames with (the live service needs no
+    # more either); a lone sample is not a clock that "runs backwards".
+    if in_order < MIN_IMU_IN_ORDER * stamps.size:
         problems.append(
             f"{log.path}: imu topic {topic}: stamps run backwards ({stamps.size - in_order} of "
             f"{stamps.size} samples are not later than an earlier one, and the navigation drops "
