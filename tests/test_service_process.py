@@ -181,7 +181,8 @@ def test_durable_mode_keeps_every_acknowledged_frame_through_kill_9(tmp_path):
 def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
     """Measured on this machine: the server kept +140 MB after one 10^6-point distance query
     and +197 MB after two (Python floats per value); +40 to +137 MB once the floats were gone
-    (glibc's sliding mmap threshold kept freed arrays on the heap); now +1 to +4 MB."""
+    (glibc's sliding mmap threshold kept freed arrays on the heap); now +1 to +4 MB. The
+    same for occupancy queries."""
     import numpy as np
 
     proc, c = _serve(tmp_path, tmp_path / "maps")
@@ -203,6 +204,15 @@ def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
         grown = rss_mb() - before
         assert d.shape == (1_000_000,) and np.allclose(d[:1000], small)
         assert grown < 30, f"the server kept {grown:.0f} MB after two 10^6-point queries"
+        # occupancy answers through Python lists: +24 to +54 MB were kept until the call
+        # gave the freed heap pages back (now +2 MB)
+        before = rss_mb()
+        for _ in range(2):
+            states = c.occupancy(pts)[0]
+        time.sleep(1.0)
+        grown = rss_mb() - before
+        assert states.shape == (1_000_000,)
+        assert grown < 12, f"the server kept {grown:.0f} MB after two 10^6-point occupancy queries"
     finally:
         c.close()
         _stop(proc)

@@ -125,6 +125,14 @@ def _guard_stream(method):
     return wrapper
 
 
+def _give_back_if_large(context: grpc.ServicerContext, n_values: int) -> None:
+    """When a call of ``n_values`` request values (3 per point) ends, give the heap pages its
+    temporaries freed back to the OS: glibc keeps them otherwise (+24 MB kept after two
+    10^6-point occupancy queries, +28 MB after two 10^6-ray raycasts)."""
+    if n_values >= _PACKED_MIN_VALUES:
+        context.add_callback(packed.give_back_memory)
+
+
 def _check_deadline(context: grpc.ServicerContext) -> None:
     remaining = context.time_remaining()
     if remaining is not None and remaining <= 0:
@@ -332,6 +340,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     @_guard
     def QueryOccupancy(self, request, context):
+        _give_back_if_large(context, len(request.points.xyz))
         return self._occupancy_answer(request, lambda: self._pin(context))
 
     def _distance_args(self, request: pb.DistanceRequest) -> tuple[np.ndarray, float, bool]:
@@ -481,6 +490,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     @_guard
     def Raycast(self, request, context):
+        _give_back_if_large(context, len(request.origins.xyz))
         origins = self._points(request.origins, "origins")
         dirs = self._points(request.directions, "directions")
         if len(origins) != len(dirs):
