@@ -211,6 +211,54 @@ def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
         ch.close()
 
 
+def test_every_stream_kind_at_its_limit_leaves_the_reserve_for_health_and_queries(served):
+    """8 Ingest, 32 planner and 16 WatchUpdates streams open and idle (each holds a server
+    thread): the reserved threads still answer health checks and queries at once, and one
+    more stream is refused, not queued behind them."""
+    import threading
+    import time
+
+    srv, c = served
+    lim, servicer = srv.config.limits, srv.servicer
+    hold = threading.Event()
+
+    def silent():
+        hold.wait(30)
+        return
+        yield
+
+    ch = grpc.insecure_channel(srv.address)
+    try:
+        from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+
+        stub = pb_grpc.MapperServiceStub(ch)
+        calls = [stub.Ingest(silent(), timeout=30) for _ in range(lim.max_ingest_streams)]
+        calls += [stub.StreamDistance(silent(), timeout=30) for _ in range(lim.max_planner_streams)]
+        calls += [
+            stub.WatchUpdates(pb.WatchRequest(min_interval=1.0), timeout=30)
+            for _ in range(lim.max_watchers)
+        ]
+        held = (servicer._ingest_streams, servicer._planner_streams, servicer._watchers)
+        deadline = time.monotonic() + 20
+        while any(sem._value for sem in held) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [sem._value for sem in held] == [0, 0, 0], "the streams did not all open"
+        for _ in range(5):
+            t0 = time.monotonic()
+            assert c.health() == "SERVING"
+            c.distance([[1.0, 2.0, 3.0]])
+            c.occupancy([[1.0, 2.0, 3.0]])
+            c.stats()
+            assert time.monotonic() - t0 < 2.0
+        with pytest.raises(grpc.RpcError) as e:
+            list(stub.StreamDistance(iter([pb.DistanceRequest()]), timeout=10))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "StreamDistance" in e.value.details()
+    finally:
+        hold.set()
+        ch.close()
+
+
 def _threads_in(name: str) -> int:
     import sys
 
