@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from service_helpers import imu_at, pose, wall_cloud
 
-from mapper.client import MapperClient
+from mapper.client import MapperClient, MapperRpcError
 from mapper.rig import default_rig
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.server import MapperServer, ServerConfig
@@ -205,10 +205,15 @@ def test_a_mixed_load_of_every_kind_of_call_has_no_errors(loaded):
                 s.distance(pts[:5])
 
     def watch() -> None:
-        # the first update, then one per change (ingest makes them)
-        for n, _ in enumerate(c.watch(min_interval=0.05, timeout=10.0)):
-            if n == 1:
-                break
+        # the first update, then one per change (ingest makes them while the load runs)
+        try:
+            for n, _ in enumerate(c.watch(min_interval=0.05, timeout=5.0)):
+                if n == 1:
+                    break
+        except MapperRpcError as e:
+            # the load ended while this watcher waited for the next change: not an error
+            if not (stop.is_set() and e.code == grpc.StatusCode.DEADLINE_EXCEEDED):
+                raise
 
     def manage(tmp=srv.config.map_dir) -> None:
         c.export(tmp / "soak.ply", "points")
