@@ -123,19 +123,26 @@ def _raw(channel: grpc.Channel, method: str, kind: str):
     return getattr(channel, kind)(f"/mapper.v1.MapperService/{method}", **ident)
 
 
-@pytest.mark.parametrize(
-    "method,kind",
-    [
-        ("QueryDistance", "unary_unary"),
-        ("Save", "unary_unary"),
-        ("Export", "unary_stream"),
-        ("StreamDistance", "stream_stream"),
-        ("StreamOccupancy", "stream_stream"),
-        ("Ingest", "stream_stream"),
-    ],
-)
-def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
+_KIND = {
+    (False, False): "unary_unary",
+    (False, True): "unary_stream",
+    (True, False): "stream_unary",
+    (True, True): "stream_stream",
+}
+METHODS = [
+    (m.name, _KIND[m.client_streaming, m.server_streaming])
+    for m in pb.DESCRIPTOR.services_by_name["MapperService"].methods
+]
+
+
+@pytest.mark.parametrize("method,kind", METHODS, ids=[m for m, _ in METHODS])
+def test_malformed_request_bytes_get_invalid_argument(served, method, kind, caplog):
+    """All 16 methods: INVALID_ARGUMENT naming the message type, never INTERNAL, and no
+    traceback in the server's log per call (gRPC's own decoding logged one)."""
+    import logging
+
     srv, c = served
+    caplog.set_level(logging.WARNING)
     with grpc.insecure_channel(srv.address) as ch:
         call = _raw(ch, method, kind)
         with pytest.raises(grpc.RpcError) as e:
@@ -143,11 +150,15 @@ def test_malformed_request_bytes_get_invalid_argument(served, method, kind):
                 call(BAD_BYTES, timeout=10)
             elif kind == "unary_stream":
                 list(call(BAD_BYTES, timeout=10))
+            elif kind == "stream_unary":
+                call(iter([BAD_BYTES]), timeout=10)
             else:
                 list(call(iter([BAD_BYTES]), timeout=10))
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value.details()
         assert "not a valid mapper.v1." in e.value.details()
     assert c.health() == "SERVING"
+    logged = [r for r in caplog.records if r.exc_info or r.levelno >= logging.ERROR]
+    assert not logged, [r.getMessage() for r in logged]
 
 
 def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
@@ -195,6 +206,54 @@ def test_idle_ingest_streams_are_limited_and_queries_still_answer(served):
             c.distance([[1.0, 2.0, 3.0]])
             c.stats()
             assert time.monotonic() - t0 < 2.0
+    finally:
+        hold.set()
+        ch.close()
+
+
+def test_every_stream_kind_at_its_limit_leaves_the_reserve_for_health_and_queries(served):
+    """8 Ingest, 32 planner and 16 WatchUpdates streams open and idle (each holds a server
+    thread): the reserved threads still answer health checks and queries at once, and one
+    more stream is refused, not queued behind them."""
+    import threading
+    import time
+
+    srv, c = served
+    lim, servicer = srv.config.limits, srv.servicer
+    hold = threading.Event()
+
+    def silent():
+        hold.wait(30)
+        return
+        yield
+
+    ch = grpc.insecure_channel(srv.address)
+    try:
+        from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
+
+        stub = pb_grpc.MapperServiceStub(ch)
+        calls = [stub.Ingest(silent(), timeout=30) for _ in range(lim.max_ingest_streams)]
+        calls += [stub.StreamDistance(silent(), timeout=30) for _ in range(lim.max_planner_streams)]
+        calls += [
+            stub.WatchUpdates(pb.WatchRequest(min_interval=1.0), timeout=30)
+            for _ in range(lim.max_watchers)
+        ]
+        held = (servicer._ingest_streams, servicer._planner_streams, servicer._watchers)
+        deadline = time.monotonic() + 20
+        while any(sem._value for sem in held) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [sem._value for sem in held] == [0, 0, 0], "the streams did not all open"
+        for _ in range(5):
+            t0 = time.monotonic()
+            assert c.health() == "SERVING"
+            c.distance([[1.0, 2.0, 3.0]])
+            c.occupancy([[1.0, 2.0, 3.0]])
+            c.stats()
+            assert time.monotonic() - t0 < 2.0
+        with pytest.raises(grpc.RpcError) as e:
+            list(stub.StreamDistance(iter([pb.DistanceRequest()]), timeout=10))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "StreamDistance" in e.value.details()
     finally:
         hold.set()
         ch.close()
@@ -271,6 +330,7 @@ def test_health_says_not_serving_while_the_worker_is_dead_and_it_is_restarted(tm
             items = [imu_at(0.0), (1.0, wall_cloud(), pose()), (1.1, wall_cloud(), pose(0, 0.3))]
             assert [a.status for a in c.ingest(items)][1:] == ["integrated"] * 2
             assert c.health(SERVICE_NAME) == "SERVING"
+            served = c.stats()["map_version"]
             os.kill(srv.store._pipeline._proc.pid, signal.SIGKILL)
             seen, t0 = [], time.monotonic()
             while time.monotonic() - t0 < 90:
@@ -282,7 +342,12 @@ def test_health_says_not_serving_while_the_worker_is_dead_and_it_is_restarted(tm
                 time.sleep(0.05)
             assert "NOT_SERVING" in seen, "health said SERVING with a dead pipeline worker"
             assert seen[-1] == "SERVING", "the worker was not restarted"
+            # restarted on an empty map (no snapshot yet): its version goes on above the
+            # last one served, so no version number names two maps
+            restarted = c.stats()["map_version"]
+            assert restarted > served, (served, restarted)
             acks = list(c.ingest([imu_at(2.0), (2.5, wall_cloud(), pose(0, 0.6))]))
             assert acks[-1].status == "integrated", acks[-1].error
+            assert acks[-1].map_version > restarted
     finally:
         srv.stop(grace=0.5)
