@@ -7,11 +7,14 @@ from __future__ import annotations
 import grpc
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from service_helpers import imu_at, pose, wall_cloud
 
 from mapper.client import MapperClient
 from mapper.rig import default_rig
-from mapper.service.limits import ServiceLimits
+from mapper.service.guards import StampGuard
+from mapper.service.limits import RequestError, ServiceLimits
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.server import MapperServer, ServerConfig
 
@@ -71,6 +74,67 @@ def test_absurd_stamp_is_refused_before_the_map_clock_moves(served):
         c.integrate_cloud(5e9, wall_cloud(), pose())
     assert e.value.code.name == "INVALID_ARGUMENT" and "stamp" in e.value.details
     assert acks[-1].frame_id == acks[4].frame_id + 1
+
+
+def test_a_stamp_3000_s_ahead_is_refused_and_the_stream_goes_on(served):
+    srv, c = served
+    items = [  # after the stamps of the test above (one clock per server)
+        imu_at(100.0),
+        (110.0, wall_cloud(), pose()),
+        (3110.0, wall_cloud(), pose()),  # corrupt, but under the wall clock
+        (110.2, wall_cloud(), pose(0, 0.2)),
+        imu_at(110.5),
+        (110.4, wall_cloud(), pose(0, 0.4)),
+    ]
+    acks = list(c.ingest(items))
+    assert [a.status for a in acks] == [
+        "accepted",
+        "integrated",
+        "rejected",
+        "integrated",
+        "accepted",
+        "integrated",
+    ], [a.error for a in acks]
+    assert acks[2].error.startswith("RequestError: cloud.stamp:"), acks[2].error
+    assert "next message on the new clock is taken" in acks[2].error
+
+
+def test_a_real_jump_of_the_clock_costs_one_message():
+    now = [1e9]
+    g = StampGuard(max_jump_s=60.0, clock=lambda: now[0])
+    g.check(10.0, "imu.stamp")
+    with pytest.raises(RequestError, match="imu.stamp: 5010.000000 s is 5000 s after"):
+        g.check(5010.0, "imu.stamp")
+    g.check(5010.01, "imu.stamp")  # the next message agrees: the clock moved
+    g.check(5010.02, "cloud.stamp")
+    assert g.newest == pytest.approx(5010.02)
+    with pytest.raises(RequestError):  # a refused jump is remembered for one message only
+        g.check(9000.0, "imu.stamp")
+    g.check(5010.03, "imu.stamp")
+    with pytest.raises(RequestError):
+        g.check(9000.01, "imu.stamp")
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    base=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=30),
+    corrupt=st.lists(st.tuples(st.integers(0, 29), st.floats(61.0, 1e6)), max_size=5),
+)
+def test_single_corrupt_stamps_never_move_the_clock(base, corrupt):
+    """A stream of small steps with isolated stamps far ahead: each corrupt one is refused
+    and every normal one passes."""
+    g = StampGuard(max_jump_s=60.0, clock=lambda: 1e9)
+    stamps = list(np.cumsum(base))
+    bad = {}
+    for i, jump in corrupt:
+        if 0 < i < len(stamps):  # the first stamp starts the clock
+            bad[i] = jump
+    for i, t in enumerate(stamps):
+        if i in bad:
+            with pytest.raises(RequestError):
+                g.check(t + bad[i], "cloud.stamp")
+        g.check(t, "imu.stamp")
+    assert g.newest == pytest.approx(stamps[-1])
 
 
 def test_degenerate_navigation_is_refused_by_the_graph_not_the_server(tmp_path):
