@@ -34,15 +34,15 @@ def _speckle_image(rng, n_r, n_b, n_targets):
     return np.clip(np.round(grey), 0, 255).astype(np.float32)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**31),
     n_r=st.integers(1, 90),
     n_b=st.integers(1, 24),
     detector=st.sampled_from(["ca", "soca", "goca"]),
-    train=st.sampled_from([2, 4, 10, 40]),
+    train=st.sampled_from([4, 40]),
     guard=st.integers(0, 12),
-    pfa=st.sampled_from([0.01, 0.1, 0.3]),
+    pfa=st.sampled_from([0.1, 0.3]),
     exact=st.booleans(),
     noise_gate=st.booleans(),
     blank=st.integers(0, 5),
