@@ -1,0 +1,158 @@
+"""The per-voxel carving test of the blocks that block pruning left undecided, compiled
+with numba (the test itself is defined in :mod:`mapper.voxel.carving`).
+
+Why compiled: in NumPy the test made about thirty passes over every voxel of those blocks
+(hundreds of thousands per frame), each with its float32 temporaries; it was the largest
+part of a frame's contribution. Here a vectorised loop rejects most voxels by range and
+aperture; of the candidates left, the beam of the bearing alone (one lookup) settles most
+of those behind a first return, and only the others look up their whole span of beams.
+
+Bit for bit the NumPy form: the same float32 operations in the same order (numba does
+not contract them into fused multiply-adds without ``fastmath``), constants rounded to
+float32 where NumPy rounded Python floats, and float64 comparisons where NumPy compared
+with float64 scalars. The bearing and the half angle stay NumPy's ``arctan2`` and
+``arcsin``, between the two loops: its float32 kernels (SIMD, SVML where available) round
+differently from the C library that numba calls, and one ulp decides a voxel on the
+region's boundary.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from mapper.voxel.beam_index import BeamTable, SpanTables, beam_of, beam_span, span_min
+from mapper.voxel.config import SonarFan
+from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
+
+_SQRT3_2 = float(np.sqrt(3.0) / 2)
+
+
+def carve_voxels(
+    fan: SonarFan,
+    R: np.ndarray,
+    t: np.ndarray,
+    beams: BeamTable,
+    limits: SpanTables,
+    reach: float,
+    res: float,
+    half_beam: float,
+    lobe: float,
+    bk: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Block keys (K, 3) int32 and masks (K, 512) of the voxels of blocks ``bk`` (P, 3) that
+    the fan proves empty, keeping the blocks with at least one. ``R``, ``t``: the sonar's
+    map-frame rotation and position; ``limits``: span tables of the beams' carve limits
+    (m); ``reach`` (m) the largest limit; ``half_beam``, ``lobe`` (rad) as in
+    :mod:`mapper.voxel.carving`."""
+    # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
+    base = (((bk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
+    lr = ((_LOCAL * res) @ R).astype(np.float32)
+    rv = _SQRT3_2 * res
+    half_ap = fan.vertical_aperture / 2
+    s, c = np.sin(half_ap), np.cos(half_ap)
+    idx, x, y, q, r = _sphere_candidates(
+        base,
+        lr,
+        np.float32((reach - rv) ** 2),
+        np.float32((fan.min_range + rv) ** 2),
+        np.float32(rv * rv),
+        np.float32(c),
+        np.float32(rv),
+        np.float32(s * s),
+    )
+    mask = np.zeros((len(bk), BLOCK_VOXELS), bool)
+    if len(idx):
+        theta = np.arctan2(y, x)
+        a = np.arcsin(q)
+        b = fan.bearings
+        _mark_free(
+            mask.reshape(-1),
+            idx,
+            theta,
+            a,
+            r,
+            b[0] - half_beam,
+            b[-1] + half_beam,
+            np.float32(lobe),
+            np.float32(rv),
+            beams,
+            limits,
+        )
+    touched = mask.any(axis=1)
+    return bk[touched].astype(np.int32), mask[touched]
+
+
+@numba.njit(cache=True, nogil=True)
+def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap):
+    """Voxels (base (P, 3) + lr (512, 3), float32 sonar frame) whose bounding sphere (radius
+    ``rv``) lies within range and aperture, tested on squared distances: range below
+    ``sqrt(reach2)``, at least ``sqrt(min2)``, off the z axis, and
+    ``sin(a) r_xy - cos(a) |z| >= rv``. Returns their flat indices (p * 512 + l), x, y,
+    ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range."""
+    n_loc = lr.shape[0]
+    m = base.shape[0] * n_loc
+    idx = np.empty(m, np.int64)
+    xs = np.empty(m, np.float32)
+    ys = np.empty(m, np.float32)
+    qs = np.empty(m, np.float32)
+    rs = np.empty(m, np.float32)
+    lx, ly, lz = lr[:, 0].copy(), lr[:, 1].copy(), lr[:, 2].copy()
+    ok = np.empty(n_loc, np.bool_)
+    one = np.float32(1)
+    k = 0
+    for p in range(base.shape[0]):
+        bx, by, bz = base[p, 0], base[p, 1], base[p, 2]
+        for j in range(n_loc):  # the test alone, without branches: it vectorises
+            x = bx + lx[j]
+            y = by + ly[j]
+            z = bz + lz[j]
+            rxy2 = x * x + y * y
+            r2 = z * z + rxy2
+            zc = abs(z) * cos_ap + rv
+            ok[j] = (r2 < reach2) & (r2 >= min2) & (rxy2 > rv2) & (rxy2 * sin2_ap >= zc * zc)
+        for j in range(n_loc):
+            if ok[j]:
+                x = bx + lx[j]
+                y = by + ly[j]
+                z = bz + lz[j]
+                rxy2 = x * x + y * y
+                idx[k] = p * n_loc + j
+                xs[k] = x
+                ys[k] = y
+                qs[k] = min(one, rv / np.sqrt(rxy2))
+                rs[k] = np.sqrt(z * z + rxy2)
+                k += 1
+    return idx[:k], xs[:k], ys[:k], qs[:k], rs[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _mark_free(mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits):
+    """Set ``mask[idx[k]]`` for each candidate whose sphere (bearing ``theta``, half angle
+    ``a``, float32) lies within the outer beams' edges (``edge_lo``, ``edge_hi``, float64)
+    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches."""
+    n = len(idx)
+    todo = np.empty(n, np.int64)
+    nearest = np.empty(n, np.int64)
+    m = 0
+    # First pass, one beam lookup: most candidates lie behind the limit of the beam of
+    # their bearing. When that beam's centre is in the lobe interval it is in the span
+    # (beam_of is monotone), so the span's least limit is at most its limit and the
+    # candidate is not free; only the others need the span's two lookups.
+    for k in range(n):
+        lo = theta[k] - a[k]
+        hi = theta[k] + a[k]
+        e = beam_of(theta[k], beams)
+        b = beams.bearings32[e]
+        in_span = (lo - lobe <= b) & (b <= hi + lobe)
+        behind = in_span & (r[k] + rv >= limits.mins[e])  # level 0: the beams' own limits
+        todo[m] = k
+        nearest[m] = e
+        m += (lo >= edge_lo) & (hi <= edge_hi) & ~behind
+    for i in range(m):
+        k = todo[i]
+        lo = theta[k] - a[k]
+        hi = theta[k] + a[k]
+        j0, j1 = beam_span(lo - lobe, hi + lobe, nearest[i], beams)
+        if r[k] + rv < span_min(limits, j0, j1):
+            mask[idx[k]] = True
