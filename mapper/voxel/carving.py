@@ -58,19 +58,31 @@ def fan_bounds(
     fan: SonarFan, T_map_sonar: np.ndarray, reach: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned map-frame bounds (m) of the fan out to ``reach`` metres."""
-    b = fan.bearings
+    dirs, sag = _cap_samples(
+        np.ascontiguousarray(fan.bearings, np.float64).tobytes(), fan.vertical_aperture
+    )
+    # Sampling the cap at 65 x 9 can miss its true extreme by reach * (1 - cos(step / 2)).
+    pad = reach * sag + 1e-6
+    m = (reach * dirs) @ T_map_sonar[:3, :3].T + T_map_sonar[:3, 3]
+    return m.min(axis=0) - pad, m.max(axis=0) + pad
+
+
+@lru_cache(maxsize=16)
+def _cap_samples(bearings_bytes: bytes, vertical_aperture: float) -> tuple[np.ndarray, float]:
+    """Unit directions (sonar frame) sampling a fan's cap at 65 bearings x 9 elevations,
+    and the sonar's origin (a zero row); and ``1 - cos(step / 2)`` for the sampling step.
+    Cached per fan geometry: only the reach changes from frame to frame."""
+    b = np.frombuffer(bearings_bytes, dtype=np.float64)
     half_bw = _half_beam(b) if len(b) > 1 else 0.0
     th = np.linspace(b[0] - half_bw, b[-1] + half_bw, 65)
-    ph = np.linspace(-fan.vertical_aperture / 2, fan.vertical_aperture / 2, 9)
+    ph = np.linspace(-vertical_aperture / 2, vertical_aperture / 2, 9)
     TH, PH = np.meshgrid(th, ph, indexing="ij")
     cp = np.cos(PH)
-    pts = reach * np.stack([cp * np.cos(TH), cp * np.sin(TH), np.sin(PH)], axis=-1).reshape(-1, 3)
-    pts = np.vstack([pts, np.zeros((1, 3))])
-    # Sampling the cap at 65 x 9 can miss its true extreme by reach * (1 - cos(step / 2)).
+    dirs = np.stack([cp * np.cos(TH), cp * np.sin(TH), np.sin(PH)], axis=-1).reshape(-1, 3)
     step = max(th[1] - th[0], ph[1] - ph[0])
-    pad = reach * (1.0 - np.cos(step / 2)) + 1e-6
-    m = pts @ T_map_sonar[:3, :3].T + T_map_sonar[:3, 3]
-    return m.min(axis=0) - pad, m.max(axis=0) + pad
+    dirs = np.vstack([dirs, np.zeros((1, 3))])
+    dirs.flags.writeable = False  # shared by every call
+    return dirs, float(1.0 - np.cos(step / 2))
 
 
 def _lobe(fan: SonarFan) -> float:
