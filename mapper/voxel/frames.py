@@ -19,6 +19,7 @@ from mapper.voxel.carving import carve_fan, fan_veto
 from mapper.voxel.config import SonarFan
 from mapper.voxel.store import _LOCAL, BlockMasks, VoxelStore, keys_to_blocks, union_blocks
 from mapper.voxel.threads import run_parts
+from mapper.voxel.veto_voxels import veto_candidates
 
 
 @dataclass(frozen=True)
@@ -71,10 +72,9 @@ def frame_contribution(
         # never vetoes what it carved itself, so only the others' voxels are tested.
         vetoed = np.zeros_like(free)
         for f, own in zip(fans, masks[1:], strict=True):
-            rows, cols = np.nonzero(free & ~own)
-            centres = ((bkeys[rows] << 3) + _LOCAL[cols] + 0.5) * resolution
+            flat, centres = veto_candidates(free, own, bkeys, _LOCAL, resolution)
             v = fan_veto(f, T_map_body, centres, resolution, margin, veto_depth)
-            vetoed[rows[v], cols[v]] = True
+            vetoed.reshape(-1)[flat[v]] = True
         free &= ~vetoed
     return bkeys, hit, free
 

@@ -228,3 +228,26 @@ def _veto_by_first_returns(
         near, j0, j1 = _in_aperture_span(theta[k], a[k], edge_lo, edge_hi, lobe, beams)
         first, last = span_min(lo, j0, j1), span_max(hi, j0, j1)
         out[idx[k]] = near and r[k] + tol >= first and r[k] - tol <= last + depth
+
+
+@numba.njit(cache=True, nogil=True)
+def veto_candidates(free, own, bkeys, local, resolution):
+    """The voxels a fan's veto must test: set in ``free`` and not in ``own`` ((T, 512)
+    bool masks of blocks ``bkeys`` (T, 3), ``local`` the (512, 3) voxel offsets). Returns
+    their flat mask indices and map-frame centres (M, 3) (m), in mask order."""
+    t, n_loc = free.shape
+    m = 0
+    for i in range(t):  # counted first: a mask-sized index array would cost page faults
+        for j in range(n_loc):
+            m += free[i, j] and not own[i, j]
+    flat = np.empty(m, np.int64)
+    centres = np.empty((m, 3), np.float64)
+    k = 0
+    for i in range(t):
+        for j in range(n_loc):
+            if free[i, j] and not own[i, j]:
+                flat[k] = i * n_loc + j
+                for d in range(3):
+                    centres[k, d] = ((bkeys[i, d] << 3) + local[j, d] + 0.5) * resolution
+                k += 1
+    return flat, centres
