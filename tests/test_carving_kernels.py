@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 from carving_reference import (
@@ -27,7 +28,7 @@ from hypothesis import strategies as st
 
 from mapper.transforms import make_transform, rpy_to_matrix
 from mapper.voxel import SonarFan
-from mapper.voxel.beam_index import beam_of, beam_spans, beam_table, span_tables, spans_min_max
+from mapper.voxel.beam_index import beam_of, beam_span, beam_table, span_max, span_min, span_tables
 from mapper.voxel.carve_voxels import _mark_free
 from mapper.voxel.carving import carve_fan, fan_veto
 from mapper.voxel.frames import frame_contribution
@@ -234,21 +235,40 @@ def test_beam_lookups_match_their_definitions(kind, seed):
             rng.integers(0, len(b) - 1, len(theta[3::7]))
         ]
     theta.sort()
-    e = np.array([beam_of(t, tab) for t in theta])
+    e = _beam_ofs(theta, tab)
     edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
     assert (e == np.clip(np.searchsorted(edges, theta), 0, len(b) - 1)).all()
     assert (np.diff(e) >= 0).all()
     half = rng.uniform(0, 0.3, len(theta)).astype(np.float32)
     wide = half.astype(np.float64)  # the block level's spans are float64
     for lo, hi in ((theta - half, theta + half), (theta - wide, theta + wide)):
-        got = beam_spans(lo, hi, theta, tab)
-        want = _beam_span(lo, hi, theta, b)
-        assert all((g == w).all() for g, w in zip(got, want, strict=True))
+        got = _spans(lo, hi, theta, tab)
+        assert (got == _beam_span(lo, hi, theta, b)).all()
     v = rng.uniform(-1, 10, len(b))
-    j0, j1 = got
-    lo_v, hi_v = spans_min_max(span_tables(v), j0, j1)
-    assert (lo_v == [v[a : c + 1].min() for a, c in zip(j0, j1, strict=True)]).all()
-    assert (hi_v == [v[a : c + 1].max() for a, c in zip(j0, j1, strict=True)]).all()
+    least, most = _span_extremes(span_tables(v), *got)
+    assert (least == [v[j0 : j1 + 1].min() for j0, j1 in got.T]).all()
+    assert (most == [v[j0 : j1 + 1].max() for j0, j1 in got.T]).all()
+
+
+@numba.njit(cache=True)
+def _beam_ofs(theta, tab):
+    return np.array([beam_of(t, tab) for t in theta])
+
+
+@numba.njit(cache=True)
+def _spans(lo, hi, theta, tab):
+    out = np.empty((2, len(lo)), np.int64)
+    for i in range(len(lo)):
+        out[0, i], out[1, i] = beam_span(lo[i], hi[i], beam_of(theta[i], tab), tab)
+    return out
+
+
+@numba.njit(cache=True)
+def _span_extremes(tab, j0, j1):
+    least, most = np.empty(len(j0)), np.empty(len(j0))
+    for i in range(len(j0)):
+        least[i], most[i] = span_min(tab, j0[i], j1[i]), span_max(tab, j0[i], j1[i])
+    return least, most
 
 
 @SETTINGS
@@ -303,7 +323,8 @@ def test_one_lookup_rejection_is_exact(kind, seed):
     edge_lo, edge_hi = b[0] - 0.5 * np.diff(b).min(), b[-1] + 0.5 * np.diff(b).min()
     mask = np.zeros(n, bool)
     tables = (beam_table(b), span_tables(limit))
-    _mark_free(mask, np.arange(n), theta, a, r, edge_lo, edge_hi, lobe, rv, *tables)
+    work = [np.empty(n, np.float32) for _ in range(3)] + [np.empty(n, np.int64) for _ in range(2)]
+    _mark_free(mask, np.arange(n), theta, a, r, edge_lo, edge_hi, lobe, rv, *tables, *work)
     j0, j1 = _beam_span(theta - a - lobe, theta + a + lobe, theta, b)
     inside = (theta - a >= edge_lo) & (theta + a <= edge_hi)
     want = inside & (r + rv < _SpanTables(limit).min(j0, j1))

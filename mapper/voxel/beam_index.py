@@ -100,17 +100,6 @@ def beam_span(lo, hi, near, tab):
     return j0, j1
 
 
-@numba.njit(cache=True, nogil=True)
-def beam_spans(lo, hi, theta, tab):
-    """:func:`beam_span` of each element of the arrays ``lo``, ``hi``, with the beam of
-    ``theta`` for an empty span: (j0, j1)."""
-    j0 = np.empty(len(lo), np.intp)
-    j1 = np.empty(len(lo), np.intp)
-    for i in range(len(lo)):
-        j0[i], j1[i] = beam_span(lo[i], hi[i], beam_of(theta[i], tab), tab)
-    return j0, j1
-
-
 class SpanTables(NamedTuple):
     """Range-minimum and -maximum tables of one per-beam array (:func:`span_tables`):
     level ``l`` holds the min / max over ``2**l`` beams from each beam, flattened
@@ -125,20 +114,28 @@ class SpanTables(NamedTuple):
 
 def span_tables(values: np.ndarray) -> SpanTables:
     """Sparse tables of ``values`` (n,) (float64)."""
-    v = np.asarray(values, np.float64)
-    mins, maxs = [v], [v]
-    k = 1
-    while 2 * k <= len(v):
-        mins.append(np.minimum(mins[-1][:-k], mins[-1][k:]))
-        maxs.append(np.maximum(maxs[-1][:-k], maxs[-1][k:]))
-        k *= 2
+    v = np.ascontiguousarray(values, np.float64)
+    levels = _levels(len(v))
+    mins, maxs = _sparse_tables(v, int(levels[-1]) + 1)
+    return SpanTables(mins, maxs, levels, len(v))
+
+
+@numba.njit(cache=True, nogil=True)
+def _sparse_tables(v, n_levels):
+    """Flattened (levels x n) minima and maxima over ``2**l`` values from each index;
+    +inf / -inf where the run would pass the end."""
     n = len(v)
-    lo = np.full((len(mins), n), np.inf)
-    hi = np.full((len(maxs), n), -np.inf)
-    for lv, (a, c) in enumerate(zip(mins, maxs, strict=True)):
-        lo[lv, : len(a)] = a
-        hi[lv, : len(c)] = c
-    return SpanTables(lo.ravel(), hi.ravel(), _levels(n), n)
+    mins = np.full(n_levels * n, np.inf)
+    maxs = np.full(n_levels * n, -np.inf)
+    mins[:n] = v
+    maxs[:n] = v
+    for lv in range(1, n_levels):
+        half = 1 << (lv - 1)
+        row, prev = lv * n, (lv - 1) * n
+        for j in range(n - 2 * half + 1):
+            mins[row + j] = min(mins[prev + j], mins[prev + j + half])
+            maxs[row + j] = max(maxs[prev + j], maxs[prev + j + half])
+    return mins, maxs
 
 
 @lru_cache(maxsize=16)
@@ -161,14 +158,3 @@ def span_max(tab, j0, j1):
     level = tab.levels[max(j1 - j0 + 1, 1)]
     row = level * tab.n
     return max(tab.maxs[row + j0], tab.maxs[row + j1 - (1 << level) + 1])
-
-
-@numba.njit(cache=True, nogil=True)
-def spans_min_max(tab, j0, j1):
-    """:func:`span_min` and :func:`span_max` of each span of the arrays ``j0``, ``j1``."""
-    lo = np.empty(len(j0), np.float64)
-    hi = np.empty(len(j0), np.float64)
-    for i in range(len(j0)):
-        lo[i] = span_min(tab, j0[i], j1[i])
-        hi[i] = span_max(tab, j0[i], j1[i])
-    return lo, hi

@@ -26,6 +26,9 @@ from mapper.voxel.config import SonarFan
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
 
 _SQRT3_2 = float(np.sqrt(3.0) / 2)
+# Blocks per pass: the pass's float32 arrays stay in the core's L2 cache. The chunks are
+# also what the float64 products below see, as in the NumPy form (same rounding).
+_CHUNK_BLOCKS = 65_536 // BLOCK_VOXELS
 
 
 def carve_voxels(
@@ -39,21 +42,17 @@ def carve_voxels(
     half_beam: float,
     lobe: float,
     bk: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Block keys (K, 3) int32 and masks (K, 512) of the voxels of blocks ``bk`` (P, 3) that
-    the fan proves empty, keeping the blocks with at least one. ``R``, ``t``: the sonar's
-    map-frame rotation and position; ``limits``: span tables of the beams' carve limits
-    (m); ``reach`` (m) the largest limit; ``half_beam``, ``lobe`` (rad) as in
-    :mod:`mapper.voxel.carving`."""
-    # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
-    base = (((bk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
-    lr = ((_LOCAL * res) @ R).astype(np.float32)
+    the fan proves empty, keeping the blocks with at least one, as lists of chunks. ``R``,
+    ``t``: the sonar's map-frame rotation and position; ``limits``: span tables of the
+    beams' carve limits (m); ``reach`` (m) the largest limit; ``half_beam``, ``lobe`` (rad)
+    as in :mod:`mapper.voxel.carving`."""
+    lr = ((_LOCAL * res) @ R).astype(np.float32)  # voxel offsets in the sonar frame
     rv = _SQRT3_2 * res
     half_ap = fan.vertical_aperture / 2
     s, c = np.sin(half_ap), np.cos(half_ap)
-    idx, x, y, q, r = _sphere_candidates(
-        base,
-        lr,
+    sphere = (
         np.float32((reach - rv) ** 2),
         np.float32((fan.min_range + rv) ** 2),
         np.float32(rv * rv),
@@ -61,42 +60,37 @@ def carve_voxels(
         np.float32(rv),
         np.float32(s * s),
     )
-    mask = np.zeros((len(bk), BLOCK_VOXELS), bool)
-    if len(idx):
-        theta = np.arctan2(y, x)
-        a = np.arcsin(q)
-        b = fan.bearings
-        _mark_free(
-            mask.reshape(-1),
-            idx,
-            theta,
-            a,
-            r,
-            b[0] - half_beam,
-            b[-1] + half_beam,
-            np.float32(lobe),
-            np.float32(rv),
-            beams,
-            limits,
-        )
-    touched = mask.any(axis=1)
-    return bk[touched].astype(np.int32), mask[touched]
+    b = fan.bearings
+    lobes = (b[0] - half_beam, b[-1] + half_beam, np.float32(lobe), np.float32(rv), beams, limits)
+    keys, masks = [], []
+    for s0 in range(0, len(bk), _CHUNK_BLOCKS):
+        chunk = bk[s0 : s0 + _CHUNK_BLOCKS]
+        # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
+        base = (((chunk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
+        m = len(chunk) * BLOCK_VOXELS
+        cand = (np.empty(m, np.int64), *[np.empty(m, np.float32) for _ in "xyqr"])
+        k = _sphere_candidates(base, lr, *sphere, *cand)
+        idx, x, y, q, r = (c[:k] for c in cand)
+        mask = np.zeros((len(chunk), BLOCK_VOXELS), bool)
+        if k:
+            work = [np.empty(k, np.float32) for _ in ("lo", "hi", "end")]
+            work += [np.empty(k, np.int64) for _ in ("where", "near")]
+            _mark_free(mask.reshape(-1), idx, np.arctan2(y, x), np.arcsin(q), r, *lobes, *work)
+        touched = mask.any(axis=1)
+        keys.append(chunk[touched].astype(np.int32))
+        masks.append(mask[touched])
+    return keys, masks
 
 
 @numba.njit(cache=True, nogil=True)
-def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap):
+def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs, ys, qs, rs):
     """Voxels (base (P, 3) + lr (512, 3), float32 sonar frame) whose bounding sphere (radius
     ``rv``) lies within range and aperture, tested on squared distances: range below
     ``sqrt(reach2)``, at least ``sqrt(min2)``, off the z axis, and
-    ``sin(a) r_xy - cos(a) |z| >= rv``. Returns their flat indices (p * 512 + l), x, y,
-    ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range."""
+    ``sin(a) r_xy - cos(a) |z| >= rv``. Writes their flat indices (p * 512 + l), x, y,
+    ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range to
+    the front of ``idx``, ``xs``, ``ys``, ``qs``, ``rs`` (room for P * 512); returns how many."""
     n_loc = lr.shape[0]
-    m = base.shape[0] * n_loc
-    idx = np.empty(m, np.int64)
-    xs = np.empty(m, np.float32)
-    ys = np.empty(m, np.float32)
-    qs = np.empty(m, np.float32)
-    rs = np.empty(m, np.float32)
     lx, ly, lz = lr[:, 0].copy(), lr[:, 1].copy(), lr[:, 2].copy()
     ok = np.empty(n_loc, np.bool_)
     one = np.float32(1)
@@ -123,17 +117,20 @@ def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap):
                 qs[k] = min(one, rv / np.sqrt(rxy2))
                 rs[k] = np.sqrt(z * z + rxy2)
                 k += 1
-    return idx[:k], xs[:k], ys[:k], qs[:k], rs[:k]
+    return k
 
 
 @numba.njit(cache=True, nogil=True)
-def _mark_free(mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits):
+def _mark_free(
+    mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits, lows, highs, ends, where,
+    nearest,
+):  # fmt: skip
     """Set ``mask[idx[k]]`` for each candidate whose sphere (bearing ``theta``, half angle
     ``a``, float32) lies within the outer beams' edges (``edge_lo``, ``edge_hi``, float64)
-    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches."""
+    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches.
+    ``lows`` .. ``nearest`` (room for every candidate) keep, for the second pass, the lobe
+    interval, the sphere's far side, the index and the beam of the bearing."""
     n = len(idx)
-    todo = np.empty(n, np.int64)
-    nearest = np.empty(n, np.int64)
     m = 0
     # First pass, one beam lookup: most candidates lie behind the limit of the beam of
     # their bearing. When that beam's centre is in the lobe interval it is in the span
@@ -142,17 +139,13 @@ def _mark_free(mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits
     for k in range(n):
         lo = theta[k] - a[k]
         hi = theta[k] + a[k]
+        lo_lobe, hi_lobe, end = lo - lobe, hi + lobe, r[k] + rv
         e = beam_of(theta[k], beams)
         b = beams.bearings32[e]
-        in_span = (lo - lobe <= b) & (b <= hi + lobe)
-        behind = in_span & (r[k] + rv >= limits.mins[e])  # level 0: the beams' own limits
-        todo[m] = k
-        nearest[m] = e
+        behind = (lo_lobe <= b) & (b <= hi_lobe) & (end >= limits.mins[e])  # level 0: own
+        lows[m], highs[m], ends[m], where[m], nearest[m] = lo_lobe, hi_lobe, end, idx[k], e
         m += (lo >= edge_lo) & (hi <= edge_hi) & ~behind
     for i in range(m):
-        k = todo[i]
-        lo = theta[k] - a[k]
-        hi = theta[k] + a[k]
-        j0, j1 = beam_span(lo - lobe, hi + lobe, nearest[i], beams)
-        if r[k] + rv < span_min(limits, j0, j1):
-            mask[idx[k]] = True
+        j0, j1 = beam_span(lows[i], highs[i], nearest[i], beams)
+        if ends[i] < span_min(limits, j0, j1):
+            mask[where[i]] = True

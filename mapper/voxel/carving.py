@@ -43,14 +43,14 @@ from functools import lru_cache
 
 import numpy as np
 
-from mapper.voxel.beam_index import beam_spans, beam_table, span_tables, spans_min_max
+from mapper.voxel.beam_index import beam_table, span_tables
+from mapper.voxel.carve_blocks import classify_blocks
 from mapper.voxel.carve_voxels import carve_voxels
 from mapper.voxel.config import MapError, SonarFan
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, BlockMasks
 from mapper.voxel.veto_voxels import veto_voxels
 
 _SQRT3_2 = float(np.sqrt(3.0) / 2)
-_CHUNK_VOXELS = 65_536  # per voxel pass: its float32 arrays stay in the core's L2 cache
 _MAX_BOX_BLOCKS = 8_000_000
 
 
@@ -135,38 +135,14 @@ def carve_fan(
         ang_xy = np.arcsin(np.minimum(1.0, rho / rxy))
         elev = np.arcsin(np.clip(pc[:, 2] / rc, -1, 1))
     theta = np.arctan2(pc[:, 1], pc[:, 0])
-    keep = (rc - rho < reach) & (rc + rho >= fan.min_range)
-    keep &= (rc <= rho) | (np.abs(elev) - ang <= half_ap)
-    keep &= (rxy <= rho) | (
-        (theta + ang_xy >= b[0] - half_bw) & (theta - ang_xy <= b[-1] + half_bw)
-    )
-    # Beams whose lobes a block can reach (the whole fan if it straddles the sonar's z
-    # axis); range-min/max over them by sparse tables.
-    wide = rxy <= rho
-    beams = beam_table(b)
-    j0, j1 = beam_spans(theta - ang_xy - lobe, theta + ang_xy + lobe, theta, beams)
-    j0 = np.where(wide, 0, j0)
-    j1 = np.where(wide, len(b) - 1, j1)
-    tables = span_tables(limit)
-    lim_min, lim_max = spans_min_max(tables, j0, j1)
-    keep &= rc - rho < lim_max
-    full = keep & ~wide & (rc > rho)
-    full &= rc - rho >= fan.min_range
-    full &= np.abs(elev) + ang <= half_ap
-    full &= (theta - ang_xy >= b[0] - half_bw) & (theta + ang_xy <= b[-1] + half_bw)
-    full &= rc + rho < lim_min
-    part = keep & ~full
-    out_keys = [bk[full].astype(np.int32)]
-    out_masks = [np.ones((int(full.sum()), BLOCK_VOXELS), bool)]
-    bk = bk[part]
-    per = max(1, _CHUNK_VOXELS // BLOCK_VOXELS)
-    for s0 in range(0, len(bk), per):
-        chunk = bk[s0 : s0 + per]
-        keys, masks = carve_voxels(
-            fan, R, t, beams, tables, reach, resolution, half_bw, lobe, chunk
-        )
-        out_keys.append(keys)
-        out_masks.append(masks)
+    beams, tables = beam_table(b), span_tables(limit)
+    full, part = classify_blocks(
+        rc, rxy, ang, ang_xy, elev, theta, rho, reach, fan.min_range, half_ap,
+        b[0] - half_bw, b[-1] + half_bw, lobe, beams, tables,
+    )  # fmt: skip
+    keys, masks = carve_voxels(fan, R, t, beams, tables, reach, resolution, half_bw, lobe, bk[part])
+    out_keys = [bk[full].astype(np.int32), *keys]
+    out_masks = [np.ones((int(full.sum()), BLOCK_VOXELS), bool), *masks]
     return BlockMasks(np.concatenate(out_keys), np.concatenate(out_masks))
 
 
