@@ -23,6 +23,7 @@ import numpy as np
 
 from mapper.voxel.beam_index import BeamTable, SpanTables, beam_of, beam_span, span_min
 from mapper.voxel.config import SonarFan
+from mapper.voxel.scratch import scratch
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
 
 _SQRT3_2 = float(np.sqrt(3.0) / 2)
@@ -62,20 +63,26 @@ def carve_voxels(
     )
     b = fan.bearings
     lobes = (b[0] - half_beam, b[-1] + half_beam, np.float32(lobe), np.float32(rv), beams, limits)
+    cap = min(len(bk), _CHUNK_BLOCKS) * BLOCK_VOXELS
+    cand = (
+        scratch("carve.idx", cap, np.int64),
+        *[scratch(f"carve.{v}", cap, np.float32) for v in "xyqr"],
+    )
     keys, masks = [], []
     for s0 in range(0, len(bk), _CHUNK_BLOCKS):
         chunk = bk[s0 : s0 + _CHUNK_BLOCKS]
         # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
         base = (((chunk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
-        m = len(chunk) * BLOCK_VOXELS
-        cand = (np.empty(m, np.int64), *[np.empty(m, np.float32) for _ in "xyqr"])
         k = _sphere_candidates(base, lr, *sphere, *cand)
         idx, x, y, q, r = (c[:k] for c in cand)
         mask = np.zeros((len(chunk), BLOCK_VOXELS), bool)
         if k:
-            work = [np.empty(k, np.float32) for _ in ("lo", "hi", "end")]
-            work += [np.empty(k, np.int64) for _ in ("where", "near")]
-            _mark_free(mask.reshape(-1), idx, np.arctan2(y, x), np.arcsin(q), r, *lobes, *work)
+            # outputs apart from the inputs: NumPy may pick another loop for overlapping ones
+            theta = np.arctan2(y, x, out=scratch("carve.theta", k, np.float32))
+            a = np.arcsin(q, out=scratch("carve.a", k, np.float32))
+            work = [scratch(f"carve.{v}", k, np.float32) for v in ("lo", "hi", "end")]
+            work += [scratch(f"carve.{v}", k, np.int64) for v in ("where", "near")]
+            _mark_free(mask.reshape(-1), idx, theta, a, r, *lobes, *work)
         touched = mask.any(axis=1)
         keys.append(chunk[touched].astype(np.int32))
         masks.append(mask[touched])

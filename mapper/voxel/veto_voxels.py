@@ -27,6 +27,7 @@ from mapper.voxel.beam_index import (
     span_tables,
 )
 from mapper.voxel.config import SonarFan
+from mapper.voxel.scratch import scratch
 
 
 def veto_voxels(
@@ -55,7 +56,12 @@ def veto_voxels(
     rv = np.float32(np.sqrt(3.0) / 2 * resolution)
     tol = rv + np.float32(fan.range_resolution + margin)
     half_ap = fan.vertical_aperture / 2
-    idx, x, y, q, r = _near_fan(
+    m = len(centres_map)
+    cand = (
+        scratch("veto.idx", m, np.int64),
+        *[scratch(f"veto.{v}", m, np.float32) for v in "xyqr"],
+    )
+    k = _near_fan(
         np.ascontiguousarray(centres_map, np.float64),
         np.ascontiguousarray(T_map_sonar[:3, 3], np.float64),
         np.ascontiguousarray(T_map_sonar[:3, :3], np.float32),
@@ -65,11 +71,14 @@ def veto_voxels(
         tol,
         np.float32(r_min),
         np.float32(r_max + depth),
+        *cand,
     )
-    if len(idx) == 0:
+    if k == 0:
         return out
-    theta = np.arctan2(y, x)
-    a = np.arcsin(q)
+    idx, x, y, q, r = (c[:k] for c in cand)
+    # outputs apart from the inputs (see mapper.voxel.carve_voxels)
+    theta = np.arctan2(y, x, out=scratch("veto.theta", k, np.float32))
+    a = np.arcsin(q, out=scratch("veto.a", k, np.float32))
     b = fan.bearings
     # the lobes' outer edges (float64, as NumPy compared them) and the per-candidate tests
     fan_span = (b[0] - lobe, b[-1] + lobe, np.float32(lobe), tol, beams)
@@ -90,17 +99,13 @@ def veto_voxels(
 
 
 @numba.njit(cache=True, nogil=True)
-def _near_fan(centres, t, R, cos_ap, sin_ap, rv, tol, r_min, r_far):
+def _near_fan(centres, t, R, cos_ap, sin_ap, rv, tol, r_min, r_far, idx, xs, ys, qs, rs):
     """Voxels (map-frame centres (M, 3) float64) whose sphere (radius ``rv``) is within
     ``rv`` of the fan's aperture and whose range interval widened by ``tol`` meets
-    ``[r_min, r_far]``. The sonar-frame position ``(c - t) R`` is float32. Returns their
-    indices, sonar-frame x, y, ``min(1, rv / r_xy)`` and range (float32)."""
+    ``[r_min, r_far]``. The sonar-frame position ``(c - t) R`` is float32. Writes their
+    indices, sonar-frame x, y, ``min(1, rv / r_xy)`` and range (float32) to the front of
+    ``idx`` .. ``rs`` (room for M); returns how many."""
     m = centres.shape[0]
-    idx = np.empty(m, np.int64)
-    xs = np.empty(m, np.float32)
-    ys = np.empty(m, np.float32)
-    qs = np.empty(m, np.float32)
-    rs = np.empty(m, np.float32)
     one, tiny = np.float32(1), np.float32(1e-9)
     k = 0
     for i in range(m):
@@ -123,7 +128,7 @@ def _near_fan(centres, t, R, cos_ap, sin_ap, rv, tol, r_min, r_far):
         qs[k] = min(one, rv / max(rxy, tiny))
         rs[k] = r
         k += 1
-    return idx[:k], xs[:k], ys[:k], qs[:k], rs[:k]
+    return k
 
 
 @numba.njit(cache=True, nogil=True)
@@ -230,24 +235,40 @@ def _veto_by_first_returns(
         out[idx[k]] = near and r[k] + tol >= first and r[k] - tol <= last + depth
 
 
-@numba.njit(cache=True, nogil=True)
-def veto_candidates(free, own, bkeys, local, resolution):
+def veto_candidates(
+    free: np.ndarray, own: np.ndarray, bkeys: np.ndarray, local: np.ndarray, resolution: float
+) -> tuple[np.ndarray, np.ndarray]:
     """The voxels a fan's veto must test: set in ``free`` and not in ``own`` ((T, 512)
     bool masks of blocks ``bkeys`` (T, 3), ``local`` the (512, 3) voxel offsets). Returns
-    their flat mask indices and map-frame centres (M, 3) (m), in mask order."""
-    t, n_loc = free.shape
-    m = 0
-    for i in range(t):  # counted first: a mask-sized index array would cost page faults
-        for j in range(n_loc):
-            m += free[i, j] and not own[i, j]
-    flat = np.empty(m, np.int64)
-    centres = np.empty((m, 3), np.float64)
-    k = 0
-    for i in range(t):
-        for j in range(n_loc):
-            if free[i, j] and not own[i, j]:
-                flat[k] = i * n_loc + j
-                for d in range(3):
-                    centres[k, d] = ((bkeys[i, d] << 3) + local[j, d] + 0.5) * resolution
-                k += 1
+    their flat mask indices and map-frame centres (M, 3) (m), in mask order, in this
+    thread's scratch arrays (valid until its next call)."""
+    # as bytes: the counting loop then vectorises
+    test = free.reshape(-1).view(np.uint8), own.reshape(-1).view(np.uint8)
+    m = _count_candidates(*test)
+    flat, centres = scratch("veto.flat", m, np.int64), scratch("veto.centres", 3 * m, np.float64)
+    centres = centres.reshape(m, 3)
+    _candidate_centres(*test, free.shape[1], bkeys, local, resolution, flat, centres)
     return flat, centres
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_candidates(free, own):
+    """How many voxels are set in ``free`` and not in ``own`` (flat uint8 masks)."""
+    m = 0
+    for i in range(len(free)):
+        m += free[i] & (own[i] ^ 1)
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _candidate_centres(free, own, n_loc, bkeys, local, resolution, flat, centres):
+    """Write the flat index and the centre ``(8 k_block + local + 0.5) * resolution`` of
+    each voxel set in ``free`` and not in ``own`` to ``flat`` and ``centres``."""
+    k = 0
+    for i in range(len(free)):
+        if free[i] & (own[i] ^ 1):
+            flat[k] = i
+            b, j = i // n_loc, i % n_loc
+            for d in range(3):
+                centres[k, d] = ((bkeys[b, d] << 3) + local[j, d] + 0.5) * resolution
+            k += 1
