@@ -265,10 +265,11 @@ def _candidate_centres(free, own, n_loc, bkeys, local, resolution, flat, centres
     """Write the flat index and the centre ``(8 k_block + local + 0.5) * resolution`` of
     each voxel set in ``free`` and not in ``own`` to ``flat`` and ``centres``."""
     k = 0
-    for i in range(len(free)):
-        if free[i] & (own[i] ^ 1):
-            flat[k] = i
-            b, j = i // n_loc, i % n_loc
-            for d in range(3):
-                centres[k, d] = ((bkeys[b, d] << 3) + local[j, d] + 0.5) * resolution
-            k += 1
+    for b in range(len(free) // n_loc):
+        for j in range(n_loc):
+            i = b * n_loc + j
+            if free[i] & (own[i] ^ 1):
+                flat[k] = i
+                for d in range(3):
+                    centres[k, d] = ((bkeys[b, d] << 3) + local[j, d] + 0.5) * resolution
+                k += 1
