@@ -4,8 +4,8 @@
 order, same dtype) and equal hit and miss masks, for recorded frames of a simulated dive
 and for random fans (uneven bearing tables with gaps, one or two beams, no detections,
 every return before the minimum range, rotated mounts). The beam lookups the kernels
-share are checked against their definitions as well, including the monotonicity that the
-carving's one-lookup rejection relies on.
+share are checked against their definitions as well, including what the carving's
+first-pass rejection relies on (beam_of is monotone and gives each beam its own centre).
 """
 
 from __future__ import annotations
@@ -239,6 +239,7 @@ def test_beam_lookups_match_their_definitions(kind, seed):
     edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
     assert (e == np.clip(np.searchsorted(edges, theta), 0, len(b) - 1)).all()
     assert (np.diff(e) >= 0).all()
+    assert tab.own_beams == (_beam_ofs(b.astype(np.float32), tab) == np.arange(len(b))).all()
     half = rng.uniform(0, 0.3, len(theta)).astype(np.float32)
     wide = half.astype(np.float64)  # the block level's spans are float64
     for lo, hi in ((theta - half, theta + half), (theta - wide, theta + wide)):
@@ -302,10 +303,11 @@ def test_run_intervals_mark_the_summed_table_cells(n_b, n_runs, depth, seed):
 
 @SETTINGS
 @given(kind=st.sampled_from(BEARING_TABLES[:3]), seed=st.integers(0, 2**16))
-def test_one_lookup_rejection_is_exact(kind, seed):
-    """The carving's first pass rejects a candidate by the limit of the beam of its
+def test_first_pass_rejection_is_exact(kind, seed):
+    """The carving's first pass rejects a candidate by the limit of a beam near its
     bearing alone. Where that beam's centre sits exactly on the lobe interval's ends and
-    the sphere's far side exactly on a limit, the marks still equal the span test's."""
+    the sphere's far side exactly on a limit, and in the gaps of uneven tables, the marks
+    still equal the span test's."""
     rng = np.random.default_rng(seed)
     b = bearing_table(kind, rng)
     b32 = b.astype(np.float32)
@@ -321,11 +323,16 @@ def test_one_lookup_rejection_is_exact(kind, seed):
     r = (limit[j].astype(np.float32) - rv).astype(np.float32)  # r + rv on the limit
     r[::2] = rng.uniform(0.5, 5.5, len(r[::2])).astype(np.float32)
     edge_lo, edge_hi = b[0] - 0.5 * np.diff(b).min(), b[-1] + 0.5 * np.diff(b).min()
-    mask = np.zeros(n, bool)
-    tables = (beam_table(b), span_tables(limit))
-    work = [np.empty(n, np.float32) for _ in range(3)] + [np.empty(n, np.int64) for _ in range(2)]
-    _mark_free(mask, np.arange(n), theta, a, r, edge_lo, edge_hi, lobe, rv, *tables, *work)
     j0, j1 = _beam_span(theta - a - lobe, theta + a + lobe, theta, b)
     inside = (theta - a >= edge_lo) & (theta + a <= edge_hi)
     want = inside & (r + rv < _SpanTables(limit).min(j0, j1))
-    assert want.any() and (mask == want).all()
+    assert want.any()
+    tab = beam_table(b)
+    assert tab.own_beams
+    # and without the first pass (tables whose beams float32 could not tell apart)
+    for beams in (tab, tab._replace(own_beams=False)):
+        mask = np.zeros(n, bool)
+        work = [np.empty(n, np.float32) for _ in range(3)] + [np.empty(n, np.int64)]
+        args = (edge_lo, edge_hi, lobe, rv, beams, span_tables(limit), *work)
+        _mark_free(mask, np.arange(n), theta, a, r, *args)
+        assert (mask == want).all()

@@ -34,6 +34,13 @@ class BeamTable(NamedTuple):
     cells_per_rad: np.float32
     lut: np.ndarray
     """(cells,) intp: the beam of each cell's lower bound."""
+    first: np.float32
+    """Bearing (rad) of beam 0, and beams per radian: :func:`guess_beam`'s even table."""
+    beams_per_rad: np.float32
+    own_beams: bool
+    """Whether :func:`beam_of` gives every beam for its own centre (float32), checked
+    when the table is built: then a beam whose centre lies in ``[lo, hi]`` is in
+    ``lobe_beams(lo, hi)`` (false only for beams closer than float32 tells apart)."""
 
 
 def beam_table(bearings: np.ndarray) -> BeamTable:
@@ -50,7 +57,16 @@ def _beam_table(bearings_bytes: bytes) -> BeamTable:
     b32 = b.astype(np.float32)
     if len(b) < 2:
         dummy = np.zeros(1, np.float32)
-        return BeamTable(b32, dummy, np.float32(0), np.float32(0), np.zeros(1, np.intp))
+        return BeamTable(
+            b32,
+            dummy,
+            np.float32(0),
+            np.float32(0),
+            np.zeros(1, np.intp),
+            b32[0],
+            np.float32(0),
+            True,
+        )
     edges = ((b[1:] + b[:-1]) / 2).astype(np.float32)
     step = float(np.diff(b).min()) / 4
     lo = float(b[0]) - 2 * float(np.diff(b[:2])[0]) - step
@@ -58,7 +74,19 @@ def _beam_table(bearings_bytes: bytes) -> BeamTable:
     cells = (lo + step * np.arange(n)).astype(np.float32)
     lut = np.searchsorted(edges, cells).astype(np.intp)
     padded = np.concatenate([[-np.inf], edges, [np.inf]]).astype(np.float32)
-    return BeamTable(b32, padded, np.float32(lo), np.float32(1.0 / step), lut)
+    per_rad = np.float32((len(b) - 1) / (b[-1] - b[0]))
+    tab = BeamTable(
+        b32, padded, np.float32(lo), np.float32(1.0 / step), lut, b32[0], per_rad, False
+    )
+    return tab._replace(own_beams=bool(_own_beams(tab)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _own_beams(tab):
+    for j in range(len(tab.bearings32)):
+        if beam_of(tab.bearings32[j], tab) != j:
+            return False
+    return True
 
 
 @numba.njit(cache=True, nogil=True)
@@ -80,11 +108,10 @@ def beam_of(theta, tab):
 
 
 @numba.njit(cache=True, nogil=True)
-def beam_span(lo, hi, near, tab):
+def lobe_beams(lo, hi, tab):
     """First and last beam whose centre lies in ``[lo, hi]`` (rad; compared in their own
-    precision). An empty span (a gap wider than the lobe in an uneven bearing table)
-    becomes the beam ``near``, which callers take as :func:`beam_of` the sphere's bearing:
-    they look it up beforehand, never in a branch (see the module docstring)."""
+    precision); ``j0 > j1`` when none does (a gap wider than the lobe in an uneven
+    bearing table)."""
     n = len(tab.bearings32)
     j0 = beam_of(lo, tab)
     if tab.bearings32[j0] < lo:
@@ -92,12 +119,28 @@ def beam_span(lo, hi, near, tab):
     j1 = beam_of(hi, tab)
     if tab.bearings32[j1] > hi:
         j1 -= 1
-    j0 = min(max(j0, 0), n - 1)
-    j1 = min(max(j1, 0), n - 1)
+    return min(max(j0, 0), n - 1), min(max(j1, 0), n - 1)
+
+
+@numba.njit(cache=True, nogil=True)
+def beam_span(lo, hi, near, tab):
+    """The beams a sphere's lobe interval ``[lo, hi]`` reaches: :func:`lobe_beams`, and
+    where that is empty the beam ``near``, which callers take as :func:`beam_of` the
+    sphere's bearing: they look it up beforehand, never in a branch (module docstring)."""
+    j0, j1 = lobe_beams(lo, hi, tab)
     if j0 > j1:
         j0 = near
         j1 = near
     return j0, j1
+
+
+@numba.njit(cache=True, nogil=True)
+def guess_beam(theta, tab):
+    """A beam near bearing ``theta`` (rad, float32) by arithmetic alone: the nearest in
+    an even bearing table, any beam otherwise. A caller checks that its centre lies where
+    it needs it (no table lookup: a third of the cost of :func:`beam_of`)."""
+    g = np.intp((theta - tab.first) * tab.beams_per_rad + np.float32(0.5))
+    return min(max(g, 0), len(tab.bearings32) - 1)
 
 
 class SpanTables(NamedTuple):

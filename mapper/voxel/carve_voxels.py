@@ -21,7 +21,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from mapper.voxel.beam_index import BeamTable, SpanTables, beam_of, beam_span, span_min
+from mapper.voxel.beam_index import (
+    BeamTable,
+    SpanTables,
+    beam_of,
+    guess_beam,
+    lobe_beams,
+    span_min,
+)
 from mapper.voxel.config import SonarFan
 from mapper.voxel.scratch import scratch
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
@@ -81,7 +88,7 @@ def carve_voxels(
             theta = np.arctan2(y, x, out=scratch("carve.theta", k, np.float32))
             a = np.arcsin(q, out=scratch("carve.a", k, np.float32))
             work = [scratch(f"carve.{v}", k, np.float32) for v in ("lo", "hi", "end")]
-            work += [scratch(f"carve.{v}", k, np.int64) for v in ("where", "near")]
+            work.append(scratch("carve.order", k, np.int64))
             _mark_free(mask.reshape(-1), idx, theta, a, r, *lobes, *work)
         touched = mask.any(axis=1)
         keys.append(chunk[touched].astype(np.int32))
@@ -129,30 +136,38 @@ def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs
 
 @numba.njit(cache=True, nogil=True)
 def _mark_free(
-    mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits, lows, highs, ends, where,
-    nearest,
-):  # fmt: skip
+    mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits, lows, highs, ends, order
+):
     """Set ``mask[idx[k]]`` for each candidate whose sphere (bearing ``theta``, half angle
     ``a``, float32) lies within the outer beams' edges (``edge_lo``, ``edge_hi``, float64)
-    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches.
-    ``lows`` .. ``nearest`` (room for every candidate) keep, for the second pass, the lobe
-    interval, the sphere's far side, the index and the beam of the bearing."""
-    n = len(idx)
-    m = 0
-    # First pass, one beam lookup: most candidates lie behind the limit of the beam of
-    # their bearing. When that beam's centre is in the lobe interval it is in the span
-    # (beam_of is monotone), so the span's least limit is at most its limit and the
-    # candidate is not free; only the others need the span's two lookups.
+    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches
+    (:func:`mapper.voxel.beam_index.beam_span`). ``lows`` .. ``order`` (room for every
+    candidate) keep, between the passes, the lobe interval, the sphere's far side and the
+    candidate's index."""
+    n, m = len(idx), 0
+    # First pass, no table lookup: most candidates lie behind the carve limit of the beam
+    # nearest their bearing, and a beam whose centre is in the lobe interval is in the span
+    # (beams.own_beams), so the span's least limit is at most its own and the candidate is
+    # not free. Only the others need the span's two lookups.
     for k in range(n):
         lo = theta[k] - a[k]
         hi = theta[k] + a[k]
         lo_lobe, hi_lobe, end = lo - lobe, hi + lobe, r[k] + rv
-        e = beam_of(theta[k], beams)
+        e = guess_beam(theta[k], beams)
         b = beams.bearings32[e]
-        behind = (lo_lobe <= b) & (b <= hi_lobe) & (end >= limits.mins[e])  # level 0: own
-        lows[m], highs[m], ends[m], where[m], nearest[m] = lo_lobe, hi_lobe, end, idx[k], e
+        behind = beams.own_beams & (lo_lobe <= b) & (b <= hi_lobe) & (end >= limits.mins[e])
+        lows[m], highs[m], ends[m], order[m] = lo_lobe, hi_lobe, end, k
         m += (lo >= edge_lo) & (hi <= edge_hi) & ~behind
+    gaps = 0
     for i in range(m):
-        j0, j1 = beam_span(lows[i], highs[i], nearest[i], beams)
-        if ends[i] < span_min(limits, j0, j1):
-            mask[where[i]] = True
+        j0, j1 = lobe_beams(lows[i], highs[i], beams)
+        least = span_min(limits, j0, j1)
+        if j0 <= j1 and ends[i] < least:
+            mask[idx[order[i]]] = True
+        order[gaps] = order[i]  # spans in a gap of the table: the beam of the bearing
+        ends[gaps] = ends[i]
+        gaps += j0 > j1
+    for i in range(gaps):
+        near = beam_of(theta[order[i]], beams)
+        if ends[i] < limits.mins[near]:
+            mask[idx[order[i]]] = True
