@@ -1,0 +1,173 @@
+"""The per-voxel carving test of the blocks that block pruning left undecided, compiled
+with numba (the test itself is defined in :mod:`mapper.voxel.carving`).
+
+Why compiled: in NumPy the test made about thirty passes over every voxel of those blocks
+(hundreds of thousands per frame), each with its float32 temporaries; it was the largest
+part of a frame's contribution. Here a vectorised loop rejects most voxels by range and
+aperture; of the candidates left, the beam of the bearing alone (one lookup) settles most
+of those behind a first return, and only the others look up their whole span of beams.
+
+Bit for bit the NumPy form: the same float32 operations in the same order (numba does
+not contract them into fused multiply-adds without ``fastmath``), constants rounded to
+float32 where NumPy rounded Python floats, and float64 comparisons where NumPy compared
+with float64 scalars. The bearing and the half angle stay NumPy's ``arctan2`` and
+``arcsin``, between the two loops: its float32 kernels (SIMD, SVML where available) round
+differently from the C library that numba calls, and one ulp decides a voxel on the
+region's boundary.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from mapper.voxel.beam_index import (
+    BeamTable,
+    SpanTables,
+    beam_of,
+    guess_beam,
+    lobe_beams,
+    span_min,
+)
+from mapper.voxel.config import SonarFan
+from mapper.voxel.scratch import scratch
+from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
+
+_SQRT3_2 = float(np.sqrt(3.0) / 2)
+# Blocks per pass: the pass's float32 arrays stay in the core's L2 cache. The chunks are
+# also what the float64 products below see, as in the NumPy form (same rounding).
+_CHUNK_BLOCKS = 65_536 // BLOCK_VOXELS
+
+
+def carve_voxels(
+    fan: SonarFan,
+    R: np.ndarray,
+    t: np.ndarray,
+    beams: BeamTable,
+    limits: SpanTables,
+    reach: float,
+    res: float,
+    half_beam: float,
+    lobe: float,
+    bk: np.ndarray,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Block keys (K, 3) int32 and masks (K, 512) of the voxels of blocks ``bk`` (P, 3) that
+    the fan proves empty, keeping the blocks with at least one, as lists of chunks. ``R``,
+    ``t``: the sonar's map-frame rotation and position; ``limits``: span tables of the
+    beams' carve limits (m); ``reach`` (m) the largest limit; ``half_beam``, ``lobe`` (rad)
+    as in :mod:`mapper.voxel.carving`."""
+    lr = ((_LOCAL * res) @ R).astype(np.float32)  # voxel offsets in the sonar frame
+    rv = _SQRT3_2 * res
+    half_ap = fan.vertical_aperture / 2
+    s, c = np.sin(half_ap), np.cos(half_ap)
+    sphere = (
+        np.float32((reach - rv) ** 2),
+        np.float32((fan.min_range + rv) ** 2),
+        np.float32(rv * rv),
+        np.float32(c),
+        np.float32(rv),
+        np.float32(s * s),
+    )
+    b = fan.bearings
+    lobes = (b[0] - half_beam, b[-1] + half_beam, np.float32(lobe), np.float32(rv), beams, limits)
+    cap = min(len(bk), _CHUNK_BLOCKS) * BLOCK_VOXELS
+    cand = (
+        scratch("carve.idx", cap, np.int64),
+        *[scratch(f"carve.{v}", cap, np.float32) for v in "xyqr"],
+    )
+    keys, masks = [], []
+    for s0 in range(0, len(bk), _CHUNK_BLOCKS):
+        chunk = bk[s0 : s0 + _CHUNK_BLOCKS]
+        # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
+        base = (((chunk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
+        k = _sphere_candidates(base, lr, *sphere, *cand)
+        idx, x, y, q, r = (c[:k] for c in cand)
+        mask = np.zeros((len(chunk), BLOCK_VOXELS), bool)
+        if k:
+            # outputs apart from the inputs: NumPy may pick another loop for overlapping ones
+            theta = np.arctan2(y, x, out=scratch("carve.theta", k, np.float32))
+            a = np.arcsin(q, out=scratch("carve.a", k, np.float32))
+            work = [scratch(f"carve.{v}", k, np.float32) for v in ("lo", "hi", "end")]
+            work.append(scratch("carve.order", k, np.int64))
+            _mark_free(mask.reshape(-1), idx, theta, a, r, *lobes, *work)
+        touched = mask.any(axis=1)
+        keys.append(chunk[touched].astype(np.int32))
+        masks.append(mask[touched])
+    return keys, masks
+
+
+@numba.njit(cache=True, nogil=True)
+def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs, ys, qs, rs):
+    """Voxels (base (P, 3) + lr (512, 3), float32 sonar frame) whose bounding sphere (radius
+    ``rv``) lies within range and aperture, tested on squared distances: range below
+    ``sqrt(reach2)``, at least ``sqrt(min2)``, off the z axis, and
+    ``sin(a) r_xy - cos(a) |z| >= rv``. Writes their flat indices (p * 512 + l), x, y,
+    ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range to
+    the front of ``idx``, ``xs``, ``ys``, ``qs``, ``rs`` (room for P * 512); returns how many."""
+    n_loc = lr.shape[0]
+    lx, ly, lz = lr[:, 0].copy(), lr[:, 1].copy(), lr[:, 2].copy()
+    ok = np.empty(n_loc, np.bool_)
+    one = np.float32(1)
+    k = 0
+    for p in range(base.shape[0]):
+        bx, by, bz = base[p, 0], base[p, 1], base[p, 2]
+        for j in range(n_loc):  # the test alone, without branches: it vectorises
+            x = bx + lx[j]
+            y = by + ly[j]
+            z = bz + lz[j]
+            rxy2 = x * x + y * y
+            r2 = z * z + rxy2
+            zc = abs(z) * cos_ap + rv
+            ok[j] = (r2 < reach2) & (r2 >= min2) & (rxy2 > rv2) & (rxy2 * sin2_ap >= zc * zc)
+        for j in range(n_loc):
+            if ok[j]:
+                x = bx + lx[j]
+                y = by + ly[j]
+                z = bz + lz[j]
+                rxy2 = x * x + y * y
+                idx[k] = p * n_loc + j
+                xs[k] = x
+                ys[k] = y
+                qs[k] = min(one, rv / np.sqrt(rxy2))
+                rs[k] = np.sqrt(z * z + rxy2)
+                k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _mark_free(
+    mask, idx, theta, a, r, edge_lo, edge_hi, lobe, rv, beams, limits, lows, highs, ends, order
+):
+    """Set ``mask[idx[k]]`` for each candidate whose sphere (bearing ``theta``, half angle
+    ``a``, float32) lies within the outer beams' edges (``edge_lo``, ``edge_hi``, float64)
+    and ends (range ``r + rv``) before the carve limit of every beam its lobe reaches
+    (:func:`mapper.voxel.beam_index.beam_span`). ``lows`` .. ``order`` (room for every
+    candidate) keep, between the passes, the lobe interval, the sphere's far side and the
+    candidate's index."""
+    n, m = len(idx), 0
+    # First pass, no table lookup: most candidates lie behind the carve limit of the beam
+    # nearest their bearing, and a beam whose centre is in the lobe interval is in the span
+    # (beams.own_beams), so the span's least limit is at most its own and the candidate is
+    # not free. Only the others need the span's two lookups.
+    for k in range(n):
+        lo = theta[k] - a[k]
+        hi = theta[k] + a[k]
+        lo_lobe, hi_lobe, end = lo - lobe, hi + lobe, r[k] + rv
+        e = guess_beam(theta[k], beams)
+        b = beams.bearings32[e]
+        behind = beams.own_beams & (lo_lobe <= b) & (b <= hi_lobe) & (end >= limits.mins[e])
+        lows[m], highs[m], ends[m], order[m] = lo_lobe, hi_lobe, end, k
+        m += (lo >= edge_lo) & (hi <= edge_hi) & ~behind
+    gaps = 0
+    for i in range(m):
+        j0, j1 = lobe_beams(lows[i], highs[i], beams)
+        least = span_min(limits, j0, j1)
+        if j0 <= j1 and ends[i] < least:
+            mask[idx[order[i]]] = True
+        order[gaps] = order[i]  # spans in a gap of the table: the beam of the bearing
+        ends[gaps] = ends[i]
+        gaps += j0 > j1
+    for i in range(gaps):
+        near = beam_of(theta[order[i]], beams)
+        if ends[i] < limits.mins[near]:
+            mask[idx[order[i]]] = True
