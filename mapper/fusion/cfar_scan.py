@@ -44,6 +44,18 @@ class ImageScan:
     detections: np.ndarray
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _level(v, use_snr, s, off, fill):
+    """The CFAR's scale at grey level ``v``: :meth:`NoiseFloor.to_snr`'s float32 steps, or
+    ``v`` itself."""
+    if not use_snr:
+        return v
+    if v < 1:
+        return fill
+    y = np.float32(np.float32(v * s) + off)
+    return y if y > 0 else np.float32(0.0)
+
+
 @numba.njit(cache=True, nogil=True)
 def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fmask, det):
     """Fill ``det`` (bool, like ``x``) and return the feature pixels' flat indices."""
@@ -51,17 +63,7 @@ def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fma
     S = np.zeros((n_r + 1, n_b), np.float32)
     for i in range(n_r):
         for j in range(n_b):
-            v = x[i, j]
-            if use_snr:
-                if v < 1:
-                    y = fill
-                else:
-                    y = np.float32(np.float32(v * s) + off)
-                    if y < 0:
-                        y = np.float32(0.0)
-            else:
-                y = v
-            S[i + 1, j] = np.float32(S[i, j] + y)
+            S[i + 1, j] = np.float32(S[i, j] + _level(x[i, j], use_snr, s, off, fill))
     a = g + t
     b = n_r - g - t
     feats = np.empty(n_r * n_b, np.int64)
@@ -89,16 +91,7 @@ def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fma
             else:
                 beta = np.float32(a1 * np.float32(S[i - g, j] - S[i - g - t, j]))
             v = x[i, j]
-            if use_snr:
-                if v < 1:
-                    y = fill
-                else:
-                    y = np.float32(np.float32(v * s) + off)
-                    if y < 0:
-                        y = np.float32(0.0)
-            else:
-                y = v
-            if y > beta:
+            if _level(v, use_snr, s, off, fill) > beta:
                 if fmask[i, j] and v > g_feat:
                     feats[nf] = i * n_b + j
                     nf += 1
