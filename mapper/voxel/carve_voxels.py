@@ -4,8 +4,8 @@ with numba (the test itself is defined in :mod:`mapper.voxel.carving`).
 Why compiled: in NumPy the test made about thirty passes over every voxel of those blocks
 (hundreds of thousands per frame), each with its float32 temporaries; it was the largest
 part of a frame's contribution. Here a vectorised loop rejects most voxels by range and
-aperture; of the candidates left, the beam of the bearing alone (one lookup) settles most
-of those behind a first return, and only the others look up their whole span of beams.
+aperture; of the candidates left, one beam near the bearing (found by arithmetic) settles
+most of those behind a first return, and only the others look up their span of beams.
 
 Bit for bit the NumPy form: the same float32 operations in the same order (numba does
 not contract them into fused multiply-adds without ``fastmath``), constants rounded to
@@ -157,7 +157,7 @@ def _mark_free(
         b = beams.bearings32[e]
         behind = beams.own_beams & (lo_lobe <= b) & (b <= hi_lobe) & (end >= limits.mins[e])
         lows[m], highs[m], ends[m], order[m] = lo_lobe, hi_lobe, end, k
-        m += (lo >= edge_lo) & (hi <= edge_hi) & ~behind
+        m += (lo >= edge_lo) & (hi <= edge_hi) & (not behind)
     gaps = 0
     for i in range(m):
         j0, j1 = lobe_beams(lows[i], highs[i], beams)
