@@ -28,13 +28,15 @@ So an object seen by only one of the two sonars (outside the other's elevation s
 too weak in the other's image) is not carved by the other. Voxels holding a fused point get
 a hit and no miss in the same frame (OctoMap's "hit wins within a scan").
 
-The tests run vectorised over the voxels of the fan's bounding box, block-pruned: the 8^3
-blocks are tested with their own bounding sphere first (which contains every voxel's), and
-only the blocks that are neither fully free nor fully out go through the per-voxel test.
-Elevation is tested without trigonometry (sin(a) r_xy - cos(a) |z| >= rho). The per-voxel
-tests and the beam lookups are compiled (:mod:`mapper.voxel.carve_voxels`,
-:mod:`mapper.voxel.veto_voxels`, :mod:`mapper.voxel.beam_index`) with the arithmetic of
-the NumPy form they replaced, so they carve and veto exactly the same voxels.
+The tests run over the voxels of the fan's bounding box, block-pruned: the 8^3 blocks are
+tested with their own bounding sphere first (which contains every voxel's), and only the
+blocks that are neither fully free nor fully out go through the per-voxel test. Elevation
+is tested without trigonometry (sin(a) r_xy - cos(a) |z| >= rho). The block pruning, the
+per-voxel tests and the beam lookups are compiled with numba
+(:mod:`mapper.voxel.carve_blocks`, :mod:`mapper.voxel.carve_voxels`,
+:mod:`mapper.voxel.veto_voxels`, :mod:`mapper.voxel.beam_index`) with the arithmetic of the
+NumPy form they replaced, so they carve and veto exactly the same voxels
+(``tests/test_carving_kernels.py`` holds them to that NumPy form).
 """
 
 from __future__ import annotations
