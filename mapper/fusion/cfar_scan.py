@@ -2,10 +2,9 @@
 and blanking.
 
 Why: the same decisions in NumPy (:func:`mapper.fusion.cfar.cfar_detect` on
-:meth:`mapper.fusion.gates.NoiseFloor.to_snr`, then the gates, ``np.nonzero``,
-:func:`mapper.fusion.free_space.first_returns` and ``detection_runs``) take about ten
-passes over the 512 x 500 image, each with its temporaries (16-21 ms per image on this
-project's two-core machine under load, against 8 ms for the scan in the same runs).
+:meth:`mapper.fusion.gates.NoiseFloor.to_snr`, then the gates and ``np.nonzero``) take
+about ten passes over the 512 x 500 image, each with its temporaries (16-21 ms per image on
+this project's two-core machine under load, against 8 ms for the scan in the same runs).
 Compiled, the image is read twice (a running sum along range, then the test) and nothing
 image-sized is allocated but the cumulative sum.
 

@@ -80,13 +80,3 @@ def beam_detections(
     if not len(runs):
         return fr, np.zeros((0, 3), np.float32)
     return fr, np.c_[runs[:, 0], r[runs[:, 1]], r[runs[:, 2]]].astype(np.float32)
-
-
-def first_returns(detections: np.ndarray, ranges: np.ndarray) -> np.ndarray:
-    """(n_beams,) range (m) of each beam's first detection; +inf where there is none."""
-    return beam_detections(detections, ranges, 0.0)[0]
-
-
-def detection_runs(detections: np.ndarray, ranges: np.ndarray, merge_gap_m: float) -> np.ndarray:
-    """Every detection of an image as ``[beam, r_lo, r_hi]`` runs (:func:`beam_detections`)."""
-    return beam_detections(detections, ranges, merge_gap_m)[1]

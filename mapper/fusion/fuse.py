@@ -166,13 +166,12 @@ class OrthogonalFusion:
             # picking candidates; the CFAR itself sees the SNR scale.
             g_feat = nf.grey_level(c.min_snr_db)
             g_fr = nf.first_return_gate(c.first_return_min_snr_db)
-            transform = nf.to_snr
+            transform, snr = nf.to_snr, nf.snr_scale()
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
-            transform = None
+            transform, snr = None, None
         blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
         if c.window == "1d" and c.detector in SCAN_DETECTORS:
-            snr = None if c.gate != "noise" else nf.snr_scale()
             s = scan_image(
                 x, c.detector, c.train, c.guard, c.pfa, c.exact, snr, blank, g_fr, g_feat, ovl.mask
             )
