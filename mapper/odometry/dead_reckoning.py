@@ -34,8 +34,12 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.odometry.attitude_step import attitude_step, quat_matrix, sample_ok
 from mapper.odometry.config import NavConfig, NavError
 from mapper.rig import Rig
+
+_NO_QUAT = np.zeros(4)  # placeholder for "no orientation" in the compiled step
+_EYE3 = np.eye(3)
 
 #: IMU samples kept to integrate the attitude back from the newest one (0.6 s at 400 Hz).
 _IMU_HISTORY = 256
@@ -43,27 +47,6 @@ _IMU_HISTORY = 256
 
 class NavWarning(RuntimeWarning):
     """Navigation input was dropped (emitted once per reason; see ``Navigator.stats``)."""
-
-
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a quaternion [x, y, z, w] (normalised here); cheap per-sample path."""
-    x, y, z, w = q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula: rotation matrix of a rotation vector (rad)."""
-    th = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-9:
-        return np.eye(3) + K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1 - math.cos(th)) / (th * th)) * (K @ K)
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -104,7 +87,6 @@ class DeadReckoner:
         self._last = {"imu": -math.inf, "dvl": -math.inf, "depth": -math.inf}
         # attitude state
         self.R = np.eye(3)
-        self.omega = np.zeros(3)
         self.t_imu: float | None = None
         self._R_align: np.ndarray | None = None
         self.latest_imu: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -156,6 +138,13 @@ class DeadReckoner:
         return t
 
     @property
+    def omega(self) -> np.ndarray:
+        """Body-frame angular rate (rad/s) of the newest IMU sample (zero before one)."""
+        if self.latest_imu is None:
+            return np.zeros(3)
+        return self._R_body_imu @ self.latest_imu[1]
+
+    @property
     def has_imu(self) -> bool:
         return self.t_imu is not None
 
@@ -168,29 +157,25 @@ class DeadReckoner:
             return False
         w = _vec3(s.angular_velocity, "ImuSample.angular_velocity")
         f = _vec3(s.linear_acceleration, "ImuSample.linear_acceleration")
-        q = None
+        q = _NO_QUAT
         if s.orientation is not None and self.config.use_imu_orientation:
             q = np.asarray(s.orientation, dtype=np.float64)
             if q.shape != (4,):
                 raise NavError(f"ImuSample.orientation: expected shape (4,) xyzw, got {q.shape}")
-        if not (np.isfinite(w).all() and np.isfinite(f).all()) or (
-            q is not None and not (np.isfinite(q).all() and abs(q @ q - 1.0) < 0.1)
-        ):
+        has_q = q is not _NO_QUAT
+        if not sample_ok(w, f, q, has_q):
             self._drop(
                 "imu_dropped_nan", f"{topic}: non-finite or non-unit IMU sample at {t:.3f} s"
             )
             return False
         self._last["imu"] = t
-        w_b = self._R_body_imu @ w
-        f_b = self._R_body_imu @ f
         if self.t_imu is None:
-            self._init_attitude(q, f_b)
+            self._init_attitude(q if has_q else None, self._R_body_imu @ f)
             self.t_imu = t
             if self.t_ekf is None:
                 self.t_ekf = t
             else:  # nav started with DVL/depth: account for the gap with the first attitude
                 self._M = self.R * (t - self.t_ekf)
-            self.omega = w_b
             self.latest_imu = (t, w, f)
             self._imu_hist.append((t, self.R))
             self._record(t)
@@ -198,34 +183,29 @@ class DeadReckoner:
         dt = t - self.t_imu
         if dt > 1.0:
             self.stats["imu_gaps"] = self.stats.get("imu_gaps", 0) + 1
-        R_prev = self.R
-        if q is not None:
-            R_meas = self._R_align @ quat_xyzw_to_matrix(q) @ self._R_imu_body
-            tau = self.config.attitude_smoothing_tau_s
-            if tau > 0:  # gyro propagation, pulled towards the AHRS attitude (its white noise
-                # averages out; the gyro bias only lags it by ~bias * tau)
-                R = R_prev @ so3_exp(w_b * dt)
-                E = R.T @ R_meas
-                e = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-                if e @ e > 0.01:  # far off (> ~6 deg): take the measurement
-                    self.R = R_meas
-                else:
-                    self.R = R @ so3_exp(min(1.0, dt / tau) * e)
-            else:
-                self.R = R_meas
-        else:
-            R = R_prev @ so3_exp(w_b * dt)
-            g = math.sqrt(f_b @ f_b)
-            if abs(g - 9.80665) < 1.0 and self.config.tilt_correction_tau_s > 0:
-                u_pred = R[2, :]  # R^T e_z
-                u_meas = f_b / g
-                k = min(1.0, dt / self.config.tilt_correction_tau_s)
-                R = R @ so3_exp(-k * np.cross(u_pred, u_meas))
-            self.R = R
-        self._M += 0.5 * (R_prev + self.R) * dt  # trapezoid: R linear between samples
+        if has_q and self._R_align is None:
+            # The orientation output starts after the first samples: align its yaw to the
+            # attitude integrated so far, so the heading carries on without a jump.
+            R_raw = quat_matrix(q) @ self._R_imu_body
+            self._R_align = _rz(_yaw(self.R) - _yaw(R_raw))
+        # The AHRS attitude (smoothed with the gyro) when the IMU gives one, else the gyro
+        # with an accelerometer tilt correction; M gains this step's trapezoid.
+        self.R = attitude_step(
+            self.R,
+            w,
+            f,
+            q,
+            has_q,
+            self._R_body_imu,
+            self._R_align if has_q else _EYE3,
+            self._R_imu_body,
+            dt,
+            self.config.attitude_smoothing_tau_s,
+            self.config.tilt_correction_tau_s,
+            self._M,
+        )
         self.t_imu = t
         self._imu_hist.append((t, self.R))
-        self.omega = w_b
         self.latest_imu = (t, w, f)
         if not self._hist_t or t - self._hist_t[-1] >= self.config.dr_history_dt_s:
             self._record(t)
@@ -233,7 +213,7 @@ class DeadReckoner:
 
     def _init_attitude(self, q: np.ndarray | None, f_b: np.ndarray) -> None:
         if q is not None:
-            R_raw = quat_xyzw_to_matrix(q) @ self._R_imu_body
+            R_raw = quat_matrix(q) @ self._R_imu_body
             self._R_align = _rz(-_yaw(R_raw))
             self.R = self._R_align @ R_raw
         else:  # level from gravity, yaw 0
