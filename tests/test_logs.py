@@ -1053,3 +1053,67 @@ def test_counts_include_pending_writes(tmp_path):
         counts = w.counts
     assert counts == {rig.horizontal.topic: 40, rig.ground_truth.scene_topic: 1}
     assert w.counts == counts
+
+
+# ----------------------------------------------------------------------------------------
+# handing an opened log to another process
+
+
+def _pairs_equal(a, b):
+    assert len(a) == len(b)
+    for p, q in zip(a, b, strict=True):
+        for x, y in ((p.horizontal, q.horizontal), (p.vertical, q.vertical)):
+            assert x.stamp == y.stamp
+            np.testing.assert_array_equal(x.intensities, y.intensities)
+
+
+def test_index_reopens_without_a_second_check_and_reads_the_same(tmp_path, monkeypatch):
+    import pickle
+
+    from mapper.logs import reader
+
+    rig = small_rig()
+    path = tmp_path / "dive.bag"
+    write_basic_log(path, rig, n=6)
+    with DiveLog.open(path, rig) as log:
+        expected = list(log.pairs())
+        index = pickle.loads(pickle.dumps(log.index()))  # as a worker process gets it
+    walks = []
+    real = reader.check_layout
+    monkeypatch.setattr(reader, "check_layout", lambda *a: walks.append(a) or real(*a))
+    with DiveLog.open(path, rig, known=index) as log:
+        assert log._sonar_stamps is not None  # the stamps came with the index
+        _pairs_equal(list(log.pairs()), expected)
+        _pairs_equal(list(log.pairs(part=(1, 2))), expected[1::2])
+    assert walks == []  # the file was verified once, by the first opening
+    # A file that changed since is verified (and indexed) again, and its damage found.
+    data = bytearray(path.read_bytes())
+    at = data.find(b"op=\x02")
+    data[at - 8 : at + 4] = b"\xff" * 12
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogError, match="corrupt"):
+        with DiveLog.open(path, rig, known=index) as log:
+            list(log.pairs())
+    assert len(walks) == 1
+
+
+def test_with_rig_reads_the_same_files_with_another_rig(tmp_path):
+    rig = small_rig()
+    path = tmp_path / "dive.bag"
+    write_basic_log(path, rig, n=4)
+    log = DiveLog.open(path, rig)
+    depth_rig = dataclasses.replace(rig, pressure=dataclasses.replace(rig.pressure, water="fresh"))
+    other = log.with_rig(depth_rig)
+    with pytest.raises(LogError, match="closed"):
+        list(log.pairs())  # the old handle gave its reader away
+    assert other.rig is depth_rig
+    assert len(list(other.pairs())) == 4
+    with DiveLog.open(path, depth_rig) as fresh:  # as if opened with that rig
+        assert [s.stamp for s in other.nav()] == [s.stamp for s in fresh.nav()]
+    renamed = dataclasses.replace(
+        rig, horizontal=dataclasses.replace(rig.horizontal, topic="/elsewhere/ping")
+    )
+    with pytest.raises(LogError, match="/elsewhere/ping"):
+        other.with_rig(renamed)  # validated again: that topic is not in the log
+    assert len(list(other.pairs())) == 4  # and a refused rig leaves the log as it was
+    other.close()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import heapq
 import json
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,6 +201,22 @@ def _finite(topic: str, idx: int, stamp: float, field: str, values) -> None:
         )
 
 
+@dataclass(frozen=True)
+class LogIndex:
+    """What one opening of a log learned that another process opening the same files can
+    reuse (picklable): each ROS 1 file's verified record layout, keyed by path, with the
+    size and modification time (ns) it was verified at, and the sonar topics' header stamps
+    (s). :meth:`DiveLog.open` re-verifies any file whose size or time differ."""
+
+    layouts: dict[str, tuple[int, int, dict[int, tuple[str, int]]]]
+    sonar_stamps: dict[str, np.ndarray]
+
+
+def _signature(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
 class DiveLog:
     """A dive log opened for reading. Use :meth:`open`; close with :meth:`close` or ``with``.
 
@@ -225,6 +241,7 @@ class DiveLog:
         # the decoded navigation streams and their drop counts, kept after the first read:
         # a reconstruction's preflight and its pipeline both walk them
         self._nav: tuple[list[list[NavSample]], dict[str, int]] | None = None
+        self._layouts: dict[str, tuple[int, int, dict[int, tuple[str, int]]]] = {}
 
     # -- opening ---------------------------------------------------------------------------
     @classmethod
@@ -235,6 +252,7 @@ class DiveLog:
         topics: Topics | None = None,
         *,
         depth_from_pressure: bool = True,
+        known: LogIndex | None = None,
     ) -> DiveLog:
         """Open a log. ``rig`` defaults to the built-in rig, ``topics`` to the rig's.
 
@@ -243,6 +261,9 @@ class DiveLog:
         ``depth_from_pressure``: depth comes from ``pressure_abs`` through the rig's water
         density and atmospheric pressure (the driver's own ``depth`` field assumes salt
         water unless configured); ``False`` uses the logged ``depth`` field.
+        ``known``: another opening's :meth:`index` of the same files, so that a worker
+        process skips what was verified and indexed there (files changed since are
+        verified again).
         """
         from rosbags.highlevel import AnyReader
 
@@ -266,7 +287,18 @@ class DiveLog:
         kind = "ROS 2 bag" if ros2 else "ROS 1 bag"
         # rosbags trusts the index; the record walk refuses lengths and sizes that do not fit
         # (naming the offset) before anything is read or allocated.
-        layouts = [] if ros2 else [check_layout(p, str(p)) for p in paths]
+        verified: dict[str, tuple[int, int, dict[int, tuple[str, int]]]] = {}
+        # A ROS 2 bag has no layout check, nor a signature to trust another's index by.
+        unchanged = known is not None and not ros2
+        for p in [] if ros2 else paths:
+            sig = _signature(p)
+            seen = known.layouts.get(str(p)) if known is not None else None
+            if seen is not None and seen[:2] == sig:
+                chunks = seen[2]
+            else:
+                chunks, unchanged = check_layout(p, str(p)), False
+            verified[str(p)] = (*sig, chunks)
+        layouts = [v[2] for v in verified.values()]
         try:
             reader = AnyReader(bag_paths, default_typestore=schema.typestore(ros2))
             reader.open()
@@ -280,6 +312,10 @@ class DiveLog:
             ) from None
         path = label
         log = cls(path, rig, topics, reader, depth_from_pressure)
+        log._layouts = verified
+        sonars = (topics.horizontal, topics.vertical)
+        if unchanged and all(t in known.sonar_stamps for t in sonars):
+            log._sonar_stamps = {t: known.sonar_stamps[t] for t in sonars}
         try:
             log._validate()
         except BaseException:
@@ -323,6 +359,25 @@ class DiveLog:
                         "reader knows"
                     )
 
+    def index(self) -> LogIndex:
+        """This opening's :class:`LogIndex`, for :meth:`open` in another process (the sonar
+        stamps are read now if they were not yet)."""
+        return LogIndex(layouts=dict(self._layouts), sonar_stamps=dict(self._sonar_index()))
+
+    def with_rig(self, rig: Rig) -> DiveLog:
+        """The same open files read with another rig (its topics, mounts and pressure
+        model), validated again; this log is closed (the new one owns the reader)."""
+        self._check_open()
+        topics = Topics.from_rig(rig)
+        log = type(self)(self.path, rig, topics, self._reader, self.depth_from_pressure)
+        log._layouts = self._layouts
+        t, u = topics, self.topics
+        if (t.horizontal, t.vertical) == (u.horizontal, u.vertical):
+            log._sonar_stamps = self._sonar_stamps
+        log._validate()
+        self._reader = None
+        return log
+
     def close(self) -> None:
         if self._reader is not None:
             try:
@@ -341,8 +396,11 @@ class DiveLog:
         if self._reader is None:
             raise LogError(f"{self.path}: the log is closed")
 
-    def _messages(self, topics: list[str]) -> Iterator[tuple[str, int, object]]:
-        """(topic, per-topic index, message) in bag order, with errors turned into LogError."""
+    def _messages(
+        self, topics: list[str], wanted: Callable[[str, int], bool] | None = None
+    ) -> Iterator[tuple[str, int, object]]:
+        """(topic, per-topic index, message) in bag order, with errors turned into LogError;
+        with ``wanted``, only the messages it accepts are deserialised and yielded."""
         self._check_open()
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
@@ -363,6 +421,8 @@ class DiveLog:
                 ) from None
             idx = counters[conn.topic]
             counters[conn.topic] = idx + 1
+            if wanted is not None and not wanted(conn.topic, idx):
+                continue
             try:
                 msg = self._reader.deserialize(raw, conn.msgtype)
             except Exception as e:  # noqa: BLE001
@@ -546,9 +606,7 @@ class DiveLog:
         want = {th: {i for i, _ in matched}, tv: {j for _, j in matched}}
         have: dict[tuple[str, int], PolarImage] = {}
         nxt = 0
-        for topic, idx, msg in self._messages([th, tv]):
-            if idx not in want[topic]:
-                continue
+        for topic, idx, msg in self._messages([th, tv], lambda t, i: i in want[t]):
             sonar = self.rig.horizontal if topic == th else self.rig.vertical
             have[(topic, idx)] = self._ping_to_image(msg, sonar, topic, idx)
             while nxt < len(matched):
@@ -567,36 +625,41 @@ class DiveLog:
         self.dropped[key] = self.dropped.get(key, 0) + 1
 
     def _imu(self, topic: str, idx: int, msg) -> ImuSample | None:
+        # Plain floats until the sample is kept: a dive has ~10^5 of them, and NumPy's
+        # per-call cost on 3-vectors was most of the log's decoding time.
         stamp = ns_to_stamp(header_stamp_ns(msg.header))
         w = msg.angular_velocity
         a = msg.linear_acceleration
-        q = msg.orientation
-        gyro = np.array([w.x, w.y, w.z], dtype=np.float64)
-        acc = np.array([a.x, a.y, a.z], dtype=np.float64)
-        _finite(topic, idx, stamp, "angular_velocity", gyro)
-        _finite(topic, idx, stamp, "linear_acceleration", acc)
+        gyro = (float(w.x), float(w.y), float(w.z))
+        acc = (float(a.x), float(a.y), float(a.z))
+        if not all(map(math.isfinite, gyro)):
+            _finite(topic, idx, stamp, "angular_velocity", gyro)
+        if not all(map(math.isfinite, acc)):
+            _finite(topic, idx, stamp, "linear_acceleration", acc)
         # A glitched sample (a bit flip, a saturated burst) is what a vehicle's IMU does now
         # and then: it is dropped and counted, not allowed to end the dive.
-        if np.abs(gyro).max() > MAX_GYRO_RAD_S:
+        if max(map(abs, gyro)) > MAX_GYRO_RAD_S:
             self._drop(topic, f"angular_velocity beyond {MAX_GYRO_RAD_S} rad/s")
             return None
-        if np.abs(acc).max() > MAX_ACCEL_M_S2:
+        if max(map(abs, acc)) > MAX_ACCEL_M_S2:
             self._drop(topic, f"linear_acceleration beyond {MAX_ACCEL_M_S2} m/s^2")
             return None
-        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-        if msg.orientation_covariance[0] == -1.0 or not quat.any():
+        q = msg.orientation
+        quat = (float(q.x), float(q.y), float(q.z), float(q.w))
+        if msg.orientation_covariance[0] == -1.0 or not any(quat):
             orientation = None
         else:
-            _finite(topic, idx, stamp, "orientation", quat)
-            norm = float(np.linalg.norm(quat))
+            if not all(map(math.isfinite, quat)):
+                _finite(topic, idx, stamp, "orientation", quat)
+            norm = math.sqrt(math.fsum(c * c for c in quat))
             if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
                 self._drop(
                     topic,
                     f"orientation not a unit quaternion (norm off by > {QUAT_NORM_TOLERANCE})",
                 )
                 return None
-            orientation = quat  # as recorded: a round trip stays bit-exact
-        return ImuSample(stamp, gyro, acc, orientation)
+            orientation = np.array(quat)  # as recorded: a round trip stays bit-exact
+        return ImuSample(stamp, np.array(gyro), np.array(acc), orientation)
 
     def _dvl(self, topic: str, idx: int, msg) -> DvlSample:
         stamp = ns_to_stamp(header_stamp_ns(msg.header))
