@@ -118,8 +118,12 @@ def test_an_error_in_the_child_is_raised_in_the_parent(bag_and_rig):
 def test_closing_early_stops_the_child(bag_and_rig):
     bag, rig = bag_and_rig
     it = fused_in_process(rig, PipelineConfig().fusion, functools.partial(log_pairs, str(bag), rig))
+    assert all(p.is_alive() for p in it._procs)  # fusing before the first item is asked for
     assert isinstance(next(it), FusedPair)
     it.close()  # joins or terminates the child; must not hang
+    assert not any(p.is_alive() for p in it._procs)
+    with pytest.raises(StopIteration):
+        next(it)
 
 
 def test_a_child_that_dies_is_reported(bag_and_rig):
@@ -218,3 +222,66 @@ def test_a_worker_that_dies_is_reported_and_closing_stops_both(bag_and_rig):
     assert not [p for p in multiprocessing.active_children() if p.name.startswith("mapper-fu")]
     with pytest.raises(FusionError, match="workers"):
         next(fused_in_process(rig, PipelineConfig().fusion, _exit_hard, workers=0))
+
+
+_ORPHAN_SCRIPT = """
+import functools, os, sys, time
+from mapper.pipeline import PipelineConfig, fused_in_process, log_pairs
+from mapper.logs import DiveLog
+from mapper.reconstruct import recorded_rig
+
+if __name__ == "__main__":
+    bag = sys.argv[1]
+    rig = recorded_rig(DiveLog.open(bag))
+    with DiveLog.open(bag, rig) as log:
+        known = log.index()
+    stream = fused_in_process(
+        rig, PipelineConfig().fusion, functools.partial(log_pairs, bag, rig, known=known),
+        depth=2, workers=2,
+    )
+    next(stream)
+    print(" ".join(str(p.pid) for p in stream._procs), flush=True)
+    time.sleep(600)  # killed here, with full queues and the stream never closed
+"""
+
+
+def test_workers_stop_when_their_parent_is_killed(bag_and_rig, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    bag, _ = bag_and_rig
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    parent = subprocess.Popen(
+        [sys.executable, str(script), str(bag)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        pids = [int(p) for p in parent.stdout.readline().split()]
+        assert len(pids) == 2
+        time.sleep(1.0)  # the workers fill their queues and block on them
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 20.0
+        alive = pids
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [p for p in pids if _running(p)]
+        assert alive == [], "fusion workers outlived their killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for p in pids if "pids" in locals() else []:
+            if _running(p):
+                os.kill(p, signal.SIGKILL)
+
+
+def _running(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
