@@ -13,6 +13,7 @@ import functools
 import math
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,20 +141,14 @@ def reconstruct(
         every frame is carved once, at its final pose, with the frames shared among
         ``rebuild_processes`` processes, instead of being carved live and then again when
         the graph moves it. Nothing here reads the map before ``pipeline.finish()``."""
+    t_start = time.perf_counter()  # the user's wait: opening and checking the log count
     out = Path(out_dir)
     log = DiveLog.open(log_path, rig)
     if rig is None:
         recorded = recorded_rig(log)
         if recorded is not log.rig:
-            log.close()
-            log = DiveLog.open(log_path, recorded)
+            log = log.with_rig(recorded)
     rig = log.rig
-    # Before any work: a log the navigation cannot start on would give no frame at all.
-    problems = navigation_problems(log)
-    if problems:
-        log.close()
-        raise LogError(problems[0])
-    out.mkdir(parents=True, exist_ok=True)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     config = dataclasses.replace(
         config or PipelineConfig(),
@@ -161,33 +156,48 @@ def reconstruct(
         rebuild_processes=n_proc,
         defer_map=True,
     )
-    pipeline = DivePipeline(rig, config)
-
-    t_start = time.perf_counter()
-    bar = tqdm(total=log.n_pairs_estimate, unit="frame", desc="reconstruct", disable=not progress)
-    n_points = 0
-
-    def on_frame(result: FrameResult) -> None:
-        nonlocal n_points
-        n_points += result.n_points
-        bar.update(1)
-        bar.set_postfix(points=n_points, refresh=False)
-
-    if fusion_process and n_proc > 1:
-        # With the map deferred this process runs only navigation and the pose graph while
-        # the dive is read, so fusion may have every core.
-        pairs = fused_in_process(
-            rig,
-            pipeline.config.fusion,
-            functools.partial(log_pairs, str(log_path), rig),
-            workers=n_proc,
+    pairs: Iterable = ()
+    try:
+        if fusion_process and n_proc > 1:
+            # With the map deferred this process runs only navigation and the pose graph
+            # while the dive is read, so fusion may have every core. The workers start
+            # now and fuse while the navigation is read and checked below; they reuse this
+            # opening's verification and ping index.
+            pairs = fused_in_process(
+                rig,
+                config.fusion,
+                functools.partial(log_pairs, str(log_path), rig, known=log.index()),
+                workers=n_proc,
+            )
+        # Before any output: a log the navigation cannot start on would give no frame.
+        problems = navigation_problems(log)
+        if problems:
+            log.close()
+            raise LogError(problems[0])
+        out.mkdir(parents=True, exist_ok=True)
+        pipeline = DivePipeline(rig, config)
+        bar = tqdm(
+            total=log.n_pairs_estimate, unit="frame", desc="reconstruct", disable=not progress
         )
-    else:
-        pairs = log.pairs()
-    nav = log.nav()
-    nav_dropped = sum(log.dropped.values())
-    stream = prefetched(merge_streams(pairs, nav, rig.nav_time_offset_s))
-    frames = run(pipeline, stream, on_frame)
+        n_points = 0
+
+        def on_frame(result: FrameResult) -> None:
+            nonlocal n_points
+            n_points += result.n_points
+            bar.update(1)
+            bar.set_postfix(points=n_points, refresh=False)
+
+        if not (fusion_process and n_proc > 1):
+            pairs = log.pairs()
+        nav = log.nav()
+        nav_dropped = sum(log.dropped.values())
+        # Navigation samples are ~40 per frame: handed over in batches, not one by one.
+        stream = prefetched(merge_streams(pairs, nav, rig.nav_time_offset_s), depth=8, batch=256)
+        frames = run(pipeline, stream, on_frame)
+    finally:
+        close = getattr(pairs, "close", None)
+        if close is not None:
+            close()
     pipeline.finish()
     bar.close()
     if frames == 0:

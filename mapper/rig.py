@@ -9,6 +9,7 @@ matrices (REP 103). A rig file is strict: an unknown key or an out-of-range valu
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -196,10 +197,18 @@ class Rig:
         The pitch tilts the pair about the body y axis, applied before each sonar's own
         mounting rotation, so both sonars keep their relative orientation.
         """
-        sonar = {"horizontal": self.horizontal, "vertical": self.vertical}[which]
-        T = sonar.T_body_sensor.copy()
-        T[:3, :3] = rpy_to_matrix(0.0, self.pitch_rad, 0.0) @ T[:3, :3]
-        return T
+        return self._sonar_mounts[which].copy()
+
+    @functools.cached_property
+    def _sonar_mounts(self) -> dict[str, np.ndarray]:
+        # Asked for twice per frame; the rotation is built once per rig.
+        tilt = rpy_to_matrix(0.0, self.pitch_rad, 0.0)
+        mounts = {}
+        for which, sonar in (("horizontal", self.horizontal), ("vertical", self.vertical)):
+            T = sonar.T_body_sensor.copy()
+            T[:3, :3] = tilt @ T[:3, :3]
+            mounts[which] = T
+        return mounts
 
     @property
     def T_body_horizontal(self) -> np.ndarray:
