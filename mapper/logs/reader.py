@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+from scipy.spatial.transform import Rotation
 
 from mapper.logs import schema
 from mapper.logs.bag1_layout import bounded_decompressor, check_layout
@@ -36,7 +37,6 @@ from mapper.logs.schema import Topics, ros1_name
 from mapper.measurements import DepthSample, DvlSample, ImuSample, NavSample, PoseSample
 from mapper.rig import Rig, SonarConfig, default_rig
 from mapper.sonar import PolarImage, SonarError, SonarPair
-from mapper.transforms import quat_to_matrix
 
 # Fields the reader uses, per message type: a bag whose own definition lacks one is refused
 # at open, naming the field, instead of failing deep inside a loop.
@@ -726,10 +726,20 @@ class DiveLog:
         for _, idx, msg in self._messages([topic]):
             stamp = ns_to_stamp(header_stamp_ns(msg.header))
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            pos = np.array([p.x, p.y, p.z], dtype=np.float64)
-            quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-            _finite(topic, idx, stamp, "pose", np.r_[pos, quat])
-            norm = float(np.linalg.norm(quat))
+            # plain floats for the checks, as for IMU samples: ~10^4 poses per dive
+            pose = (
+                float(p.x),
+                float(p.y),
+                float(p.z),
+                float(q.x),
+                float(q.y),
+                float(q.z),
+                float(q.w),
+            )
+            if not all(map(math.isfinite, pose)):
+                _finite(topic, idx, stamp, "pose", pose)
+            pos, quat = np.array(pose[:3]), np.array(pose[3:])
+            norm = math.sqrt(math.fsum(c * c for c in pose[3:]))
             if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
                 # Ground truth is not a vehicle's sensor: a pose without a rotation means the
                 # record is broken, and every accuracy figure would be wrong.
@@ -743,11 +753,18 @@ class DiveLog:
             if msg.twist.covariance[0] == -1.0:
                 vel = None
             else:
-                vb = np.array([lin.x, lin.y, lin.z], dtype=np.float64)
-                _finite(topic, idx, stamp, "twist", vb)
-                vel = quat_to_matrix(quat) @ vb
-            out.append(PoseSample(stamp, pos, quat, vel))
-        return out
+                vb = (float(lin.x), float(lin.y), float(lin.z))
+                if not all(map(math.isfinite, vb)):
+                    _finite(topic, idx, stamp, "twist", vb)
+                vel = vb  # body frame here; rotated below, all at once
+            out.append((stamp, pos, quat, vel))
+        moving = [k for k, row in enumerate(out) if row[3] is not None]
+        v_map: dict[int, np.ndarray] = {}
+        if moving:
+            q = np.array([out[k][2] for k in moving])
+            v = Rotation.from_quat(q).apply(np.array([out[k][3] for k in moving]))
+            v_map = dict(zip(moving, v, strict=True))
+        return [PoseSample(t, p, q, v_map.get(k)) for k, (t, p, q, _) in enumerate(out)]
 
     def scene(self) -> dict | None:
         """The simulated scene recorded in the log (JSON on the scene topic), or None.
