@@ -158,11 +158,19 @@ def _as_transform(T: np.ndarray, name: str) -> np.ndarray:
     if not np.isfinite(T).all():
         raise MapError(f"{name}: contains NaN or inf")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    # The tolerances of np.allclose(R R^T, I, atol=1e-6) and np.allclose(T[3], [0, 0, 0, 1]),
+    # without its per-call cost: a transform is checked twice per frame.
+    if not (np.abs(R @ R.T - _EYE3) <= _ORTHO_TOL).all() or np.linalg.det(R) < 0:
         raise MapError(f"{name}: the rotation block is not a proper rotation")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if not (np.abs(T[3] - _LAST_ROW) <= _LAST_ROW_TOL).all():
         raise MapError(f"{name}: the last row must be [0, 0, 0, 1]")
     return T
+
+
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_LAST_ROW_TOL = 1e-8 + 1e-5 * _LAST_ROW
 
 
 @dataclass(frozen=True)
