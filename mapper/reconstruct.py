@@ -13,7 +13,6 @@ import functools
 import math
 import os
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -156,14 +155,14 @@ def reconstruct(
         rebuild_processes=n_proc,
         defer_map=True,
     )
-    pairs: Iterable = ()
+    fused = None
     try:
         if fusion_process and n_proc > 1:
             # With the map deferred this process runs only navigation and the pose graph
             # while the dive is read, so fusion may have every core. The workers start
             # now and fuse while the navigation is read and checked below; they reuse this
             # opening's verification and ping index.
-            pairs = fused_in_process(
+            fused = fused_in_process(
                 rig,
                 config.fusion,
                 functools.partial(log_pairs, str(log_path), rig, known=log.index()),
@@ -187,17 +186,15 @@ def reconstruct(
             bar.update(1)
             bar.set_postfix(points=n_points, refresh=False)
 
-        if not (fusion_process and n_proc > 1):
-            pairs = log.pairs()
+        pairs = log.pairs() if fused is None else fused
         nav = log.nav()
         nav_dropped = sum(log.dropped.values())
         # Navigation samples are ~40 per frame: handed over in batches, not one by one.
         stream = prefetched(merge_streams(pairs, nav, rig.nav_time_offset_s), depth=8, batch=256)
         frames = run(pipeline, stream, on_frame)
     finally:
-        close = getattr(pairs, "close", None)
-        if close is not None:
-            close()
+        if fused is not None:
+            fused.close()
     pipeline.finish()
     bar.close()
     if frames == 0:
