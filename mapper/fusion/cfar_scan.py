@@ -61,12 +61,16 @@ def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fma
     """Fill ``det`` (bool, like ``x``) and return the feature pixels' flat indices."""
     n_r, n_b = x.shape
     S = np.zeros((n_r + 1, n_b), np.float32)
+    L = np.empty((n_r, n_b), np.float32)  # each pixel's level, computed once
     for i in range(n_r):
         for j in range(n_b):
-            S[i + 1, j] = np.float32(S[i, j] + _level(x[i, j], use_snr, s, off, fill))
+            lv = _level(x[i, j], use_snr, s, off, fill)
+            L[i, j] = lv
+            S[i + 1, j] = np.float32(S[i, j] + lv)
     a = g + t
     b = n_r - g - t
     feats = np.empty(n_r * n_b, np.int64)
+    beta_row = np.empty(n_b, np.float32)
     nf = 0
     for i in range(max(blank, 0), n_r):
         interior = a <= i < b
@@ -75,8 +79,9 @@ def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fma
             continue
         if not interior and not top and i - g - t < 0:
             continue
-        for j in range(n_b):
-            if interior:
+        # this row's thresholds first (one branch per row), then the tests
+        if interior:
+            for j in range(n_b):
                 lead = np.float32(S[i - g, j] - S[i - g - t, j])
                 lag = np.float32(S[i + g + t + 1, j] - S[i + g + 1, j])
                 if mode == 0:
@@ -85,13 +90,16 @@ def _scan(x, use_snr, s, off, fill, t, g, a1, a2, mode, blank, g_fr, g_feat, fma
                     comb = min(lead, lag)
                 else:
                     comb = max(lead, lag)
-                beta = np.float32(comb * a2)
-            elif top:
-                beta = np.float32(a1 * np.float32(S[i + g + t + 1, j] - S[i + g + 1, j]))
-            else:
-                beta = np.float32(a1 * np.float32(S[i - g, j] - S[i - g - t, j]))
-            v = x[i, j]
-            if _level(v, use_snr, s, off, fill) > beta:
+                beta_row[j] = np.float32(comb * a2)
+        elif top:
+            for j in range(n_b):
+                beta_row[j] = np.float32(a1 * np.float32(S[i + g + t + 1, j] - S[i + g + 1, j]))
+        else:
+            for j in range(n_b):
+                beta_row[j] = np.float32(a1 * np.float32(S[i - g, j] - S[i - g - t, j]))
+        for j in range(n_b):
+            if L[i, j] > beta_row[j]:
+                v = x[i, j]
                 if fmask[i, j] and v > g_feat:
                     feats[nf] = i * n_b + j
                     nf += 1
