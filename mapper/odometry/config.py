@@ -172,6 +172,15 @@ class NavConfig:
     use_imu_orientation: bool = True
     # Complementary filter of the IMU's orientation output with its gyro (s; 0 = raw output).
     attitude_smoothing_tau_s: float = 1.0
+    # The filter starts from one raw AHRS sample and turns its yaw noise out over a few tau;
+    # the graph follows the gyro alone for this long (s; 0 = off), then holds the mean
+    # offset to the filtered heading over the last initial_heading_average_s
+    # (initial_heading.InitialHeading). On the simulated 10-minute pier and mooring dives
+    # (seed 0) the first sample was 0.19 deg off the AHRS average, which turned every later
+    # pose against the first one: cloud MAE 7.21 -> 6.49 cm (pier) and 7.88 -> 7.24 cm
+    # (mooring) with the correction (on the pier dive other loop closures were accepted).
+    initial_heading_window_s: float = 6.0
+    initial_heading_average_s: float = 3.0
     # iSAM2 relinearizes a variable whose update exceeds these: rotations and every other
     # variable (rad, m/s, bias units), and pose translations (m). With 5 cm the update at
     # 1000 keyframes takes 1.6 ms median (2.6-3.5 ms with 0.01 m), and the returning dives'

@@ -38,6 +38,7 @@ from mapper.odometry.config import NavConfig, NavError
 from mapper.odometry.dead_reckoning import DeadReckoner, NavWarning
 from mapper.odometry.factors import heading_corrected, robust
 from mapper.odometry.graph import PoseGraph
+from mapper.odometry.initial_heading import InitialHeading
 from mapper.odometry.keyframes import Keyframe, KeyframePolicy, relative_motion
 from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency
 from mapper.odometry.registration import (
@@ -99,6 +100,17 @@ class Navigator:
             "isam2_ms_max": 0.0,
         }
         self.dr = DeadReckoner(rig, config, self.stats)
+        # Dead reckoning starts from one raw AHRS sample and filters its noise out over the
+        # next seconds; the graph takes the gyro's relative heading over that transient.
+        filtered = (
+            config.use_imu_orientation
+            and rig.imu.publishes_orientation
+            and config.attitude_smoothing_tau_s > 0
+        )
+        self._heading0 = InitialHeading(
+            config.initial_heading_window_s if filtered else 0.0,
+            config.initial_heading_average_s,
+        )
         self.graph = PoseGraph(config)
         self.policy = KeyframePolicy(config)
         self._kfs: list[Keyframe] = []
@@ -153,7 +165,10 @@ class Navigator:
         self.dr.last_drop = None
         if isinstance(sample, ImuSample):
             t_prev = self.dr.t_imu
-            if self.dr.add_imu(sample) and self._pim is not None and t_prev is not None:
+            used = self.dr.add_imu(sample)
+            if used:
+                self._heading0.add(self.dr.t_imu, self.dr.R, self.dr.omega)
+            if used and self._pim is not None and t_prev is not None:
                 t0 = max(t_prev, self._pim_t)
                 dt = self.dr.t_imu - t0
                 if dt > 0:
@@ -204,7 +219,7 @@ class Navigator:
             )
         self._last_frame = stamp
         self.stats["frames"] += 1
-        T_dr = self.dr.pose_at(stamp)
+        T_dr = self._heading0.correct(self.dr.pose_at(stamp))
         self.dr.record(stamp)
         if cloud_body is not None and len(cloud_body) and self.config.icp:
             pts = np.asarray(cloud_body, dtype=np.float64)
@@ -238,7 +253,8 @@ class Navigator:
         if not self.dr.has_imu:
             return False
         last = self._kfs[-1] if self._kfs else None
-        return self.policy.is_keyframe(last, float(stamp), self.dr.pose_at(float(stamp)))
+        T_dr = self._heading0.correct(self.dr.pose_at(float(stamp)))
+        return self.policy.is_keyframe(last, float(stamp), T_dr)
 
     def _own_cloud(self, T_dr: np.ndarray) -> SonarCloud | None:
         """The frames since the previous keyframe (at most ``icp_submap_s`` s of them) in this
@@ -664,8 +680,11 @@ class Navigator:
         return [(kf.id, kf.stamp, P[kf.id].copy()) for kf in self._kfs]
 
     def dead_reckoning(self) -> tuple[np.ndarray, np.ndarray]:
-        """Dead-reckoning stamps (M,) and ``T_map_body`` (M, 4, 4), decimated sensor rate."""
-        return self.dr.history()
+        """Dead-reckoning stamps (M,) and ``T_map_body`` (M, 4, 4), decimated sensor rate: the
+        front end the graph starts from, its initial heading transient taken out
+        (:mod:`~mapper.odometry.initial_heading`)."""
+        t, T = self.dr.history()
+        return t, self._heading0.correct_history(t, T)
 
     def finish(self) -> None:
         """A final optimisation pass (extra iSAM2 relinearisation steps)."""
