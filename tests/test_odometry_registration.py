@@ -10,6 +10,7 @@ import pytest
 from mapper.odometry import NavError
 from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency, max_clique
 from mapper.odometry.registration import (
+    Registration,
     SonarCloud,
     SonarNoise,
     SurfaceModel,
@@ -19,11 +20,13 @@ from mapper.odometry.registration import (
     prepare_cloud,
     register,
     register_gicp,
+    restrict_observable,
     sonar_covariances,
 )
 from mapper.transforms import apply, invert
 
 NOISE = SonarNoise(0.02, math.radians(0.5), math.radians(0.5))
+_DUMMY = Registration(np.eye(4), 1.0, 0.0, 100, np.eye(6))
 
 
 def _corner(n=3000, seed=0):
@@ -156,6 +159,32 @@ def test_a_single_pipe_leaves_its_axis_unobserved_and_unconstrained():
     T_meas, info, kept = constrain_observable(guess, slid)
     assert abs(T_meas[0, 3]) < 1e-3 and T_meas[1, 3] == pytest.approx(0.02, abs=5e-3)
     assert info[3, 3] < 1e-4 * info[4, 4]  # (almost) no information along the axis
+
+
+def test_a_loop_closure_measures_heading_and_horizontal_position_only():
+    """A registration 3 deg off in roll and 0.2 m in depth (directions a closure leaves to
+    gravity and pressure), 1 deg in heading and 0.1 m in x: restricted to heading and
+    horizontal position, the factor keeps the guess's roll and depth and measures the rest."""
+    from mapper.odometry.navigator import heading_position_basis
+
+    guess = _pose([0.0, 0.0, 0.5], [2.0, 1.0, -3.0])
+    T_reg = guess @ _pose([math.radians(3.0), 0.0, math.radians(1.0)], [0.1, 0.0, 0.2])
+    info = np.diag([1e4, 1e4, 1e4, 1e3, 1e3, 1e3])
+    base = dataclasses.replace(
+        _DUMMY, T_target_source=T_reg, information=info, observable=np.eye(6), radius_m=5.0
+    )
+    B = heading_position_basis(guess[:3, :3])
+    r3 = restrict_observable(base, B, max_sigma_m=0.3, min_ratio=1e-4)
+    assert r3.observable.shape[1] == 3
+    T_meas, info3, kept = constrain_observable(guess, r3)
+    d = invert(guess) @ T_meas
+    roll, pitch, yaw = gtsam.Rot3(d[:3, :3]).rpy()
+    assert abs(roll) < 1e-9 and abs(pitch) < 1e-9 and abs(d[2, 3]) < 1e-9
+    assert yaw == pytest.approx(math.radians(1.0), rel=1e-3)
+    assert d[0, 3] == pytest.approx(0.1, abs=2e-3)
+    # a registration blind in heading (no rotation information) observes only x and y
+    blind = dataclasses.replace(base, information=np.diag([1e-9] * 3 + [1e3] * 3))
+    assert restrict_observable(blind, B, 0.3, 1e-4).observable.shape[1] == 2
 
 
 # ---------------------------------------------------------------- PCM

@@ -124,11 +124,13 @@ class NavConfig:
     # Loop search every this many keyframes (every keyframe while closures wait for PCM
     # support).
     loop_attempt_every: int = 2
-    # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal
+    # A loop closure measures heading and horizontal position only (roll, pitch and depth
+    # come from gravity and pressure; navigator.Navigator._gate_closure).
+    # Prior gate: chi-square (3 DOF, 99.9 %) of its correction under the graph's marginal
     # covariance plus the gyro-bias drift.
-    loop_gate_chi2: float = 22.46
-    # Observed directions a loop closure must have (6 = fully constrained).
-    loop_min_rank: int = 5
+    loop_gate_chi2: float = 16.27
+    # Of those 3 directions, how many the registration must observe (3 = all).
+    loop_min_rank: int = 3
     loop_max_candidates: int = 2
     # Keyframes between accepted loop closures: sparse rungs keep the Bayes tree thin, so the
     # iSAM2 update stays ~1 ms at 1000 keyframes (a rung at every keyframe costs ~20 ms).

@@ -50,12 +50,24 @@ from mapper.odometry.registration import (
     constrain_observable,
     covariance_from_information,
     register_gicp,
+    restrict_observable,
 )
 from mapper.rig import Rig
 from mapper.transforms import invert
 
 _UP = np.array([0.0, 0.0, 1.0])
 _DEFAULT_CONFIG = NavConfig()
+
+
+def heading_position_basis(R_map_body: np.ndarray) -> np.ndarray:
+    """(6, 3) directions of GTSAM's right tangent ([rot, trans], body frame) of a pose with
+    rotation ``R_map_body``: a turn about the map's vertical, a step along map x, along map y.
+    """
+    B = np.zeros((6, 3))
+    B[:3, 0] = R_map_body.T @ _UP
+    B[3:, 1] = R_map_body[0]  # R^T e_x
+    B[3:, 2] = R_map_body[1]  # R^T e_y
+    return B
 
 
 @dataclass(frozen=True)
@@ -527,82 +539,113 @@ class Navigator:
             n_seed = int(seed_max // step)
             seeds = [step * s for s in range(-n_seed, n_seed + 1)]
             r = self._seeded_register(source, target, guess, seeds, levels)
-            why = (
-                "structure"
-                if r.n_structure < c.icp_min_points
-                else "fitness"
-                if r.fitness < c.loop_min_fitness
-                else "structure_fitness"
-                if r.structure_fitness < c.loop_min_structure_fitness
-                else "rmse"
-                if r.inlier_rmse > c.icp_max_rmse_m
-                else "degenerate"
-                if r.observable.shape[1] < c.loop_min_rank
-                else None
-            )
-            if why is None:
-                # The observed part of the registration, on the guess along the rest.
-                T_meas, info, kept = constrain_observable(guess, r)
-                # Gate on the prior: the correction must be plausible under the graph's
-                # uncertainty (bias drift included) plus the registration's own; an aliased
-                # match is many sigmas out.
-                S = cov + covariance_from_information(info)  # prior + registration
-                S[2, 2] += b_yaw[i] ** 2
-                S[3, 3] += b_xy[i] ** 2
-                S[4, 4] += b_xy[i] ** 2
-                S_reg = covariance_from_information(info)
-                R_k = T_k[:3, :3]
-                s_yaw = math.sqrt(max((R_k @ S_reg[:3, :3] @ R_k.T)[2, 2], 0.0))
-                S_xy = (R_k @ S_reg[3:, 3:] @ R_k.T)[:2, :2]
-                s_xy = math.sqrt(max(np.linalg.eigvalsh(S_xy).max(), 0.0))
-                if s_yaw > math.radians(c.loop_max_sigma_deg) or s_xy > c.loop_max_sigma_m:
-                    why = "weak"
-                elif float(kept @ np.linalg.solve(S, kept)) > c.loop_gate_chi2:
-                    why = "gate"
+            B = heading_position_basis(T_k[:3, :3])
+            S_prior = B.T @ cov @ B + np.diag([b_yaw[i] ** 2, b_xy[i] ** 2, b_xy[i] ** 2])
+            cand_, why = self._gate_closure(i, kf.id, r, guess, B, S_prior)
             if why is not None:
                 self._reject("loop", why)
                 continue
-            cand_ = LoopCandidate(
+            added += self._offer(cand_, kf.id)
+            if added:
+                break  # one rung per keyframe keeps the Bayes tree thin
+        return added
+
+    def _gate_closure(
+        self,
+        i: int,
+        j: int,
+        r: Registration,
+        guess: np.ndarray,
+        B: np.ndarray,
+        S_prior: np.ndarray,
+    ) -> tuple[LoopCandidate | None, str | None]:
+        """The loop closure keyframe ``i`` <- ``j`` from registration ``r`` (from ``guess``,
+        the graph's ``T_i^-1 T_j``), or None and why it was refused.
+
+        It measures heading and horizontal position only (``B``, :func:`heading_position_
+        basis` of keyframe j), on the guess along roll, pitch and depth: gravity and pressure
+        know those better than two partial sonar clouds, and a registration free in them
+        put two closures of the simulated 10-minute pier dive 3.2 deg off in roll (0.4 and
+        0.7 deg off with them held). ``S_prior`` (3x3: heading rad, x, y m) is the graph's
+        uncertainty of that part of the guess, which the correction must be plausible under."""
+        c = self.config
+        why = (
+            "structure"
+            if r.n_structure < c.icp_min_points
+            else "fitness"
+            if r.fitness < c.loop_min_fitness
+            else "structure_fitness"
+            if r.structure_fitness < c.loop_min_structure_fitness
+            else "rmse"
+            if r.inlier_rmse > c.icp_max_rmse_m
+            else None
+        )
+        if why is not None:
+            return None, why
+        r3 = restrict_observable(r, B, c.icp_degenerate_sigma, c.icp_degenerate_ratio)
+        if r3.observable.shape[1] < c.loop_min_rank:
+            return None, "degenerate"
+        T_meas, info, kept = constrain_observable(guess, r3)
+        # The registration's own covariance of [heading, x, y], the rest held.
+        C3 = np.linalg.inv(B.T @ r.information @ B)
+        s_yaw = math.sqrt(max(C3[0, 0], 0.0))
+        s_xy = math.sqrt(max(np.linalg.eigvalsh(C3[1:, 1:]).max(), 0.0))
+        if s_yaw > math.radians(c.loop_max_sigma_deg) or s_xy > c.loop_max_sigma_m:
+            return None, "weak"
+        # Gate on the prior: an aliased match is many sigmas out.
+        a = B.T @ kept
+        if float(a @ np.linalg.solve(S_prior + C3, a)) > c.loop_gate_chi2:
+            return None, "gate"
+        cov = covariance_from_information(info)
+        return (
+            LoopCandidate(
                 i,
-                kf.id,
+                j,
                 T_meas,
-                covariance_from_information(info),
+                cov,
                 self._kfs[i].T_dr,
-                kf.T_dr,
+                self._kfs[j].T_dr,
                 {
                     "info": info,
                     "fitness": r.fitness,
                     "structure_fitness": r.structure_fitness,
                     "rmse": r.inlier_rmse,
-                    "basis": r.observable,
-                    "sigma": np.sqrt(np.diag(covariance_from_information(info))),
+                    "basis": r3.observable,
+                    "sigma": np.sqrt(np.diag(cov)),
+                    "sigma_heading_xy": np.array([s_yaw, s_xy]),
                 },
+            ),
+            None,
+        )
+
+    def _offer(self, cand: LoopCandidate, now: int) -> int:
+        """Pass a gated closure through PCM; adds what PCM accepts (possibly older waiting
+        closures too) to the graph and the loop log, and returns how many. ``now`` is the
+        keyframe that counts as the latest closure (``loop_min_interval``)."""
+        c, g = self.config, self.graph
+        added = 0
+        n_before = self.pcm.rejected
+        for acc in self.pcm.add(cand):
+            noise = gtsam.noiseModel.Gaussian.Information(acc.info["info"])
+            g.add_between(acc.i, acc.j, acc.T_ij, robust(noise, c.loop_robust, c.robust_k))
+            self.stats["loop_closures"] += 1
+            self._last_loop_kf = now
+            self.loop_log.append(
+                {
+                    "i": acc.i,
+                    "j": acc.j,
+                    "stamp_i": self._kfs[acc.i].stamp,
+                    "stamp_j": self._kfs[acc.j].stamp,
+                    "T_ij": acc.T_ij.copy(),
+                    **{
+                        k: acc.info[k]
+                        for k in ("basis", "fitness", "rmse", "sigma", "structure_fitness")
+                    },
+                }
             )
-            n_before = self.pcm.rejected
-            for acc in self.pcm.add(cand_):
-                noise = gtsam.noiseModel.Gaussian.Information(acc.info["info"])
-                g.add_between(acc.i, acc.j, acc.T_ij, robust(noise, c.loop_robust, c.robust_k))
-                self.stats["loop_closures"] += 1
-                self._last_loop_kf = kf.id
-                self.loop_log.append(
-                    {
-                        "i": acc.i,
-                        "j": acc.j,
-                        "stamp_i": self._kfs[acc.i].stamp,
-                        "stamp_j": self._kfs[acc.j].stamp,
-                        "T_ij": acc.T_ij.copy(),
-                        "basis": acc.info["basis"],
-                        "fitness": acc.info["fitness"],
-                        "rmse": acc.info["rmse"],
-                        "sigma": acc.info["sigma"],
-                        "structure_fitness": acc.info["structure_fitness"],
-                    }
-                )
-                added += 1
-            if self.pcm.rejected > n_before:
-                self._reject("loop", "pcm")
-            if added:
-                break  # one rung per keyframe keeps the Bayes tree thin
+            added += 1
+        if self.pcm.rejected > n_before:
+            self._reject("loop", "pcm")
         return added
 
     def _bias_sigmas(

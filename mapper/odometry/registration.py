@@ -228,6 +228,9 @@ class Registration:
     # and heading. A seabed matches at any heading, so plain fitness cannot vouch for those.
     structure_fitness: float = 0.0
     n_structure: int = 0
+    # RMS radius (m, at least 1) of the matched source points: the length that scales
+    # rotations against translations in the observability test.
+    radius_m: float = 1.0
 
 
 def gicp_hessian(
@@ -347,7 +350,31 @@ def register_gicp(
         basis,
         s_fit,
         n_steep,
+        length,
     )
+
+
+def restrict_observable(
+    result: Registration, allowed: np.ndarray, max_sigma_m: float, min_ratio: float
+) -> Registration:
+    """The registration with its observed directions limited to the span of ``allowed``
+    (6, k; orthonormal columns, each a pure rotation or a pure translation of the right
+    tangent): the strong eigen-directions of its information restricted there, by the same
+    test as :func:`observable_directions` (rotations scaled by the cloud's radius).
+
+    :func:`constrain_observable` then measures only those directions and keeps the guess on
+    the rest. Loop closures use it to measure heading and horizontal position only: the
+    roll, pitch and depth of two keyframes are known absolutely (gravity, pressure) far
+    better than a registration of two partial sonar clouds determines them."""
+    A = np.asarray(allowed, dtype=np.float64)
+    rot = np.linalg.norm(A[:3], axis=0) > 0.5
+    scale = np.where(rot, max(result.radius_m, 1.0), 1.0)
+    M = A.T @ result.information @ A / np.outer(scale, scale)
+    w, U = np.linalg.eigh(0.5 * (M + M.T))
+    w = np.maximum(w, 0.0)
+    strong = (w > 1.0 / max_sigma_m**2) & (w > min_ratio * max(w.max(), 1e-300))
+    basis = A @ (U[:, strong] / scale[:, None])
+    return dataclasses.replace(result, observable=basis)
 
 
 def constrain_observable(
