@@ -295,3 +295,33 @@ def test_a_short_returning_dive_with_a_biased_gyro_gets_its_loop_closed():
     assert r["loop_closures_accepted"] >= 2
     assert r["false_loop_closures"] == 0
     assert r["ate_graph_m"] < 0.5 * r["ate_dr_m"], r
+
+
+def _closure_gate_case(correction_deg: float):
+    """A navigator with two keyframes and the gate inputs of a loop closure whose
+    registration turned the guess by ``correction_deg`` about the vertical (sigma 1.95 deg,
+    as the 10-minute returning dive's aliased closure), under a graph prior of 0.97 deg."""
+    from mapper.odometry.keyframes import Keyframe
+    from mapper.odometry.navigator import heading_position_basis
+    from mapper.odometry.registration import Registration
+
+    nav = Navigator(default_rig())
+    nav._kfs = [Keyframe(0, 0.0, np.eye(4)), Keyframe(1, 100.0, np.eye(4))]
+    guess = np.eye(4)
+    T_reg = gtsam.Pose3(gtsam.Rot3.Yaw(math.radians(correction_deg)), np.zeros(3)).matrix()
+    info = np.diag([1e6, 1e6, 1.0 / math.radians(1.95) ** 2, 1e4, 1e4, 1e4])
+    r = Registration(T_reg, 1.0, 0.05, 500, info, 1.0, np.eye(6), 1.0, 200, 5.0)
+    B = heading_position_basis(np.eye(3))
+    S_prior = np.diag([math.radians(0.97) ** 2, 0.13**2, 0.13**2])
+    return nav._gate_closure(0, 1, r, guess, B, S_prior)
+
+
+def test_the_loop_gate_refuses_an_aliased_turn_and_keeps_a_plausible_one():
+    """The gate weighs the registration's calibrated covariance: a 7 deg turn under a 0.97 deg
+    prior is refused (at the Hessian's full width it passed), a 1 deg one is kept."""
+    cand, why = _closure_gate_case(7.0)
+    assert cand is None and why == "gate"
+    cand, why = _closure_gate_case(1.0)
+    assert why is None and cand is not None
+    d = invert(cand.T_ij)[:3, :3]  # heading only: the measured relative pose is a pure yaw
+    assert abs(math.degrees(math.atan2(-d[1, 0], d[0, 0])) - 1.0) < 1e-6

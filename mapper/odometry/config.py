@@ -117,10 +117,16 @@ class NavConfig:
     loop_min_fitness: float = 0.5
     loop_min_structure_fitness: float = 0.85
     # A closure must itself be well determined in heading and horizontal position (its GICP
-    # Hessian sigmas, map frame): on simulated pier dives closures off by 4-6 deg had 1.6-1.8
-    # deg / 0.24-0.25 m, good ones about 1.1 deg / 0.12 m.
-    loop_max_sigma_deg: float = 1.5
-    loop_max_sigma_m: float = 0.2
+    # Hessian sigmas, map frame, roll, pitch and depth held). Measured in all six directions,
+    # closures off by 4-6 deg (mostly in roll) had 1.6-1.8 deg / 0.24-0.25 m on simulated
+    # pier dives, and 1.5 deg / 0.2 m was the limit. Held in roll, pitch and depth, the
+    # 10-minute pier and mooring dives' registrations up to 3 deg / 0.3 m were 0.5 deg /
+    # 0.07 m off (median; chi-square of the truth 0.45-1.3 for 3 DOF, so the sigmas are
+    # pessimistic) and the only ones more than 3 deg off were gross (10 deg), far outside
+    # the prior gate. Limit 3 deg / 0.3 m: cloud MAE 7.26 -> 5.61 cm on the mooring dive
+    # (closures 7 -> 28, none false), 5.67 -> 5.75 cm on the pier dive (21 -> 28, none false).
+    loop_max_sigma_deg: float = 3.0
+    loop_max_sigma_m: float = 0.3
     # Loop search every this many keyframes (every keyframe while closures wait for PCM
     # support).
     loop_attempt_every: int = 2
@@ -129,6 +135,12 @@ class NavConfig:
     # Prior gate: chi-square (3 DOF, 99.9 %) of its correction under the graph's marginal
     # covariance plus the gyro-bias drift.
     loop_gate_chi2: float = 16.27
+    # The registration's covariance in that gate, times this: the Hessian covariance
+    # (icp_cov_inflation included) is about 2.5x too wide in heading for loop closures (RMS
+    # error / sigma 0.36 over the 10-minute returning dive's good closures; chi-square of the
+    # truth 0.45-1.3 for 3 DOF on the 10-minute pier and mooring dives), and at full width a
+    # closure 6.4 deg / 0.9 m off (sigma 1.95 deg, prior 0.97 deg) passed at 10.3.
+    loop_gate_registration_scale: float = 0.16
     # Of those 3 directions, how many the registration must observe (3 = all).
     loop_min_rank: int = 3
     loop_max_candidates: int = 2

@@ -540,7 +540,13 @@ class Navigator:
             seeds = [step * s for s in range(-n_seed, n_seed + 1)]
             r = self._seeded_register(source, target, guess, seeds, levels)
             B = heading_position_basis(T_k[:3, :3])
-            S_prior = B.T @ cov @ B + np.diag([b_yaw[i] ** 2, b_xy[i] ** 2, b_xy[i] ** 2])
+            S_prior = B.T @ cov @ B
+            if not self._bias_mode:
+                # The graph's heading is a random walk here; a gyro bias drifts it linearly.
+                # With the heading-bias state the marginal already holds that drift (its
+                # bias prior), and adding it again let a closure 6.4 deg / 0.9 m off through
+                # on the 10-minute returning dive (prior 8.7 deg / 2.5 m after 40 closures).
+                S_prior += np.diag([b_yaw[i] ** 2, b_xy[i] ** 2, b_xy[i] ** 2])
             cand_, why = self._gate_closure(i, kf.id, r, guess, B, S_prior)
             if why is not None:
                 self._reject("loop", why)
@@ -592,9 +598,11 @@ class Navigator:
         s_xy = math.sqrt(max(np.linalg.eigvalsh(C3[1:, 1:]).max(), 0.0))
         if s_yaw > math.radians(c.loop_max_sigma_deg) or s_xy > c.loop_max_sigma_m:
             return None, "weak"
-        # Gate on the prior: an aliased match is many sigmas out.
+        # Gate on the prior: an aliased match is many sigmas out. The registration's own
+        # part is its covariance calibrated against the truth (loop_gate_registration_scale).
         a = B.T @ kept
-        if float(a @ np.linalg.solve(S_prior + C3, a)) > c.loop_gate_chi2:
+        S_gate = S_prior + c.loop_gate_registration_scale * C3
+        if float(a @ np.linalg.solve(S_gate, a)) > c.loop_gate_chi2:
             return None, "gate"
         cov = covariance_from_information(info)
         return (
