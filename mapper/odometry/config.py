@@ -117,18 +117,32 @@ class NavConfig:
     loop_min_fitness: float = 0.5
     loop_min_structure_fitness: float = 0.85
     # A closure must itself be well determined in heading and horizontal position (its GICP
-    # Hessian sigmas, map frame): on simulated pier dives closures off by 4-6 deg had 1.6-1.8
-    # deg / 0.24-0.25 m, good ones about 1.1 deg / 0.12 m.
-    loop_max_sigma_deg: float = 1.5
-    loop_max_sigma_m: float = 0.2
+    # Hessian sigmas, map frame, roll, pitch and depth held). Measured in all six directions,
+    # closures off by 4-6 deg (mostly in roll) had 1.6-1.8 deg / 0.24-0.25 m on simulated
+    # pier dives, and 1.5 deg / 0.2 m was the limit. Held in roll, pitch and depth, the
+    # 10-minute pier and mooring dives' registrations up to 3 deg / 0.3 m were 0.5 deg /
+    # 0.07 m off (median; chi-square of the truth 0.45-1.3 for 3 DOF, so the sigmas are
+    # pessimistic) and the only ones more than 3 deg off were gross (10 deg), far outside
+    # the prior gate. Limit 3 deg / 0.3 m: cloud MAE 7.26 -> 5.61 cm on the mooring dive
+    # (closures 7 -> 28, none false), 5.67 -> 5.75 cm on the pier dive (21 -> 28, none false).
+    loop_max_sigma_deg: float = 3.0
+    loop_max_sigma_m: float = 0.3
     # Loop search every this many keyframes (every keyframe while closures wait for PCM
     # support).
     loop_attempt_every: int = 2
-    # Prior gate: chi-square (6 DOF, 99.9 %) of the correction under the graph's marginal
+    # A loop closure measures heading and horizontal position only (roll, pitch and depth
+    # come from gravity and pressure; navigator.Navigator._gate_closure).
+    # Prior gate: chi-square (3 DOF, 99.9 %) of its correction under the graph's marginal
     # covariance plus the gyro-bias drift.
-    loop_gate_chi2: float = 22.46
-    # Observed directions a loop closure must have (6 = fully constrained).
-    loop_min_rank: int = 5
+    loop_gate_chi2: float = 16.27
+    # The registration's covariance in that gate, times this: the Hessian covariance
+    # (icp_cov_inflation included) is about 2.5x too wide in heading for loop closures (RMS
+    # error / sigma 0.36 over the 10-minute returning dive's good closures; chi-square of the
+    # truth 0.45-1.3 for 3 DOF on the 10-minute pier and mooring dives), and at full width a
+    # closure 6.4 deg / 0.9 m off (sigma 1.95 deg, prior 0.97 deg) passed at 10.3.
+    loop_gate_registration_scale: float = 0.16
+    # Of those 3 directions, how many the registration must observe (3 = all).
+    loop_min_rank: int = 3
     loop_max_candidates: int = 2
     # Keyframes between accepted loop closures: sparse rungs keep the Bayes tree thin, so the
     # iSAM2 update stays ~1 ms at 1000 keyframes (a rung at every keyframe costs ~20 ms).
@@ -172,6 +186,15 @@ class NavConfig:
     use_imu_orientation: bool = True
     # Complementary filter of the IMU's orientation output with its gyro (s; 0 = raw output).
     attitude_smoothing_tau_s: float = 1.0
+    # The filter starts from one raw AHRS sample and turns its yaw noise out over a few tau;
+    # the graph follows the gyro alone for this long (s; 0 = off), then holds the mean
+    # offset to the filtered heading over the last initial_heading_average_s
+    # (initial_heading.InitialHeading). On the simulated 10-minute pier and mooring dives
+    # (seed 0) the first sample was 0.19 deg off the AHRS average, which turned every later
+    # pose against the first one: cloud MAE 7.21 -> 6.49 cm (pier) and 7.88 -> 7.24 cm
+    # (mooring) with the correction (on the pier dive other loop closures were accepted).
+    initial_heading_window_s: float = 6.0
+    initial_heading_average_s: float = 3.0
     # iSAM2 relinearizes a variable whose update exceeds these: rotations and every other
     # variable (rad, m/s, bias units), and pose translations (m). With 5 cm the update at
     # 1000 keyframes takes 1.6 ms median (2.6-3.5 ms with 0.01 m), and the returning dives'
