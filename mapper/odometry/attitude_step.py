@@ -46,6 +46,12 @@ def _so3_exp(x: float, y: float, z: float) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``w`` (3,) rad."""
+    return _so3_exp(w[0], w[1], w[2])
+
+
+@numba.njit(cache=True, nogil=True)
 def quat_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a quaternion ``[x, y, z, w]`` (normalised here)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])

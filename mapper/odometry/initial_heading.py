@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from mapper.odometry.dead_reckoning import so3_exp
+from mapper.odometry.attitude_step import so3_exp
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -68,7 +68,7 @@ class InitialHeading:
             self._ts.append(t)
             self._offsets.append(0.0)
             return
-        self._R_gyro = self._R_gyro @ so3_exp(np.asarray(omega_body) * (t - self._t))
+        self._R_gyro = self._R_gyro @ so3_exp(np.asarray(omega_body, np.float64) * (t - self._t))
         self._t = t
         d = yaw_of(self._R_gyro) - yaw_of(R_dr)
         self._offset = (d + math.pi) % (2 * math.pi) - math.pi
