@@ -66,6 +66,9 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, part, out, stop) 
                 return True
             except queue.Full:
                 continue
+        # Nobody reads the rest: exit without waiting for the queue's feeder thread to push
+        # it into a pipe that is full (this process holds its read end too).
+        out.cancel_join_thread()
         return False
 
     try:

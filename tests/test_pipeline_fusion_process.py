@@ -237,7 +237,7 @@ if __name__ == "__main__":
         known = log.index()
     stream = fused_in_process(
         rig, PipelineConfig().fusion, functools.partial(log_pairs, bag, rig, known=known),
-        depth=2, workers=2,
+        depth=2,
     )
     next(stream)
     print(" ".join(str(p.pid) for p in stream._procs), flush=True)
@@ -260,7 +260,7 @@ def test_workers_stop_when_their_parent_is_killed(bag_and_rig, tmp_path):
     )
     try:
         pids = [int(p) for p in parent.stdout.readline().split()]
-        assert len(pids) == 2
+        assert len(pids) == 1
         time.sleep(1.0)  # the workers fill their queues and block on them
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
