@@ -100,10 +100,12 @@ def main() -> int:
         f"Reconstruction throughput: {args.scene} dive",
         notes=[
             (
-                "Work split (same frames, same order as one process): the sonar images are "
-                "decoded and fused in one child process per core, taking turns (fusion_ms is "
-                "measured there, per pair and worker), while the main process runs navigation "
-                "and the pose graph; the map waits for the end of the dive (map_ms and "
+                "Wall time from opening the log to the last artefact written (the accuracy "
+                "figures and the report come after it). Work split (same frames, same order "
+                "as one process): the sonar images are decoded and fused in one child process "
+                "per core, taking turns (fusion_ms is measured there, per pair and worker; "
+                "they start while the main process reads and checks the navigation), while "
+                "the main process runs navigation and the pose graph; the map waits for the end of the dive (map_ms and "
                 "replace_ms are only the bookkeeping) and finish_ms, the final optimisation "
                 "plus the map built once from every frame at its final pose, is shared with "
                 "one worker process."
