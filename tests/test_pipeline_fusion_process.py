@@ -225,20 +225,14 @@ def test_a_worker_that_dies_is_reported_and_closing_stops_both(bag_and_rig):
 
 
 _ORPHAN_SCRIPT = """
-import functools, os, sys, time
-from mapper.pipeline import PipelineConfig, fused_in_process, log_pairs
-from mapper.logs import DiveLog
-from mapper.reconstruct import recorded_rig
+import functools, pickle, sys, time
+from mapper.fusion_process import fused_in_process, log_pairs
 
 if __name__ == "__main__":
-    bag = sys.argv[1]
-    rig = recorded_rig(DiveLog.open(bag))
-    with DiveLog.open(bag, rig) as log:
-        known = log.index()
-    stream = fused_in_process(
-        rig, PipelineConfig().fusion, functools.partial(log_pairs, bag, rig, known=known),
-        depth=2,
-    )
+    bag, setup = sys.argv[1], sys.argv[2]
+    with open(setup, "rb") as f:
+        rig, config = pickle.load(f)
+    stream = fused_in_process(rig, config, functools.partial(log_pairs, bag, rig), depth=2)
     next(stream)
     print(" ".join(str(p.pid) for p in stream._procs), flush=True)
     time.sleep(600)  # killed here, with full queues and the stream never closed
@@ -247,16 +241,20 @@ if __name__ == "__main__":
 
 def test_workers_stop_when_their_parent_is_killed(bag_and_rig, tmp_path):
     import os
+    import pickle
     import signal
     import subprocess
     import sys
     import time
 
-    bag, _ = bag_and_rig
+    bag, rig = bag_and_rig
     script = tmp_path / "parent.py"
     script.write_text(_ORPHAN_SCRIPT)
+    setup = tmp_path / "setup.pkl"
+    setup.write_bytes(pickle.dumps((rig, PipelineConfig().fusion)))
+    # The parent imports only the fusion runner, as a small driver would: quick to start.
     parent = subprocess.Popen(
-        [sys.executable, str(script), str(bag)], stdout=subprocess.PIPE, text=True
+        [sys.executable, str(script), str(bag), str(setup)], stdout=subprocess.PIPE, text=True
     )
     try:
         pids = [int(p) for p in parent.stdout.readline().split()]
