@@ -45,7 +45,7 @@ def serve_subprocess(args: list[str], port: int, cwd: Path) -> subprocess.Popen:
     return proc
 
 
-def wait_serving(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> MapperClient:
+def wait_serving(port: int, proc: subprocess.Popen, timeout: float = 120.0) -> MapperClient:
     c = MapperClient(f"127.0.0.1:{port}", timeout=10)
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
