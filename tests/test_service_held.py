@@ -13,7 +13,7 @@ import time
 import grpc
 import numpy as np
 import pytest
-from service_helpers import imu_at, pose, wall_cloud
+from service_helpers import RPC_KIND, imu_at, pose, wall_cloud
 
 from mapper.client import MapperClient, MapperRpcError
 from mapper.rig import default_rig
@@ -21,15 +21,9 @@ from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.server import MapperServer, ServerConfig
 
 TOKEN = "s3cret-token"
-_KIND = {
-    (False, False): "unary_unary",
-    (False, True): "unary_stream",
-    (True, False): "stream_unary",
-    (True, True): "stream_stream",
-}
 #: Every method that needs the token: the 16 of MapperService and both reflection versions.
 GUARDED = [
-    (f"/{pb.DESCRIPTOR.services_by_name['MapperService'].full_name}/{m.name}", _KIND[k])
+    (f"/{pb.DESCRIPTOR.services_by_name['MapperService'].full_name}/{m.name}", RPC_KIND[k])
     for m in pb.DESCRIPTOR.services_by_name["MapperService"].methods
     for k in [(m.client_streaming, m.server_streaming)]
 ] + [

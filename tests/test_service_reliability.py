@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from service_helpers import imu_at, pose, wall_cloud
+from service_helpers import RPC_KIND, imu_at, pose, wall_cloud
 
 from mapper.client import MapperClient
 from mapper.rig import default_rig
@@ -187,14 +187,8 @@ def _raw(channel: grpc.Channel, method: str, kind: str):
     return getattr(channel, kind)(f"/mapper.v1.MapperService/{method}", **ident)
 
 
-_KIND = {
-    (False, False): "unary_unary",
-    (False, True): "unary_stream",
-    (True, False): "stream_unary",
-    (True, True): "stream_stream",
-}
 METHODS = [
-    (m.name, _KIND[m.client_streaming, m.server_streaming])
+    (m.name, RPC_KIND[m.client_streaming, m.server_streaming])
     for m in pb.DESCRIPTOR.services_by_name["MapperService"].methods
 ]
 
