@@ -178,7 +178,7 @@ class Navigator:
         if isinstance(sample, ImuSample):
             t_prev = self.dr.t_imu
             used = self.dr.add_imu(sample)
-            if used:
+            if used and self._heading0.frozen is None:  # only the first seconds need it
                 self._heading0.add(self.dr.t_imu, self.dr.R, self.dr.omega)
             if used and self._pim is not None and t_prev is not None:
                 t0 = max(t_prev, self._pim_t)
