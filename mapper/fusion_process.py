@@ -51,16 +51,22 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, part, out, stop) -> None:
-    """Child process of :func:`fused_in_process`: read (its ``part`` of the pairs, or all
-    of them when ``part`` is None), fuse, send in order."""
+def _alive(stop, parent) -> bool:
+    return not stop.is_set() and (parent is None or parent.is_alive())
+
+
+def _fusion_worker(setup, out, stop) -> None:
+    """Child process of :class:`FusedStream`: import what fusion and the log reader need,
+    wait for the job ``(rig, config, open_pairs, part)`` on ``setup``, then read (its
+    ``part`` of the pairs, or all of them when ``part`` is None), fuse, send in order."""
+    import mapper.logs  # noqa: F401 - the import overlaps the parent's own start-up work
 
     parent = multiprocessing.parent_process()
 
     def send(msg) -> bool:
         # A parent killed without closing the stream never sets ``stop``: without the
         # liveness check this process would wait on its full queue for ever.
-        while not stop.is_set() and (parent is None or parent.is_alive()):
+        while _alive(stop, parent):
             try:
                 out.put(msg, timeout=0.1)
                 return True
@@ -71,6 +77,15 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, part, out, stop) 
         out.cancel_join_thread()
         return False
 
+    job = None
+    while job is None:
+        if not _alive(stop, parent):
+            return
+        try:
+            job = setup.get(timeout=0.1)
+        except queue.Empty:
+            continue
+    rig, config, open_pairs, part = job
     try:
         fusion = OrthogonalFusion(rig, config)
         pairs = open_pairs() if part is None else open_pairs(part=part)
@@ -89,35 +104,32 @@ def _fusion_worker(rig: Rig, config: FusionConfig, open_pairs, part, out, stop) 
 
 
 class FusedStream:
-    """The iterator :func:`fused_in_process` returns: its child processes run from the
-    moment it is made, so a caller may do other work (e.g. read the navigation) while the
-    first pairs are fused. Iterate it for the pairs in order; :meth:`close` (or leaving a
-    ``with`` block, or the end of the stream) stops every child."""
+    """The iterator :func:`fused_in_process` returns. Its ``workers`` child processes are
+    spawned when it is made and import the fusion and the log reader (seconds on a small
+    machine) while the caller goes on, e.g. opening the log whose pairs they will fuse;
+    :meth:`start` then gives them the job, and they fuse while the caller does other work
+    (e.g. reads the navigation). Iterate it for the pairs in order; :meth:`close` (or
+    leaving a ``with`` block, or the end of the stream) stops every child."""
 
-    def __init__(
-        self,
-        rig: Rig,
-        config: FusionConfig,
-        open_pairs: Callable[..., Iterable[SonarPair]],
-        depth: int,
-        workers: int,
-    ) -> None:
+    def __init__(self, workers: int = 1, depth: int = 32) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise FusionError(f"workers: expected an int >= 1, got {workers!r}")
         n = self._n = workers
         ctx = multiprocessing.get_context("spawn")  # no fork of a process running threads
         self._stop = ctx.Event()
+        self._setup = [ctx.Queue(maxsize=1) for _ in range(n)]
         # One queue per worker, so that the merge reads each pair from where it must come.
         self._queues = [ctx.Queue(maxsize=max(1, -(-depth // n))) for _ in range(n)]
         self._procs = [
             ctx.Process(
                 target=_fusion_worker,
-                args=(rig, config, open_pairs, None if n == 1 else (k, n), q, self._stop),
+                args=(setup, q, self._stop),
                 name="mapper-fusion" if n == 1 else f"mapper-fusion-{k}",
                 daemon=True,
             )
-            for k, q in enumerate(self._queues)
+            for k, (setup, q) in enumerate(zip(self._setup, self._queues, strict=True))
         ]
+        self._started = False
         self._next = 0
         self._done = False
         try:
@@ -127,12 +139,29 @@ class FusedStream:
             self.close()
             raise
 
+    def start(
+        self, rig: Rig, config: FusionConfig, open_pairs: Callable[..., Iterable[SonarPair]]
+    ) -> FusedStream:
+        """Hand the children their job (see :func:`fused_in_process` for ``open_pairs``);
+        returns this stream. Once only."""
+        if self._started:
+            raise FusionError("start: this stream was already started")
+        if self._done:
+            raise FusionError("start: this stream is closed")
+        n = self._n
+        for k, setup in enumerate(self._setup):
+            setup.put((rig, config, open_pairs, None if n == 1 else (k, n)))
+        self._started = True
+        return self
+
     def __iter__(self) -> FusedStream:
         return self
 
     def __next__(self) -> FusedPair:
         if self._done:
             raise StopIteration
+        if not self._started:
+            raise FusionError("the stream's workers have no job yet: call start() first")
         n, k = self._n, self._next
         try:
             while True:
@@ -160,6 +189,9 @@ class FusedStream:
         """Stop the children: join them (5 s in all), then terminate what still runs."""
         self._done = True
         self._stop.set()
+        for setup in getattr(self, "_setup", ()):
+            # a job a dead child never read must not keep this process from exiting
+            setup.cancel_join_thread()
         deadline = time.monotonic() + 5.0
         for proc in self._procs:
             if proc.pid is not None:
@@ -205,4 +237,4 @@ def fused_in_process(
     ``if __name__ == "__main__":`` guard, and a daemonic process (which may not have
     children) cannot use this.
     """
-    return FusedStream(rig, config, open_pairs, depth, workers)
+    return FusedStream(workers, depth).start(rig, config, open_pairs)

@@ -20,7 +20,7 @@ import time
 import tomllib
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ import numpy as np
 from mapper.errors import MapperError
 from mapper.fusion import FusedCloud, FusionConfig, OrthogonalFusion
 from mapper.fusion.fused_pair import FanGeometry, FusedPair
-from mapper.fusion_process import fused_in_process, log_pairs
+from mapper.fusion_process import FusedStream, fused_in_process, log_pairs
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry import NavConfig, Navigator
 from mapper.prefetch import prefetched
@@ -45,6 +45,7 @@ __all__ = [
     "FanGeometry",
     "FrameResult",
     "FusedPair",
+    "FusedStream",
     "PipelineConfig",
     "PipelineError",
     "fused_in_process",
@@ -460,10 +461,11 @@ class DivePipeline:
         kf, T_rel = self._anchor[frame_id]
         return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
 
-    def finish(self) -> None:
+    def finish(self, pool: Executor | None = None) -> None:
         """Final optimisation, then re-place every frame still pending and, with
         ``defer_map``, integrate the deferred frames at their final poses in one bulk call
-        (its time is recorded as the ``finish_ms`` stage)."""
+        (its time is recorded as the ``finish_ms`` stage), on the workers of ``pool`` when
+        given (:func:`mapper.voxel.rebuild_pool.rebuild_pool`, started early)."""
         t0 = time.perf_counter()
         self.navigator.finish()
         # Before the deferred frames join the map: what the graph reported moving is then
@@ -475,7 +477,7 @@ class DivePipeline:
                 fid: (self.frame_pose(fid), pts, fans)
                 for fid, (pts, fans) in self._deferred.items()
             }
-            self._map.integrate_frames(frames, processes=self.config.rebuild_processes)
+            self._map.integrate_frames(frames, processes=self.config.rebuild_processes, pool=pool)
             self._placed.update(
                 (fid, T) for fid, (T, _, _) in frames.items() if self._anchor[fid][0] >= 0
             )

@@ -32,9 +32,9 @@ from mapper.logs.preflight import navigation_problems
 from mapper.pipeline import (
     DivePipeline,
     FrameResult,
+    FusedStream,
     PipelineConfig,
     PipelineError,
-    fused_in_process,
     log_pairs,
     merge_streams,
     prefetched,
@@ -44,6 +44,7 @@ from mapper.report import ReportData, write_report
 from mapper.rig import Rig
 from mapper.sim.scene_record import scene_record
 from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
+from mapper.voxel.rebuild_pool import rebuild_pool
 
 MAP_FILE = "map.vmap"
 
@@ -133,7 +134,7 @@ def reconstruct(
     Offline, nobody reads the map while the dive is read, so the work is arranged for
     throughput on ``processes`` cores (default: up to two):
       * with ``fusion_process`` the sonar images are decoded and fused in ``processes``
-        child processes (:func:`~mapper.pipeline.fused_in_process`, each taking every
+        child processes (:class:`~mapper.pipeline.FusedStream`, each taking every
         ``processes``-th pair) while this one runs navigation and the pose graph, frame by
         frame in the same order;
       * the map waits for the end of the dive (``defer_map``, ``replace_budget_ms=0``):
@@ -142,31 +143,33 @@ def reconstruct(
         the graph moves it. Nothing here reads the map before ``pipeline.finish()``."""
     t_start = time.perf_counter()  # the user's wait: opening and checking the log count
     out = Path(out_dir)
-    log = DiveLog.open(log_path, rig)
-    if rig is None:
-        recorded = recorded_rig(log)
-        if recorded is not log.rig:
-            log = log.with_rig(recorded)
-    rig = log.rig
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
-    config = dataclasses.replace(
-        config or PipelineConfig(),
-        replace_budget_ms=0.0,
-        rebuild_processes=n_proc,
-        defer_map=True,
-    )
-    fused = None
+    # Child processes take seconds to import what they run: spawned first, they do it while
+    # this process opens and verifies the log. The rebuild's workers wait for the end.
+    fused = FusedStream(workers=n_proc) if fusion_process and n_proc > 1 else None
+    pool = rebuild_pool(n_proc)
     try:
-        if fusion_process and n_proc > 1:
+        log = DiveLog.open(log_path, rig)
+        if rig is None:
+            recorded = recorded_rig(log)
+            if recorded is not log.rig:
+                log = log.with_rig(recorded)
+        rig = log.rig
+        config = dataclasses.replace(
+            config or PipelineConfig(),
+            replace_budget_ms=0.0,
+            rebuild_processes=n_proc,
+            defer_map=True,
+        )
+        if fused is not None:
             # With the map deferred this process runs only navigation and the pose graph
-            # while the dive is read, so fusion may have every core. The workers start
-            # now and fuse while the navigation is read and checked below; they reuse this
-            # opening's verification and ping index.
-            fused = fused_in_process(
+            # while the dive is read, so fusion may have every core. The workers fuse
+            # while the navigation is read and checked below; they reuse this opening's
+            # verification and ping index.
+            fused.start(
                 rig,
                 config.fusion,
                 functools.partial(log_pairs, str(log_path), rig, known=log.index()),
-                workers=n_proc,
             )
         # Before any output: a log the navigation cannot start on would give no frame.
         problems = navigation_problems(log)
@@ -192,10 +195,14 @@ def reconstruct(
         # Navigation samples are ~40 per frame: handed over in batches, not one by one.
         stream = prefetched(merge_streams(pairs, nav, rig.nav_time_offset_s), depth=8, batch=256)
         frames = run(pipeline, stream, on_frame)
+        if fused is not None:
+            fused.close()
+        pipeline.finish(pool)
     finally:
         if fused is not None:
             fused.close()
-    pipeline.finish()
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     bar.close()
     if frames == 0:
         raise PipelineError(

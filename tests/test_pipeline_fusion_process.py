@@ -15,6 +15,7 @@ from mapper.pipeline import (
     DivePipeline,
     FanGeometry,
     FusedPair,
+    FusedStream,
     PipelineConfig,
     fused_in_process,
     log_pairs,
@@ -222,6 +223,31 @@ def test_a_worker_that_dies_is_reported_and_closing_stops_both(bag_and_rig):
     assert not [p for p in multiprocessing.active_children() if p.name.startswith("mapper-fu")]
     with pytest.raises(FusionError, match="workers"):
         next(fused_in_process(rig, PipelineConfig().fusion, _exit_hard, workers=0))
+
+
+def test_workers_spawned_before_their_job_fuse_the_same_pairs(bag_and_rig):
+    # reconstruct spawns the workers before it opens the log (their imports overlap the
+    # opening) and hands them the job afterwards: the stream is the one-call stream's
+    bag, rig = bag_and_rig
+    config = PipelineConfig().fusion
+    open_pairs = functools.partial(log_pairs, str(bag), rig)
+    stream = FusedStream(workers=2)
+    with pytest.raises(FusionError, match=r"call start\(\) first"):
+        next(stream)
+    got = [p.stamp for p in stream.start(rig, config, open_pairs)]
+    want = [p.stamp for p in fused_in_process(rig, config, open_pairs, workers=2)]
+    assert got == want and len(got) > 5
+    with pytest.raises(FusionError, match="already started"):
+        stream.start(rig, config, open_pairs)
+
+
+def test_a_stream_closed_before_its_job_stops_its_idle_workers():
+    stream = FusedStream(workers=2)
+    procs = list(stream._procs)
+    stream.close()
+    assert all(p.exitcode is not None for p in procs)
+    with pytest.raises(FusionError, match="closed"):
+        stream.start(None, None, None)
 
 
 _ORPHAN_SCRIPT = """

@@ -291,11 +291,13 @@ def test_summed_contributions_of_a_worker_equal_adding_the_frames():
     assert canonical(empty) == canonical(m)
 
 
-@pytest.mark.parametrize("processes", [1, 2])
-def test_integrate_frames_equals_integrating_one_by_one(processes, monkeypatch):
+@pytest.mark.parametrize("processes, early_pool", [(1, False), (2, False), (2, True)])
+def test_integrate_frames_equals_integrating_one_by_one(processes, early_pool, monkeypatch):
     """The bulk call gives the same integer counts as integrate_frame on each frame, in this
-    process or summed in a worker process (the rebuild's path)."""
+    process or summed in a worker process (the rebuild's path), also on the workers of a
+    pool started beforehand (``rebuild_pool``), which stays usable."""
     import mapper.voxel.occupancy_map as om
+    from mapper.voxel.rebuild_pool import rebuild_pool
 
     one_by_one, frames = scene_map(seed=7, n_frames=6)
     # a frame with non-finite rows: dropped and counted in both
@@ -310,11 +312,20 @@ def test_integrate_frames_equals_integrating_one_by_one(processes, monkeypatch):
     monkeypatch.setattr(
         OccupancyMap,
         "_add_in_processes",
-        lambda self, recs, n: (calls.append(len(recs)), real(self, recs, n))[1],
+        lambda self, recs, n, pool=None: (calls.append(len(recs)), real(self, recs, n, pool))[1],
     )
     bulk = OccupancyMap(MapConfig(resolution=RES))
     version = bulk.version
-    n = bulk.integrate_frames({i: (T, p, f) for i, T, p, f in frames}, processes=processes)
+    pool = rebuild_pool(processes) if early_pool else None
+    try:
+        n = bulk.integrate_frames(
+            {i: (T, p, f) for i, T, p, f in frames}, processes=processes, pool=pool
+        )
+        if pool is not None:  # not shut down by the map: the caller's to close
+            assert pool.submit(int, "7").result(timeout=60) == 7
+    finally:
+        if pool is not None:
+            pool.shutdown()
     assert n == len(frames)
     assert calls == ([len(frames)] if processes > 1 else [])
     ref = canonical(one_by_one)
@@ -370,3 +381,17 @@ def test_integrate_frames_replaces_existing_ids_and_checks_every_frame_first():
             assert str(e.value) == str(single.value)
         # nothing was added, not even the good frame before the bad one
         assert canonical(m) == before and m.version == version and 5 not in m.frame_ids()
+
+
+def test_rebuild_pool_workers_start_at_once_and_load_the_carving_kernels():
+    from mapper.voxel.rebuild_pool import rebuild_pool, warm_up
+
+    assert rebuild_pool(1) is None  # the caller alone carves: no worker to start
+    assert warm_up() > 0
+    pool = rebuild_pool(2)
+    try:
+        # started by rebuild_pool itself, before any rebuild asks for it
+        assert len(pool._processes) == 1
+        assert pool.submit(warm_up).result(timeout=120) > 0
+    finally:
+        pool.shutdown()

@@ -13,7 +13,8 @@ from __future__ import annotations
 import multiprocessing
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -198,13 +199,15 @@ class OccupancyMap:
         self,
         frames: Mapping[int, tuple[np.ndarray, np.ndarray, Sequence[SonarFan]]],
         processes: int = 1,
+        pool: Executor | None = None,
     ) -> int:
         """Integrate many frames ``{frame_id: (T_map_body (4, 4), points_body (N, 3) body
         frame m, fans)}`` at once; returns how many. Integer counts make the map the same
         as :meth:`integrate_frame` on each in turn; each frame is checked as there, and
         all of them before any is added. The contributions are added as in a rebuild
         (:meth:`move_frames`): summed in ``processes`` processes when there are enough
-        frames and this process is not a daemon."""
+        frames and this process is not a daemon, with the workers of ``pool`` (e.g.
+        :func:`mapper.voxel.rebuild_pool.rebuild_pool`, started early) when given."""
         if not isinstance(frames, Mapping):
             raise MapError(
                 "frames: expected a mapping frame_id -> (T_map_body, points_body, fans), "
@@ -226,7 +229,7 @@ class OccupancyMap:
             if rec.frame_id in self._frames:
                 self._remove(self._frames.pop(rec.frame_id))
         self._bump()
-        self._add_frames(records, processes)
+        self._add_frames(records, processes, pool)
         self._dropped += n_bad
         return len(records)
 
@@ -312,19 +315,24 @@ class OccupancyMap:
             moved += 1
         return moved
 
-    def _add_frames(self, records: list[FrameRecord], processes: int) -> None:
+    def _add_frames(
+        self, records: list[FrameRecord], processes: int, pool: Executor | None = None
+    ) -> None:
         """Add the contributions of ``records``, each at its own pose, and keep them: in
         ``processes`` processes when that is worth it (the same integer counts). The caller
         has bumped the version and removed any earlier evidence of these frames."""
         if _can_start_workers(processes, len(records)):
-            self._add_in_processes(records, int(processes))
+            self._add_in_processes(records, int(processes), pool)
         else:
             for rec in records:
                 self._apply(*self._contribution(rec, rec.T_map_body), +1)
         self._frames.update((rec.frame_id, rec) for rec in records)
 
-    def _add_in_processes(self, records: list[FrameRecord], processes: int) -> None:
-        """Add the contributions of ``records`` with ``processes - 1`` spawned workers.
+    def _add_in_processes(
+        self, records: list[FrameRecord], processes: int, pool: Executor | None = None
+    ) -> None:
+        """Add the contributions of ``records`` with ``processes - 1`` spawned workers (those
+        of ``pool`` when given; it stays open).
 
         The frames are cut into runs of consecutive frames (few blocks each, so a worker's
         summed counts are small to send back); the workers take runs from the front and
@@ -335,7 +343,8 @@ class OccupancyMap:
         n_runs = max(4 * processes, min(64, len(records) // 32))
         cuts = np.linspace(0, len(records), n_runs + 1).astype(int)
         runs = [records[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
-        with ProcessPoolExecutor(processes - 1, mp_context=ctx) as pool:
+        own = ProcessPoolExecutor(processes - 1, mp_context=ctx) if pool is None else None
+        with own if own is not None else nullcontext(pool) as pool:
             futures = [pool.submit(summed_contributions, run, res, margin, depth) for run in runs]
             for run, future in zip(reversed(runs), reversed(futures), strict=True):
                 if not future.cancel():  # a worker has it: the rest is theirs
