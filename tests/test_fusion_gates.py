@@ -91,3 +91,27 @@ def test_gate_settings_are_checked():
         estimate_noise_floor(np.full((64, 64), 4000.0, np.float32))
     c = FusionConfig.from_dict({"gate": "absolute", "min_snr_db": 20})
     assert c.gate == "absolute" and c.min_snr_db == 20.0
+
+
+@pytest.mark.parametrize(
+    "shape, tile, step", [((500, 512), 64, 2), ((37, 91), 8, 3), ((5, 7), 3, 1)]
+)
+def test_tile_histograms_count_every_sampled_pixel_in_its_tile(shape, tile, step):
+    from mapper.fusion.gates import _tile_histograms
+
+    rng = np.random.default_rng(sum(shape))
+    x = (rng.gamma(2.0, 40.0, shape) - 5.0).astype(np.float32)  # negatives and > 255 too
+    n_tc = (shape[1] - 1) // step * step // tile + 1
+    n_t = ((shape[0] - 1) // step * step // tile + 1) * n_tc
+    hist, vmax = _tile_histograms(x, tile, step, n_tc, n_t)
+    rows, cols = np.meshgrid(
+        np.arange(0, shape[0], step), np.arange(0, shape[1], step), indexing="ij"
+    )
+    v = x[rows, cols]
+    level = np.where(v > 0, v.astype(np.int64), 0)
+    keep = level <= 255
+    tile_of = (rows // tile) * n_tc + cols // tile
+    want = np.zeros((n_t, 256), np.int64)
+    np.add.at(want, (tile_of[keep], level[keep]), 1)
+    np.testing.assert_array_equal(hist, want)
+    assert vmax == v.max()

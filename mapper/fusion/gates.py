@@ -145,18 +145,23 @@ def _tile_histograms(x, tile, step, n_tc, n_t):
     pixels of every ``step``-th row and beam, and the largest value seen. Levels are
     truncated to integers and negatives count as 0, as ``astype(np.uint8)`` of the clipped
     image does. Compiled: one read per pixel, where ``np.bincount`` of tile-offset levels
-    needed three passes and a temporary."""
+    needed three passes and a temporary; tile by tile along a row, so that no pixel pays
+    for an integer division to find its tile (a third of the time)."""
     hist = np.zeros((n_t, 256), np.int64)
     vmax = -np.inf
+    n_b = x.shape[1]
     for i in range(0, x.shape[0], step):
         base = (i // tile) * n_tc
-        for j in range(0, x.shape[1], step):
-            v = x[i, j]
-            if v > vmax:
-                vmax = v
-            level = int(v) if v > 0 else 0
-            if level <= 255:
-                hist[base + j // tile, level] += 1
+        for tc in range(n_tc):
+            h = hist[base + tc]
+            j0 = tc * tile
+            for j in range((j0 + step - 1) // step * step, min(j0 + tile, n_b), step):
+                v = x[i, j]
+                if v > vmax:
+                    vmax = v
+                level = int(v) if v > 0 else 0
+                if level <= 255:
+                    h[level] += 1
     return hist, vmax
 
 
