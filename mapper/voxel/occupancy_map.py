@@ -364,6 +364,12 @@ class OccupancyMap:
             raise MapError(f"frame_id: {frame_id} was never integrated")
         return self._frames[frame_id].T_map_body.copy()
 
+    def frame_points(self, frame_id: int) -> np.ndarray:
+        """The frame's finite points (N, 3), body frame, m (a copy)."""
+        if frame_id not in self._frames:
+            raise MapError(f"frame_id: {frame_id} was never integrated")
+        return self._frames[frame_id].points_body.copy()
+
     # ------------------------------------------------------------------ generic sensors
     def insert_pointcloud(
         self, points_map: np.ndarray, origin_map: np.ndarray, max_range: float | None = None
@@ -432,6 +438,16 @@ class OccupancyMap:
         if len(b) == 0:
             return np.zeros((0, 3), np.int32)
         return (keys[b] << 3) + _local_offsets()[v]
+
+    def known_voxels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every voxel with evidence: keys (M, 3) int32 (``floor(p / resolution)``, map
+        frame) and their unclamped hit/miss counts (M, 2) int32, for exporters that need
+        the evidence itself (log-odds, number of observations)."""
+        buf, keys = self._store.active()
+        counts = self._store.counts_view()[buf].transpose(0, 2, 1).reshape(-1, 2)
+        vk = ((keys[:, None, :] << 3) + _local_offsets()[None]).reshape(-1, 3)
+        known = counts.sum(axis=1) > 0
+        return vk[known].astype(np.int32), counts[known].astype(np.int32)
 
     def occupied_points(self) -> np.ndarray:
         """(M, 3) centres of the occupied voxels (map frame, m)."""

@@ -1,0 +1,72 @@
+"""The occupied voxel centres as a PLY point cloud with per-point uncertainty.
+
+Properties: ``x y z`` (double, map frame, m: the voxel centre), ``probability`` (float:
+the voxel's clamped occupancy probability, 0.5-0.97 with the default settings; higher is
+surer) and ``observations`` (int: hits plus misses, how many frame updates the voxel has
+seen; a voxel seen once is one stray return away from being wrong).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapper.export import ExportError
+from mapper.export.atomic import atomic_file
+
+PROPERTIES = (
+    "property double x",
+    "property double y",
+    "property double z",
+    "property float probability",
+    "property int observations",
+)
+
+
+def occupied_with_uncertainty(m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (M, 3) m of the occupied voxels, their probability (M,) float32 and their
+    number of observations (M,) int32."""
+    from mapper.voxel import OCCUPIED
+    from mapper.voxel.queries import probabilities_of, states_of
+
+    keys, counts = m.known_voxels()
+    occ = states_of(counts, m.config) == OCCUPIED
+    keys, counts = keys[occ], counts[occ]
+    centres = (keys.astype(np.float64) + 0.5) * m.config.resolution
+    prob = probabilities_of(counts, m.config)
+    return centres, prob, counts.sum(axis=1).astype(np.int32)
+
+
+def empty_points_ply() -> bytes:
+    """A valid PLY with no vertex and the properties above (Open3D writes no empty cloud)."""
+    lines = (
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment Created by mapper: the map has no occupied voxel",
+        "element vertex 0",
+        *PROPERTIES,
+        "end_header",
+    )
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def write_points(m: Any, path: str | Path, what: str = "out") -> None:
+    """Write the occupied voxel centres with ``probability`` and ``observations`` as a
+    binary PLY (Open3D's tensor point cloud writes the extra properties); atomically."""
+    from mapper._open3d import o3d
+
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        raise ExportError(f"{what}: a point cloud with uncertainty ends in .ply, got {path.name!r}")
+    pts, prob, obs = occupied_with_uncertainty(m)
+    with atomic_file(path, what) as tmp:
+        if not len(pts):
+            tmp.write_bytes(empty_points_ply())
+            return
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
+        pc.point["probability"] = o3d.core.Tensor(prob[:, None])
+        pc.point["observations"] = o3d.core.Tensor(obs[:, None])
+        if not o3d.t.io.write_point_cloud(str(tmp), pc):
+            raise ExportError(f"{what}: Open3D could not write {path}")
