@@ -16,4 +16,8 @@ class ExportError(MapperError):
     written; the message names the option and the fix."""
 
 
-__all__ = ["ExportError"]
+class ExportTooLarge(ExportError):
+    """An export above a size limit (a slice beyond the map's ``max_box_voxels``)."""
+
+
+__all__ = ["ExportError", "ExportTooLarge"]

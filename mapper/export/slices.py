@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from mapper.export import ExportError
+from mapper.export import ExportError, ExportTooLarge
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def slice_grid(m: Any, depth: float, what: str = "depth") -> SliceGrid:
     nx, ny = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
     limit = int(m.config.max_box_voxels)
     if nx * ny > limit:
-        raise ExportError(
+        raise ExportTooLarge(
             f"{what}: the slice would have {nx} x {ny} cells, above the map's "
             f"max_box_voxels={limit}; export a coarser map"
         )

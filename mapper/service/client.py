@@ -27,6 +27,21 @@ from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
 from mapper.sonar import SonarPair
 
+#: ``MapperClient.export`` kinds -> ExportFormat
+_EXPORT_KINDS = {
+    "mesh": pb.EXPORT_FORMAT_MESH_PLY,
+    "mesh-ply": pb.EXPORT_FORMAT_MESH_PLY,
+    "points": pb.EXPORT_FORMAT_POINTS_PLY,
+    "bt": pb.EXPORT_FORMAT_OCTOMAP_BT,
+    "ot": pb.EXPORT_FORMAT_OCTOMAP_OT,
+    "mcap": pb.EXPORT_FORMAT_MCAP,
+    "occupancy-png": pb.EXPORT_FORMAT_OCCUPANCY_PNG,
+    "esdf-png": pb.EXPORT_FORMAT_ESDF_PNG,
+    "esdf-npz": pb.EXPORT_FORMAT_ESDF_NPZ,
+    "mesh-obj": pb.EXPORT_FORMAT_MESH_OBJ,
+    "mesh-stl": pb.EXPORT_FORMAT_MESH_STL,
+}
+
 
 class MapperRpcError(MapperError):
     """A call failed; ``code`` is the ``grpc.StatusCode``."""
@@ -312,11 +327,36 @@ class MapperClient:
     def load(self, name: str = "") -> int:
         return self._call("Load", pb.LoadRequest(name=name)).map_version
 
-    def export(self, path: str | Path, kind: str = "mesh", chunk_size: int = 0) -> dict:
-        """Download the mesh (``kind="mesh"``) or occupied cloud (``"points"``) as PLY."""
-        fmt = {"mesh": pb.EXPORT_FORMAT_MESH_PLY, "points": pb.EXPORT_FORMAT_POINTS_PLY}.get(kind)
+    def export(
+        self,
+        path: str | Path,
+        kind: str = "mesh",
+        chunk_size: int = 0,
+        depth: float | None = None,
+        max_distance: float = 0.0,
+        unknown_as_occupied: bool = False,
+        colour: str = "height",
+    ) -> dict:
+        """Download an export of the served map to ``path``: ``kind`` is ``"mesh"`` (PLY)
+        or a name of ``mapper export --help`` that the service offers (``points``, ``bt``,
+        ``ot``, ``mcap``, ``occupancy-png``, ``esdf-png``, ``esdf-npz``, ``mesh-obj``,
+        ``mesh-stl``). ``depth`` (m, positive down) picks the slice; ``max_distance`` (m,
+        0: 5 m) caps distance slices; ``colour`` is ``"height"`` or ``"frames"``."""
+        fmt = _EXPORT_KINDS.get(kind)
         if fmt is None:
-            raise ValueError(f"kind: expected 'mesh' or 'points', got {kind!r}")
+            raise ValueError(f"kind: expected one of {sorted(_EXPORT_KINDS)}, got {kind!r}")
+        col = {"height": pb.MESH_COLOUR_HEIGHT, "frames": pb.MESH_COLOUR_FRAMES}.get(colour)
+        if col is None:
+            raise ValueError(f"colour: expected 'height' or 'frames', got {colour!r}")
+        request = pb.ExportRequest(
+            format=fmt,
+            chunk_size=chunk_size,
+            max_distance=max_distance,
+            unknown_as_occupied=unknown_as_occupied,
+            colour=col,
+        )
+        if depth is not None:
+            request.depth = float(depth)
         import hashlib
 
         path = Path(path)
@@ -326,7 +366,7 @@ class MapperClient:
         try:
             with open(tmp, "wb") as f:
                 for chunk in self.stub.Export(
-                    pb.ExportRequest(format=fmt, chunk_size=chunk_size),
+                    request,
                     timeout=self.timeout,
                     metadata=self._metadata,
                 ):

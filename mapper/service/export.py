@@ -1,8 +1,8 @@
-"""Files for the Export RPC: the occupied voxel centres or the occupied-surface mesh as PLY.
+"""Files for the Export RPC: each ``ExportFormat`` is one of :mod:`mapper.export.formats`.
 
-A map with nothing occupied exports a valid PLY file with no vertices (and no faces), with
-the same properties as Open3D writes for a non-empty one, so that a client's reader needs no
-special case (Open3D itself refuses to write empty geometry).
+A map with nothing occupied exports a valid PLY file with no vertices (and no faces) for
+the PLY formats, with the same properties as a non-empty one, so that a client's reader
+needs no special case (Open3D itself refuses to write empty geometry).
 """
 
 from __future__ import annotations
@@ -10,11 +10,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from mapper.service.limits import ServiceError
+from mapper.export import ExportError, ExportTooLarge
+from mapper.export.formats import FORMATS, ExportOptions, export_map
+from mapper.service.limits import INVALID_ARGUMENT, RESOURCE_EXHAUSTED, RequestError, ServiceError
 
-_POINT_PROPERTIES = ("property double x", "property double y", "property double z")
 _MESH_PROPERTIES = (
-    *_POINT_PROPERTIES,
+    "property double x",
+    "property double y",
+    "property double z",
     "property double nx",
     "property double ny",
     "property double nz",
@@ -24,44 +27,48 @@ _MESH_PROPERTIES = (
     "element face 0",
     "property list uchar uint vertex_indices",
 )
+#: ExportError fields that name a request field (the rest are the server's failures)
+_REQUEST_FIELDS = ("depth", "max_distance", "colour", "format")
 
 
-def empty_ply(kind: str) -> bytes:
-    """A valid binary PLY file with no elements, for ``kind`` ``"points"`` or ``"mesh"``."""
-    props = {"points": _POINT_PROPERTIES, "mesh": _MESH_PROPERTIES}.get(kind)
-    if props is None:
-        raise ValueError(f"kind: expected 'points' or 'mesh', got {kind!r}")
+def empty_mesh_ply() -> bytes:
+    """A valid binary PLY mesh with no vertex and no face."""
     lines = (
         "ply",
         "format binary_little_endian 1.0",
         "comment Created by mapper: the map has no occupied voxel",
         "element vertex 0",
-        *props,
+        *_MESH_PROPERTIES,
         "end_header",
     )
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
-def write_export(m: Any, kind: str, path: Path) -> None:
-    """Write the export ``kind`` (``"points"`` or ``"mesh"``) of the map ``m`` to ``path``
-    (.ply). Raises ServiceError, with no path in its message, when the file cannot be
-    written."""
-    path = Path(path)
-    if not len(m.occupied_points()):
-        path.write_bytes(empty_ply(kind))
-        return
-    from mapper.errors import MapperError
+def export_file_name(name: str) -> str:
+    """The file the server writes format ``name`` to (the suffix picks the writer)."""
+    return "export" + FORMATS[name].suffix
 
+
+def write_export(m: Any, name: str, path: Path, options: ExportOptions | None = None) -> None:
+    """Write the export ``name`` (a :data:`mapper.export.formats.FORMATS` key) of the map
+    ``m`` to ``path``. A bad request field raises :class:`RequestError` naming it; a file
+    that cannot be written raises ServiceError, with no path in its message."""
+    path = Path(path)
+    if name == "mesh-ply" and not len(m.occupied_points()):
+        path.write_bytes(empty_mesh_ply())
+        return
     try:
-        if kind == "points":
-            m.export_points(path)
-        elif kind == "mesh":
-            m.export_mesh(path)
-        else:
-            raise ValueError(f"kind: expected 'points' or 'mesh', got {kind!r}")
-    except (MapperError, OSError) as e:
-        what = "mesh" if kind == "mesh" else "occupied cloud"
+        export_map(m, name, path, options)
+    except ExportTooLarge as e:
+        field, _, message = str(e).partition(": ")
+        raise RequestError(field, message, RESOURCE_EXHAUSTED) from None
+    except ExportError as e:
+        field, _, message = str(e).partition(": ")
+        if field in _REQUEST_FIELDS:
+            raise RequestError(field, message, INVALID_ARGUMENT) from None
+        raise
+    except OSError as e:
         raise ServiceError(
-            f"format: the {what} of map version {m.version} could not be written "
+            f"format: the {name} export of map version {m.version} could not be written "
             f"({type(e).__name__}); the server's temporary folder may be full"
         ) from e

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import math
 import os
 import queue
 import re
@@ -33,10 +34,11 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from mapper.errors import MapperError
+from mapper.export.formats import ExportOptions
 from mapper.service import budget, convert, packed, startup
 from mapper.service.acks import ingest_ack, ingest_job
 from mapper.service.auth import BearerTokenInterceptor
-from mapper.service.export import write_export
+from mapper.service.export import export_file_name, write_export
 from mapper.service.guards import StampGuard, payload_stamp
 from mapper.service.handlers import add_servicer
 from mapper.service.limits import (
@@ -67,6 +69,20 @@ _CODES = {
 }
 #: Values (or points) from which a request is read and answered through wire bytes.
 _PACKED_MIN_VALUES = 30_000
+#: ExportFormat -> the name of that format in mapper.export.formats
+_EXPORT_FORMATS = {
+    pb.EXPORT_FORMAT_MESH_PLY: "mesh-ply",
+    pb.EXPORT_FORMAT_POINTS_PLY: "points",
+    pb.EXPORT_FORMAT_OCTOMAP_BT: "bt",
+    pb.EXPORT_FORMAT_OCTOMAP_OT: "ot",
+    pb.EXPORT_FORMAT_MCAP: "mcap",
+    pb.EXPORT_FORMAT_OCCUPANCY_PNG: "occupancy-png",
+    pb.EXPORT_FORMAT_ESDF_PNG: "esdf-png",
+    pb.EXPORT_FORMAT_ESDF_NPZ: "esdf-npz",
+    pb.EXPORT_FORMAT_MESH_OBJ: "mesh-obj",
+    pb.EXPORT_FORMAT_MESH_STL: "mesh-stl",
+}
+_MESH_COLOURS = {pb.MESH_COLOUR_HEIGHT: "height", pb.MESH_COLOUR_FRAMES: "frames"}
 #: Seconds after the shutdown grace that stop() waits for gRPC before saving regardless.
 STOP_SLACK_S = 5.0
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
@@ -605,7 +621,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     @_guard_stream
     def Export(self, request, context):
         fmt = int(request.format)
-        if fmt not in (pb.EXPORT_FORMAT_MESH_PLY, pb.EXPORT_FORMAT_POINTS_PLY):
+        name = _EXPORT_FORMATS.get(fmt)
+        if name is None:
             raise RequestError("format", f"unknown or unspecified ExportFormat {fmt}")
         chunk = int(request.chunk_size) or 1024 * 1024
         if chunk > self.limits.max_chunk_bytes:
@@ -614,10 +631,11 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 f"{chunk} bytes exceeds the limit of {self.limits.max_chunk_bytes}",
                 RESOURCE_EXHAUSTED,
             )
+        options = self._export_options(request)
         view = self._pin(context)
         with tempfile.TemporaryDirectory(prefix="mapper-export-") as tmp:
-            path = Path(tmp) / "export.ply"
-            write_export(view.map, "mesh" if fmt == pb.EXPORT_FORMAT_MESH_PLY else "points", path)
+            path = Path(tmp) / export_file_name(name)
+            write_export(view.map, name, path, options)
             total = path.stat().st_size
             digest = hashlib.sha256()
             with open(path, "rb") as f:
@@ -638,6 +656,24 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                     offset += len(data)
                     if last:
                         break
+
+    def _export_options(self, request) -> ExportOptions:
+        """The export settings of an ExportRequest, each checked against the limits."""
+        md = float(request.max_distance) or 5.0
+        if not (math.isfinite(md) and 0 < md <= self.limits.max_distance_m):
+            raise RequestError(
+                "max_distance",
+                f"must be in (0, {self.limits.max_distance_m:g}] m, got {request.max_distance}",
+            )
+        colour = int(request.colour)
+        if colour not in _MESH_COLOURS:
+            raise RequestError("colour", f"unknown MeshColour {colour}")
+        return ExportOptions(
+            depth=float(request.depth) if request.HasField("depth") else None,
+            max_distance=md,
+            unknown_as_occupied=bool(request.unknown_as_occupied),
+            colour=_MESH_COLOURS[colour],
+        )
 
     @_guard
     def GetStats(self, request, context):

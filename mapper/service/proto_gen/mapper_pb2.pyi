@@ -21,6 +21,19 @@ class ExportFormat(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     EXPORT_FORMAT_UNSPECIFIED: _ClassVar[ExportFormat]
     EXPORT_FORMAT_MESH_PLY: _ClassVar[ExportFormat]
     EXPORT_FORMAT_POINTS_PLY: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_OCTOMAP_BT: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_OCTOMAP_OT: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_MCAP: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_OCCUPANCY_PNG: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_ESDF_PNG: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_ESDF_NPZ: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_MESH_OBJ: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_MESH_STL: _ClassVar[ExportFormat]
+
+class MeshColour(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    MESH_COLOUR_HEIGHT: _ClassVar[MeshColour]
+    MESH_COLOUR_FRAMES: _ClassVar[MeshColour]
 
 class ReplayState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -37,6 +50,16 @@ INGEST_STATUS_DROPPED: IngestStatus
 EXPORT_FORMAT_UNSPECIFIED: ExportFormat
 EXPORT_FORMAT_MESH_PLY: ExportFormat
 EXPORT_FORMAT_POINTS_PLY: ExportFormat
+EXPORT_FORMAT_OCTOMAP_BT: ExportFormat
+EXPORT_FORMAT_OCTOMAP_OT: ExportFormat
+EXPORT_FORMAT_MCAP: ExportFormat
+EXPORT_FORMAT_OCCUPANCY_PNG: ExportFormat
+EXPORT_FORMAT_ESDF_PNG: ExportFormat
+EXPORT_FORMAT_ESDF_NPZ: ExportFormat
+EXPORT_FORMAT_MESH_OBJ: ExportFormat
+EXPORT_FORMAT_MESH_STL: ExportFormat
+MESH_COLOUR_HEIGHT: MeshColour
+MESH_COLOUR_FRAMES: MeshColour
 REPLAY_STATE_NONE: ReplayState
 REPLAY_STATE_RUNNING: ReplayState
 REPLAY_STATE_DONE: ReplayState
@@ -293,12 +316,20 @@ class MapUpdateResponse(_message.Message):
     def __init__(self, map_version: _Optional[int] = ..., path: _Optional[str] = ...) -> None: ...
 
 class ExportRequest(_message.Message):
-    __slots__ = ("format", "chunk_size")
+    __slots__ = ("format", "chunk_size", "depth", "max_distance", "unknown_as_occupied", "colour")
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     CHUNK_SIZE_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    MAX_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    UNKNOWN_AS_OCCUPIED_FIELD_NUMBER: _ClassVar[int]
+    COLOUR_FIELD_NUMBER: _ClassVar[int]
     format: ExportFormat
     chunk_size: int
-    def __init__(self, format: _Optional[_Union[ExportFormat, str]] = ..., chunk_size: _Optional[int] = ...) -> None: ...
+    depth: float
+    max_distance: float
+    unknown_as_occupied: bool
+    colour: MeshColour
+    def __init__(self, format: _Optional[_Union[ExportFormat, str]] = ..., chunk_size: _Optional[int] = ..., depth: _Optional[float] = ..., max_distance: _Optional[float] = ..., unknown_as_occupied: _Optional[bool] = ..., colour: _Optional[_Union[MeshColour, str]] = ...) -> None: ...
 
 class ExportChunk(_message.Message):
     __slots__ = ("data", "offset", "total_size", "sha256", "map_version")
