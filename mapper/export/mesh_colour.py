@@ -23,17 +23,10 @@ import numpy as np
 
 from mapper.export import ExportError
 from mapper.export.atomic import atomic_file
+from mapper.export.points import occupied_evidence
 
 COLOURS = ("height", "frames", "intensity")
 MESH_SUFFIXES = (".ply", ".obj", ".stl")
-
-
-def _occupied_keys(m: Any) -> np.ndarray:
-    from mapper.voxel import OCCUPIED
-    from mapper.voxel.queries import states_of
-
-    keys, counts = m.known_voxels()
-    return keys[states_of(counts, m.config) == OCCUPIED]
 
 
 def _lookup(keys: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -52,7 +45,7 @@ def _lookup(keys: np.ndarray, query: np.ndarray) -> np.ndarray:
 
 def frames_per_voxel(m: Any) -> tuple[np.ndarray, np.ndarray]:
     """Occupied voxel keys (M, 3) and how many frames had a point in each (M,) int."""
-    keys = _occupied_keys(m)
+    keys, _ = occupied_evidence(m)
     ids = m.frame_ids()
     if not ids:
         raise ExportError(
@@ -84,7 +77,7 @@ def intensity_per_voxel(m: Any, cloud: str | Path) -> tuple[np.ndarray, np.ndarr
             f"cloud: {cloud} has no points with colours; pass the cloud.ply that "
             "`mapper reconstruct` wrote (grey level = intensity)"
         )
-    keys = _occupied_keys(m)
+    keys, _ = occupied_evidence(m)
     rows = _lookup(keys, np.floor(pts / m.config.resolution).astype(np.int64))
     inside = rows >= 0
     if not inside.any():

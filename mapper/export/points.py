@@ -25,15 +25,22 @@ PROPERTIES = (
 )
 
 
-def occupied_with_uncertainty(m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centres (M, 3) m of the occupied voxels, their probability (M,) float32 and their
-    number of observations (M,) int32."""
+def occupied_evidence(m: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Keys (M, 3) int32 and hit/miss counts (M, 2) of the occupied voxels."""
     from mapper.voxel import OCCUPIED
-    from mapper.voxel.queries import probabilities_of, states_of
+    from mapper.voxel.queries import states_of
 
     keys, counts = m.known_voxels()
     occ = states_of(counts, m.config) == OCCUPIED
-    keys, counts = keys[occ], counts[occ]
+    return keys[occ], counts[occ]
+
+
+def occupied_with_uncertainty(m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (M, 3) m of the occupied voxels, their probability (M,) float32 and their
+    number of observations (M,) int32."""
+    from mapper.voxel.queries import probabilities_of
+
+    keys, counts = occupied_evidence(m)
     centres = (keys.astype(np.float64) + 0.5) * m.config.resolution
     prob = probabilities_of(counts, m.config)
     return centres, prob, counts.sum(axis=1).astype(np.int32)
