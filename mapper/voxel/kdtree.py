@@ -44,8 +44,7 @@ def _thread_count() -> int:
 # spins idle workers after each parallel region (measured 2.2 ms of CPU burnt per
 # single-point query with an earlier OpenMP KD-tree). A value set by the user wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-# OpenMP, then numba's own pool; never an outdated TBB (it only warns and falls through).
-os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
+# (numba's threading layer priority is set in mapper/__init__.py, before numba loads)
 _THREADS = _thread_count()  # read once, at import, as OpenMP does
 
 import numba  # noqa: E402
