@@ -21,9 +21,10 @@ import tomllib
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -54,6 +55,8 @@ __all__ = [
     "prefetched",
     "run",
 ]
+
+_T = TypeVar("_T")
 
 
 class PipelineError(MapperError, ValueError):
@@ -461,28 +464,40 @@ class DivePipeline:
         kf, T_rel = self._anchor[frame_id]
         return T_rel if kf < 0 else self.navigator.keyframe_pose(kf) @ T_rel
 
-    def finish(self, pool: Executor | None = None) -> None:
+    def finish(
+        self, pool: Executor | None = None, alongside: Callable[[], _T] | None = None
+    ) -> _T | None:
         """Final optimisation, then re-place every frame still pending and, with
         ``defer_map``, integrate the deferred frames at their final poses in one bulk call
         (its time is recorded as the ``finish_ms`` stage), on the workers of ``pool`` when
-        given (:func:`mapper.voxel.rebuild_pool.rebuild_pool`, started early)."""
+        given (:func:`mapper.voxel.rebuild_pool.rebuild_pool`, started early).
+
+        ``alongside`` runs on a thread of this process from the moment every pose is final
+        while the frames are carved: work that needs the poses but not the map (e.g.
+        writing the clouds), which the rebuild's workers then wait for less. Its result is
+        returned and its exception raised here."""
         t0 = time.perf_counter()
         self.navigator.finish()
         # Before the deferred frames join the map: what the graph reported moving is then
         # applied to the frames already in it only, and the new ones go in at their
         # current poses, which already hold every move.
         self._replace_moved()
-        if self._deferred:
-            frames = {
-                fid: (self.frame_pose(fid), pts, fans)
-                for fid, (pts, fans) in self._deferred.items()
-            }
-            self._map.integrate_frames(frames, processes=self.config.rebuild_processes, pool=pool)
-            self._placed.update(
-                (fid, T) for fid, (T, _, _) in frames.items() if self._anchor[fid][0] >= 0
-            )
-            self._deferred.clear()
+        with ThreadPoolExecutor(1) if alongside is not None else nullcontext() as side:
+            beside = side.submit(alongside) if alongside is not None else None
+            if self._deferred:
+                frames = {
+                    fid: (self.frame_pose(fid), pts, fans)
+                    for fid, (pts, fans) in self._deferred.items()
+                }
+                self._map.integrate_frames(
+                    frames, processes=self.config.rebuild_processes, pool=pool
+                )
+                self._placed.update(
+                    (fid, T) for fid, (T, _, _) in frames.items() if self._anchor[fid][0] >= 0
+                )
+                self._deferred.clear()
         self.timings["finish_ms"].append(_ms(t0))
+        return beside.result() if beside is not None else None
 
     def stage_ms(self) -> dict[str, float]:
         """Median time per call of each stage (ms)."""

@@ -105,6 +105,42 @@ def _heading_alignment(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
     return T
 
 
+@dataclass
+class _PlacedClouds:
+    """Every frame at its final pose: stamps (s), poses (F, 4, 4) ``T_map_body``, the merged
+    map-frame cloud (m) and each frame's (stamp, body-frame points)."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    points: np.ndarray
+    body_clouds: list[tuple[float, np.ndarray]]
+
+
+def _write_clouds(pipeline: DivePipeline, out: Path, per_frame: bool) -> _PlacedClouds:
+    """Place every frame's cloud at its final pose; write ``cloud.ply`` and (``per_frame``)
+    ``clouds/frame_NNNNNN.ply``."""
+    ids = sorted(pipeline.stamps)
+    stamps = np.array([pipeline.stamps[i] for i in ids])
+    poses = np.array([pipeline.frame_pose(i) for i in ids]).reshape(-1, 4, 4)
+    clouds_dir = out / "clouds"
+    clouds_dir.mkdir(exist_ok=True)
+    merged, merged_intensity, body_clouds = [], [], []
+    for k, fid in enumerate(ids):
+        cloud = pipeline.clouds.get(fid)
+        if cloud is None or not len(cloud.points):
+            continue
+        pts = apply(poses[k], cloud.points)
+        merged.append(pts)
+        body_clouds.append((stamps[k], cloud.points))
+        merged_intensity.append(cloud.intensity)
+        if per_frame:
+            _write_ply(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
+    points = np.vstack(merged) if merged else np.zeros((0, 3))
+    intensity = np.concatenate(merged_intensity) if merged_intensity else np.zeros(0)
+    _write_ply(out / "cloud.ply", points, intensity)
+    return _PlacedClouds(stamps, poses, points, body_clouds)
+
+
 def recorded_rig(log: DiveLog) -> Rig:
     """The log's rig with the range preset and sonar pitch that a simulated log records
     beside its scene; the log's own rig when it records none (real recordings: pass --rig)."""
@@ -197,40 +233,28 @@ def reconstruct(
         frames = run(pipeline, stream, on_frame)
         if fused is not None:
             fused.close()
-        pipeline.finish(pool)
+        bar.close()
+        if frames == 0:
+            raise PipelineError(
+                f"{log_path}: no frame was placed ({pipeline.frames_skipped} sonar pairs came "
+                "before the first IMU sample, the rest found no partner); nothing to write to "
+                f"{out}. `mapper inspect --check {log_path}` shows the topics and their times"
+            )
+        # The clouds need only the final poses: written while the frames are carved.
+        placed = pipeline.finish(
+            pool, alongside=lambda: _write_clouds(pipeline, out, write_frame_clouds)
+        )
     finally:
         if fused is not None:
             fused.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    bar.close()
-    if frames == 0:
-        raise PipelineError(
-            f"{log_path}: no frame was placed ({pipeline.frames_skipped} sonar pairs came "
-            "before the first IMU sample, the rest found no partner); nothing to write to "
-            f"{out}. `mapper inspect --check {log_path}` shows the topics and their times"
-        )
-
-    # Every frame at its final, optimised pose.
-    ids = sorted(pipeline.stamps)
-    stamps = np.array([pipeline.stamps[i] for i in ids])
-    poses = np.array([pipeline.frame_pose(i) for i in ids]).reshape(-1, 4, 4)
-    clouds_dir = out / "clouds"
-    clouds_dir.mkdir(exist_ok=True)
-    merged, merged_intensity, body_clouds = [], [], []
-    for k, fid in enumerate(ids):
-        cloud = pipeline.clouds.get(fid)
-        if cloud is None or not len(cloud.points):
-            continue
-        pts = apply(poses[k], cloud.points)
-        merged.append(pts)
-        body_clouds.append((stamps[k], cloud.points))
-        merged_intensity.append(cloud.intensity)
-        if write_frame_clouds:
-            _write_ply(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
-    points = np.vstack(merged) if merged else np.zeros((0, 3))
-    intensity = np.concatenate(merged_intensity) if merged_intensity else np.zeros(0)
-    _write_ply(out / "cloud.ply", points, intensity)
+    stamps, poses, points, body_clouds = (
+        placed.stamps,
+        placed.poses,
+        placed.points,
+        placed.body_clouds,
+    )
     artefacts = ["clouds/", "cloud.ply", "mesh.ply", MAP_FILE, "trajectory.tum"]
     notes: dict[str, str] = {}
     if pipeline.map.stats().get("occupied", 0) > 0:

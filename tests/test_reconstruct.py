@@ -194,8 +194,11 @@ def test_deferred_map_equals_the_map_re_placed_at_finish(monkeypatch):
         deferred.map  # noqa: B018
 
     live.finish()
-    deferred.finish()
+    # work beside the carving sees the final poses (reconstruct writes the clouds there)
+    beside = deferred.finish(alongside=lambda: {i: deferred.frame_pose(i) for i in placed})
     assert deferred.frames_pending_replacement == live.frames_pending_replacement == 0
+    for fid in placed:
+        np.testing.assert_array_equal(beside[fid], deferred.frame_pose(fid))
     # the graph moved frames after they were placed, so the live map had to re-place them
     assert sum(not np.array_equal(live.frame_pose(i), T) for i, T in placed.items()) > 0
     counts = _voxel_counts(live.map)
@@ -207,3 +210,15 @@ def test_deferred_map_equals_the_map_re_placed_at_finish(monkeypatch):
     for fid in placed:
         np.testing.assert_array_equal(deferred.frame_pose(fid), live.frame_pose(fid))
         np.testing.assert_array_equal(deferred.map.frame_pose(fid), deferred.frame_pose(fid))
+
+
+def test_an_error_beside_the_final_carving_is_raised_by_finish():
+    dive = simulate_dive("pier", duration_s=1.0, seed=3)
+    pipe = DivePipeline(dive.rig, PipelineConfig(defer_map=True))
+
+    def fails() -> None:
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        pipe.finish(alongside=fails)
+    assert pipe.finish(alongside=lambda: 7) == 7
