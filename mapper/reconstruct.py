@@ -182,7 +182,9 @@ def reconstruct(
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     # Child processes take seconds to import what they run: spawned first, they do it while
     # this process opens and verifies the log. The rebuild's workers wait for the end.
-    fused = FusedStream(workers=n_proc) if fusion_process and n_proc > 1 else None
+    # The backlog (2048 pairs, 45 kB each) holds what the workers fuse while this process
+    # reads and checks the navigation (10-30 s), so that they never wait for it.
+    fused = FusedStream(workers=n_proc, depth=2048) if fusion_process and n_proc > 1 else None
     pool = rebuild_pool(n_proc)
     try:
         log = DiveLog.open(log_path, rig)
