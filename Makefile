@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	@echo "setting up $(VENV) (first run only, about a minute)"
 	$(PYTHON) -m venv $(VENV)
 	@$(VENV)/bin/python -m pip install -q --upgrade pip > $(VENV)/install.log 2>&1 || { cat $(VENV)/install.log; exit 1; }
-	@$(VENV)/bin/python -m pip install -q -e '.[dev,bench]' >> $(VENV)/install.log 2>&1 || { cat $(VENV)/install.log; exit 1; }
+	@$(VENV)/bin/python -m pip install -q -e '.[dev,bench,viz]' >> $(VENV)/install.log 2>&1 || { cat $(VENV)/install.log; exit 1; }
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -29,6 +29,7 @@ from mapper.eval.trajectory import (
 )
 from mapper.logs import DiveLog, LogError
 from mapper.logs.preflight import navigation_problems
+from mapper.observer import DiveObserver
 from mapper.pipeline import (
     DivePipeline,
     FrameResult,
@@ -127,6 +128,7 @@ def reconstruct(
     write_frame_clouds: bool = True,
     fusion_process: bool = True,
     processes: int | None = None,
+    observer: DiveObserver | None = None,
 ) -> ReconstructionResult:
     """Reconstruct a dive log into ``out_dir``; see the module docstring for the artefacts.
 
@@ -139,7 +141,9 @@ def reconstruct(
       * the map waits for the end of the dive (``defer_map``, ``replace_budget_ms=0``):
         every frame is carved once, at its final pose, with the frames shared among
         ``rebuild_processes`` processes, instead of being carved live and then again when
-        the graph moves it. Nothing here reads the map before ``pipeline.finish()``."""
+        the graph moves it. Nothing here reads the map before ``pipeline.finish()``.
+
+    ``observer`` (e.g. the live view) is told of the log, each frame and the end."""
     t_start = time.perf_counter()  # the user's wait: opening and checking the log count
     out = Path(out_dir)
     log = DiveLog.open(log_path, rig)
@@ -148,6 +152,8 @@ def reconstruct(
         if recorded is not log.rig:
             log = log.with_rig(recorded)
     rig = log.rig
+    if observer is not None:
+        observer.opened(log_path, log)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     config = dataclasses.replace(
         config or PipelineConfig(),
@@ -185,6 +191,8 @@ def reconstruct(
             n_points += result.n_points
             bar.update(1)
             bar.set_postfix(points=n_points, refresh=False)
+            if observer is not None:
+                observer.frame(result, pipeline)
 
         pairs = log.pairs() if fused is None else fused
         nav = log.nav()
@@ -196,6 +204,8 @@ def reconstruct(
         if fused is not None:
             fused.close()
     pipeline.finish()
+    if observer is not None:
+        observer.finished(pipeline)
     bar.close()
     if frames == 0:
         raise PipelineError(

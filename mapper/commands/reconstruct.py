@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="pipeline TOML with [fusion] [navigation] [map]")
     p.add_argument("--no-frame-clouds", action="store_true", help="skip the per-frame PLY files")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from mapper.view.options import add_view_options
+
+    add_view_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -47,16 +50,23 @@ def run(args: argparse.Namespace) -> int:
     from mapper.pipeline import PipelineConfig
     from mapper.reconstruct import reconstruct
     from mapper.rig import load_rig
+    from mapper.view.options import view_from_args
 
     rig = load_rig(args.rig) if args.rig else None
     config = PipelineConfig.from_toml(args.config) if args.config else None
-    result = reconstruct(
-        args.log,
-        args.out,
-        rig=rig,
-        config=config,
-        progress=not args.quiet,
-        write_frame_clouds=not args.no_frame_clouds,
-    )
+    view = view_from_args(args, rig or load_rig(None), name="mapper reconstruct")
+    try:
+        result = reconstruct(
+            args.log,
+            args.out,
+            rig=rig,
+            config=config,
+            progress=not args.quiet,
+            write_frame_clouds=not args.no_frame_clouds,
+            observer=view,
+        )
+    finally:
+        if view is not None:
+            view.close()
     print_summary(result)
     return 0

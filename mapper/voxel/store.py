@@ -37,6 +37,8 @@ _LOCAL = (
     .astype(np.int32)
 )
 """(512, 3) local voxel offsets in the block's linear order."""
+#: The same, for readers of exported blocks (``OccupancyMap.export_changes``).
+BLOCK_OFFSETS = _LOCAL
 
 
 def split_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
