@@ -171,6 +171,9 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="write per-call stage timings of QueryDistance (JSON) here at shutdown (diagnosis)",
     )
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+    from mapper.view.options import add_view_options
+
+    add_view_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -211,6 +214,23 @@ def limits_from_args(args: argparse.Namespace):
         max_planner_streams=args.max_planner_streams,
         max_workers=max(base.max_workers, streams + base.reserved_workers),
     )
+
+
+def _attach_view(view, server, replay, rig, stop) -> None:
+    """The view sees each ingested pair and frame, and follows the published map."""
+    from mapper.view.serve_feed import follow_store
+
+    server.servicer.pair_observer = view.pair
+    server.store.frame_observer = view.frame
+    if replay:
+        from mapper.logs import DiveLog
+        from mapper.reconstruct import _poses_from_samples
+
+        with DiveLog.open(replay, rig) as dive:
+            truth = dive.ground_truth()
+        if truth:
+            view.set_truth(*_poses_from_samples(truth))
+    follow_store(view, server.store, stop)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -269,8 +289,17 @@ def run(args: argparse.Namespace) -> int:
         switch_interval=args.switch_interval,
         query_threads=max(0, args.query_threads),
         pipeline_env=pipeline_env,
+        frame_clouds=bool(args.view or args.mcap),
     )
-    server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
+    from mapper.view.options import view_from_args
+
+    view = view_from_args(args, rig, name="mapper serve")  # before the server: bad options first
+    try:
+        server = MapperServer(rig, config, pipeline_config=pipeline_config, map_file=args.map)
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -279,6 +308,8 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     server.start()
+    if view is not None:
+        _attach_view(view, server, args.replay, rig, stop)
     print(f"mapper serve: listening on {server.address}", flush=True)
     if args.replay:
         from mapper.service.replay import Replay
@@ -288,6 +319,8 @@ def run(args: argparse.Namespace) -> int:
         pass
     logging.getLogger("mapper.service").info("shutting down: finishing calls, then saving")
     server.stop()
+    if view is not None:
+        view.close()
     print(f"mapper serve: stopped; map saved to {server.store.snapshot_path}", flush=True)
     stuck = [t.name for t in threading.enumerate() if t.is_alive() and not t.daemon]
     stuck = [n for n in stuck if n != threading.current_thread().name]

@@ -23,6 +23,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,6 +188,9 @@ class ServerConfig:
     pipeline_env: dict | None = None
     #: Write per-call stage timings (JSON, at stop) here; None: record nothing.
     timing_log: Path | None = None
+    #: Frame results keep their fused cloud (the live view shows it); off, the pipeline
+    #: worker sends back the result without it.
+    frame_clouds: bool = False
 
 
 class MapperServicer(pb_grpc.MapperServiceServicer):
@@ -200,6 +204,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         self._rig_message = convert.rig_to_proto(rig)
         #: the ``mapper serve --replay`` in progress (a :class:`~mapper.service.replay.Replay`)
         self.replay = None
+        #: sees every decoded sonar pair before it is queued (the live view; never blocks)
+        self.pair_observer: Callable[[Any], None] | None = None
         self._apertures = (
             float(rig.horizontal.vertical_aperture_rad),
             float(rig.vertical.vertical_aperture_rad),
@@ -234,6 +240,8 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
     def submit_item(self, kind: str, payload: Any):
         """Queue one decoded ingest item on the writer; returns a Future of the job's
         outcome (see :mod:`mapper.service.acks`)."""
+        if kind == "pair" and self.pair_observer is not None:
+            self.pair_observer(payload)
         job = ingest_job(kind, payload, self.store.note_frame)
         return self.store.submit(job, mutates=kind in ("pair", "cloud"))
 
@@ -752,6 +760,7 @@ class MapperServer:
                     path,
                     self.config.pipeline_nice,
                     env=self.config.pipeline_env,
+                    frame_clouds=self.config.frame_clouds,
                 )
         else:
             from mapper.pipeline import DivePipeline

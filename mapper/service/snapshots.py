@@ -155,6 +155,9 @@ class MapStore:
         self.durable = False
         #: a :class:`~mapper.service.timing.StageTimer` (diagnosis) or None
         self.timer = None
+        #: Called with each integrated frame's result on the writer thread (the live view;
+        #: must return at once and never raise).
+        self.frame_observer: Callable[[Any], None] | None = None
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
         self._readers = threading.Condition()
@@ -455,6 +458,8 @@ class MapStore:
         kid = getattr(result, "keyframe_id", None)
         if kid is not None and int(kid) >= 0:
             self._keyframe_ids.add(int(kid))
+        if self.frame_observer is not None:
+            self.frame_observer(result)
 
     def replace_map(self, path: str | Path) -> None:
         """Writer-thread only: restart the pipeline on the saved map ``path`` (Load)."""

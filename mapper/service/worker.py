@@ -41,7 +41,9 @@ class RemoteFailure(MapperError):
 
 
 # ------------------------------------------------------------------------------ child side
-def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0, env=None) -> None:
+def _worker_main(
+    conn, rig, pipeline_config, map_path, niceness: int = 0, env=None, frame_clouds=False
+) -> None:
     import os
     import warnings
 
@@ -90,7 +92,8 @@ def _worker_main(conn, rig, pipeline_config, map_path, niceness: int = 0, env=No
                 return
             if op == "add_pair":
                 value = p.add_pair(*args)
-                value = value and dataclasses.replace(value, cloud=None)
+                if not frame_clouds:
+                    value = value and dataclasses.replace(value, cloud=None)
             elif op == "add_cloud":
                 value = p.add_cloud(*args)
                 value = value and dataclasses.replace(value, cloud=None)
@@ -152,9 +155,10 @@ class PipelineWorker:
         map_path: str | Path | None = None,
         niceness: int = 19,
         env: dict | None = None,
+        frame_clouds: bool = False,
     ):
         """``env``: environment changes for the child (value None: unset), applied before
-        it imports the pipeline."""
+        it imports the pipeline. ``frame_clouds``: frame results keep their fused cloud."""
         # The worker's answers unpickle to pipeline types (frame results ...): import their
         # modules now, before serving, not on the first ingest message (an import holds the
         # GIL for seconds and would stall every planner query meanwhile).
@@ -171,6 +175,7 @@ class PipelineWorker:
                 str(map_path) if map_path else None,
                 niceness,
                 dict(env or {}),
+                frame_clouds,
             ),
             name="mapper-pipeline",
             daemon=True,

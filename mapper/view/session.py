@@ -63,7 +63,7 @@ class DiveView:
         self._gate = RateGate()
         self._mirror = MapMirror()  # publisher thread only
         self._lock = threading.Lock()  # pipeline-side state shared with image readers
-        self._set_rig(rig)
+        self.set_rig(rig)
         self._map_since = 0
         self._map_reset: int | None = None
         self._deferred_resolution: float | None = None
@@ -79,7 +79,8 @@ class DiveView:
         #: seconds the pipeline's thread spent in this view's calls (its cost to the map)
         self.pipeline_s = 0.0
 
-    def _set_rig(self, rig: Any) -> None:
+    def set_rig(self, rig: Any) -> None:
+        """The rig mapped with (its sonar mounts place the fans)."""
         self.rig = rig
         self._mounts = {w: rig.sonar_mount(w) for w in WHICH}
 
@@ -90,7 +91,7 @@ class DiveView:
         fusion runs in child processes, which send no images back)."""
         from mapper.view.log_images import LogImages
 
-        self._set_rig(dive_log.rig)
+        self.set_rig(dive_log.rig)
         LogImages(self, str(log_path), dive_log).start()
 
     def set_truth(self, stamps: np.ndarray, T_map_body: np.ndarray) -> None:
@@ -170,6 +171,10 @@ class DiveView:
         # Only a handed-over change moves the mark: a dropped one is sent again next time.
         if self.publisher.offer("map", job):
             self._map_since, self._map_reset = int(ch["version"]), ch["reset_version"]
+
+    def restart_map(self) -> None:
+        """The next :meth:`map_changes` sends the whole map (the map was replaced)."""
+        self._map_since, self._map_reset = 0, None
 
     def finished(self, pipeline: Any) -> None:
         """The final map and track; these wait for room in the queue (up to 30 s)."""
