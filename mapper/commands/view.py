@@ -59,8 +59,11 @@ def run(args: argparse.Namespace) -> int:
     view = view_from_args(args, rig or load_rig(None), name="mapper view")
     stop = threading.Event()
     try:
-        frames = replay_into(view, args.log, rig, config, args.speed, stop)
-        print(f"mapper view: {frames} frames replayed; {_dropped(view)}", flush=True)
+        pipeline = replay_into(view, args.log, rig, config, args.speed, stop)
+        print(
+            f"mapper view: {pipeline.frames_integrated} frames replayed; {_dropped(view)}",
+            flush=True,
+        )
         linger = args.linger
         if linger is None:
             linger = float("inf") if view.sinks.port is not None else 0.0

@@ -37,9 +37,10 @@ def replay_into(
     config: Any = None,
     speed: float = 1.0,
     stop: Any = None,
-) -> int:
+) -> Any:
     """Replay the log at ``log_path`` into ``view`` (a DiveView) at ``speed`` (0: as fast
-    as the pipeline goes); ``stop`` (an Event) ends it early. Returns the frames placed."""
+    as the pipeline goes); ``stop`` (an Event) ends it early. Returns the finished
+    :class:`~mapper.pipeline.DivePipeline` (its map is the one the view showed last)."""
     from mapper.logs import DiveLog, LogError
     from mapper.logs.preflight import navigation_problems
     from mapper.pipeline import DivePipeline, merge_streams, run
@@ -67,7 +68,7 @@ def replay_into(
                     view.pair(item)
                 yield item
 
-        frames = run(pipeline, tapped(), lambda r: view.frame(r, pipeline))
+        run(pipeline, tapped(), lambda r: view.frame(r, pipeline))
         pipeline.finish()
         view.finished(pipeline)
-    return frames
+    return pipeline
