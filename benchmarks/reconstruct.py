@@ -5,6 +5,14 @@ same clouds at their true poses, ``true_pose_mae_cm``, and their ratio), plus
 the CPU time of this process and of its children (the fusion processes and the rebuild worker)
 and the load average before and after, since a shared machine slows the wall time.
 
+With ``--view [HOST:]PORT`` and/or ``--mcap FILE`` the dive is reconstructed a second time
+with the live view attached (``mapper reconstruct --view/--mcap``) and a third time without
+it (so that both compared runs follow a first, cold one), and the JSON gets a ``view``
+table: both wall times, ``view_overhead_fraction`` (with / without - 1), the time the
+pipeline's thread spent in the view per frame, the view's publishing thread's CPU time per
+frame, the sum as a fraction of the 200 ms frame time at 5 Hz, and the view's published
+and dropped messages per stream.
+
 The simulated log is cached under ``benchmarks/results/cache/`` (simulation is not part of the
 measured time; it has its own benchmark, ``benchmarks/simulate.py``).
 """
@@ -30,6 +38,8 @@ def main() -> int:
     ap.add_argument("--scene", default="pier")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--processes", type=int, default=None, help="cores to use (default: up to 2)")
+    ap.add_argument("--view", default=None, help="also measure with the live view on [HOST:]PORT")
+    ap.add_argument("--mcap", default=None, help="also measure with the view recorded to FILE")
     args = ap.parse_args()
 
     from mapper.reconstruct import reconstruct
@@ -58,6 +68,7 @@ def main() -> int:
         "main_s": cpu_s(resource.RUSAGE_SELF) - cpu0[0],
         "children_s": cpu_s(resource.RUSAGE_CHILDREN) - cpu0[1],
     }
+    view_table = measure_view(args, bag, result) if (args.view or args.mcap) else None
     load_after = os.getloadavg()[0]
     payload = {
         "scene": args.scene,
@@ -71,6 +82,8 @@ def main() -> int:
         "cpu": cpu,
         "load_avg_1min": {"before": load_before, "after": load_after},
     }
+    if view_table is not None:
+        payload["view"] = view_table
     rows = [
         ["dive (s)", f"{result.dive_s:.1f}"],
         ["wall (s)", f"{result.wall_s:.1f}"],
@@ -92,6 +105,21 @@ def main() -> int:
             ],
         ]
     rows += [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in result.stage_ms.items()]
+    if view_table is not None:
+        rows += [
+            ["wall with the view (s)", f"{view_table['wall_with_s']:.1f}"],
+            ["view overhead (wall, fraction)", f"{view_table['view_overhead_fraction']:+.3f}"],
+            ["wall without the view, after it (s)", f"{view_table['wall_without_s']:.1f}"],
+            [
+                "view time on the pipeline thread (ms/frame, of 200)",
+                f"{view_table['view_pipeline_ms_per_frame']:.2f}",
+            ],
+            [
+                "view publishing thread CPU (ms/frame)",
+                f"{view_table['view_publisher_cpu_ms_per_frame']:.2f}",
+            ],
+            ["view messages dropped", str(sum(view_table["dropped"].values()))],
+        ]
     md = write_results(
         args.json,
         payload,
@@ -119,6 +147,48 @@ def main() -> int:
     )
     print(md.read_text())
     return 0
+
+
+def measure_view(args, bag: Path, first) -> dict:
+    """The same dive with the live view attached, then without; the view's overhead."""
+    from mapper.reconstruct import reconstruct
+    from mapper.rig import load_rig
+    from mapper.view import open_view
+
+    def once(observer):
+        with tempfile.TemporaryDirectory() as tmp:
+            return reconstruct(
+                bag,
+                tmp,
+                progress=True,
+                write_frame_clouds=True,
+                processes=args.processes,
+                observer=observer,
+            )
+
+    view = open_view(load_rig(None), args.view, args.mcap, name="benchmark")
+    try:
+        with_view = once(view)
+    finally:
+        view.close()
+    without = once(None)
+    stats = view.stats()
+    frames = max(1, stats["frames"])
+    pipeline_ms = 1e3 * stats["pipeline_s"] / frames
+    publisher_ms = 1e3 * stats["publisher_cpu_s"] / frames
+    return {
+        "wall_first_s": first.wall_s,
+        "wall_without_s": without.wall_s,
+        "wall_with_s": with_view.wall_s,
+        "view_overhead_fraction": with_view.wall_s / without.wall_s - 1.0,
+        "view_pipeline_ms_per_frame": pipeline_ms,
+        "view_publisher_cpu_ms_per_frame": publisher_ms,
+        "view_fraction_of_frame_time_5hz": (pipeline_ms + publisher_ms) / 200.0,
+        "published": stats["published"],
+        "dropped": stats["dropped"],
+        "failed": stats["failed"],
+        "mcap_bytes": Path(args.mcap).stat().st_size if args.mcap else None,
+    }
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 ``mapper reconstruct`` fuses in child processes that send back clouds, not images. Sending
 every image back would cost the pipeline a copy per frame; instead this thread decodes
 only every n-th pair of the log (``DiveLog.pairs(part=(0, n))`` deserialises no other
-ping), n chosen so that it keeps up with the image rate, and hands each pair to the view
+ping), n chosen for the image rate at the job's usual pace (:data:`PACE`), and hands each pair to the view
 once the pipeline has placed that frame (its detections come with the frame's cloud). It
 also reads the log's ground truth, if any.
 """
@@ -16,6 +16,10 @@ from typing import Any
 
 log = logging.getLogger("mapper.view")
 
+#: The pace (x real time) assumed for the offline job when choosing n: at it, the images
+#: come at the view's image rate; slower, fewer (none is decoded that would be skipped).
+PACE = 4.0
+
 
 class LogImages(threading.Thread):
     """Feeds ``view.pair`` from the log at ``path`` (opened as ``dive_log`` was)."""
@@ -27,7 +31,7 @@ class LogImages(threading.Thread):
         self.rig = dive_log.rig
         self.known = dive_log.index()
         rate = dive_log.n_pairs_estimate / max(dive_log.duration, 1e-6)
-        self.every = max(1, int(round(rate / view.config.image_hz)))
+        self.every = max(1, int(round(PACE * rate / view.config.image_hz)))
 
     def run(self) -> None:
         from mapper.logs import DiveLog

@@ -42,6 +42,8 @@ class Publisher:
         self.dropped: Counter[str] = Counter()
         self.published: Counter[str] = Counter()
         self.failed: Counter[str] = Counter()
+        #: CPU seconds the publishing thread spent on jobs (building and sending messages)
+        self.busy_s = 0.0
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
 
@@ -64,6 +66,7 @@ class Publisher:
             if item is _STOP:
                 return
             kind, job = item
+            t0 = time.thread_time()
             try:
                 job()
                 self.published[kind] += 1
@@ -71,6 +74,7 @@ class Publisher:
                 self.failed[kind] += 1
                 if self.failed[kind] <= 3:
                     log.exception("view: publishing %s failed", kind)
+            self.busy_s += time.thread_time() - t0
 
     def close(self, timeout: float = 30.0) -> None:
         """Let the queued jobs run (up to ``timeout`` s), then stop the thread."""

@@ -290,7 +290,8 @@ class DiveView:
         self.publisher.offer("trajectory", job, wait=wait)
 
     def stats(self) -> dict:
-        """Jobs published, dropped (queue full) and failed, per stream; pipeline-side time."""
+        """Jobs published, dropped (queue full) and failed, per stream; the time the
+        pipeline's thread spent in the view and the publisher thread's CPU time (s)."""
         p = self.publisher
         return {
             "published": dict(p.published),
@@ -298,4 +299,5 @@ class DiveView:
             "failed": dict(p.failed),
             "frames": self.frames,
             "pipeline_s": self.pipeline_s,
+            "publisher_cpu_s": p.busy_s,
         }
