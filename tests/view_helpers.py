@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 #: Seconds of simulated dive: long enough for keyframes, a map and every image stream.
-DIVE_S = 3.0
+DIVE_S = 2.4
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30's server speaks
 MESSAGE_DATA = 0x01  # server binary opcode: subscription id u32, log time u64, payload
 _cache: dict[str, Any] = {}
@@ -93,7 +93,7 @@ def replayed(tmp_path_factory) -> Replayed:
     bag = short_dive(tmp_path_factory)
     mcap = tmp_path_factory.mktemp("view_mcap") / "view.mcap"
     port = free_port()
-    # every stream as often as it likes, so that a 3 s dive gives each several messages
+    # every stream as often as it likes, so that a short dive gives each several messages
     fast = ViewConfig(frame_hz=50, image_hz=50, map_hz=50, trajectory_hz=50, cells="known")
     view = open_view(load_rig(None), f"127.0.0.1:{port}", mcap, fast)
     out: dict = {}

@@ -172,6 +172,11 @@ class DiveView:
         if self.publisher.offer("map", job):
             self._map_since, self._map_reset = int(ch["version"]), ch["reset_version"]
 
+    @property
+    def map_version(self) -> int:
+        """The map version the view has published (-1: none yet)."""
+        return self._mirror.version
+
     def restart_map(self) -> None:
         """The next :meth:`map_changes` sends the whole map (the map was replaced)."""
         self._map_since, self._map_reset = 0, None
@@ -186,7 +191,9 @@ class DiveView:
             self._publish_map(stamp)
 
         self.publisher.offer("map", job, wait=30.0)
-        self._offer_trajectory(stamp, None, pipeline, wait=30.0)
+        last = max(pipeline.stamps, default=None)  # the track ends at the last frame
+        T_last = None if last is None else pipeline.frame_pose(last)
+        self._offer_trajectory(stamp, T_last, pipeline, wait=30.0)
         self.done.set()
 
     def close(self) -> None:
