@@ -224,12 +224,9 @@ def _attach_view(view, server, replay, rig, stop) -> None:
     server.store.frame_observer = view.frame
     if replay:
         from mapper.logs import DiveLog
-        from mapper.reconstruct import _poses_from_samples
 
         with DiveLog.open(replay, rig) as dive:
-            truth = dive.ground_truth()
-        if truth:
-            view.set_truth(*_poses_from_samples(truth))
+            view.truth_from(dive)
     follow_store(view, server.store, stop)
 
 

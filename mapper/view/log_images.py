@@ -35,13 +35,10 @@ class LogImages(threading.Thread):
 
     def run(self) -> None:
         from mapper.logs import DiveLog
-        from mapper.reconstruct import _poses_from_samples
 
         try:
             with DiveLog.open(self.path, self.rig, known=self.known) as dive:
-                truth = dive.ground_truth()
-                if truth:
-                    self.view.set_truth(*_poses_from_samples(truth))
+                self.view.truth_from(dive)
                 for pair in dive.pairs(part=(0, self.every)):
                     # only a placed frame has its detections; wait for the pipeline
                     while self.view.latest_stamp < pair.stamp and not self.view.done.wait(0.05):

@@ -44,7 +44,7 @@ def replay_into(
     from mapper.logs import DiveLog, LogError
     from mapper.logs.preflight import navigation_problems
     from mapper.pipeline import DivePipeline, merge_streams, run
-    from mapper.reconstruct import _poses_from_samples, recorded_rig
+    from mapper.reconstruct import recorded_rig
 
     with DiveLog.open(log_path, rig) as dive:
         if rig is None:
@@ -55,9 +55,7 @@ def replay_into(
         if problems:
             raise LogError(problems[0])
         view.set_rig(dive.rig)
-        truth = dive.ground_truth()
-        if truth:
-            view.set_truth(*_poses_from_samples(truth))
+        view.truth_from(dive)
         pipeline = DivePipeline(dive.rig, config)
 
         def tapped():

@@ -66,11 +66,11 @@ class DiveView:
         self.set_rig(rig)
         self._map_since = 0
         self._map_reset: int | None = None
-        self._deferred_resolution: float | None = None
         self._runs: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting_pair: SonarPair | None = None
-        self._track: list[np.ndarray] = []  # placed poses, when the graph is not at hand
-        self._track_stamps: list[float] = []
+        # placed poses and keyframes, when the graph is not at hand (serve)
+        self._track: list[np.ndarray] = []
+        self._keyframes: list[np.ndarray] = []
         self._truth: tuple[np.ndarray, np.ndarray] | None = None
         self.latest_stamp = -np.inf
         self._first: tuple[float, np.ndarray] | None = None
@@ -98,6 +98,14 @@ class DiveView:
         """The true ``T_map_body`` (K, 4, 4) at ``stamps``, in the mapping frame."""
         with self._lock:
             self._truth = (np.asarray(stamps, np.float64), np.asarray(T_map_body, np.float64))
+
+    def truth_from(self, dive_log: Any) -> None:
+        """The log's ground truth, if it has any (simulated dives)."""
+        from mapper.reconstruct import _poses_from_samples
+
+        samples = dive_log.ground_truth()
+        if samples:
+            self.set_truth(*_poses_from_samples(samples))
 
     def pair(self, pair: SonarPair) -> None:
         """A sonar pair arrived (ingest, replay or a log reader); published at the image
@@ -140,7 +148,8 @@ class DiveView:
             self._offer_images(waiting, (cloud.detections_h, cloud.detections_v))
         if pipeline is None:
             self._track.append(T)
-            self._track_stamps.append(stamp)
+            if result.is_keyframe:
+                self._keyframes.append(T)
         if self._gate.due("frame", self.config.frame_hz):
             self._offer_frame(stamp, T, cloud)
         deferred = pipeline is not None and pipeline.config.defer_map
@@ -271,25 +280,26 @@ class DiveView:
             closures = [(int(c["i"]), int(c["j"])) for c in nav.loop_log]
             dr = nav.dead_reckoning()[1]
         else:
-            kf = est = np.array(self._track, np.float64).reshape(-1, 4, 4)
+            est = np.array(self._track, np.float64).reshape(-1, 4, 4)
+            kf = np.array(self._keyframes, np.float64).reshape(-1, 4, 4)
         with self._lock:
             truth = self._truth
-        if truth is not None and self._first is not None:
-            truth = _aligned(truth, *self._first)
-            truth = truth[1][truth[0] <= stamp]
-        else:
-            truth = None
+        first = self._first
 
         def job() -> None:
             ns = msg.stamp_ns(stamp)
+            true = None
+            if truth is not None and first is not None:
+                t, T_true = _aligned(truth, *first)
+                true = T_true[t <= stamp]
             if len(est):
                 self.sinks.log("/trajectory/estimated", msg.poses_in_frame(stamp, _thin(est)), ns)
             if dr is not None and len(dr):
                 self.sinks.log(
                     "/trajectory/dead_reckoning", msg.poses_in_frame(stamp, _thin(dr)), ns
                 )
-            if truth is not None and len(truth):
-                self.sinks.log("/trajectory/truth", msg.poses_in_frame(stamp, _thin(truth)), ns)
+            if true is not None and len(true):
+                self.sinks.log("/trajectory/truth", msg.poses_in_frame(stamp, _thin(true)), ns)
             pos = kf[:, :3, 3]
             segs = [(pos[i], pos[j]) for i, j in closures if max(i, j) < len(pos)]
             self.sinks.log("/graph", msg.graph_scene(stamp, pos, segs), ns)
