@@ -92,7 +92,10 @@ class DiveView:
         from mapper.view.log_images import LogImages
 
         self.set_rig(dive_log.rig)
-        LogImages(self, str(log_path), dive_log).start()
+        try:
+            LogImages(self, str(log_path), dive_log).start()
+        except Exception:  # the map goes on without its images
+            log.exception("view: no images from %s", log_path)
 
     def set_truth(self, stamps: np.ndarray, T_map_body: np.ndarray) -> None:
         """The true ``T_map_body`` (K, 4, 4) at ``stamps``, in the mapping frame."""
@@ -192,6 +195,13 @@ class DiveView:
 
     def finished(self, pipeline: Any) -> None:
         """The final map and track; these wait for room in the queue (up to 30 s)."""
+        try:
+            self._finished(pipeline)
+        except Exception:  # the job's artefacts matter more than its view
+            log.exception("view: the final map")
+        self.done.set()
+
+    def _finished(self, pipeline: Any) -> None:
         stamp = self.latest_stamp if np.isfinite(self.latest_stamp) else 0.0
         ch = pipeline.map.export_changes(0)
 
@@ -203,7 +213,6 @@ class DiveView:
         last = max(pipeline.stamps, default=None)  # the track ends at the last frame
         T_last = None if last is None else pipeline.frame_pose(last)
         self._offer_trajectory(stamp, T_last, pipeline, wait=30.0)
-        self.done.set()
 
     def close(self) -> None:
         """Publish what is queued, then close the MCAP file and the server."""
