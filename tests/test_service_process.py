@@ -187,20 +187,30 @@ def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
 
     proc, c = _serve(tmp_path, tmp_path / "maps")
 
-    def rss_mb() -> float:
+    def rss_now() -> float:
         with open(f"/proc/{proc.pid}/statm") as f:
             return int(f.read().split()[1]) * 4096 / 2**20
+
+    def rss_mb() -> float:
+        # Settled: on a loaded machine the server may still be integrating the ingest or
+        # writing a snapshot when a call returns; wait (up to 10 s) until four readings
+        # 0.25 s apart agree within 1 MB.
+        readings = [rss_now()]
+        for _ in range(40):
+            time.sleep(0.25)
+            readings.append(rss_now())
+            if max(readings[-4:]) - min(readings[-4:]) < 1.0 and len(readings) >= 4:
+                break
+        return readings[-1]
 
     try:
         _ingest(c, _frames(2))
         pts = np.random.default_rng(0).uniform(-10, 10, (1_000_000, 3))
         small = c.distance(pts[:1000])[0]
-        time.sleep(0.5)
         before = rss_mb()
         c.timeout = 120
         for _ in range(2):
             d = c.distance(pts)[0]
-        time.sleep(1.0)
         grown = rss_mb() - before
         assert d.shape == (1_000_000,) and np.allclose(d[:1000], small)
         assert grown < 30, f"the server kept {grown:.0f} MB after two 10^6-point queries"
@@ -209,7 +219,6 @@ def test_a_million_point_query_does_not_grow_the_server_for_good(tmp_path):
         before = rss_mb()
         for _ in range(2):
             states = c.occupancy(pts)[0]
-        time.sleep(1.0)
         grown = rss_mb() - before
         assert states.shape == (1_000_000,)
         assert grown < 12, f"the server kept {grown:.0f} MB after two 10^6-point occupancy queries"
