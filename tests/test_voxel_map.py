@@ -128,10 +128,11 @@ def test_traversal_is_exact():
         assert mine <= truth and len(truth - mine) <= 2
 
 
-def test_fast_scan_equals_generic_traversal():
+@pytest.mark.parametrize("n_rays", [3000, 9000])  # 9000: split over the map's threads
+def test_fast_scan_equals_generic_traversal(n_rays):
     rng = np.random.default_rng(1)
     o = rng.uniform(-1, 1, 3)
-    p = rng.uniform(-6, 6, (3000, 3))
+    p = rng.uniform(-6, 6, (n_rays, 3))
     bk, hm, fm, nf = scan_blocks(p, o, RES, 5.0)
     h, f, nf2 = scan_keys(p, o, RES, 5.0)
     bk2, (hm2, fm2) = keys_to_blocks(h, f)
@@ -440,3 +441,11 @@ def test_veto_by_every_detection_run():
     assert (strict & (r - tol > first[np.argmin(np.abs(bearings[None] - th[:, None]), 1)])).any()
     assert (strict & ~got).sum() <= 1e-3 * strict.sum()
     assert not (got & ~loose).any()
+
+
+def test_a_scan_without_points_changes_nothing():
+    bk, hm, fm, nf = scan_blocks(np.zeros((0, 3)), np.array([0.3, 0.1, 0.2]), RES, 5.0)
+    assert bk.shape == (0, 3) and hm.shape == fm.shape == (0, 512) and nf == 0
+    m = OccupancyMap(MapConfig(resolution=RES))
+    st = m.insert_pointcloud(np.zeros((0, 3)), np.array([0.3, 0.1, 0.2]), 5.0)
+    assert st.occupied_updates == st.free_updates == 0 and m.stats()["voxels"] == 0

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapper.voxel.scratch import scratch
 from mapper.voxel.store import BLOCK, BLOCK_VOXELS, keys_to_blocks
+from mapper.voxel.threads import THREADS, run_parts
 
 _CHUNK_CROSSINGS = 3_000_000
 _SCRATCH_VOXELS = 96_000_000
+_RAYS_PER_THREAD = 2_000  # below this a second thread costs more than it saves
 
 
 def _floor_keys(p: np.ndarray, res: float) -> np.ndarray:
@@ -74,24 +77,29 @@ def scan_blocks(
     points beyond ``max_range``.
 
     The scan's bounding box (block aligned, with at least one voxel of slack so float32
-    round-up stays inside) gets a dense bool scratch array; each axis' crossings of each
-    ray are arithmetic progressions in voxel units, marked by the compiled loop of
-    :mod:`mapper.voxel.ray_marking`. The scratch is then regrouped into 8^3 blocks. Scans
-    whose box exceeds the scratch limit fall back to :func:`scan_keys`.
+    round-up stays inside) gets a dense scratch array; each axis' crossings of each ray
+    are arithmetic progressions in voxel units, marked by the compiled loop of
+    :mod:`mapper.voxel.ray_marking`, which then copies the blocks written into 8^3 rows.
+    Scans whose box exceeds the scratch limit fall back to :func:`scan_keys`.
     """
-    d = points - origin
-    dist = np.sqrt((d * d).sum(axis=1))
-    far = dist > max_range
+    from mapper.voxel.ray_marking import (  # numba: imported on first use
+        gather_blocks,
+        mark_crossings,
+        mark_hits,
+        ray_ends,
+    )
+
+    if not len(points):
+        no_blocks = np.zeros((0, BLOCK_VOXELS), bool)
+        return np.zeros((0, 3), np.int32), no_blocks, no_blocks.copy(), 0
+    pts = np.ascontiguousarray(points, np.float64)
+    o = np.ascontiguousarray(origin, np.float64)
+    ve, k1, far, kmin, kmax = ray_ends(pts, o, float(res), float(max_range))
     n_far = int(far.sum())
-    ends = points.copy()
-    if n_far:
-        ends[far] = origin + d[far] * (max_range / dist[far])[:, None]
-    vo = origin / res
-    ve = ends / res
+    vo = o / res
     k0 = np.floor(vo).astype(np.int64)
-    k1 = np.floor(ve).astype(np.int64)
-    lo = (np.minimum(k0, k1.min(axis=0, initial=k0.min())) >> 3) << 3
-    hi = np.maximum(k0, k1.max(axis=0, initial=k0.max()))
+    lo = (np.minimum(k0, kmin) >> 3) << 3
+    hi = np.maximum(k0, kmax)
     nb = ((hi - lo + 1) >> 3) + 1
     n_box = int(np.prod(nb)) * BLOCK_VOXELS
     if n_box > _SCRATCH_VOXELS:
@@ -105,28 +113,34 @@ def scan_blocks(
     k0r = k0 - lo
     k1r = k1 - lo
     D = (ve - lo) - Orel
-    free = np.zeros(n_box, bool)
+    # One byte per voxel of the box (1 free, 2 hit), reused from scan to scan: a fresh box
+    # cost a page fault per 4 kB touched.
+    box = scratch("scan.box", n_box, np.uint8)
+    box[:] = 0
     start_flat = int(k0r @ strides)
     if (k1r != k0r).any():  # OctoMap: a ray ending in the origin voxel clears nothing
-        free[start_flat] = True
+        box[start_flat] = 1
     # Rays cut at max_range must not mark their own end voxel (OctoMap's computeRayKeys
     # stops before it); rays ending on a point mark it, and hits override free below.
-    from mapper.voxel.ray_marking import mark_crossings  # numba: imported on first use
+    # Every store writes the same value, so the rays may be split over the map's threads
+    # (the kernel releases the interpreter lock) into one box.
+    n_parts = THREADS if len(D) >= _RAYS_PER_THREAD * THREADS else 1
+    cuts = np.linspace(0, len(D), n_parts + 1).astype(int)
 
-    mark_crossings(free, strides, k0r, Orel, D, k1r, far, start_flat)
-    hit = np.zeros(n_box, bool)
-    hit[k1r[~far] @ strides] = True
-    free &= ~hit
+    def mark(part: tuple[int, int]) -> None:
+        a, b = part
+        mark_crossings(box, strides, k0r, Orel, D[a:b], k1r[a:b], far[a:b], start_flat)
 
-    def blocks(x: np.ndarray) -> np.ndarray:
-        v = x.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).transpose(0, 2, 4, 1, 3, 5)
-        return v.reshape(-1, BLOCK_VOXELS)
-
-    free2, hit2 = blocks(free), blocks(hit)
-    touched = np.flatnonzero(free2.any(axis=1) | hit2.any(axis=1))
-    rel = np.stack(np.unravel_index(touched, tuple(nb)), axis=1)
+    run_parts(mark, list(zip(cuts[:-1], cuts[1:], strict=True)))
+    mark_hits(box, strides, k1r, far)
+    n_blocks = int(np.prod(nb))
+    rows = scratch("scan.rows", n_blocks * BLOCK_VOXELS, np.uint8).reshape(n_blocks, BLOCK_VOXELS)
+    index = scratch("scan.index", n_blocks, np.int64)
+    m = gather_blocks(box, nb.astype(np.int64), rows, index)
+    rows, index = rows[:m], index[:m]
+    rel = np.stack(np.unravel_index(index, tuple(nb)), axis=1)
     bkeys = (rel + (lo >> 3)).astype(np.int32)
-    return bkeys, hit2[touched], free2[touched], n_far
+    return bkeys, rows == 2, rows == 1, n_far
 
 
 def scan_keys(
