@@ -1,5 +1,5 @@
-"""The inner loop of ray-cast insertion, compiled with numba: mark every voxel that rays
-cross into a dense scratch box.
+"""The loops of ray-cast insertion, compiled with numba: the rays' end voxels, every voxel
+the rays cross marked into a dense scratch box, the hits, and the box's written blocks.
 
 A ray from ``O`` along ``D`` (voxel units, relative to the box) crosses the boundary
 planes of axis ``a`` ``n_a = |k1_a - k0_a|`` times; crossing ``c`` enters the voxel
