@@ -308,3 +308,66 @@ def test_a_driver_finds_its_head_by_part_number():
         finally:
             d.stop()
     assert d.address == "127.0.0.1" and want.sent >= 2 and got[0].part_number == 1042
+
+
+def _fields(msg) -> dict:
+    """A message as nested plain values, arrays as lists, for equality."""
+    out = {}
+    for k in msg.__dataclass_fields__:
+        v = getattr(msg, k)
+        if hasattr(v, "__dataclass_fields__"):
+            out[k] = _fields(v)
+        elif isinstance(v, np.ndarray):
+            out[k] = (str(v.dtype), v.tolist())
+        else:
+            out[k] = v
+    return out
+
+
+def test_a_replayed_capture_becomes_the_ros_message_a_recording_of_it_holds(tmp_path):
+    from rosbags.rosbag1 import Reader
+
+    from mapper.devices.oculus_ros import ping_message
+    from mapper.logs import DiveLog, schema
+    from mapper.logs.writer import DiveLogWriter
+    from mapper.rig import default_rig
+
+    rig = default_rig()
+    hs = rig.horizontal
+    got: list = []
+    with OculusEmulator(1042, 9, capture=capture_messages(THREE), status_port=free_udp_port(),
+                        rate_hz=20) as emu:  # fmt: skip
+        d = _driver(emu, got, fire=FireConfig(mode=2, range_m=2.0),
+                    bearing_sign=hs.bearing_sign, vertical_aperture_rad=hs.vertical_aperture_rad)  # fmt: skip
+        try:
+            wait_for(lambda: len(got) >= 3)
+        finally:
+            d.stop()
+    got = got[:3]
+    sent = [ping_message(g, "horizontal") for g in got]
+    path = tmp_path / "live.bag"
+    with DiveLogWriter(path, rig) as w:
+        for g, m in zip(got, sent, strict=True):
+            w.write_ping_message(m, "horizontal")
+            w.write_ping_message(ping_message(g, "vertical"), "vertical")  # a log has both
+    ts = schema.typestore()
+    with Reader(path) as r:
+        back = [ts.deserialize_ros1(raw, c.msgtype) for c, _, raw in r.messages()
+                if c.topic == hs.topic]  # fmt: skip
+    assert [_fields(b) for b in back] == [_fields(m) for m in sent]
+    b = back[0]  # and it holds what the head sent
+    assert (b.ping_id, b.part_number, b.num_ranges, b.num_beams) == (415_323, 1042, 703, 256)
+    assert (b.fire_msg.mode, b.fire_msg.flags, b.fire_msg.range, b.fire_msg.gain) == (
+        2, 0x19, 2.0, 50.0)  # fmt: skip
+    assert b.range_resolution == 0.0028421889710794315 and b.header.frame_id == "horizontal_sonar"
+    assert b.start_time == got[0].ping.ping_start_time
+    with DiveLog.open(path, rig) as log:
+        pairs = list(log.pairs())
+    assert len(pairs) == 3
+    for pair, g in zip(pairs, got, strict=True):
+        h = pair.horizontal
+        np.testing.assert_array_equal(h.intensities, g.image.intensities)
+        np.testing.assert_array_equal(h.bearings, g.image.bearings)
+        np.testing.assert_array_equal(h.ranges, g.image.ranges)
+        assert h.stamp == pytest.approx(g.stamp, abs=1e-6)
+        assert h.vertical_aperture == g.image.vertical_aperture

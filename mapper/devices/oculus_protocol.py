@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapper.errors import MapperError
+from mapper.logs.codec import centideg_to_bearings
 from mapper.sonar import PolarImage
 
 OCULUS_ID = 0x4F53
@@ -157,7 +158,8 @@ class SimplePingResult:
             raise OculusError(f"bearing_sign: must be 1 or -1 (got {bearing_sign!r})")
         if vertical_aperture is None:
             vertical_aperture = math.radians(20.0 if self.fire.master_mode == 1 else 12.0)
-        theta = bearing_sign * self.bearings_centideg.astype(np.float64) * (math.pi / 18000.0)
+        # The log reader's conversion, so a live ping and its recording agree bit for bit.
+        theta = centideg_to_bearings(self.bearings_centideg, bearing_sign)
         img = self.image
         if theta.size > 1 and theta[-1] < theta[0]:
             theta = theta[::-1].copy()

@@ -21,6 +21,7 @@ from mapper.logs import schema
 from mapper.logs.codec import (
     bearings_to_centideg,
     encode_image,
+    header_stamp_ns,
     make_header,
     ranges_from_resolution,
     stamp_to_ns,
@@ -421,6 +422,22 @@ class DiveLogWriter:
 
         topic = self.topics.horizontal if which == "horizontal" else self.topics.vertical
         self._put(topic, schema.OCULUS_PING, ns, build)
+
+    def write_ping_message(self, msg, which: Which) -> None:
+        """Write an already built ``sonar_oculus/OculusPing`` (a live head's, from
+        :func:`mapper.devices.oculus_ros.ping_message` with this writer's ROS version) on
+        the ``which`` sonar's topic, at its header stamp."""
+        if which not in ("horizontal", "vertical"):
+            raise LogArgumentError(f"which: must be 'horizontal' or 'vertical' (got {which!r})")
+        kind = getattr(msg, "__msgtype__", type(msg).__name__)
+        ros1 = "seq" in getattr(getattr(msg, "header", None), "__dataclass_fields__", ())
+        if kind != schema.OCULUS_PING or ros1 == self.ros2:
+            raise LogArgumentError(
+                f"msg: expected a ROS {2 if self.ros2 else 1} {schema.OCULUS_PING}, got "
+                f"{kind}; build it with ros2={self.ros2}"
+            )
+        topic = self.topics.horizontal if which == "horizontal" else self.topics.vertical
+        self._put(topic, schema.OCULUS_PING, header_stamp_ns(msg.header), msg)
 
     # -- navigation ------------------------------------------------------------------------
     def write_imu(self, s: ImuSample) -> None:
