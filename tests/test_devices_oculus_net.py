@@ -371,3 +371,55 @@ def test_a_replayed_capture_becomes_the_ros_message_a_recording_of_it_holds(tmp_
         np.testing.assert_array_equal(h.ranges, g.image.ranges)
         assert h.stamp == pytest.approx(g.stamp, abs=1e-6)
         assert h.vertical_aperture == g.image.vertical_aperture
+
+
+def _blank(stamp: float, shape=(4, 3)) -> PolarImage:
+    return PolarImage(np.zeros(shape, np.uint8), 0.1 * (1 + np.arange(shape[0])),
+                      np.linspace(-0.5, 0.5, shape[1]), stamp)  # fmt: skip
+
+
+def test_online_pairing_gives_the_offline_pairs():
+    from mapper.devices.ping_pairing import OnlinePairer
+    from mapper.logs.reader import match_pairs
+
+    rng = np.random.default_rng(2)
+    th = np.arange(60) * 0.2 + rng.normal(0, 0.01, 60)
+    tv = np.arange(60) * 0.2 + 0.04 + rng.normal(0, 0.03, 60)
+    tv = np.delete(tv, [5, 6, 30])  # the vertical head missed three pings
+    # Arrival: the vertical head's pings come 0.2 s later; TCP keeps each head's order.
+    events = [(t + rng.uniform(0, 0.05), "horizontal", t) for t in th]
+    events += [(t + 0.2 + rng.uniform(0, 0.05), "vertical", t) for t in tv]
+    events.sort()
+    p = OnlinePairer(0.1)
+    pairs = [q for _, which, t in events for q in p.push(which, _blank(t))] + p.flush()
+    want = [(th[i], tv[j]) for i, j in match_pairs(th, tv, 0.1)]
+    assert [(q.horizontal.stamp, q.vertical.stamp) for q in pairs] == want
+    assert p.paired == len(want) and sum(p.dropped.values()) == len(th) + len(tv) - 2 * len(want)
+    with pytest.raises(Exception, match="slop_s: must be a finite number"):
+        OnlinePairer(-1.0)
+
+
+def test_two_heads_are_paired_by_time():
+    from mapper.devices.ping_pairing import PairedHeads
+
+    sp = free_udp_port()
+    pairs: list = []
+    with OculusEmulator(1032, 31, images=sim_images(2), status_port=sp, rate_hz=20,
+                        device_clock_offset_s=-1000.0) as eh, \
+            OculusEmulator(1042, 32, images=sim_images(2, n_r=30, n_b=20), status_port=sp,
+                           rate_hz=20, device_clock_offset_s=500.0) as ev:  # fmt: skip
+        heads = PairedHeads(pairs.append, slop_s=0.03,
+                            horizontal={"address": "127.0.0.1", "port": eh.port, "part_number": 1032},
+                            vertical={"address": "127.0.0.1", "port": ev.port, "part_number": 1042},
+                            ).start()  # fmt: skip
+        try:
+            wait_for(lambda: len(pairs) >= 5)
+        finally:
+            heads.stop()
+    assert all(h.state == OK for h in heads.health())
+    for q in pairs:
+        # Each head's own clock (1500 s apart) is put on the host's before pairing.
+        assert abs(q.horizontal.stamp - q.vertical.stamp) <= 0.03
+        assert q.vertical.shape == q.horizontal.shape == (40, 32)  # resized as the reader does
+    stamps = [q.stamp for q in pairs]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)

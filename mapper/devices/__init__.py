@@ -1,5 +1,6 @@
-"""Sonar and navigation devices: wire-protocol decoders (and, later, live drivers) that yield
-the same types the log reader does (:class:`~mapper.sonar.PolarImage`)."""
+"""Sonar and navigation devices: wire-protocol decoders, live drivers and their emulators,
+yielding the same types the log reader does (:class:`~mapper.sonar.PolarImage`,
+:class:`~mapper.sonar.SonarPair`)."""
 
 from mapper.devices.oculus_protocol import (
     OculusError,
