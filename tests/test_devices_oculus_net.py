@@ -42,7 +42,7 @@ def wait_for(cond, timeout: float = 5.0) -> None:
 def uneven_bearings(n: int) -> np.ndarray:
     """Device bearings (0.01 deg) from -6500 to 6500, steps that are not all equal."""
     x = np.linspace(-1.0, 1.0, n)
-    return np.rint(6500 * np.sin(x * math.pi / 2) ** 1 * (0.8 + 0.2 * x * x)).astype(np.int16)
+    return np.rint(6500 * np.sin(x * math.pi / 2) * (0.8 + 0.2 * x * x)).astype(np.int16)
 
 
 def sim_images(n: int, n_r: int = 40, n_b: int = 32, res: float = 0.05) -> list[PolarImage]:

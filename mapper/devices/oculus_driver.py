@@ -132,12 +132,8 @@ class OculusDriver(Driver):
         self._last_fire = time.monotonic()
 
     def _read(self) -> Sequence[object]:
-        if self._unreported:
-            self._unreported -= 1
-            raise GarbledPacket("bytes between messages skipped (stream resynchronised)")
-        if self._ready:
-            out, self._ready = self._ready, []
-            return out
+        if self._unreported or self._ready:
+            return self._drain()
         if self._sock is None:
             raise ConnectionError("not connected")
         if time.monotonic() - self._last_fire >= self._refire_s:
@@ -160,12 +156,16 @@ class OculusDriver(Driver):
                 log.debug("%s: ping %d skipped: %s", self.name, m.ping.ping_id, e)
                 self._unreported += 1
         self._unreported += self._parser.resyncs - before
+        self._ready += items
+        return self._drain()
+
+    def _drain(self) -> list[OculusPing]:
+        """Garbage first (one GarbledPacket per run skipped), then the good pings."""
         if self._unreported:
-            # Report the garbage first; the good pings follow on the next reads.
-            self._ready = items
             self._unreported -= 1
             raise GarbledPacket("bytes between messages skipped (stream resynchronised)")
-        return items
+        out, self._ready = self._ready, []
+        return out
 
     def _item(self, p: SimplePingResult, now: float) -> OculusPing:
         if p.header.msg_version == 2 and math.isfinite(p.ping_start_time):

@@ -8,16 +8,15 @@ import struct
 import numpy as np
 
 from mapper.devices.oculus_fire import fire_into
-from mapper.devices.oculus_protocol import (
+from mapper.devices.oculus_protocol import (  # the decoder's own layouts, at 53 / 89
+    _V1,
+    _V2,
     MSG_SIMPLE_PING_RESULT,
     OCULUS_ID,
     PING_HEADER_SIZE,
     FireSettings,
     OculusError,
 )
-
-_V1 = struct.Struct("<IIddddIBdHHIII")  # at 53
-_V2 = struct.Struct("<IIddddddddBdHH16xIII")  # at 89
 
 
 def encode_simple_ping(

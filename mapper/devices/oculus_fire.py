@@ -155,10 +155,7 @@ def encode_fire_settings(f: FireSettings, src_device: int = 0, dst_device: int =
     m = bytearray(size)
     _HEADER.pack_into(m, 0, OCULUS_ID, src_device, dst_device, MSG_SIMPLE_FIRE, version,
                       size - HEADER_SIZE, 0)  # fmt: skip
-    _BODY.pack_into(m, 16, f.master_mode, f.ping_rate, f.network_speed, f.gamma_correction,
-                    f.flags, f.range_m, f.gain_percent, f.speed_of_sound, f.salinity)  # fmt: skip
-    if version == 2:
-        struct.pack_into("<I", m, 53, f.ext_flags)
+    fire_into(m, f)
     return bytes(m)
 
 
