@@ -1,0 +1,336 @@
+"""Navigation drivers against their loopback emulators: values and units arrive, device
+frames are converted to REP 103, garbled packets are counted and skipped, a device taken
+away makes its driver degraded and its return recovers it."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mapper.devices.a50 import A50Decoder, A50Driver, A50Position
+from mapper.devices.driver import DEGRADED, OK, Backoff, GarbledPacket
+from mapper.devices.emulators.a50 import A50Emulator
+from mapper.devices.emulators.autopilot import AutopilotEmulator
+from mapper.devices.emulators.rti import RtiEmulator, sentence
+from mapper.devices.emulators.vn100 import Vn100Emulator
+from mapper.devices.frames import ned_euler_to_enu_quat, ned_quat_to_enu
+from mapper.devices.mavlink_autopilot import MavlinkDriver
+from mapper.devices.rti import RtiDecoder, RtiDriver, RtiEarthVelocity
+from mapper.devices.vn100 import Vn100Decoder, Vn100Driver, Vn100Framer
+from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.rig import default_rig
+
+FAST = {"backoff": Backoff(0.05, 0.1), "silence_s": 0.3}
+
+
+class Sink:
+    def __init__(self) -> None:
+        self.items: list[object] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, item: object) -> None:
+        with self.lock:
+            self.items.append(item)
+
+    def of(self, kind: type) -> list:
+        with self.lock:
+            return [i for i in self.items if isinstance(i, kind)]
+
+
+def wait(cond, timeout: float = 4.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout, "timed out"
+        time.sleep(0.01)
+
+
+def dvl_samples(n: int, dt: float = 0.01) -> list[DvlSample]:
+    """Samples ``dt`` apart: the emulators replay them at 1/dt, as fast as the device."""
+    out = []
+    for i in range(n):
+        if i % 7 == 3:  # bottom lock lost now and then
+            out.append(DvlSample(dt * i, np.full(3, np.nan), False, math.nan))
+        else:
+            v = np.array([0.3 + 0.01 * i, -0.2, 0.05])
+            out.append(DvlSample(dt * i, v, True, 2.0 + 0.01 * i))
+    return out
+
+
+def imu_samples(n: int) -> list[ImuSample]:
+    out = []
+    for i in range(n):
+        q = Rotation.from_euler("xyz", [0.1, -0.2, 0.5 + 0.01 * i]).as_quat()
+        gyro = np.array([0.01, -0.02, 0.03 + 0.001 * i])
+        acc = np.array([0.1, 0.2, 9.8])
+        out.append(ImuSample(0.01 * i, gyro, acc, q))
+    return out
+
+
+def match(received: list[DvlSample], sent: list[DvlSample], atol: float) -> int:
+    """Every received sample equals a sent one (by velocity and altitude); how many did."""
+    found = 0
+    for r in received:
+        if not r.valid:
+            assert np.all(np.isnan(r.velocity))
+            continue
+        hits = [
+            s for s in sent if s.valid and np.allclose(s.velocity, r.velocity, atol=atol, rtol=0)
+        ]
+        assert hits, f"received velocity {r.velocity} was never sent"
+        assert r.altitude == pytest.approx(hits[0].altitude, abs=atol)
+        found += 1
+    return found
+
+
+def check_outage(driver, emu, sink_count) -> None:
+    """Stopping the emulator mid-stream degrades the driver; restarting recovers it."""
+    wait(lambda: driver.health().state == OK)
+    emu.stop()
+    wait(lambda: driver.health().state == DEGRADED)
+    before = sink_count()
+    emu.restart()
+    wait(lambda: sink_count() > before + 3)
+    wait(lambda: driver.health().state == OK)
+
+
+# -- A50 -----------------------------------------------------------------------------------
+
+
+def test_a50_velocity_frames_lost_lock_garbles_and_outage():
+    sent = dvl_samples(200)
+    sent.insert(5, A50Position(0.25, np.array([1.0, 2.0, -3.0]), np.radians([1, 2, 30]), 0.3, 0))
+    emu = A50Emulator(sent, rate_hz=100).start()
+    sink = Sink()
+    drv = A50Driver(emu.address, sink, **FAST).start()
+    try:
+        wait(lambda: len(sink.of(DvlSample)) >= 10)
+        emu.garble(3)
+        wait(lambda: drv.health().garbled >= 3)
+        check_outage(drv, emu, lambda: len(sink.of(DvlSample)))
+    finally:
+        drv.stop()
+        emu.close()
+    dvl = sink.of(DvlSample)
+    assert match(dvl, [s for s in sent if isinstance(s, DvlSample)], 1e-9) > 10
+    # The server holds its stream until a client is there, so the early report arrives.
+    (pos,) = sink.of(A50Position)
+    assert np.allclose(pos.position, [1.0, 2.0, -3.0]) and drv.positions == 1
+    assert any(not d.valid for d in dvl)
+    assert drv.health().garbled == 3 and drv.health().reconnects >= 1
+    # Host stamps keep the device's spacing (its clock, not the arrival jitter).
+    stamps = np.array([d.stamp for d in dvl[:8]])
+    assert np.allclose(np.diff(stamps), 0.01, atol=0.004)
+    assert abs(stamps[-1] - time.time()) < 30
+
+
+def test_a50_converts_frd_to_flu_and_decodes_dead_reckoning():
+    dec = A50Decoder(with_extras=True)
+    line = (
+        b'{"type":"velocity","vx":0.5,"vy":0.2,"vz":-0.1,"velocity_valid":true,"altitude":3.0,'
+        b'"fom":0.01,"covariance":[[1,2,0],[2,4,0],[0,0,9]],"transducers":[{"beam_valid":true}],'
+        b'"time_of_validity":1000000,"time_of_transmission":1200000}'
+    )
+    sample, extras = dec.decode(line, received_s=100.0)
+    assert np.allclose(sample.velocity, [0.5, -0.2, 0.1])  # y right -> left, z down -> up
+    assert sample.altitude == 3.0 and sample.valid
+    # Offset learnt from the transmission (1.2 s on the DVL, 100 s on the host); validity
+    # 0.2 s before it.
+    assert sample.stamp == pytest.approx(99.8)
+    assert np.allclose(extras.covariance, [[1, -2, 0], [-2, 4, 0], [0, 0, 9]])
+    (pos,) = dec.decode(
+        b'{"type":"position_local","ts":5.0,"x":1,"y":2,"z":3,"std":0.1,"roll":10,'
+        b'"pitch":20,"yaw":30,"status":0}',
+        100.0,
+    )
+    assert np.allclose(pos.position, [1, -2, -3])
+    assert np.allclose(pos.rpy, np.radians([10, -20, -30]))
+    assert dec.positions == 1
+    for bad in (b"{not json", b"[1,2]", b'{"type":"velocity","vx":"fast"}', b"\xff\xfe"):
+        with pytest.raises(GarbledPacket):
+            dec.decode(bad, 100.0)
+    assert dec.decode(b'{"type":"response","response_to":"get_config"}', 100.0) == []
+
+
+def test_a50_invalid_velocity_is_the_lost_lock_sample():
+    dec = A50Decoder()
+    line = (
+        b'{"type":"velocity","vx":0,"vy":0,"vz":0,"velocity_valid":false,"altitude":-1,'
+        b'"time_of_validity":1000000,"time_of_transmission":1100000}'
+    )
+    (s,) = dec.decode(line, 50.0)
+    assert not s.valid and np.all(np.isnan(s.velocity)) and math.isnan(s.altitude)
+
+
+# -- RTI -----------------------------------------------------------------------------------
+
+
+def test_rti_decodes_mm_per_s_sentinel_and_checksum():
+    dec = RtiDecoder()
+    (s,) = dec.decode(sentence("PRTI01,380250,8,1464,-1205,-24,-347,7938,,,,,0004").strip(), 10.0)
+    assert np.allclose(s.velocity, [-1.205, -0.024, -0.347]) and s.altitude == 7.938
+    assert s.stamp == pytest.approx(10.0)  # the first message sets the offset
+    (lost,) = dec.decode(sentence("PRTI01,380270,9,1464,-99999,-99999,-99999,,,,,,0004"), 10.2)
+    assert not lost.valid and np.all(np.isnan(lost.velocity))
+    (earth,) = dec.decode(sentence("PRTI02,380290,10,1464,100,200,-5,4000,,,,,0004"), 10.4)
+    assert isinstance(earth, RtiEarthVelocity)
+    assert np.allclose(earth.velocity_enu, [0.1, 0.2, -0.005])
+    for bad in (
+        b"$PRTI01,380250,8,1464,-1205,-24,-347,7938,,,,,0004*00",  # checksum
+        sentence("PRTI01,380250,8").strip(),  # too few fields
+        sentence("PRTI01,38x250,8,1464,1,2,3,4,,,,,0004").strip(),  # not a number
+        b"PRTI01,1,2",  # no '$'
+    ):
+        with pytest.raises(GarbledPacket):
+            dec.decode(bad, 11.0)
+    assert dec.decode(sentence("PRTI30,1,2"), 11.0) == []
+
+
+def test_rti_over_tcp_garbles_and_outage():
+    sent = dvl_samples(200)
+    emu = RtiEmulator(sent, rate_hz=100).start()
+    sink = Sink()
+    drv = RtiDriver(sink, address=emu.address, **FAST).start()
+    try:
+        wait(lambda: len(sink.of(DvlSample)) >= 10)
+        emu.garble(2)
+        wait(lambda: drv.health().garbled >= 2)
+        check_outage(drv, emu, lambda: len(sink.of(DvlSample)))
+    finally:
+        drv.stop()
+        emu.close()
+    assert match(sink.of(DvlSample), sent, 6e-4) > 10  # the sentence's mm/s resolution
+    assert drv.health().garbled == 2
+
+
+def test_rti_over_a_pty(tmp_path):
+    sent = dvl_samples(300)
+    emu = RtiEmulator(sent, rate_hz=100, pty_link=tmp_path / "rti").start()
+    sink = Sink()
+    drv = RtiDriver(sink, port=str(tmp_path / "rti"), baud=115200, **FAST).start()
+    try:
+        wait(lambda: len(sink.of(DvlSample)) >= 10)
+        check_outage(drv, emu, lambda: len(sink.of(DvlSample)))
+    finally:
+        drv.stop()
+        emu.close()
+    assert match(sink.of(DvlSample), sent, 6e-4) > 10
+
+
+# -- VN-100 --------------------------------------------------------------------------------
+
+
+def test_ned_frd_conversions():
+    # Facing north in NED is facing +y (yaw +90 deg) in ENU; facing east is yaw 0.
+    q = ned_euler_to_enu_quat(0.0, 0.0, 0.0)
+    assert np.allclose(Rotation.from_quat(q).as_euler("xyz"), [0, 0, math.pi / 2])
+    q = ned_euler_to_enu_quat(0.0, 0.0, math.pi / 2)
+    assert np.allclose(Rotation.from_quat(q).apply([1, 0, 0]), [1, 0, 0], atol=1e-12)
+    # Nose up (positive aerospace pitch) is nose up in ENU too: body x gets +z.
+    q = ned_euler_to_enu_quat(0.0, 0.3, math.pi / 2)
+    assert Rotation.from_quat(q).apply([1, 0, 0])[2] == pytest.approx(math.sin(0.3))
+    # Right wing down (positive aerospace roll): the body's left (+y FLU) points up.
+    q = ned_euler_to_enu_quat(0.2, 0.0, 0.0)
+    assert Rotation.from_quat(q).apply([0, 1, 0])[2] == pytest.approx(math.sin(0.2))
+    assert np.allclose(
+        np.abs(ned_quat_to_enu([0, 0, 0, 1.0])), np.abs(ned_euler_to_enu_quat(0, 0, 0))
+    )
+
+
+def test_vn100_ascii_at_rest_gives_g_up_in_flu():
+    dec = Vn100Decoder(latency_s=0.01)
+    line = sentence(
+        "VNYMR,+090.000,+000.000,+000.000,+0.2,+0.0,+0.4,+00.000,+00.000,-09.807,"
+        "+0.010000,+0.020000,+0.030000"
+    ).strip()
+    (s,) = dec.decode(line, 5.0)
+    assert np.allclose(s.linear_acceleration, [0, 0, 9.807])  # FRD -9.8 on z: g up in FLU
+    assert np.allclose(s.angular_velocity, [0.01, -0.02, -0.03])
+    assert np.allclose(Rotation.from_quat(s.orientation).apply([1, 0, 0]), [1, 0, 0], atol=1e-9)
+    assert s.stamp == pytest.approx(4.99)
+    with pytest.raises(GarbledPacket):
+        dec.decode(line[:-2] + b"00", 5.0)
+    frames = Vn100Framer().feed(b"junk" + line + b"\r\n" + b"\xfa\x02\x00")
+    assert frames[0] == b"\xff" and frames[1] == line  # junk is one garble, the line kept
+
+
+@pytest.mark.parametrize("output", ["ymr", "qmr", "binary"])
+def test_vn100_over_a_pty(tmp_path, output):
+    sent = imu_samples(400)
+    emu = Vn100Emulator(sent, tmp_path / "vn100", output=output, rate_hz=100).start()
+    sink = Sink()
+    drv = Vn100Driver(str(tmp_path / "vn100"), sink, **FAST).start()
+    try:
+        wait(lambda: len(sink.items) >= 20)
+        emu.garble(2)
+        wait(lambda: drv.health().garbled >= 2)
+        if output == "binary":
+            check_outage(drv, emu, lambda: len(sink.items))
+    finally:
+        drv.stop()
+        emu.close()
+    got = sink.of(ImuSample)
+    # The emulator's resolution: 3 decimals for forces, 6 for rates, 3 for ASCII angles.
+    by_rate = {round(s.angular_velocity[2], 3): s for s in sent}
+    for r in got:
+        s = by_rate[round(float(r.angular_velocity[2]), 3)]
+        assert np.allclose(r.angular_velocity, s.angular_velocity, atol=1e-5)
+        assert np.allclose(r.linear_acceleration, s.linear_acceleration, atol=1e-3)
+        angle = (
+            Rotation.from_quat(r.orientation).inv() * Rotation.from_quat(s.orientation)
+        ).magnitude()
+        assert angle < 1e-4
+    assert len(got) >= 20
+    if output == "binary":
+        # TimeStartup keeps the 10 ms spacing on the host clock.
+        assert np.allclose(np.diff([g.stamp for g in got[:10]]), 0.01, atol=2e-3)
+
+
+# -- MAVLink -------------------------------------------------------------------------------
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_mavlink_depth_and_attitude_garbles_and_silence():
+    rig = default_rig()
+    port = free_udp_port()
+    items: list[object] = []
+    for i in range(300):
+        depth = 1.0 + 0.01 * i
+        items.append(DepthSample(0.02 * i, depth, float(rig.pressure.pressure_from_depth(depth))))
+        q = Rotation.from_euler("xyz", [0.05, 0.1, 1.0]).as_quat()
+        items.append(ImuSample(0.02 * i + 0.01, np.array([0.01, 0.02, -0.03]), np.zeros(3), q))
+    sink = Sink()
+    drv = MavlinkDriver(f"udpin:127.0.0.1:{port}", sink, rig.pressure, True, **FAST).start()
+    time.sleep(0.3)  # the driver binds the port before the autopilot sends
+    emu = AutopilotEmulator(items, port, rate_hz=200).start()
+    try:
+        wait(lambda: len(sink.of(DepthSample)) >= 10)
+        emu.garble(3)
+        wait(lambda: drv.health().garbled >= 3)
+        check_outage(drv, emu, lambda: len(sink.items))
+    finally:
+        drv.stop()
+        emu.close()
+    depths = sink.of(DepthSample)
+    for d in depths:
+        assert d.depth == pytest.approx(float(rig.pressure.depth_from_pressure(d.pressure)))
+        assert round(d.depth, 2) == pytest.approx(d.depth, abs=1e-4)  # float32 hPa on the wire
+    imu = sink.of(ImuSample)
+    assert imu
+    want = Rotation.from_euler("xyz", [0.05, 0.1, 1.0])
+    for s in imu:
+        assert (Rotation.from_quat(s.orientation).inv() * want).magnitude() < 1e-5
+        assert np.allclose(s.angular_velocity, [0.01, 0.02, -0.03], atol=1e-6)
+        # No specific force in ATTITUDE: g up, rotated into the body.
+        assert np.allclose(want.apply(s.linear_acceleration), [0, 0, 9.80665], atol=1e-4)
+    assert drv.health().garbled == 3
