@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import ipaddress
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -48,6 +49,129 @@ class Mount:
         return make_transform(np.array(self.xyz_m), rpy_to_matrix(*self.rpy_rad))
 
 
+#: Which device drivers each sensor section may name in its ``device`` table.
+DEVICE_KINDS = {
+    "sonar": ("oculus",),
+    "dvl": ("a50", "rti"),
+    "imu": ("vn100", "mavlink"),
+    "pressure": ("mavlink",),
+}
+#: The keys each driver kind reads (``kind`` and ``latency_s`` are always allowed).
+DEVICE_KEYS = {
+    "oculus": ("address",),
+    "a50": ("address",),
+    "rti": ("port", "baud", "address"),
+    "vn100": ("port", "baud"),
+    "mavlink": ("url",),
+}
+SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 128000, 230400, 460800, 921600)
+MAVLINK_SCHEMES = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "serial:", "/dev/")
+A50_PORT = 16171
+
+
+def split_address(address: str, default_port: int | None) -> tuple[str, int]:
+    """``"host"`` or ``"host:port"`` -> (host, port); ValueError says what to write."""
+    host, sep, port_text = address.rpartition(":")
+    if not sep:
+        if default_port is None:
+            raise ValueError(f"{address!r} has no port; write it as HOST:PORT")
+        host, port_text = address, str(default_port)
+    if not host:
+        raise ValueError(f"{address!r} has no host; write it as HOST or HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"port {port_text!r} in {address!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise ValueError(f"port {port} in {address!r} must be in 1..65535")
+    return host, port
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """How a live session reaches one sensor (a rig ``[<sensor>.device]`` table).
+
+    ``kind`` names the driver; ``address`` is a TCP ``host[:port]`` (``"auto"`` for a sonar
+    found by its part number), ``port`` and ``baud`` a serial line, ``url`` a pymavlink
+    connection; ``latency_s`` (s) is subtracted from the host receive time of messages that
+    carry no device time."""
+
+    kind: str
+    address: str = ""
+    port: str = ""
+    baud: int = 115200
+    url: str = ""
+    latency_s: float = 0.0
+
+
+def _device(table: Any, where: str, sensor: str) -> DeviceConfig:
+    if not isinstance(table, dict):
+        raise RigError(f"{where[:-1]}: expected a table, e.g. [{where[:-1]}] with kind = ...")
+    kinds = DEVICE_KINDS[sensor]
+    kind = _take(table, "kind", where, str)
+    if kind not in kinds:
+        raise RigError(f"{where}kind: {kind!r} is not a {sensor} driver; use one of {list(kinds)}")
+    allowed = {"kind", "latency_s", *DEVICE_KEYS[kind]}
+    for key in sorted(set(table) - allowed):
+        known = key in {"address", "port", "baud", "url"}
+        raise RigError(
+            f"{where}{key}: "
+            + (f"not used by kind {kind!r}; remove it" if known else "unknown key")
+            + f" ({kind} reads {sorted(allowed)})"
+        )
+    kw: dict[str, Any] = {"kind": kind}
+    for key in ("address", "port", "url"):
+        if key in table:
+            kw[key] = _take(table, key, where, str)
+    if "baud" in table:
+        kw["baud"] = _take(table, "baud", where, int)
+        if kw["baud"] not in SERIAL_BAUDS:
+            raise RigError(
+                f"{where}baud: {kw['baud']} is not a serial rate; use one of {list(SERIAL_BAUDS)}"
+            )
+    if "latency_s" in table:
+        kw["latency_s"] = _take(table, "latency_s", where, float)
+        _check_range(kw["latency_s"], {"lo": 0.0, "hi": 1.0}, f"{where}latency_s")
+    dev = DeviceConfig(**kw)
+    _check_device(dev, where)
+    return dev
+
+
+def _check_device(dev: DeviceConfig, where: str) -> None:
+    try:
+        if dev.kind == "oculus" and dev.address != "auto":
+            if not dev.address:
+                raise RigError(f'{where}address: missing; give the sonar\'s IP or "auto"')
+            try:
+                ipaddress.ip_address(dev.address)
+            except ValueError:
+                raise RigError(
+                    f"{where}address: {dev.address!r} is not an IP address; "
+                    'give the sonar\'s IP or "auto" (found by its part_number)'
+                ) from None
+        elif dev.kind == "a50":
+            if not dev.address:
+                raise RigError(f"{where}address: missing; give the DVL's HOST or HOST:PORT")
+            split_address(dev.address, A50_PORT)
+        elif dev.kind == "rti":
+            if bool(dev.port) == bool(dev.address):
+                raise RigError(
+                    f'{where}port: give exactly one of port (serial, e.g. "/dev/ttyUSB1") '
+                    "and address (TCP HOST:PORT)"
+                )
+            if dev.address:
+                split_address(dev.address, None)
+        elif dev.kind == "vn100" and not dev.port:
+            raise RigError(f'{where}port: missing; give the serial device, e.g. "/dev/ttyUSB0"')
+        elif dev.kind == "mavlink" and not dev.url.startswith(MAVLINK_SCHEMES):
+            raise RigError(
+                f"{where}url: {dev.url!r} is not a pymavlink connection; "
+                f'write e.g. "udpin:0.0.0.0:14550" (one of {list(MAVLINK_SCHEMES)})'
+            )
+    except ValueError as e:
+        raise RigError(f"{where}address: {e}") from None
+
+
 @dataclass(frozen=True)
 class SonarConfig:
     """One imaging sonar. Apertures in rad; the image is ``(n_ranges, n_beams)``."""
@@ -68,6 +192,8 @@ class SonarConfig:
     # Azimuth width of one beam's main lobe: a detection may lie anywhere in it, so it
     # bounds what carving may clear beside a detection. Optional in rig files.
     beamwidth_rad: float = field(default=math.radians(1.0), metadata=_rng(0.0, 0.2, lo_open=True))
+    # How a live session reaches the sonar; None for rigs used on logs only.
+    device: DeviceConfig | None = None
 
     @property
     def n_ranges(self) -> int:
@@ -101,6 +227,7 @@ class DvlConfig:
     max_speed_mps: float = field(metadata=_rng(0.0, 20.0, lo_open=True))
     topic: str
     mount: Mount
+    device: DeviceConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -119,6 +246,7 @@ class ImuConfig:
     orientation_sigma_rad: float = field(metadata=_rng(0.0, 1.0))
     topic: str
     mount: Mount
+    device: DeviceConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -132,6 +260,7 @@ class PressureConfig:
     atmospheric_pressure_pa: float = field(metadata=_rng(5e4, 2e5))
     topic: str
     mount: Mount
+    device: DeviceConfig | None = None
 
     @property
     def water_density_kg_m3(self) -> float:
@@ -281,6 +410,12 @@ def _section(cls: type, table: dict[str, Any], where: str) -> Any:
         key = next((d for d, r in _DEG_KEYS.items() if r == name), name)
         if name == "mount":
             kwargs[name] = _mount(_take(table, "mount", where, dict), f"{where}mount.")
+            continue
+        if name == "device":
+            sensor = where.split(".")[0]
+            kwargs[name] = (
+                _device(table["device"], f"{where}device.", sensor) if "device" in table else None
+            )
             continue
         kind = {"str": str, "int": int, "float": float, "bool": bool}[str(f.type)]
         if key not in table and f.default is not dataclasses.MISSING:

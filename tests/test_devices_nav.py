@@ -4,27 +4,31 @@ away makes its driver degraded and its return recovers it."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import socket
 import threading
 import time
+import tomllib
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from mapper.commands.rig import run
 from mapper.devices.a50 import A50Decoder, A50Driver, A50Position
-from mapper.devices.driver import DEGRADED, OK, Backoff, GarbledPacket
+from mapper.devices.driver import DEGRADED, OK, Backoff, DeviceError, GarbledPacket
 from mapper.devices.emulators.a50 import A50Emulator
 from mapper.devices.emulators.autopilot import AutopilotEmulator
 from mapper.devices.emulators.rti import RtiEmulator, sentence
 from mapper.devices.emulators.vn100 import Vn100Emulator
 from mapper.devices.frames import ned_euler_to_enu_quat, ned_quat_to_enu
 from mapper.devices.mavlink_autopilot import MavlinkDriver
+from mapper.devices.nav import nav_drivers
 from mapper.devices.rti import RtiDecoder, RtiDriver, RtiEarthVelocity
 from mapper.devices.vn100 import Vn100Decoder, Vn100Driver, Vn100Framer
 from mapper.measurements import DepthSample, DvlSample, ImuSample
-from mapper.rig import default_rig
+from mapper.rig import DEFAULT_RIG, RigError, default_rig, rig_from_dict
 
 FAST = {"backoff": Backoff(0.05, 0.1), "silence_s": 0.3}
 
@@ -334,3 +338,72 @@ def test_mavlink_depth_and_attitude_garbles_and_silence():
         # No specific force in ATTITUDE: g up, rotated into the body.
         assert np.allclose(want.apply(s.linear_acceleration), [0, 0, 9.80665], atol=1e-4)
     assert drv.health().garbled == 3
+
+
+# -- rig device keys -----------------------------------------------------------------------
+
+
+def _rig_with(section: tuple[str, ...], device: dict | None):
+    data = tomllib.loads(DEFAULT_RIG.read_text())
+    table = data
+    for key in section:
+        table = table[key]
+    if device is None:
+        table.pop("device", None)
+    else:
+        table["device"] = device
+    return rig_from_dict(data, "test.toml")
+
+
+def test_default_rig_builds_its_navigation_drivers():
+    drivers = nav_drivers(default_rig(), lambda item: None)
+    assert [type(d) for d in drivers] == [RtiDriver, Vn100Driver, MavlinkDriver]
+    assert drivers[1].decoder.latency_s == pytest.approx(0.005)
+    assert default_rig().horizontal.device.address == "auto"
+    # One autopilot link for depth and the fallback IMU when they share the url.
+    rig = _rig_with(("imu",), {"kind": "mavlink", "url": "udpin:0.0.0.0:14550"})
+    (dvl, mav) = nav_drivers(rig, lambda item: None)
+    assert isinstance(dvl, RtiDriver) and isinstance(mav, MavlinkDriver)
+    assert mav.decoder.attitude and mav.decoder.pressure is rig.pressure
+
+
+@pytest.mark.parametrize(
+    ("section", "device", "message"),
+    [
+        (("dvl",), {"kind": "dvl9000"}, r"dvl\.device\.kind: 'dvl9000' is not a dvl driver; use one of \['a50', 'rti'\]"),
+        (("dvl",), {"kind": "a50"}, r"dvl\.device\.address: missing"),
+        (("dvl",), {"kind": "a50", "address": "10.0.0.2:99999"}, r"dvl\.device\.address: port 99999"),
+        (("dvl",), {"kind": "a50", "address": "x", "baud": 9600}, r"dvl\.device\.baud: not used by kind 'a50'; remove it"),
+        (("dvl",), {"kind": "rti"}, r"dvl\.device\.port: give exactly one of port"),
+        (("dvl",), {"kind": "rti", "address": "bridge"}, r"dvl\.device\.address: 'bridge' has no port"),
+        (("imu",), {"kind": "vn100"}, r"imu\.device\.port: missing"),
+        (("imu",), {"kind": "vn100", "port": "/dev/x", "baud": 1234}, r"imu\.device\.baud: 1234 is not a serial rate"),
+        (("imu",), {"kind": "vn100", "port": "/dev/x", "latency_s": 5.0}, r"imu\.device\.latency_s: must be <= 1"),
+        (("imu",), {"kind": "vn100", "port": "/dev/x", "colour": 1}, r"imu\.device\.colour: unknown key"),
+        (("pressure",), {"kind": "vn100"}, r"pressure\.device\.kind: 'vn100' is not a pressure driver"),
+        (("pressure",), {"kind": "mavlink", "url": "14550"}, r"pressure\.device\.url: '14550' is not a pymavlink connection"),
+        (("sonar", "horizontal"), {"kind": "oculus", "address": "sonar"}, r"sonar\.horizontal\.device\.address: 'sonar' is not an IP"),
+        (("dvl",), "a50", r"dvl\.device: expected a table"),
+    ],
+)  # fmt: skip
+def test_rig_device_keys_are_validated_by_name(section, device, message):
+    with pytest.raises(RigError, match=r"rig file test\.toml: " + message):
+        _rig_with(section, device)
+
+
+def test_rig_without_devices_and_the_rig_command(capsys):
+    rig = _rig_with(("dvl",), None)
+    assert rig.dvl.device is None and len(nav_drivers(rig, lambda item: None)) == 2
+    rig = _rig_with(("dvl",), {"kind": "a50", "address": "192.168.194.95"})
+    (a50, *_) = nav_drivers(rig, lambda item: None)
+    assert isinstance(a50, A50Driver) and (a50.host, a50.port) == ("192.168.194.95", 16171)
+    assert run(argparse.Namespace(rig=None)) == 0
+    out = capsys.readouterr().out
+    assert "device: rti on /dev/ttyUSB1 at 115200 baud" in out
+    assert "device: mavlink over udpin:0.0.0.0:14550" in out
+    assert "device: oculus found by its part number" in out
+    data = tomllib.loads(DEFAULT_RIG.read_text())
+    for key in ("dvl", "imu", "pressure"):
+        data[key].pop("device")
+    with pytest.raises(DeviceError, match=r"add \[dvl\.device\]"):
+        nav_drivers(rig_from_dict(data), lambda item: None)

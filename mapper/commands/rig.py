@@ -15,6 +15,21 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
+def _device(dev) -> str:
+    """One line on how a live session reaches a sensor."""
+    if dev is None:
+        return "device: none (logs only; add a [.device] table for live sessions)"
+    where = {
+        "oculus": "found by its part number" if dev.address == "auto" else f"at {dev.address}",
+        "a50": f"at {dev.address}",
+        "rti": f"on {dev.port} at {dev.baud} baud" if dev.port else f"at {dev.address}",
+        "vn100": f"on {dev.port} at {dev.baud} baud",
+        "mavlink": f"over {dev.url}",
+    }[dev.kind]
+    latency = f", latency {dev.latency_s * 1e3:g} ms" if dev.latency_s else ""
+    return f"device: {dev.kind} {where}{latency}"
+
+
 def run(args: argparse.Namespace) -> int:
     from mapper.rig import load_rig
 
@@ -28,11 +43,15 @@ def run(args: argparse.Namespace) -> int:
             f"{math.degrees(s.horizontal_aperture_rad):.0f} x {math.degrees(s.vertical_aperture_rad):.0f} deg, "
             f"{s.range_m:g} m at {s.range_resolution_m * 100:g} cm, topic {s.topic}"
         )
+        print(f"             {_device(s.device)}")
     print(
         f"  dvl        {rig.dvl.model}: {rig.dvl.rate_hz:g} Hz, sigma {rig.dvl.velocity_sigma_mps * 100:g} cm/s"
     )
+    print(f"             {_device(rig.dvl.device)}")
     print(f"  imu        {rig.imu.model}: {rig.imu.rate_hz:g} Hz")
+    print(f"             {_device(rig.imu.device)}")
     print(
         f"  pressure   {rig.pressure.model}: {rig.pressure.rate_hz:g} Hz, {rig.pressure.water} water"
     )
+    print(f"             {_device(rig.pressure.device)}")
     return 0

@@ -28,8 +28,9 @@ from mapper.devices.driver import GarbledPacket
 from mapper.devices.frames import FRD_TO_FLU
 from mapper.devices.links import FramedDriver, LineFramer, TcpLink, parse_address
 from mapper.measurements import DvlSample
+from mapper.rig import A50_PORT
 
-DEFAULT_PORT = 16171
+DEFAULT_PORT = A50_PORT  # the A50's JSON protocol port
 
 
 @dataclass(frozen=True)

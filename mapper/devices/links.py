@@ -13,25 +13,18 @@ from abc import abstractmethod
 from collections.abc import Callable, Sequence
 
 from mapper.devices.driver import DeviceError, Driver, GarbledPacket
+from mapper.rig import split_address
 
 #: The longest line a line-based device sends; anything longer without a newline is noise.
 MAX_LINE_BYTES = 4096
 
 
-def parse_address(address: str, default_port: int, key: str = "address") -> tuple[str, int]:
+def parse_address(address: str, default_port: int | None, key: str = "address") -> tuple[str, int]:
     """``"host"`` or ``"host:port"`` -> (host, port); a bad value names ``key`` and the fix."""
-    host, sep, port_text = address.rpartition(":")
-    if not sep:
-        host, port_text = address, str(default_port)
-    if not host:
-        raise DeviceError(f"{key}: {address!r} has no host; write it as HOST or HOST:PORT")
     try:
-        port = int(port_text)
-    except ValueError:
-        raise DeviceError(f"{key}: port {port_text!r} is not a number; write HOST:PORT") from None
-    if not 0 < port < 65536:
-        raise DeviceError(f"{key}: port {port} must be in 1..65535")
-    return host, port
+        return split_address(address, default_port)
+    except ValueError as e:
+        raise DeviceError(f"{key}: {e}") from None
 
 
 class TcpLink:

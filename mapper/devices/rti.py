@@ -118,7 +118,7 @@ class RtiDriver(FramedDriver):
                 "dvl.device: set exactly one of port (serial) and address (TCP host:port)"
             )
         self.serial_port, self.baud = port, baud
-        self.tcp = parse_address(address, 0, "dvl.device.address") if address else None
+        self.tcp = parse_address(address, None, "dvl.device.address") if address else None
         self.decoder = RtiDecoder()
         self._framer = LineFramer()
 
