@@ -407,3 +407,32 @@ def test_rig_without_devices_and_the_rig_command(capsys):
         data[key].pop("device")
     with pytest.raises(DeviceError, match=r"add \[dvl\.device\]"):
         nav_drivers(rig_from_dict(data), lambda item: None)
+
+
+def test_decoders_take_any_bytes_without_other_errors():
+    """Random and mutated frames either decode or are GarbledPacket: nothing else escapes
+    (which the driver base would have to treat as a decoder failure and reconnect)."""
+    rng = np.random.default_rng(7)
+    good = [
+        b'{"type":"velocity","vx":1e999,"vy":0,"vz":0,"velocity_valid":true,"altitude":1,'
+        b'"time_of_validity":1,"time_of_transmission":2}',
+        b'{"type":"position_local","ts":NaN,"x":1,"y":2,"z":3,"std":1,"roll":0,"pitch":0,'
+        b'"yaw":0,"status":1' + b"9" * 400 + b"}",
+        sentence("PRTI01,380250,8,1464,-1205,-24,-347,7938,,,,,0004").strip(),
+        sentence("PRTI01,1,8,1464," + "9" * 400 + ",1,1,1,,,,,0").strip(),
+        Vn100Emulator(imu_samples(1), "/dev/null").encode(imu_samples(1)[0]).strip(),
+    ]
+    a50, rti, vn = A50Decoder(with_extras=True), RtiDecoder(), Vn100Decoder()
+    for _ in range(400):
+        base = bytearray(good[rng.integers(len(good))])
+        for _ in range(rng.integers(0, 4)):
+            base[rng.integers(len(base))] = rng.integers(256)
+        noise = bytes(rng.integers(0, 256, rng.integers(1, 60), dtype=np.uint8))
+        frames = [bytes(base), noise, b"\xfa\x01" + noise, b"$VNQMR," + noise, b""]
+        for frame in frames:
+            for decode in (a50.decode, rti.decode, vn.decode):
+                try:
+                    decode(frame, 100.0)
+                except GarbledPacket:
+                    pass
+            Vn100Framer().feed(frame)

@@ -62,7 +62,14 @@ def _num(report: dict, key: str) -> float:
     v = report.get(key)
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise GarbledPacket(f"report field {key!r} is {v!r}, not a number")
-    return float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # JSON integers have no bound
+        f = math.inf
+    # Python's JSON reader accepts NaN and Infinity: no device field may be either.
+    if not math.isfinite(f):
+        raise GarbledPacket(f"report field {key!r} is {str(v)[:20]}, not a finite number")
+    return f
 
 
 class A50Decoder:
@@ -119,7 +126,7 @@ class A50Decoder:
             return [sample]
         try:
             cov = np.array(report.get("covariance"), dtype=np.float64).reshape(3, 3)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise GarbledPacket("covariance is not a 3x3 matrix of numbers") from None
         beams = report.get("transducers", [])
         if not isinstance(beams, list) or not all(isinstance(b, dict) for b in beams):

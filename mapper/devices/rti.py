@@ -52,6 +52,8 @@ def _int_field(fields: list[str], i: int, name: str) -> int | None:
     text = fields[i].strip()
     if not text:
         return None
+    if len(text) > 12:  # no field of the sentence has more digits; bounds the arithmetic
+        raise GarbledPacket(f"{fields[0]} field {name} has {len(text)} characters")
     try:
         return int(text)
     except ValueError:

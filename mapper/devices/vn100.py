@@ -157,7 +157,7 @@ class Vn100Decoder:
         self.skipped = 0
 
     def decode(self, frame: bytes, received_s: float) -> list[object]:
-        if frame == BAD_FRAME:
+        if not frame or frame == BAD_FRAME:
             raise GarbledPacket("bytes that are neither a sentence nor an intact binary packet")
         if frame[0] == SYNC:
             return self._binary(frame, received_s)
@@ -186,6 +186,8 @@ class Vn100Decoder:
         return ned_quat_to_enu(np.asarray(q_ned) / norm)
 
     def _binary(self, packet: bytes, received_s: float) -> list[object]:
+        if len(packet) < 4 or binary_length(packet[:4]) != len(packet) or crc16(packet[1:]):
+            raise GarbledPacket("binary packet of the wrong length or CRC")
         mask = int.from_bytes(packet[2:4], "little")
         values: dict[str, tuple] = {}
         offset = 4
