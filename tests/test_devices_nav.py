@@ -127,10 +127,11 @@ def test_a50_velocity_frames_lost_lock_garbles_and_outage():
     assert np.allclose(pos.position, [1.0, 2.0, -3.0]) and drv.positions == 1
     assert any(not d.valid for d in dvl)
     assert drv.health().garbled == 3 and drv.health().reconnects >= 1
-    # Host stamps keep the device's spacing (its clock, not the arrival jitter).
-    stamps = np.array([d.stamp for d in dvl[:8]])
-    assert np.allclose(np.diff(stamps), 0.01, atol=0.004)
-    assert abs(stamps[-1] - time.time()) < 30
+    # Host stamps keep the device's spacing (its clock, not the arrival jitter): the offset
+    # only drops while it settles on the least-delayed message, so no step exceeds 10 ms.
+    steps = np.diff([d.stamp for d in dvl[:10]])
+    assert np.all(steps <= 0.01 + 1e-6) and np.median(steps) == pytest.approx(0.01, abs=1e-4)
+    assert abs(dvl[-1].stamp - time.time()) < 30
 
 
 def test_a50_converts_frd_to_flu_and_decodes_dead_reckoning():
@@ -291,8 +292,9 @@ def test_vn100_over_a_pty(tmp_path, output):
         assert angle < 1e-4
     assert len(got) >= 20
     if output == "binary":
-        # TimeStartup keeps the 10 ms spacing on the host clock.
-        assert np.allclose(np.diff([g.stamp for g in got[:10]]), 0.01, atol=2e-3)
+        # TimeStartup keeps the 10 ms spacing on the host clock (see the A50 test).
+        steps = np.diff([g.stamp for g in got[:10]])
+        assert np.all(steps <= 0.01 + 1e-6) and np.median(steps) == pytest.approx(0.01, abs=1e-4)
 
 
 # -- MAVLink -------------------------------------------------------------------------------
@@ -436,3 +438,20 @@ def test_decoders_take_any_bytes_without_other_errors():
                 except GarbledPacket:
                     pass
             Vn100Framer().feed(frame)
+
+
+def test_a_missing_device_is_reported_not_raised(tmp_path):
+    sink = Sink()
+    drivers = [
+        Vn100Driver(str(tmp_path / "no_such_port"), sink, **FAST),
+        A50Driver(f"127.0.0.1:{free_udp_port()}", sink, **FAST),  # nothing listens there
+    ]
+    for d in drivers:
+        d.start()
+    try:
+        for d in drivers:
+            wait(lambda d=d: "cannot connect" in d.health().reason)
+            assert d._thread.is_alive() and d.health().messages == 0
+    finally:
+        for d in drivers:
+            d.stop()

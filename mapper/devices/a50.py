@@ -30,8 +30,6 @@ from mapper.devices.links import FramedDriver, LineFramer, TcpLink, parse_addres
 from mapper.measurements import DvlSample
 from mapper.rig import A50_PORT
 
-DEFAULT_PORT = A50_PORT  # the A50's JSON protocol port
-
 
 @dataclass(frozen=True)
 class A50Position:
@@ -167,7 +165,7 @@ class A50Driver(FramedDriver):
         **driver_kw,
     ) -> None:
         super().__init__(name, sink, **driver_kw)
-        self.host, self.port = parse_address(address, DEFAULT_PORT, "dvl.device.address")
+        self.host, self.port = parse_address(address, A50_PORT, "dvl.device.address")
         self.decoder = A50Decoder(with_extras=extras)
         self._framer = LineFramer()
 

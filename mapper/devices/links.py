@@ -44,9 +44,6 @@ class TcpLink:
             raise EOFError("the device closed the connection")
         return data
 
-    def write(self, data: bytes) -> None:
-        self.sock.sendall(data)
-
     def close(self) -> None:
         try:
             self.sock.close()
@@ -62,8 +59,10 @@ class SerialLink:
 
         try:
             self.port = serial.Serial(port, baud, timeout=0.5)
-        except ValueError as e:  # pyserial raises ValueError for a bad baud rate
-            raise DeviceError(f"baud: {baud} not accepted by the port ({e})") from None
+        except ValueError as e:
+            # pyserial's answer to a bad baud rate; as a link that cannot open it is retried
+            # and shown in the health, where a ValueError would end the driver's thread.
+            raise OSError(f"{port}: baud {baud} not accepted ({e})") from None
 
     def read(self, timeout: float) -> bytes:
         self.port.timeout = timeout
@@ -72,9 +71,6 @@ class SerialLink:
         if not first:
             return b""
         return first + self.port.read(self.port.in_waiting)
-
-    def write(self, data: bytes) -> None:
-        self.port.write(data)
 
     def close(self) -> None:
         try:
@@ -91,18 +87,16 @@ class LineFramer:
         self._max = max_line
 
     def feed(self, data: bytes) -> list[bytes]:
-        """The complete lines in ``data`` and what came before it. A line longer than
-        ``max_line`` is dropped with :class:`GarbledPacket` (the next one is kept)."""
+        """The complete lines in ``data`` and what came before it. More than ``max_line``
+        bytes without a line end are dropped with :class:`GarbledPacket`."""
         self._buf += data
         lines = []
         while True:
             i = self._buf.find(b"\n")
             if i < 0:
                 break
-            line = bytes(self._buf[:i]).rstrip(b"\r")
+            lines.append(bytes(self._buf[:i]).rstrip(b"\r"))
             del self._buf[: i + 1]
-            if len(line) <= self._max:
-                lines.append(line)
         if len(self._buf) > self._max:
             self._buf.clear()
             raise GarbledPacket(f"no line end within {self._max} bytes")
@@ -117,7 +111,7 @@ def xor_checksum(body: bytes) -> int:
     return c
 
 
-def split_nmea(line: bytes, checksum_required: bool = True) -> list[str]:
+def split_nmea(line: bytes) -> list[str]:
     """``$BODY*HH`` -> BODY's comma-separated fields; a bad frame or checksum is garbled."""
     line = line.rstrip()
     if not line.startswith(b"$"):
@@ -130,7 +124,7 @@ def split_nmea(line: bytes, checksum_required: bool = True) -> list[str]:
             raise GarbledPacket(f"checksum {tail!r} is not hex") from None
         if len(tail) != 2 or want != xor_checksum(body):
             raise GarbledPacket(f"checksum mismatch in {line[:20]!r}")
-    elif checksum_required:
+    else:
         raise GarbledPacket(f"sentence without checksum: {line[:20]!r}")
     try:
         return body.decode("ascii").split(",")

@@ -74,7 +74,7 @@ class TcpServer(Transport):
                 c.setblocking(True)
                 c.settimeout(1.0)
                 self._clients.append(c)
-        except (BlockingIOError, OSError):
+        except OSError:  # BlockingIOError: nobody is waiting to connect
             pass
         sent = False
         for c in list(self._clients):
