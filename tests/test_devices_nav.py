@@ -194,6 +194,9 @@ def test_rti_decodes_mm_per_s_sentinel_and_checksum():
         with pytest.raises(GarbledPacket):
             dec.decode(bad, 11.0)
     assert dec.decode(sentence("PRTI30,1,2"), 11.0) == []
+    # The DVL restarts (its time runs back): the offset is learnt afresh, not kept.
+    (s,) = dec.decode(sentence("PRTI01,500,11,1464,1,2,3,4000,,,,,0004"), 20.0)
+    assert dec.clock.restarts == 1 and s.stamp == pytest.approx(20.0)
 
 
 def test_rti_over_tcp_garbles_and_outage():

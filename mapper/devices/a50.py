@@ -26,7 +26,7 @@ import numpy as np
 from mapper.devices.clock_sync import ClockOffset
 from mapper.devices.driver import GarbledPacket
 from mapper.devices.frames import FRD_TO_FLU
-from mapper.devices.links import FramedDriver, LineFramer, TcpLink, parse_address
+from mapper.devices.links import LineDriver, TcpLink, parse_address
 from mapper.measurements import DvlSample
 from mapper.rig import A50_PORT
 
@@ -151,7 +151,7 @@ class A50Decoder:
         )
 
 
-class A50Driver(FramedDriver):
+class A50Driver(LineDriver):
     """A Water Linked A50 at ``address`` (``host`` or ``host:port``). The sink receives
     :class:`DvlSample` and :class:`A50Position` items (and :class:`A50Velocity` with
     ``extras=True``)."""
@@ -167,19 +167,12 @@ class A50Driver(FramedDriver):
         super().__init__(name, sink, **driver_kw)
         self.host, self.port = parse_address(address, A50_PORT, "dvl.device.address")
         self.decoder = A50Decoder(with_extras=extras)
-        self._framer = LineFramer()
 
     def _open_link(self) -> TcpLink:
         return TcpLink(self.host, self.port)
 
-    def _reset_framing(self) -> None:
-        self._framer = LineFramer()
-
-    def _split(self, data: bytes) -> list[bytes]:
-        return self._framer.feed(data)
-
     def _decode(self, frame: bytes, received_s: float) -> list[object]:
-        return self.decoder.decode(frame, received_s) if frame.strip() else []
+        return self.decoder.decode(frame, received_s)
 
     @property
     def positions(self) -> int:

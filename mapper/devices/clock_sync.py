@@ -53,3 +53,24 @@ def host_stamp(host_receive_s: float, latency_s: float) -> float:
     """The host-clock stamp of a message from a device without its own clock: received at
     ``host_receive_s``, measured ``latency_s`` (the rig's constant for the device) earlier."""
     return float(host_receive_s) - float(latency_s)
+
+
+class DeviceClock:
+    """A :class:`ClockOffset` for a clock that may start again (a device restart, a time of
+    day past midnight): when a stamp runs back by more than ``jump_s`` (s) the offset is
+    learnt afresh, since the old window's minimum belongs to another clock."""
+
+    def __init__(self, jump_s: float = 0.0, window: int = 200) -> None:
+        self.jump_s = float(jump_s)
+        self._window = window
+        self.offset = ClockOffset(window)
+        self._last: float | None = None
+        self.restarts = 0
+
+    def to_host(self, device_s: float, host_receive_s: float) -> float:
+        """As :meth:`ClockOffset.to_host`."""
+        if self._last is not None and device_s < self._last - self.jump_s:
+            self.offset = ClockOffset(self._window)
+            self.restarts += 1
+        self._last = device_s
+        return self.offset.to_host(device_s, host_receive_s)

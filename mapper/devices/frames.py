@@ -40,8 +40,7 @@ def ned_euler_to_enu_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def enu_quat_to_ned_euler(q_enu_flu_xyzw: np.ndarray) -> tuple[float, float, float]:
     """The inverse of :func:`ned_euler_to_enu_quat`: (roll, pitch, yaw) rad (emulators)."""
-    r = _R_ENU_NED * Rotation.from_quat(q_enu_flu_xyzw) * _R_FRD_FLU
-    yaw, pitch, roll = r.as_euler("ZYX")
+    yaw, pitch, roll = Rotation.from_quat(enu_quat_to_ned(q_enu_flu_xyzw)).as_euler("ZYX")
     return float(roll), float(pitch), float(yaw)
 
 

@@ -181,3 +181,17 @@ class FramedDriver(Driver):
         if self._link is not None:
             self._link.close()
             self._link = None
+
+
+class LineDriver(FramedDriver):
+    """A :class:`FramedDriver` of a line-based protocol; blank lines are skipped."""
+
+    def __init__(self, name: str, sink: Callable[[object], None], **driver_kw) -> None:
+        super().__init__(name, sink, **driver_kw)
+        self._framer = LineFramer()
+
+    def _reset_framing(self) -> None:
+        self._framer = LineFramer()
+
+    def _split(self, data: bytes) -> list[bytes]:
+        return [line for line in self._framer.feed(data) if line.strip()]

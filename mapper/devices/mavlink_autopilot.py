@@ -12,7 +12,7 @@
   filtered ones.
 
 Both are stamped from ``time_boot_ms`` (the autopilot's clock) through one
-:class:`ClockOffset`, learnt afresh when the autopilot reboots (its clock runs back).
+:class:`DeviceClock`, learnt afresh when the autopilot reboots (its clock runs back).
 A MAVLink frame that does not check (pymavlink's ``BAD_DATA``) is a garbled packet. UDP
 has no connection: a silent autopilot shows as degraded through the driver's silence check.
 """
@@ -25,7 +25,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapper.devices.clock_sync import ClockOffset
+from mapper.devices.clock_sync import DeviceClock
 from mapper.devices.driver import DeviceError, Driver, GarbledPacket
 from mapper.devices.frames import frd_to_flu, ned_euler_to_enu_quat
 from mapper.measurements import DepthSample, ImuSample
@@ -42,15 +42,12 @@ class MavlinkDecoder:
     def __init__(self, pressure: PressureConfig | None, attitude: bool) -> None:
         self.pressure = pressure
         self.attitude = attitude
-        self.clock = ClockOffset()
-        self._last_boot_s: float | None = None
+        # Messages of different types may come slightly out of time order; a reboot
+        # runs the clock back by much more than that.
+        self.clock = DeviceClock(jump_s=1.0)
 
     def _stamp(self, time_boot_ms: int, received_s: float) -> float:
-        device_s = time_boot_ms / 1000.0
-        if self._last_boot_s is not None and device_s < self._last_boot_s - 1.0:
-            self.clock = ClockOffset()
-        self._last_boot_s = device_s
-        return self.clock.to_host(device_s, received_s)
+        return self.clock.to_host(time_boot_ms / 1000.0, received_s)
 
     def decode(self, msg, received_s: float) -> list[object]:
         kind = msg.get_type()

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapper.devices.clock_sync import ClockOffset
+from mapper.devices.clock_sync import DeviceClock
 from mapper.devices.driver import DeviceError, GarbledPacket
 from mapper.devices.links import (
-    FramedDriver,
-    LineFramer,
+    LineDriver,
     SerialLink,
     TcpLink,
     parse_address,
@@ -64,8 +63,7 @@ class RtiDecoder:
     """Decodes $PRTI01/$PRTI02 lines; other sentences are counted in ``skipped``."""
 
     def __init__(self) -> None:
-        self.clock = ClockOffset()
-        self._last_device_s: float | None = None
+        self.clock = DeviceClock(jump_s=CLOCK_JUMP_S)
         self.skipped = 0
 
     def decode(self, line: bytes, received_s: float) -> list[object]:
@@ -79,7 +77,7 @@ class RtiDecoder:
         t = _int_field(fields, 1, "time")
         if t is None:
             raise GarbledPacket(f"{kind} without a time")
-        stamp = self._stamp(t / 100.0, received_s)
+        stamp = self.clock.to_host(t / 100.0, received_s)
         bt = [_int_field(fields, 4 + k, "bottom-track velocity") for k in range(3)]
         depth_mm = _int_field(fields, 7, "bottom-track depth")
         alt = depth_mm / 1000.0 if depth_mm is not None and depth_mm > 0 else math.nan
@@ -93,14 +91,8 @@ class RtiDecoder:
             return [RtiEarthVelocity(stamp, v, alt)]
         return [DvlSample(stamp, v, not lost, alt)]
 
-    def _stamp(self, device_s: float, received_s: float) -> float:
-        if self._last_device_s is not None and device_s < self._last_device_s - CLOCK_JUMP_S:
-            self.clock = ClockOffset()
-        self._last_device_s = device_s
-        return self.clock.to_host(device_s, received_s)
 
-
-class RtiDriver(FramedDriver):
+class RtiDriver(LineDriver):
     """An RTI SeaPILOT on a serial ``port`` (with ``baud``) or at a TCP ``address``
     (``host:port``, e.g. a serial-to-Ethernet bridge). The sink receives :class:`DvlSample`
     (from $PRTI01) and :class:`RtiEarthVelocity` (from $PRTI02)."""
@@ -122,18 +114,11 @@ class RtiDriver(FramedDriver):
         self.serial_port, self.baud = port, baud
         self.tcp = parse_address(address, None, "dvl.device.address") if address else None
         self.decoder = RtiDecoder()
-        self._framer = LineFramer()
 
     def _open_link(self) -> TcpLink | SerialLink:
         if self.tcp is not None:
             return TcpLink(*self.tcp)
         return SerialLink(self.serial_port, self.baud)
 
-    def _reset_framing(self) -> None:
-        self._framer = LineFramer()
-
-    def _split(self, data: bytes) -> list[bytes]:
-        return self._framer.feed(data)
-
     def _decode(self, frame: bytes, received_s: float) -> list[object]:
-        return self.decoder.decode(frame, received_s) if frame.strip() else []
+        return self.decoder.decode(frame, received_s)

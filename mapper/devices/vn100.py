@@ -18,7 +18,7 @@ configure the VN-100's binary output on the common group alone.
 The VN-100's body frame is FRD and its attitude is the FRD body's in NED: samples are
 converted to FLU rates and forces and ``q_enu_flu`` orientation (:mod:`mapper.devices.frames`).
 ASCII outputs carry no time: they are stamped with the host receive time minus the rig's
-latency; binary ``TimeStartup`` goes through a :class:`ClockOffset`.
+latency; binary ``TimeStartup`` goes through a :class:`DeviceClock`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mapper.devices.clock_sync import ClockOffset, host_stamp
+from mapper.devices.clock_sync import DeviceClock, host_stamp
 from mapper.devices.driver import GarbledPacket
 from mapper.devices.frames import frd_to_flu, ned_euler_to_enu_quat, ned_quat_to_enu
 from mapper.devices.links import MAX_LINE_BYTES, FramedDriver, SerialLink, xor_checksum
@@ -152,8 +152,7 @@ class Vn100Decoder:
 
     def __init__(self, latency_s: float = 0.0) -> None:
         self.latency_s = float(latency_s)
-        self.clock = ClockOffset()
-        self._last_startup_s: float | None = None
+        self.clock = DeviceClock()  # time since start-up runs back only at a restart
         self.skipped = 0
 
     def decode(self, frame: bytes, received_s: float) -> list[object]:
@@ -211,11 +210,7 @@ class Vn100Decoder:
         else:
             q = None
         if "time_startup" in values:
-            device_s = values["time_startup"][0] * 1e-9
-            if self._last_startup_s is not None and device_s < self._last_startup_s:
-                self.clock = ClockOffset()  # the IMU restarted: a new clock
-            self._last_startup_s = device_s
-            stamp = self.clock.to_host(device_s, received_s)
+            stamp = self.clock.to_host(values["time_startup"][0] * 1e-9, received_s)
         else:
             stamp = host_stamp(received_s, self.latency_s)
         gyro = frd_to_flu(values["angular_rate"])
