@@ -120,7 +120,7 @@ class Pty(Transport):
             return False
         try:
             os.write(self._master, data)
-        except OSError:  # BlockingIOError: nobody reads; the frame is lost
+        except OSError:  # BlockingIOError: the line's buffer is full; sent again next tick
             return False
         return True
 
