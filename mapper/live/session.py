@@ -1,0 +1,198 @@
+"""A live session: the rig's devices, read by their drivers, into the map service.
+
+The navigation drivers (:func:`mapper.devices.nav.nav_drivers`) and the two sonar heads
+(:class:`mapper.devices.ping_pairing.PairedHeads`) hand their items, stamped on the host
+clock, to one :class:`~mapper.live.time_order.TimeOrder`; a feeder thread releases them in
+stamp order into the server's one pipeline (the same ``submit_item`` as ``mapper serve
+--replay`` and the ``Ingest`` stream) and, with ``record``, into a ROS 1 bag with the rig's
+topics and types, in the order the pipeline saw them, so that ``mapper reconstruct`` of it
+rebuilds the dive. Each device's health goes to the gRPC health service as
+``mapper.device.<name>`` (NOT_SERVING while degraded).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from grpc_health.v1 import health_pb2
+
+from mapper.devices.driver import DEGRADED, DeviceError, DeviceHealth, Driver
+from mapper.devices.oculus_fire import FireConfig
+from mapper.devices.oculus_status import STATUS_PORT
+from mapper.live.time_order import TimeOrder
+from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.rig import Rig, SonarConfig
+from mapper.sonar import SonarPair
+
+log = logging.getLogger("mapper.live")
+_NAV = (ImuSample, DvlSample, DepthSample)
+HEALTH_PREFIX = "mapper.device."
+
+
+def sonar_driver_options(sonar: SonarConfig, status_port: int = STATUS_PORT) -> dict[str, Any]:
+    """An :class:`~mapper.devices.oculus_driver.OculusDriver`'s keyword arguments from the
+    rig's sonar section: its device address (``"auto"``: found by its part number), the
+    fire message from its mode, range and gain, and its bearing sign and aperture. An
+    address ``host:port`` names a head on another port than 52100 (e.g. an emulator)."""
+    dev = sonar.device
+    if dev is None:
+        raise DeviceError(
+            f'sonar {sonar.model}: no [sonar.<which>.device] table; add kind = "oculus" and '
+            'address = "auto" (or the head\'s IP) to the rig file'
+        )
+    kw: dict[str, Any] = {
+        "fire": FireConfig(mode=sonar.mode, range_m=sonar.range_m, gain_percent=sonar.gain_percent),
+        "bearing_sign": sonar.bearing_sign,
+        "vertical_aperture_rad": sonar.vertical_aperture_rad,
+        "latency_s": dev.latency_s,
+        "status_port": status_port,
+    }
+    if dev.address == "auto":
+        kw["part_number"] = sonar.part_number
+    else:
+        host, _, port = dev.address.partition(":")
+        kw["address"] = host
+        if port:
+            kw["port"] = int(port)
+    return kw
+
+
+class LiveSession:
+    """The devices of ``rig`` into ``server`` (a started
+    :class:`~mapper.service.server.MapperServer`); ``record`` a ``*.bag`` path or None.
+    ``hold_s`` (s) is how long items wait for slower devices before they are released
+    in time order. :meth:`start`, then :meth:`stop` (which submits what is held, waits for
+    the pipeline and closes the recording)."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        server: Any,
+        record: str | Path | None = None,
+        hold_s: float = 0.3,
+        status_port: int = STATUS_PORT,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        from mapper.devices.nav import nav_drivers
+        from mapper.devices.ping_pairing import PairedHeads
+
+        self.rig, self._server, self._clock = rig, server, clock
+        self._order = TimeOrder(hold_s)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last = None
+        self.frames = 0
+        self.other_items = 0
+        self.nav = nav_drivers(rig, self._take)
+        self.heads = PairedHeads(
+            self._order.push,
+            horizontal=sonar_driver_options(rig.horizontal, status_port),
+            vertical=sonar_driver_options(rig.vertical, status_port),
+            slop_s=rig.pair_slop_s,
+        )
+        self._writer = None
+        if record is not None:
+            from mapper.logs.writer import DiveLogWriter
+
+            self._writer = DiveLogWriter(record, rig)
+
+    @property
+    def drivers(self) -> list[Driver]:
+        return [*self.heads.drivers.values(), *self.nav]
+
+    def _take(self, item: object) -> None:
+        if isinstance(item, _NAV):
+            self._order.push(item)
+        else:  # e.g. a DVL's own dead reckoning: received, not used by the pipeline
+            self.other_items += 1
+
+    def start(self) -> LiveSession:
+        for d in self.drivers:
+            d.start()
+        self._thread = threading.Thread(target=self._feed, name="live-feed", daemon=True)
+        self._thread.start()
+        return self
+
+    def _submit(self, items: list) -> None:
+        servicer = self._server.servicer
+        for item in items:
+            if isinstance(item, SonarPair):
+                self._last = servicer.submit_item("pair", item)
+                self.frames += 1
+                if self._writer is not None:
+                    self._writer.write_pair(item)
+            else:
+                self._last = servicer.submit_item("nav", item)
+                if self._writer is not None:
+                    write = {
+                        ImuSample: self._writer.write_imu,
+                        DvlSample: self._writer.write_dvl,
+                        DepthSample: self._writer.write_depth,
+                    }[type(item)]
+                    write(item)
+
+    def _feed(self) -> None:
+        states: dict[str, str] = {}
+        while not self._stop.wait(0.05):
+            try:
+                self._submit(self._order.ready(self._clock()))
+            except Exception:  # a bad item must not end the session
+                log.exception("live: an item was not taken")
+            for h in self.health():
+                if states.get(h.name) != h.state:
+                    states[h.name] = h.state
+                    ok = h.state != DEGRADED
+                    if not ok:
+                        log.warning("live: %s degraded: %s", h.name, h.reason)
+                    self._server.health.set(
+                        HEALTH_PREFIX + h.name,
+                        health_pb2.HealthCheckResponse.SERVING
+                        if ok
+                        else health_pb2.HealthCheckResponse.NOT_SERVING,
+                    )
+
+    def health(self) -> list[DeviceHealth]:
+        return [d.health() for d in self.drivers]
+
+    def status_line(self, previous: dict[str, int] | None = None, dt: float = 1.0) -> str:
+        """One line for the pilot: per device its state, message rate over ``dt`` s (from
+        the counts in ``previous``, updated in place) and last message age; then frames
+        fused, map voxels and graph keyframes."""
+        previous = {} if previous is None else previous
+        parts = []
+        for h in self.health():
+            rate = (h.messages - previous.get(h.name, h.messages)) / dt if dt > 0 else 0.0
+            previous[h.name] = h.messages
+            age = "-" if h.last_message_age_s is None else f"{h.last_message_age_s:.1f}s"
+            why = f" ({h.reason})" if h.state != "ok" and h.reason else ""
+            parts.append(f"{h.name} {h.state}{why} {rate:.0f}/s {age}")
+        view = self._server.store.view
+        stats = view.stats
+        late = sum(self._order.late.values())
+        return (
+            " | ".join(parts)
+            + f" || frames {view.frames_integrated} voxels {int(stats.get('voxels', 0))}"
+            + f" keyframes {view.keyframes}"
+            + (f" late {late}" if late else "")
+        )
+
+    def stop(self) -> None:
+        """Stop the devices, submit what is held, wait for the pipeline, close the bag."""
+        for d in self.drivers:
+            d.stop()
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(10.0)
+        self._submit(self._order.drain())
+        if self._last is not None:
+            try:
+                self._last.result(timeout=60)
+            except Exception as e:  # noqa: BLE001 - the session ends either way
+                log.warning("live: last item rejected: %s", e)
+        if self._writer is not None:
+            self._writer.close()
