@@ -8,6 +8,7 @@ import dataclasses
 import socket
 import time
 
+import numpy as np
 from grpc_health.v1 import health_pb2
 
 from mapper.devices.emulators.a50 import A50Emulator
@@ -16,9 +17,11 @@ from mapper.devices.oculus_emulator import OculusEmulator
 from mapper.live.session import HEALTH_PREFIX, LiveSession, sonar_driver_options
 from mapper.logs import DiveLog
 from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.reconstruct import MAP_FILE, reconstruct
 from mapper.rig import DeviceConfig
 from mapper.service.server import MapperServer, ServerConfig
 from mapper.sim.dive import simulate_dive
+from mapper.voxel import OccupancyMap
 
 
 def _free_udp_port() -> int:
@@ -48,7 +51,8 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
     mav = _free_udp_port()
     url = f"udpin:127.0.0.1:{mav}"
     a50 = A50Emulator([s for s in nav if isinstance(s, DvlSample)], rate_hz=5).start()
-    rig = dive.rig
+    # live, every stamp is on the host clock: no offset between navigation and sonar time
+    rig = dataclasses.replace(dive.rig, nav_time_offset_s=0.0)
     rig = dataclasses.replace(
         rig,
         dvl=dataclasses.replace(rig.dvl, device=DeviceConfig("a50", address=a50.address)),
@@ -106,11 +110,23 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
             h.__exit__(None, None, None)
         server.stop()
     assert server.store.view.frames_integrated >= kept
-    log = DiveLog.open(bag)
+    log = DiveLog.open(bag, rig)
     recorded = list(log.pairs())
     assert len(recorded) == session.frames
     kinds = {type(s) for s in log.nav()}
     assert {ImuSample, DepthSample, DvlSample} <= kinds
+    # the recording rebuilds the live map
+    live = OccupancyMap.load(server.store.snapshot_path)
+    offline = reconstruct(bag, tmp_path / "offline", rig=rig, progress=False)
+    rebuilt = OccupancyMap.load(tmp_path / "offline" / MAP_FILE)
+    assert offline.frames == session.frames == live.stats()["frames"]
+    occupied = live.occupied_points()
+    assert len(occupied) > 50
+    np.testing.assert_array_equal(
+        np.unique(rebuilt.occupied_points(), axis=0), np.unique(occupied, axis=0)
+    )
+    free = live.free_points()[::20]
+    np.testing.assert_array_equal(rebuilt.occupancy(free), live.occupancy(free))
 
 
 def test_mapper_live_without_device_tables_says_which_to_add(tmp_path, capsys):
