@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+import threading
 import time
 
 import numpy as np
@@ -21,6 +22,9 @@ from mapper.reconstruct import MAP_FILE, reconstruct
 from mapper.rig import DeviceConfig
 from mapper.service.server import MapperServer, ServerConfig
 from mapper.sim.dive import simulate_dive
+from mapper.view import ViewConfig, open_view
+from mapper.view.figure import last_messages
+from mapper.view.serve_feed import attach_to_server
 from mapper.voxel import OccupancyMap
 
 
@@ -75,6 +79,11 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
     server.start()
     bag = tmp_path / "live.bag"
     session = LiveSession(rig, server, record=bag, hold_s=0.3, status_port=status)
+    # mapper live --mcap: the view sees what the server ingests and follows its map
+    mcap = tmp_path / "live.mcap"
+    view = open_view(rig, None, mcap, ViewConfig(map_hz=20, frame_hz=100, image_hz=100))
+    stop_view = threading.Event()
+    attach_to_server(view, server, stop_view)
     autopilot = None
     try:
         session.start()
@@ -108,13 +117,18 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
                 emu.close()
         for h in heads:
             h.__exit__(None, None, None)
+        stop_view.set()
         server.stop()
+        view.close()
     assert server.store.view.frames_integrated >= kept
     log = DiveLog.open(bag, rig)
     recorded = list(log.pairs())
     assert len(recorded) == session.frames
     kinds = {type(s) for s in log.nav()}
     assert {ImuSample, DepthSample, DvlSample} <= kinds
+    assert view.frames == session.frames
+    shown = last_messages(mcap, ["/map/voxels", "/cloud", "/sonar/h/polar"])
+    assert set(shown) == {"/map/voxels", "/cloud", "/sonar/h/polar"}
     # the recording rebuilds the live map
     live = OccupancyMap.load(server.store.snapshot_path)
     offline = reconstruct(bag, tmp_path / "offline", rig=rig, progress=False)

@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=0.0,
         help="stop after this many seconds (default: run until SIGINT/SIGTERM)",
     )
+    from mapper.view.options import add_view_options
+
+    add_view_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -70,16 +73,33 @@ def run(args: argparse.Namespace) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         now = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
         record = folder / f"live_{now}.bag"
-    server = MapperServer(rig, ServerConfig(address=args.address, map_dir=Path(args.map_dir)))
+    from mapper.view.options import view_from_args
+
+    view = view_from_args(args, rig, name="mapper live")  # bad view options before any device
+    config = ServerConfig(
+        address=args.address, map_dir=Path(args.map_dir), frame_clouds=view is not None
+    )
+    try:
+        server = MapperServer(rig, config)
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     try:
         session = LiveSession(rig, server, record=record, hold_s=args.hold)
     except BaseException:
         server.stop()
+        if view is not None:
+            view.close()
         raise
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     server.start()
+    if view is not None:
+        from mapper.view.serve_feed import attach_to_server
+
+        attach_to_server(view, server, stop)
     session.start()
     print(f"mapper live: serving on {server.address}" + (f", recording {record}" if record else ""),
           flush=True)  # fmt: skip
@@ -90,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             break
     session.stop()
     server.stop()
+    if view is not None:
+        view.close()
     print(f"mapper live: stopped after {session.frames} frames; map saved to "
           f"{server.store.snapshot_path}" + (f"; dive recorded in {record}" if record else ""),
           flush=True)  # fmt: skip

@@ -217,17 +217,16 @@ def limits_from_args(args: argparse.Namespace):
 
 
 def _attach_view(view, server, replay, rig, stop) -> None:
-    """The view sees each ingested pair and frame, and follows the published map."""
-    from mapper.view.serve_feed import follow_store
+    """The view sees each ingested pair and frame, and follows the published map; with a
+    replayed simulated log, its true track too."""
+    from mapper.view.serve_feed import attach_to_server
 
-    server.servicer.pair_observer = view.pair
-    server.store.frame_observer = view.frame
     if replay:
         from mapper.logs import DiveLog
 
         with DiveLog.open(replay, rig) as dive:
             view.truth_from(dive)
-    follow_store(view, server.store, stop)
+    attach_to_server(view, server, stop)
 
 
 def run(args: argparse.Namespace) -> int:

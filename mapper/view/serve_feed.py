@@ -37,3 +37,12 @@ def follow_store(view: Any, store: Any, stop: threading.Event) -> threading.Thre
     t = threading.Thread(target=loop, name="view-map-feed", daemon=True)
     t.start()
     return t
+
+
+def attach_to_server(view: Any, server: Any, stop: threading.Event) -> threading.Thread:
+    """``view`` sees each pair and frame ``server`` (a started MapperServer) ingests, from
+    ``mapper serve``'s Ingest or replay and ``mapper live``'s devices alike, and follows its
+    published map until ``stop`` is set."""
+    server.servicer.pair_observer = view.pair
+    server.store.frame_observer = view.frame
+    return follow_store(view, server.store, stop)
