@@ -85,6 +85,21 @@ def test_distance_npz_gives_the_map_distance_at_every_cell(m, tmp_path):
     assert (m.occupancy(pts)[d.ravel() == 0] == 1).all()
 
 
+def test_distance_npy_holds_the_same_array_with_its_grid_beside(m, tmp_path):
+    import json
+
+    opts = ExportOptions(depth=DEPTH, max_distance=0.5)
+    export_map(m, "esdf-npz", tmp_path / "d.npz", opts)
+    export_map(m, "esdf-npy", tmp_path / "d.npy", opts)
+    z, d = np.load(tmp_path / "d.npz"), np.load(tmp_path / "d.npy")
+    np.testing.assert_array_equal(d, z["distance"])
+    meta = json.loads((tmp_path / "d.json").read_text())
+    assert meta["origin"] == z["origin"].tolist() and meta["resolution"] == float(z["resolution"])
+    assert meta["depth"] == DEPTH and meta["shape"] == list(d.shape)
+    with pytest.raises(ExportError, match=r"\.npy"):
+        export_map(m, "esdf-npy", tmp_path / "d.npz", opts)
+
+
 def test_distance_png_and_unknown_as_occupied(m, tmp_path):
     s = distance_slice(m, DEPTH, 0.5)
     cautious = distance_slice(m, DEPTH, 0.5, unknown_as_occupied=True)

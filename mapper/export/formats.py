@@ -56,6 +56,12 @@ FORMATS: dict[str, Format] = {
             "slice: distance array (m) with origin and resolution (NumPy .npz)",
             True,
         ),
+        Format(
+            "esdf-npy",
+            ".npy",
+            "slice: distance array (m) as plain .npy, origin and resolution in .json beside",
+            True,
+        ),
     )
 }
 
@@ -100,6 +106,9 @@ def export_map(m: Any, name: str, out: str | Path, options: ExportOptions | None
     elif name == "esdf-png":
         s = sl.distance_slice(m, o.depth, o.max_distance, o.unknown_as_occupied)
         slice_files.write_distance_png(s, out)
-    elif name == "esdf-npz":
+    elif name in ("esdf-npz", "esdf-npy"):
         s = sl.distance_slice(m, o.depth, o.max_distance, o.unknown_as_occupied)
-        slice_files.write_distance_npz(s, out)
+        write = (
+            slice_files.write_distance_npz if name == "esdf-npz" else slice_files.write_distance_npy
+        )
+        write(s, out)

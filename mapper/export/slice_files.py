@@ -1,5 +1,6 @@
 """Slice files: a ROS ``map_server`` map (``.yaml`` + ``.pgm``), an occupancy PNG, a
-distance PNG and a distance ``.npz`` (array, origin and resolution in one file).
+distance PNG and a distance ``.npz`` (array, origin and resolution in one file) or ``.npy``
+(the array; the grid in a JSON file beside it).
 
 Images put +y up (row 0 is the northern edge) and one pixel per cell, as ``map_server``
 reads them: its ``origin`` is the lower-left pixel's corner in the map frame.
@@ -98,3 +99,32 @@ def write_distance_npz(s: DistanceSlice, path: str | Path, what: str = "out") ->
                 max_distance=np.float64(s.max_distance),
                 unknown_as_occupied=np.bool_(s.unknown_as_occupied),
             )
+
+
+def write_distance_npy(s: DistanceSlice, path: str | Path, what: str = "out") -> None:
+    """``distance`` (ny, nx) float32 m as a plain ``.npy`` (row 0 = lowest y), for tools
+    that read NumPy arrays only, with ``<name>.json`` beside it giving what
+    :func:`write_distance_npz` keeps in the archive (origin, resolution, z, depth,
+    max_distance, unknown_as_occupied)."""
+    import json
+
+    path = Path(path)
+    if path.suffix.lower() != ".npy":
+        raise ExportError(f"{what}: a distance array file ends in .npy, got {path.name!r}")
+    g = s.grid
+    meta = {
+        "origin": [g.origin_x, g.origin_y],
+        "resolution": g.resolution,
+        "z": g.z,
+        "depth": g.depth,
+        "max_distance": s.max_distance,
+        "unknown_as_occupied": bool(s.unknown_as_occupied),
+        "shape": list(s.distance.shape),
+        "index": "distance[iy, ix]; cell [0, 0]'s lower corner at origin (x, y), m",
+    }
+    sidecar = path.with_suffix(".json")
+    with atomic_file(sidecar, what) as tmp:
+        Path(tmp).write_text(json.dumps(meta, indent=1) + "\n")
+    with atomic_file(path, what) as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, s.distance)
