@@ -8,6 +8,7 @@ seen; a voxel seen once is one stray return away from being wrong).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,14 +47,16 @@ def occupied_with_uncertainty(m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return centres, prob, counts.sum(axis=1).astype(np.int32)
 
 
-def empty_points_ply() -> bytes:
-    """A valid PLY with no vertex and the properties above (Open3D writes no empty cloud)."""
+def empty_ply(properties: Sequence[str] = PROPERTIES) -> bytes:
+    """A valid binary PLY with no vertex and the header lines ``properties`` (the vertex
+    properties, then any further elements), as a non-empty export has: Open3D writes no
+    empty geometry, and a client's reader needs no special case."""
     lines = (
         "ply",
         "format binary_little_endian 1.0",
         "comment Created by mapper: the map has no occupied voxel",
         "element vertex 0",
-        *PROPERTIES,
+        *properties,
         "end_header",
     )
     return ("\n".join(lines) + "\n").encode("ascii")
@@ -70,7 +73,7 @@ def write_points(m: Any, path: str | Path, what: str = "out") -> None:
     pts, prob, obs = occupied_with_uncertainty(m)
     with atomic_file(path, what) as tmp:
         if not len(pts):
-            tmp.write_bytes(empty_points_ply())
+            tmp.write_bytes(empty_ply())
             return
         pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
         pc.point["probability"] = o3d.core.Tensor(prob[:, None])

@@ -12,6 +12,7 @@ from typing import Any
 
 from mapper.export import ExportError, ExportTooLarge
 from mapper.export.formats import FORMATS, ExportOptions, export_map
+from mapper.export.points import empty_ply
 from mapper.service.limits import INVALID_ARGUMENT, RESOURCE_EXHAUSTED, RequestError, ServiceError
 
 _MESH_PROPERTIES = (
@@ -31,19 +32,6 @@ _MESH_PROPERTIES = (
 _REQUEST_FIELDS = ("depth", "max_distance", "colour", "format")
 
 
-def empty_mesh_ply() -> bytes:
-    """A valid binary PLY mesh with no vertex and no face."""
-    lines = (
-        "ply",
-        "format binary_little_endian 1.0",
-        "comment Created by mapper: the map has no occupied voxel",
-        "element vertex 0",
-        *_MESH_PROPERTIES,
-        "end_header",
-    )
-    return ("\n".join(lines) + "\n").encode("ascii")
-
-
 def export_file_name(name: str) -> str:
     """The file the server writes format ``name`` to (the suffix picks the writer)."""
     return "export" + FORMATS[name].suffix
@@ -55,7 +43,7 @@ def write_export(m: Any, name: str, path: Path, options: ExportOptions | None = 
     that cannot be written raises ServiceError, with no path in its message."""
     path = Path(path)
     if name == "mesh-ply" and not len(m.occupied_points()):
-        path.write_bytes(empty_mesh_ply())
+        path.write_bytes(empty_ply(_MESH_PROPERTIES))
         return
     try:
         export_map(m, name, path, options)
