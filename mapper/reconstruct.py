@@ -188,9 +188,10 @@ def reconstruct(
     # this process opens and verifies the log. The rebuild's workers wait for the end.
     # The backlog (2048 pairs, 45 kB each) holds what the workers fuse while this process
     # reads and checks the navigation (10-30 s), so that they never wait for it.
-    fused = FusedStream(workers=n_proc, depth=2048) if fusion_process and n_proc > 1 else None
-    pool = rebuild_pool(n_proc)
+    fused = pool = None
     try:
+        fused = FusedStream(workers=n_proc, depth=2048) if fusion_process and n_proc > 1 else None
+        pool = rebuild_pool(n_proc)
         log = DiveLog.open(log_path, rig)
         if rig is None:
             recorded = recorded_rig(log)
