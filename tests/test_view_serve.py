@@ -53,3 +53,34 @@ def test_the_view_follows_the_services_change_feed(tmp_path):
     assert (values == 1.0).sum() == want > 0
     assert len(m["/trajectory/estimated"].poses) == 6  # the placed poses, as ingested
     assert m["/tf"].transforms[0].translation.x == pytest.approx(2.5)
+
+
+def test_a_served_dive_shows_the_graphs_track_and_dead_reckoning(tmp_path):
+    # the pipeline runs in the serving process: the view gets it with each frame
+    from mapper.pipeline import merge_streams
+    from mapper.sim.dive import simulate_dive
+    from mapper.sonar import SonarPair
+
+    dive = simulate_dive("pier", duration_s=2.0, seed=4)
+    store = MapStore(lambda path: DivePipeline(dive.rig), publish_interval=0.05)
+    store.warm_distance = False
+    mcap = tmp_path / "served.mcap"
+    view = open_view(dive.rig, None, mcap, ViewConfig(trajectory_hz=100, frame_hz=100))
+    store.frame_observer = view.frame
+    stop = threading.Event()
+    store.start()
+    follow_store(view, store, stop)
+    try:
+        last = None
+        for item in merge_streams([f.pair for f in dive.frames(truth=False)], dive.nav_samples()):
+            kind = "pair" if isinstance(item, SonarPair) else "nav"
+            last = store.submit(ingest_job(kind, item, store.note_frame), mutates=kind == "pair")
+        last.result(60)
+    finally:
+        stop.set()
+        store.stop(save=False)
+        view.close()
+    assert view.frames > 3
+    m = last_messages(mcap, ["/trajectory/estimated", "/trajectory/dead_reckoning", "/graph"])
+    assert len(m["/trajectory/dead_reckoning"].poses) > 3
+    assert len(m["/trajectory/estimated"].poses) >= 2  # keyframes so far and the newest frame

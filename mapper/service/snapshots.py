@@ -155,9 +155,10 @@ class MapStore:
         self.durable = False
         #: a :class:`~mapper.service.timing.StageTimer` (diagnosis) or None
         self.timer = None
-        #: Called with each integrated frame's result on the writer thread (the live view;
-        #: must return at once and never raise).
-        self.frame_observer: Callable[[Any], None] | None = None
+        #: Called with each integrated frame's result on the writer thread, and the pipeline
+        #: when it runs in this process (so the live view shows the graph's track, dead
+        #: reckoning and loop closures; it must return at once and never raise).
+        self.frame_observer: Callable[[Any, Any], None] | None = None
         self._jobs: queue.Queue = queue.Queue()
         self._changed = threading.Condition()
         self._readers = threading.Condition()
@@ -459,7 +460,8 @@ class MapStore:
         if kid is not None and int(kid) >= 0:
             self._keyframe_ids.add(int(kid))
         if self.frame_observer is not None:
-            self.frame_observer(result)
+            in_process = hasattr(self._pipeline, "navigator")  # not a worker's proxy
+            self.frame_observer(result, self._pipeline if in_process else None)
 
     def replace_map(self, path: str | Path) -> None:
         """Writer-thread only: restart the pipeline on the saved map ``path`` (Load)."""

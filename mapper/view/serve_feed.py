@@ -17,6 +17,7 @@ log = logging.getLogger("mapper.view")
 def follow_store(view: Any, store: Any, stop: threading.Event) -> threading.Thread:
     """Start a daemon thread feeding ``view`` (a DiveView) from ``store`` (a MapStore)
     until ``stop`` is set or the store stops."""
+    view.map_from_feed = True
 
     def loop() -> None:
         version, epoch = -1, None

@@ -68,7 +68,10 @@ class DiveView:
         self._map_reset: int | None = None
         self._runs: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting_pair: SonarPair | None = None
-        # placed poses and keyframes, when the graph is not at hand (serve)
+        #: the map comes from a service's change feed (:func:`follow_store`), not from the
+        #: pipeline handed to :meth:`frame`, whose map is then never read on its thread
+        self.map_from_feed = False
+        # placed poses and keyframes, for when the graph is not at hand or has none
         self._track: list[np.ndarray] = []
         self._keyframes: list[np.ndarray] = []
         self._truth: tuple[np.ndarray, np.ndarray] | None = None
@@ -149,10 +152,9 @@ class DiveView:
                 self._waiting_pair = None
         if waiting is not None and cloud is not None and float(waiting.stamp) == stamp:
             self._offer_images(waiting, (cloud.detections_h, cloud.detections_v))
-        if pipeline is None:
-            self._track.append(T)
-            if result.is_keyframe:
-                self._keyframes.append(T)
+        self._track.append(T)
+        if result.is_keyframe:
+            self._keyframes.append(T)
         if self._gate.due("frame", self.config.frame_hz):
             self._offer_frame(stamp, T, cloud)
         deferred = pipeline is not None and pipeline.config.defer_map
@@ -161,7 +163,7 @@ class DiveView:
             pts = apply(T, cloud.points)
             self.publisher.offer("map_preview", lambda: self._mirror.add_hits(pts, res))
         if self._gate.due("map", self.config.map_hz):
-            if pipeline is not None and not deferred:
+            if pipeline is not None and not deferred and not self.map_from_feed:
                 self.map_changes(pipeline.map.export_changes, stamp)
             elif deferred:
                 self.publisher.offer("map", lambda: self._publish_map(stamp))
@@ -282,15 +284,16 @@ class DiveView:
     ) -> None:
         closures: list[tuple[int, int]] = []
         dr = None
+        est = np.array(self._track, np.float64).reshape(-1, 4, 4)
+        kf = np.array(self._keyframes, np.float64).reshape(-1, 4, 4)
         if pipeline is not None:
             nav = pipeline.navigator
-            kf = np.array(nav.graph.poses(), np.float64, copy=True).reshape(-1, 4, 4)
-            est = kf if T_now is None else np.concatenate([kf, T_now[None]])
-            closures = [(int(c["i"]), int(c["j"])) for c in nav.loop_log]
+            graph = np.array(nav.graph.poses(), np.float64, copy=True).reshape(-1, 4, 4)
+            if len(graph):  # frames placed at given poses (no graph) keep the placed track
+                kf = graph
+                est = kf if T_now is None else np.concatenate([kf, T_now[None]])
+                closures = [(int(c["i"]), int(c["j"])) for c in nav.loop_log]
             dr = nav.dead_reckoning()[1]
-        else:
-            est = np.array(self._track, np.float64).reshape(-1, 4, 4)
-            kf = np.array(self._keyframes, np.float64).reshape(-1, 4, 4)
         with self._lock:
             truth = self._truth
         first = self._first
