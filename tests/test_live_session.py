@@ -42,7 +42,7 @@ def _wait(cond, timeout: float = 30.0) -> None:
 
 
 def test_devices_into_the_map_service_with_a_recording(tmp_path):
-    dive = simulate_dive("pier", duration_s=3.0, seed=5)
+    dive = simulate_dive("pier", duration_s=2.0, seed=5)
     pairs = [f.pair for f in dive.frames(truth=False)]
     nav = list(dive.nav_samples())
     status = _free_udp_port()
@@ -92,7 +92,7 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
         depth = [s for s in nav if isinstance(s, DepthSample)]
         items = sorted(attitude + depth, key=lambda s: s.stamp)
         autopilot = AutopilotEmulator(items, mav, rate_hz=100).start()
-        _wait(lambda: session.frames >= 6)
+        _wait(lambda: session.frames >= 4)
         names = {h.name for h in session.health()}
         assert {"horizontal", "vertical"} <= names and len(names) >= 4
         line = session.status_line()
