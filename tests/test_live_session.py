@@ -93,6 +93,8 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
         items = sorted(attitude + depth, key=lambda s: s.stamp)
         autopilot = AutopilotEmulator(items, mav, rate_hz=100).start()
         _wait(lambda: session.frames >= 4)
+        # the served map is published a moment after the pipeline took the frames
+        _wait(lambda: server.store.view.frames_integrated >= 2)
         names = {h.name for h in session.health()}
         assert {"horizontal", "vertical"} <= names and len(names) >= 4
         line = session.status_line()
@@ -107,7 +109,7 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
             health_pb2.HealthCheckRequest(service=HEALTH_PREFIX + "horizontal"), None
         ).status == health_pb2.HealthCheckResponse.NOT_SERVING)  # fmt: skip
         kept = server.store.view.frames_integrated
-        assert kept > 0
+        assert kept >= 2
         heads[0].restart()
         _wait(lambda: session.health()[0].state == "ok")
     finally:
@@ -133,7 +135,8 @@ def test_devices_into_the_map_service_with_a_recording(tmp_path):
     live = OccupancyMap.load(server.store.snapshot_path)
     offline = reconstruct(bag, tmp_path / "offline", rig=rig, progress=False)
     rebuilt = OccupancyMap.load(tmp_path / "offline" / MAP_FILE)
-    assert offline.frames == session.frames == live.stats()["frames"]
+    # (pairs before the first IMU sample are skipped by both, as in any log)
+    assert offline.frames == live.stats()["frames"] >= kept
     occupied = live.occupied_points()
     assert len(occupied) > 50
     np.testing.assert_array_equal(
