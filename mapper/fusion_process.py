@@ -186,13 +186,15 @@ class FusedStream:
             raise
 
     def close(self) -> None:
-        """Stop the children: join them (5 s in all), then terminate what still runs."""
+        """Stop the children: join them (5 s in all), then terminate what still runs. A
+        stream never started has nothing to finish: its children are terminated at once
+        (e.g. the log they were spawned for did not open)."""
         self._done = True
         self._stop.set()
         for setup in getattr(self, "_setup", ()):
             # a job a dead child never read must not keep this process from exiting
             setup.cancel_join_thread()
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + (5.0 if getattr(self, "_started", False) else 0.0)
         for proc in self._procs:
             if proc.pid is not None:
                 proc.join(timeout=max(0.0, deadline - time.monotonic()))

@@ -45,7 +45,7 @@ from mapper.report import ReportData, write_report
 from mapper.rig import Rig
 from mapper.sim.scene_record import scene_record
 from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
-from mapper.voxel.rebuild_pool import rebuild_pool
+from mapper.voxel.rebuild_pool import close_pool, rebuild_pool
 
 MAP_FILE = "map.vmap"
 
@@ -189,6 +189,7 @@ def reconstruct(
     # The backlog (2048 pairs, 45 kB each) holds what the workers fuse while this process
     # reads and checks the navigation (10-30 s), so that they never wait for it.
     fused = pool = None
+    done = False
     try:
         fused = FusedStream(workers=n_proc, depth=2048) if fusion_process and n_proc > 1 else None
         pool = rebuild_pool(n_proc)
@@ -257,11 +258,12 @@ def reconstruct(
         )
         if observer is not None:
             observer.finished(pipeline)
+        done = True
     finally:
         if fused is not None:
             fused.close()
         if pool is not None:
-            pool.shutdown(cancel_futures=True)
+            close_pool(pool, abandon=not done)
     stamps, poses, points, body_clouds = (
         placed.stamps,
         placed.poses,

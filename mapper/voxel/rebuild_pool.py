@@ -29,6 +29,15 @@ def rebuild_pool(processes: int) -> ProcessPoolExecutor | None:
     return pool
 
 
+def close_pool(pool: ProcessPoolExecutor, abandon: bool = False) -> None:
+    """Shut ``pool`` down. With ``abandon`` (the job failed before its rebuild) the workers
+    are terminated at once rather than waited for through their start-up."""
+    if abandon:
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
 def warm_up() -> int:
     """Carve one small fan: loads every kernel of a frame's contribution from numba's cache.
     Returns the number of blocks it touched (> 0)."""
