@@ -96,10 +96,16 @@ class LiveSession:
             slop_s=rig.pair_slop_s,
         )
         self._writer = None
+        self._record_nav: dict[type, Callable[[Any], None]] = {}
         if record is not None:
             from mapper.logs.writer import DiveLogWriter
 
             self._writer = DiveLogWriter(record, rig)
+            self._record_nav = {
+                ImuSample: self._writer.write_imu,
+                DvlSample: self._writer.write_dvl,
+                DepthSample: self._writer.write_depth,
+            }
 
     @property
     def drivers(self) -> list[Driver]:
@@ -129,12 +135,7 @@ class LiveSession:
             else:
                 self._last = servicer.submit_item("nav", item)
                 if self._writer is not None:
-                    write = {
-                        ImuSample: self._writer.write_imu,
-                        DvlSample: self._writer.write_dvl,
-                        DepthSample: self._writer.write_depth,
-                    }[type(item)]
-                    write(item)
+                    self._record_nav[type(item)](item)
 
     def _feed(self) -> None:
         states: dict[str, str] = {}
