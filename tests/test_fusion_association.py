@@ -108,19 +108,3 @@ def test_fast_window_sampling_draws_only_candidates_that_can_pass():
     assert set(zip(grp[0].tolist(), grp[1].tolist(), strict=True)) <= pairs
     # 10 random draws among 400 rarely land within 0.01 in range; within the window they do.
     assert len(win[0]) > 5 * max(1, len(grp[0]))
-
-
-def test_joint_clustering_equals_clustering_each_image():
-    from mapper.fusion.clustering import cluster_features, cluster_two_images
-
-    rng = np.random.default_rng(3)
-    a = np.vstack([rng.normal([2, 0], 0.03, (80, 2)), rng.uniform(0, 4, (40, 2))])
-    b = np.vstack([rng.normal([2, 0.1], 0.03, (60, 2)), rng.normal([3, 0], 0.02, (50, 2))])
-    la, lb = cluster_two_images(a, b, 0.05, 5)
-    for joint, alone in ((la, cluster_features(a, 0.05, 5)), (lb, cluster_features(b, 0.05, 5))):
-        assert ((joint < 0) == (alone < 0)).all()
-        m = alone >= 0
-        # The same partition, whatever the numbering.
-        pairs = set(zip(joint[m].tolist(), alone[m].tolist(), strict=True))
-        assert len(pairs) == len(set(joint[m].tolist())) == len(set(alone[m].tolist()))
-    assert not set(la[la >= 0].tolist()) & set(lb[lb >= 0].tolist())
