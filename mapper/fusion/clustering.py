@@ -37,8 +37,9 @@ def _pairs(sk, sx, sy, width, eps, out_a, out_b):
     """Pairs (a < b) of sorted-order points within ``eps`` into ``out_a``/``out_b`` while
     they fit; their number (which may exceed the buffers' length). The points are sorted
     by cell key, so each point's cells of the same and of the next row of cells are
-    contiguous key ranges whose bounds only move forward: two pointers per row instead of a binary search per point and row (a
-    mispredicted branch per step, most of the time at a thousand points)."""
+    contiguous key ranges whose bounds only move forward: two pointers per row instead of
+    a binary search per point and row (a mispredicted branch per step, most of the time
+    at a thousand points)."""
     n = sk.shape[0]
     cap = out_a.shape[0]
     m = 0
