@@ -89,23 +89,10 @@ def _find(parent, i):
 
 
 @numba.njit(cache=True, nogil=True)
-def _dbscan(xy, eps, min_samples):
-    n = xy.shape[0]
-    # Cells a little wider than eps: a pair whose rounded distance is eps must never sit
-    # two cells apart (0.05 and -1e-27 do with cells of exactly eps).
-    inv = 1.0 / (eps * (1.0 + 1e-6))
-    cx = np.empty(n, np.int64)
-    cy = np.empty(n, np.int64)
-    for i in range(n):
-        cx[i] = int(math.floor(xy[i, 0] * inv))
-        cy[i] = int(math.floor(xy[i, 1] * inv))
-    y0 = cy.min()
-    width = cy.max() - y0 + 3  # a spare column each side: neighbour keys never wrap
-    key = (cx - cx.min() + 1) * width + (cy - y0 + 1)
-    order = np.argsort(key)
-    sk = key[order]
-    sx = xy[order, 0].copy()
-    sy = xy[order, 1].copy()
+def _dbscan(sk, order, sx, sy, width, eps, min_samples):
+    """Labels and cluster count of the points sorted by cell key ``sk`` (``order``: their
+    original indices; ``sx``/``sy`` their coordinates in sorted order)."""
+    n = sk.shape[0]
     # One pass into a buffer of a typical frame's size; a second only when it overflows.
     cap = 16 * n + 16
     pa = np.empty(cap, np.int64)
@@ -168,7 +155,17 @@ def _cluster(xy: np.ndarray, eps: float, min_samples: int) -> tuple[np.ndarray, 
         return np.zeros(0, np.int32), 0
     if not np.isfinite(xy).all():
         raise ValueError("xy: NaN or infinite coordinates; features must be finite")
-    labels, k = _dbscan(xy, float(eps), int(min_samples))
+    # Cells a little wider than eps: a pair whose rounded distance is eps must never sit
+    # two cells apart (0.05 and -1e-27 do with cells of exactly eps). The sort is NumPy's:
+    # numba's argsort takes seconds to compile.
+    c = np.floor(xy * (1.0 / (eps * (1.0 + 1e-6)))).astype(np.int64)
+    c -= c.min(axis=0) - 1
+    width = int(c[:, 1].max()) + 2  # a spare column each side: neighbour keys never wrap
+    key = c[:, 0] * width + c[:, 1]
+    order = np.argsort(key, kind="stable")
+    labels, k = _dbscan(
+        key[order], order, xy[order, 0], xy[order, 1], width, float(eps), int(min_samples)
+    )
     return labels.astype(np.int32), int(k)
 
 
