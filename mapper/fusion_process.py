@@ -240,3 +240,169 @@ def fused_in_process(
     children) cannot use this.
     """
     return FusedStream(workers, depth).start(rig, config, open_pairs)
+
+
+def _warm_up(fusion: OrthogonalFusion, rig: Rig) -> None:
+    """Fuse a synthetic pair (speckle and one echo per image), so that the compiled
+    kernels are loaded before the first ping: seconds on a small machine, which would
+    otherwise hold back the first frames of a dive."""
+    import numpy as np
+
+    from mapper.sonar import PolarImage
+
+    rng = np.random.default_rng(0)
+    images = []
+    for s in (rig.horizontal, rig.vertical):
+        x = rng.integers(0, 60, (500, 256), dtype=np.uint8)
+        x[240:246] = 220
+        half = s.horizontal_aperture_rad / 2
+        r, b = np.linspace(0.1, s.range_m, 500), np.linspace(-half, half, 256)
+        images.append(PolarImage(x, r, b, 0.0, s.vertical_aperture_rad))
+    try:
+        fusion.process(SonarPair(*images))
+    except FusionError:  # a rig whose fans miss each other: its real pairs will say so
+        pass
+
+
+def _live_fusion_worker(rig, config, inbox, out, stop, ready) -> None:
+    """Child process of :class:`LiveFusion`: fuse each ``(seq, pair)`` of ``inbox`` and
+    send ``(seq, cloud, ms)`` back, or ``(seq, None, error text)`` for a pair that
+    fusion refuses, until ``None`` arrives or the parent is gone."""
+    parent = multiprocessing.parent_process()
+    fusion = OrthogonalFusion(rig, config)
+    _warm_up(fusion, rig)
+    ready.set()
+    while _alive(stop, parent):
+        try:
+            job = inbox.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if job is None:
+            break
+        seq, pair = job
+        t0 = time.perf_counter()
+        try:
+            out.put((seq, fusion.process(pair), _ms(t0)))
+        except Exception as e:  # the parent fuses it again and reports it there
+            out.put((seq, None, f"{type(e).__name__}: {e}"))
+    out.cancel_join_thread()
+
+
+class LiveFusion:
+    """Fusion of pairs handed over one at a time (a live session), in one spawned child
+    process, so that neither the fusion nor the map's placement waits for the other and the
+    drivers' threads do not share an interpreter lock with the fusion.
+
+    :meth:`submit` hands a pair over; ``on_fused(pair, result)`` is called from this
+    object's thread, in submission order, with ``(cloud, ms)`` exactly as
+    :meth:`DivePipeline.fuse` gives it, or with None when the child could not fuse the
+    pair (the caller then fuses it in its own process, where the error is reported) or is
+    gone (every pair still in flight, and every later one, comes back as None).
+    :meth:`oldest` is the stamp of the oldest pair not yet handed back."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        config: FusionConfig,
+        on_fused: Callable[[SonarPair, tuple | None], None],
+    ) -> None:
+        import threading
+        from collections import OrderedDict
+
+        ctx = multiprocessing.get_context("spawn")
+        self._stop, self._ready = ctx.Event(), ctx.Event()
+        self._inbox, self._out = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(
+            target=_live_fusion_worker,
+            args=(rig, config, self._inbox, self._out, self._stop, self._ready),
+            name="mapper-live-fusion",
+            daemon=True,
+        )
+        self._proc.start()
+        self._on_fused = on_fused
+        self._lock = threading.Lock()
+        self._flight: OrderedDict[int, SonarPair] = OrderedDict()
+        self._seq = 0
+        self._closed = False
+        self.failed = 0  # pairs handed back unfused
+        self._thread = threading.Thread(target=self._collect, name="live-fusion", daemon=True)
+        self._thread.start()
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the child to have imported and warmed up."""
+        deadline = time.monotonic() + timeout
+        while not self._ready.wait(0.1):
+            if not self._proc.is_alive() or time.monotonic() > deadline:
+                return False
+        return True
+
+    def submit(self, pair: SonarPair) -> None:
+        with self._lock:
+            seq, self._seq = self._seq, self._seq + 1
+            self._flight[seq] = pair
+            alive = self._proc.is_alive() and not self._closed
+        if alive:
+            self._inbox.put((seq, pair))
+        # otherwise the collector hands it back unfused
+
+    def oldest(self) -> float:
+        """Stamp (s) of the oldest pair in flight; +inf when none is."""
+        with self._lock:
+            return next((p.stamp for p in self._flight.values()), float("inf"))
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._flight)
+
+    def _hand_back(self, seq: int, result: tuple | None) -> None:
+        with self._lock:
+            pair = self._flight.get(seq)
+        if pair is None:
+            return
+        if result is None:
+            self.failed += 1
+        try:
+            self._on_fused(pair, result)
+        except Exception:  # a bad pair must not stop the hand-back of the others
+            import logging
+
+            logging.getLogger("mapper.live").exception("live fusion: a pair was not taken")
+        finally:
+            # Out of flight only once taken: :meth:`oldest` never passes a pair that the
+            # caller has not yet seen.
+            with self._lock:
+                self._flight.pop(seq, None)
+
+    def _collect(self) -> None:
+        while True:
+            try:
+                seq, cloud, info = self._out.get(timeout=0.1)
+            except queue.Empty:
+                if self._proc.is_alive() and not (self._closed and not self.pending()):
+                    continue
+                # The child is gone (or closing with nothing left): what is in flight
+                # comes back unfused, in order.
+                with self._lock:
+                    left = list(self._flight)
+                for seq in left:
+                    self._hand_back(seq, None)
+                if self._closed:
+                    return
+                continue
+            self._hand_back(seq, None if cloud is None else (cloud, info))
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Hand back what is in flight (fused, if the child finishes it within
+        ``timeout`` s), then stop the child."""
+        self._closed = True
+        deadline = time.monotonic() + timeout
+        while self.pending() and self._proc.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self._stop.set()
+        self._inbox.put(None)
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join()
+        self._thread.join(5.0)
+        self._inbox.cancel_join_thread()

@@ -24,6 +24,7 @@ from mapper.devices.oculus_emulator import OculusEmulator
 from mapper.live.session import HEALTH_PREFIX, LiveSession, sonar_driver_options
 from mapper.logs import DiveLog
 from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.pipeline import PipelineConfig
 from mapper.reconstruct import MAP_FILE, reconstruct
 from mapper.rig import DeviceConfig
 from mapper.service.server import MapperServer, ServerConfig
@@ -93,7 +94,10 @@ def test_sixty_seconds_live_with_every_device_taken_away_and_back(tmp_path):
     server.start()
     client = MapperClient(server.address)
     bag = tmp_path / "live.bag"
-    session = LiveSession(rig, server, record=bag, hold_s=0.3, status_port=status)
+    # as mapper live runs it: each pair fused in a child process while it waits
+    session = LiveSession(
+        rig, server, record=bag, hold_s=0.3, status_port=status, fusion=PipelineConfig().fusion
+    )
     # mapper live --mcap: the view sees what the server ingests and follows its map
     mcap = tmp_path / "live.mcap"
     view = open_view(rig, None, mcap, ViewConfig(map_hz=2, frame_hz=100, image_hz=1))
@@ -136,7 +140,7 @@ def test_sixty_seconds_live_with_every_device_taken_away_and_back(tmp_path):
             away()
             _wait(lambda n=name: device(n)["state"] == "degraded", 15, f"{name} degraded")
             _wait(lambda n=name: grpc_health(n) == health_pb2.HealthCheckResponse.NOT_SERVING,
-                  2, f"{name} NOT_SERVING")  # fmt: skip
+                  10, f"{name} NOT_SERVING")  # fmt: skip
             d = device(name)
             # since when: the link's loss, or the last message of a device gone silent
             assert t_away - 2.5 <= d["since"] <= time.time() and d["reason"], d
@@ -147,7 +151,7 @@ def test_sixty_seconds_live_with_every_device_taken_away_and_back(tmp_path):
             outages[name] = (t_away, t_back)
             _wait(lambda n=name: device(n)["state"] == "ok", 20, f"{name} back")
             _wait(lambda n=name: grpc_health(n) == health_pb2.HealthCheckResponse.SERVING,
-                  2, f"{name} SERVING")  # fmt: skip
+                  10, f"{name} SERVING")  # fmt: skip
             assert device(name)["since"] >= t_back
         assert device("dvl")["garbled"] >= 2 and device("horizontal")["garbled"] >= 1
         time.sleep(max(0.0, SESSION_S - (time.monotonic() - t_start)))

@@ -309,3 +309,51 @@ def _running(pid: int) -> bool:
             return f.read().split(") ", 1)[1][0] != "Z"
     except (FileNotFoundError, ProcessLookupError, IndexError):
         return False
+
+
+def test_live_fusion_hands_back_each_pair_in_order_and_survives_its_child(bag_and_rig):
+    """Pairs handed over one at a time come back in order, fused as in this process; a
+    pair the child cannot fuse, and every pair once the child is gone, comes back unfused
+    (the caller fuses it itself) and nothing is lost."""
+    import dataclasses
+    import threading
+    import time
+
+    from mapper.fusion_process import LiveFusion
+
+    bag, rig = bag_and_rig
+    pairs = list(DiveLog.open(bag, rig).pairs())[:6]
+    fusion = OrthogonalFusion(rig)
+    got, done = [], threading.Event()
+
+    def take(pair, result):
+        got.append((pair, result))
+        if len(got) == len(pairs) + 2:
+            done.set()
+
+    live = LiveFusion(rig, fusion.config, take)
+    try:
+        assert live.wait_ready(120)
+        h = pairs[2].horizontal
+        swapped = dataclasses.replace(h, ranges=h.ranges + 500.0)  # out of the other's fan
+        for p in [*pairs[:3], dataclasses.replace(pairs[2], horizontal=swapped), *pairs[3:5]]:
+            live.submit(p)
+        deadline = time.monotonic() + 60
+        while live.pending() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert live.oldest() == float("inf")
+        live._proc.kill()  # the child dies: what comes next is handed back unfused
+        live._proc.join()
+        live.submit(pairs[5])
+        live.submit(pairs[0])
+        assert done.wait(10)
+    finally:
+        live.close()
+    results = [r for _, r in got]
+    assert [p.stamp for p, _ in got][:3] == [p.stamp for p in pairs[:3]]
+    assert results[3] is None and results[6] is None and results[7] is None
+    assert live.failed == 3
+    for (pair, result), ref in zip([got[i] for i in (0, 1, 2, 4, 5)], pairs[:5], strict=True):
+        assert pair is ref
+        np.testing.assert_array_equal(result[0].points, fusion.process(ref).points)
+        assert result[1] > 0

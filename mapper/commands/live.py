@@ -36,8 +36,15 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--hold",
         type=float,
         default=0.3,
-        help="seconds items wait for slower devices before they are put in time order "
+        help="seconds items wait for a silent device before they are put in time order "
         "(default %(default)s)",
+    )
+    p.add_argument(
+        "--fusion-process",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="fuse each pair in a child process as soon as it is paired, while it waits for "
+        "the navigation (default: yes)",
     )
     p.add_argument(
         "--publish-interval",
@@ -100,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
             view.close()
         raise
     try:
-        session = LiveSession(rig, server, record=record, hold_s=args.hold)
+        fusion = None
+        if args.fusion_process:
+            from mapper.pipeline import PipelineConfig
+
+            fusion = PipelineConfig().fusion  # the server's pipeline runs the defaults
+        session = LiveSession(rig, server, record=record, hold_s=args.hold, fusion=fusion)
     except BaseException:
         server.stop()
         if view is not None:

@@ -19,7 +19,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from grpc_health.v1 import health_pb2
 
@@ -27,6 +27,7 @@ from mapper.devices.driver import DEGRADED, DeviceError, DeviceHealth, Driver
 from mapper.devices.oculus_fire import FireConfig
 from mapper.devices.oculus_status import STATUS_PORT
 from mapper.devices.ping_pairing import UnpairedPing
+from mapper.fusion.config import FusionConfig
 from mapper.live.time_order import TimeOrder
 from mapper.logs.codec import ns_to_stamp, stamp_to_ns
 from mapper.measurements import DepthSample, DvlSample, ImuSample
@@ -34,6 +35,17 @@ from mapper.rig import Rig, SonarConfig
 from mapper.sonar import SonarPair
 
 log = logging.getLogger("mapper.live")
+
+
+class _Prefused(NamedTuple):
+    """A pair fused ahead (``fused``: its :meth:`DivePipeline.fuse` result, or None to fuse
+    it in the pipeline), waiting for its time order."""
+
+    stamp: float
+    pair: SonarPair
+    fused: tuple | None
+
+
 _NAV = (ImuSample, DvlSample, DepthSample)
 HEALTH_PREFIX = "mapper.device."
 
@@ -88,9 +100,11 @@ def sonar_driver_options(sonar: SonarConfig, status_port: int = STATUS_PORT) -> 
 class LiveSession:
     """The devices of ``rig`` into ``server`` (a started
     :class:`~mapper.service.server.MapperServer`); ``record`` a ``*.bag`` path or None.
-    ``hold_s`` (s) is how long items wait for slower devices before they are released
-    in time order. :meth:`start`, then :meth:`stop` (which submits what is held, waits for
-    the pipeline and closes the recording)."""
+    ``hold_s`` (s) is how long items wait for a silent device before they are released
+    in time order (see :class:`TimeOrder`); with ``fusion`` (the pipeline's
+    :class:`FusionConfig`) each pair is fused in a child process as soon as it is paired,
+    while it waits for its time order. :meth:`start`, then :meth:`stop` (which submits
+    what is held, waits for the pipeline and closes the recording)."""
 
     def __init__(
         self,
@@ -100,12 +114,23 @@ class LiveSession:
         hold_s: float = 0.3,
         status_port: int = STATUS_PORT,
         clock: Callable[[], float] = time.time,
+        fusion: FusionConfig | None = None,
     ) -> None:
         from mapper.devices.nav import nav_drivers
         from mapper.devices.ping_pairing import PairedHeads
 
         self.rig, self._server, self._clock = rig, server, clock
-        self._order = TimeOrder(hold_s)
+        self._fusion = None
+        if fusion is not None:
+            from mapper.fusion_process import LiveFusion
+
+            self._fusion = LiveFusion(rig, fusion, self._fused)
+        present = (
+            (rig.dvl.device, DvlSample),
+            (rig.imu.device, ImuSample),
+            (rig.pressure.device, DepthSample),
+        )
+        self._order = TimeOrder(hold_s, tuple(k.__name__ for d, k in present if d is not None))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last = None
@@ -113,7 +138,7 @@ class LiveSession:
         self.other_items = 0
         self.nav = nav_drivers(rig, self._take)
         self.heads = PairedHeads(
-            lambda item: self._order.push(_on_recording_clock(item)),
+            self._paired,
             horizontal=sonar_driver_options(rig.horizontal, status_port),
             vertical=sonar_driver_options(rig.vertical, status_port),
             slop_s=rig.pair_slop_s,
@@ -138,13 +163,27 @@ class LiveSession:
     def drivers(self) -> list[Driver]:
         return [*self.heads.drivers.values(), *self.nav]
 
+    def _paired(self, item: SonarPair | UnpairedPing) -> None:
+        item = _on_recording_clock(item)
+        if self._fusion is not None and isinstance(item, SonarPair):
+            self._fusion.submit(item)  # fused while it waits for its time order
+        else:
+            self._order.push(item)
+
+    def _fused(self, pair: SonarPair, result: tuple | None) -> None:
+        self._order.push(_Prefused(pair.stamp, pair, result))
+
     def _take(self, item: object) -> None:
         if isinstance(item, _NAV):
-            self._order.push(_on_recording_clock(item))
+            self._order.push(_on_recording_clock(item), type(item).__name__)
         else:  # e.g. a DVL's own dead reckoning: received, not used by the pipeline
             self.other_items += 1
 
-    def start(self) -> LiveSession:
+    def start(self, warm_up_s: float = 60.0) -> LiveSession:
+        """Start the devices, once the fusion child (if any) is warm (up to ``warm_up_s``
+        s; pings that come earlier wait in its queue)."""
+        if self._fusion is not None and not self._fusion.wait_ready(warm_up_s):
+            log.warning("live: the fusion process is not ready after %.0f s", warm_up_s)
         self._server.servicer.devices = self.health
         for d in self.drivers:
             d.start()
@@ -155,11 +194,12 @@ class LiveSession:
     def _submit(self, items: list) -> None:
         servicer = self._server.servicer
         for item in items:
-            if isinstance(item, SonarPair):
-                self._last = servicer.submit_item("pair", item)
+            if isinstance(item, SonarPair | _Prefused):
+                pair, fused = (item, None) if isinstance(item, SonarPair) else item[1:]
+                self._last = servicer.submit_item("pair", pair, fused)
                 self.frames += 1
                 if self._writer is not None:
-                    self._writer.write_pair(item)
+                    self._writer.write_pair(pair)
             elif isinstance(item, UnpairedPing):
                 self.unpaired += 1
                 if self._writer is not None:
@@ -174,8 +214,12 @@ class LiveSession:
         while not self._stop.wait(0.05):
             try:
                 now = self._clock()
-                # nothing after the pairer's watermark: a pair stamped before it may come
-                self._submit(self._order.ready(now, self.heads.settle(now)))
+                # nothing after the pairer's watermark (a pair stamped before it may come)
+                # nor after a pair still being fused
+                limit = self.heads.settle(now)
+                if self._fusion is not None:
+                    limit = min(limit, self._fusion.oldest())
+                self._submit(self._order.ready(now, limit))
             except Exception:  # a bad item must not end the session
                 log.exception("live: an item was not taken")
             for h in self.health():
@@ -226,6 +270,8 @@ class LiveSession:
         if self._thread is not None:
             self._thread.join(10.0)
         self.heads.flush()
+        if self._fusion is not None:
+            self._fusion.close()
         self._submit(self._order.drain())
         if self._last is not None:
             try:

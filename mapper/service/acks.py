@@ -46,15 +46,18 @@ class Dropped:
     reason: str
 
 
-def ingest_job(kind: str, payload: Any, note_frame: Callable[[Any], None]) -> Callable:
+def ingest_job(
+    kind: str, payload: Any, note_frame: Callable[[Any], None], fused: Any = None
+) -> Callable:
     """The writer job of one decoded ingest item: ``job(pipeline)`` returns the pipeline's
     frame result, :class:`Skipped`, :class:`Dropped` or None (a navigation sample used).
-    ``kind`` is ``pair``, ``cloud`` (payload ``(stamp, points, T_map_body|None)``) or a
+    ``kind`` is ``pair`` (``fused``: the pair's :meth:`DivePipeline.fuse` result when it
+    was fused ahead), ``cloud`` (payload ``(stamp, points, T_map_body|None)``) or a
     navigation kind; ``note_frame(result)`` records an integrated frame."""
     if kind == "pair":
 
         def job(p):
-            r = p.add_pair(payload)
+            r = p.add_pair(payload, fused)
             if r is None:
                 return Skipped(f"pair at {payload.stamp:.6f} s: {NO_ATTITUDE}")
             note_frame(r)

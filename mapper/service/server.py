@@ -256,12 +256,13 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             return kind, convert.depth_from_proto(req.depth, "depth")
         return kind, convert.cloud_from_proto(req.cloud, "cloud", self.limits.max_cloud_points)
 
-    def submit_item(self, kind: str, payload: Any):
-        """Queue one decoded ingest item on the writer; returns a Future of the job's
-        outcome (see :mod:`mapper.service.acks`)."""
+    def submit_item(self, kind: str, payload: Any, fused: Any = None):
+        """Queue one decoded ingest item on the writer (``fused``: a pair's fusion result
+        computed ahead); returns a Future of the job's outcome (see
+        :mod:`mapper.service.acks`)."""
         if kind == "pair" and self.pair_observer is not None:
             self.pair_observer(payload)
-        job = ingest_job(kind, payload, self.store.note_frame)
+        job = ingest_job(kind, payload, self.store.note_frame, fused)
         return self.store.submit(job, mutates=kind in ("pair", "cloud"))
 
     def _ack(self, seq: int, fut) -> pb.IngestAck:

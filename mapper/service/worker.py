@@ -216,8 +216,8 @@ class PipelineWorker:
         return self._proc.is_alive()
 
     # the DivePipeline surface used by the server's jobs
-    def add_pair(self, pair):
-        return self.call("add_pair", pair)
+    def add_pair(self, pair, fused=None):
+        return self.call("add_pair", pair, fused)
 
     def add_cloud(self, stamp, points_body, T_map_body=None):
         return self.call("add_cloud", stamp, points_body, T_map_body)
