@@ -46,10 +46,14 @@ def _speckle_image(rng, n_r, n_b, n_targets):
     exact=st.booleans(),
     noise_gate=st.booleans(),
     blank=st.integers(0, 5),
-    gates=st.sampled_from([(None, None), (40.0, 120.0), (52.5, 120.42572700540157)]),
+    gates=st.sampled_from(
+        [(None, None), (40.0, 120.0), (52.5, 120.42572700540157), (130.0, 120.0)]
+    ),
+    gap_m=st.sampled_from([0.0, 0.1]),
+    uint8=st.booleans(),
 )
 def test_scan_equals_the_numpy_detector(
-    seed, n_r, n_b, detector, train, guard, pfa, exact, noise_gate, blank, gates
+    seed, n_r, n_b, detector, train, guard, pfa, exact, noise_gate, blank, gates, gap_m, uint8
 ):
     rng = np.random.default_rng(seed)
     x = _speckle_image(rng, n_r, n_b, 4)
@@ -57,13 +61,23 @@ def test_scan_equals_the_numpy_detector(
     noise = estimate_noise_floor(x) if noise_gate else None
     g_fr, g_feat = gates
     snr = None if noise is None else noise.snr_scale()
-    got = scan_image(x, detector, train, guard, pfa, exact, snr, blank, g_fr, g_feat, mask)
+    ranges = 0.5 + np.arange(n_r) / 32
+    gap = int(gap_m * 32)
+    image = x.astype(np.uint8) if uint8 else x  # the grey levels are integers
+    got = scan_image(
+        image, detector, train, guard, pfa, exact, snr, blank, g_fr, g_feat, mask, ranges, gap,
+        detection_image=True,
+    )  # fmt: skip
     (rows, cols), det = _numpy_scan(
         x, detector, train, guard, pfa, exact, noise, blank, g_fr, g_feat, mask
     )
     np.testing.assert_array_equal(got.detections, det)
     np.testing.assert_array_equal(got.feat_rows, rows)
     np.testing.assert_array_equal(got.feat_cols, cols)
+    assert got.feat_rows.dtype == got.feat_cols.dtype == np.intp
+    fr, runs = beam_detections(det, ranges, gap_m)
+    np.testing.assert_array_equal(got.first_return, fr)
+    np.testing.assert_array_equal(got.runs, runs)
 
 
 def _reference_runs(det, ranges, gap):

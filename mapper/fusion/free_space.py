@@ -23,36 +23,80 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def _beam_runs(det, gap):
-    """First row per beam (-1: none) and the beam-major runs ``[beam, lo, hi]`` (rows) of
-    ``det``; a run of a beam joins the previous one where at most ``gap`` rows lie between
-    them. Compiled: a column scan of the bool image, where the array form took a transpose,
-    a difference and two ``nonzero`` passes (about 4 ms per image)."""
-    n_r, n_b = det.shape
-    first = np.full(n_b, -1, np.int64)
-    out = np.empty(((n_r + 1) // 2 * n_b, 3), np.int64)
-    k = 0
+def finish_runs(first, lo, hi, run_beam, run_lo, run_hi, k, ranges):
+    """Close every open run and lay the runs out beam-major (a counting sort: each beam's
+    runs were closed in row order), in metres: (first returns (n_b,) float64, +inf where
+    none; runs (K, 3) float32 ``[beam, r_lo, r_hi]``). ``first`` is each beam's first row
+    (-1: none)."""
+    n_b = lo.size
     for j in range(n_b):
-        i = 0
-        opened = False
-        while i < n_r:
-            if not det[i, j]:
-                i += 1
-                continue
-            start = i
-            while i < n_r and det[i, j]:
-                i += 1
-            if first[j] < 0:
-                first[j] = start
-            if opened and start - out[k - 1, 2] - 1 <= gap:
-                out[k - 1, 2] = i - 1
-            else:
-                out[k, 0] = j
-                out[k, 1] = start
-                out[k, 2] = i - 1
-                k += 1
-                opened = True
-    return first, out[:k]
+        if hi[j] >= 0:
+            run_beam[k] = j
+            run_lo[k] = lo[j]
+            run_hi[k] = hi[j]
+            k += 1
+    start = np.zeros(n_b + 1, np.int64)
+    for q in range(k):
+        start[run_beam[q] + 1] += 1
+    for j in range(n_b):
+        start[j + 1] += start[j]
+    out = np.empty((k, 3), np.float32)
+    for q in range(k):
+        j = run_beam[q]
+        p = start[j]
+        start[j] = p + 1
+        out[p, 0] = np.float32(j)
+        out[p, 1] = np.float32(ranges[run_lo[q]])
+        out[p, 2] = np.float32(ranges[run_hi[q]])
+    fr = np.empty(n_b, np.float64)
+    for j in range(n_b):
+        fr[j] = ranges[first[j]] if first[j] >= 0 else np.inf
+    return fr, out
+
+
+@numba.njit(cache=True, nogil=True)
+def run_buffers(n_r, n_b):
+    """Per-beam state (first row, open run's lo and hi: -1) and room for every closed run
+    (a beam holds at most ``(n_r + 1) // 2`` runs: each takes a row and a row between)."""
+    first = np.full(n_b, -1, np.int64)
+    lo = np.full(n_b, -1, np.int64)
+    hi = np.full(n_b, -1, np.int64)
+    cap = (n_r + 1) // 2 * n_b
+    return first, lo, hi, np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _beam_runs(det, gap, ranges):
+    """:func:`beam_detections` of a C-ordered bool image: row by row, in memory order,
+    with per-beam state (the column walk it replaces read one byte per 512-byte row).
+    :func:`mapper.fusion.cfar_scan._scan` applies the same rule to its detections as it
+    makes them; the state is updated inline in both (a helper taking the state arrays
+    doubled the cost of a detection: numba counts references at every call)."""
+    n_r, n_b = det.shape
+    first, lo, hi, run_beam, run_lo, run_hi = run_buffers(n_r, n_b)
+    k = 0
+    for i in range(n_r):
+        for j in range(n_b):
+            if det[i, j]:
+                h = hi[j]
+                if h < 0:  # the beam's first detection
+                    first[j] = i
+                    lo[j] = i
+                elif i - h - 1 > gap:  # too far from the open run: close it
+                    run_beam[k] = j
+                    run_lo[k] = lo[j]
+                    run_hi[k] = h
+                    k += 1
+                    lo[j] = i
+                hi[j] = i
+    return finish_runs(first, lo, hi, run_beam, run_lo, run_hi, k, ranges)
+
+
+def merge_gap_rows(ranges: np.ndarray, merge_gap_m: float) -> int:
+    """The most empty rows (bins) between two detections of one beam that still leaves
+    them one run: ``merge_gap_m`` over the median bin width of ``ranges`` (m)."""
+    res = float(np.median(np.diff(ranges))) if len(ranges) > 1 else 1.0
+    return max(0, int(np.floor(merge_gap_m / res)))
 
 
 def beam_detections(
@@ -72,11 +116,8 @@ def beam_detections(
     n_r, n_b = detections.shape
     if n_r == 0:
         return np.full(n_b, np.inf), np.zeros((0, 3), np.float32)
-    res = float(np.median(np.diff(ranges))) if n_r > 1 else 1.0
-    gap = max(0, int(np.floor(merge_gap_m / res)))
-    first, runs = _beam_runs(np.ascontiguousarray(detections, bool), gap)
-    r = np.asarray(ranges, np.float64)
-    fr = np.where(first >= 0, r[np.maximum(first, 0)], np.inf).astype(np.float64)
-    if not len(runs):
-        return fr, np.zeros((0, 3), np.float32)
-    return fr, np.c_[runs[:, 0], r[runs[:, 1]], r[runs[:, 2]]].astype(np.float32)
+    return _beam_runs(
+        np.ascontiguousarray(detections, bool),
+        merge_gap_rows(ranges, merge_gap_m),
+        np.ascontiguousarray(ranges, np.float64),
+    )

@@ -9,6 +9,7 @@ object's seed and the frame stamp, so a frame always gives the same cloud).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -26,7 +27,7 @@ from mapper.fusion.feature_association import (
     normalised_descriptors,
 )
 from mapper.fusion.features import extract_features
-from mapper.fusion.free_space import beam_detections
+from mapper.fusion.free_space import beam_detections, merge_gap_rows
 from mapper.fusion.gates import estimate_noise_floor
 from mapper.fusion.overlap import (
     ImageOverlap,
@@ -106,6 +107,24 @@ def _as_float(image: PolarImage, which: str) -> np.ndarray:
 _RUN_MERGE_M = 0.1  # detections of one beam this close form one run (about a voxel)
 
 
+@dataclass(frozen=True)
+class _Rows:
+    """Per-geometry constants of one image's range bins, cached with the overlap (a median
+    and a search over the bins cost more than some stages of a frame)."""
+
+    blank: int  # ring-down rows (nearer than blanking_m)
+    merge_gap: int  # empty rows between two detections that still make one run
+    bin_m: float  # median bin width (m)
+
+    @classmethod
+    def of(cls, ranges: np.ndarray, config: FusionConfig) -> _Rows:
+        return cls(
+            int(np.searchsorted(ranges, config.blanking_m)),
+            merge_gap_rows(ranges, _RUN_MERGE_M),
+            float(np.median(np.diff(ranges))) if len(ranges) > 1 else math.nan,
+        )
+
+
 class OrthogonalFusion:
     """Orthogonal sonar fusion after McConnell, Martin & Englot (IROS 2020)."""
 
@@ -124,6 +143,7 @@ class OrthogonalFusion:
         self.T_body_v = rig.T_body_vertical
         self._geom_key: tuple | None = None
         self._geom: OverlapGeometry | None = None
+        self._rows: tuple[_Rows, _Rows] | None = None
 
     # ------------------------------------------------------------------
     def geometry(self, pair: SonarPair) -> OverlapGeometry:
@@ -139,10 +159,11 @@ class OrthogonalFusion:
         )
         if key != self._geom_key:
             self._geom = compute_overlap(h, v, self.T_body_h, self.T_body_v)
+            self._rows = (_Rows.of(h.ranges, self.config), _Rows.of(v.ranges, self.config))
             self._geom_key = key
         return self._geom
 
-    def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
+    def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray, rows: _Rows):
         """Detections inside ``mask`` as (rows, cols), each beam's first return (m) and
         every detection at the first-return gate as runs (:func:`beam_detections`).
 
@@ -170,24 +191,35 @@ class OrthogonalFusion:
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
             transform, snr = None, None
-        blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
+        blank = rows.blank
         if c.window == "1d" and c.detector in SCAN_DETECTORS:
             s = scan_image(
-                x, c.detector, c.train, c.guard, c.pfa, c.exact, snr, blank, g_fr, g_feat, ovl.mask
+                x,
+                c.detector,
+                c.train,
+                c.guard,
+                c.pfa,
+                c.exact,
+                snr,
+                blank,
+                g_fr,
+                g_feat,
+                ovl.mask,
+                ranges,
+                rows.merge_gap,
             )
-            feat, det = (s.feat_rows, s.feat_cols), s.detections
-        else:
-            y = x if transform is None else transform(x)
-            # Every detection at the first-return gate, over the whole image: the map's
-            # carving stops at each beam's first and is vetoed around all of them.
-            det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
-            det[:blank] = False
-            feat_mask = det & ovl.mask
-            if g_feat is not None:
-                feat_mask &= x > g_feat
-            feat = np.nonzero(feat_mask)
-            if g_fr is not None:
-                det &= x > g_fr
+            return (s.feat_rows, s.feat_cols), s.first_return, s.runs
+        y = x if transform is None else transform(x)
+        # Every detection at the first-return gate, over the whole image: the map's
+        # carving stops at each beam's first and is vetoed around all of them.
+        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
+        det[:blank] = False
+        feat_mask = det & ovl.mask
+        if g_feat is not None:
+            feat_mask &= x > g_feat
+        feat = np.nonzero(feat_mask)
+        if g_fr is not None:
+            det &= x > g_fr
         return (feat, *beam_detections(det, ranges, _RUN_MERGE_M))
 
     def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,7 +228,7 @@ class OrthogonalFusion:
         if x.size == 0:
             return np.full(x.shape[1], np.inf), np.zeros((0, 3), np.float32)
         ovl = ImageOverlap(np.zeros(x.shape, bool), 0, 0, np.zeros(0, np.intp))
-        return self._detect(x, ovl, ranges)[1:]
+        return self._detect(x, ovl, ranges, _Rows.of(ranges, self.config))[1:]
 
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
@@ -214,8 +246,9 @@ class OrthogonalFusion:
         geom = self.geometry(pair)
         check_overlap(geom)
 
-        px_h, fr_h, runs_h = self._detect(xh, geom.h, h.ranges)
-        px_v, fr_v, runs_v = self._detect(xv, geom.v, v.ranges)
+        rows_h, rows_v = self._rows
+        px_h, fr_h, runs_h = self._detect(xh, geom.h, h.ranges, rows_h)
+        px_v, fr_v, runs_v = self._detect(xv, geom.v, v.ranges, rows_v)
         fh = extract_features(xh, px_h, h.ranges, h.bearings, c.kernel)
         fv = extract_features(xv, px_v, v.ranges, v.bearings, c.kernel)
         t1 = time.perf_counter()
@@ -259,7 +292,7 @@ class OrthogonalFusion:
         p_s = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al).reshape(-1, 3)
         rejected = 0
         if c.consistency:
-            tol = max(c.consistency_range_m, 2.0 * float(np.median(np.diff(h.ranges))))
+            tol = max(c.consistency_range_m, 2.0 * rows_h.bin_m)
             keep = consistent_matches(
                 r_h,
                 r_al,
