@@ -124,3 +124,28 @@ def test_joint_clustering_equals_clustering_each_image():
         pairs = set(zip(joint[m].tolist(), alone[m].tolist(), strict=True))
         assert len(pairs) == len(set(joint[m].tolist())) == len(set(alone[m].tolist()))
     assert not set(la[la >= 0].tolist()) & set(lb[lb >= 0].tolist())
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    n_r=st.integers(1, 12),
+    n_b=st.integers(1, 12),
+    kernel=st.sampled_from([1, 2, 3, 4, 5, 9]),  # 2 .. 18 neighbours: both sum paths
+    uint8=st.booleans(),
+)
+def test_feature_descriptors_are_the_numpy_means_bit_for_bit(seed, n_r, n_b, kernel, uint8):
+    from mapper.fusion.features import _descriptors_numpy, extract_features
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 255, (n_r, n_b)).astype(np.float32)  # not integers: order matters
+    if uint8:
+        x = x.astype(np.uint8)
+    pix = rng.random((n_r, n_b)) < 0.5
+    row, col = np.nonzero(pix)
+    f = extract_features(x, (row, col), np.arange(n_r) + 1.0, np.arange(n_b) * 0.1, kernel)
+    want = _descriptors_numpy(x.astype(np.float32), row, col, kernel)
+    for got, exp in zip((f.gamma, f.mu_x, f.mu_y), want, strict=True):
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, exp)
+    np.testing.assert_array_equal(f.r, row + 1.0)

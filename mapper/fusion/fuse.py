@@ -91,12 +91,14 @@ def _empty_cloud(stamp, detected_h, detected_v, timings) -> FusedCloud:
     )
 
 
-def _as_float(image: PolarImage, which: str) -> np.ndarray:
+def _grey_levels(image: PolarImage, which: str) -> np.ndarray:
+    """The image's grey levels, checked: uint8 as they are (the compiled stages read them
+    directly: a float32 copy of each image cost 0.1-0.2 ms), else float32."""
     x = image.intensities
     if not isinstance(x, np.ndarray) or x.ndim != 2:
         raise FusionError(f"pair.{which}.intensities: expected a 2-D array")
     if x.dtype == np.uint8:
-        return x.astype(np.float32)
+        return x
     if x.dtype != np.float32:
         raise FusionError(f"pair.{which}.intensities: dtype must be uint8 or float32 ({x.dtype})")
     if not np.isfinite(x).all():
@@ -209,6 +211,7 @@ class OrthogonalFusion:
                 rows.merge_gap,
             )
             return (s.feat_rows, s.feat_cols), s.first_return, s.runs
+        x = x.astype(np.float32, copy=False)  # gates compare in float32, as the scan does
         y = x if transform is None else transform(x)
         # Every detection at the first-return gate, over the whole image: the map's
         # carving stops at each beam's first and is vetoed around all of them.
@@ -237,7 +240,7 @@ class OrthogonalFusion:
         c = self.config
         h, v = pair.horizontal, pair.vertical
         t0 = time.perf_counter()
-        xh, xv = _as_float(h, "horizontal"), _as_float(v, "vertical")
+        xh, xv = _grey_levels(h, "horizontal"), _grey_levels(v, "vertical")
         timings = {"cfar": 0.0, "cluster": 0.0, "associate": 0.0, "fuse": 0.0}
         if xh.size == 0 or xv.size == 0:
             # Nothing to fuse, but the image that has data still bounds its free space.
