@@ -115,3 +115,32 @@ def test_tile_histograms_count_every_sampled_pixel_in_its_tile(shape, tile, step
     np.add.at(want, (tile_of[keep], level[keep]), 1)
     np.testing.assert_array_equal(hist, want)
     assert vmax == v.max()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_tile_statistics_are_the_numpy_formulation(seed):
+    from mapper.fusion.gates import _quiet_tail, _tile_medians
+
+    rng = np.random.default_rng(seed)
+    n_t = int(rng.integers(1, 70))
+    hist = np.zeros((n_t, 256), np.int64)
+    for q in range(n_t):  # speckle-like tiles, some tiny, some empty or all at the floor
+        size = int(rng.choice([0, 3, 40, 1024]))
+        levels = np.clip(rng.normal(rng.uniform(0, 200), rng.uniform(0.1, 30), size), 0, 255)
+        np.add.at(hist[q], levels.astype(np.int64), 1)
+    n, j, F = _tile_medians(hist)
+    cum = np.cumsum(hist, axis=1)
+    want_n = cum[:, -1].astype(np.float64)
+    full = want_n > 0
+    want_j = np.argmax(cum >= 0.5 * want_n[:, None], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        want_F = np.minimum(cum[np.arange(n_t), want_j] / want_n, (want_n - 0.5) / want_n)
+    np.testing.assert_array_equal(n, want_n)
+    np.testing.assert_array_equal(j[full], want_j[full])
+    np.testing.assert_array_equal(F[full], want_F[full])
+    if not full.any():
+        return
+    tiles = rng.permutation(np.flatnonzero(full))[: int(rng.integers(1, full.sum() + 1))]
+    exceed = np.cumsum(hist[tiles][:, ::-1], axis=1)[:, ::-1] / want_n[tiles][:, None]
+    want_tail = np.append(np.median(exceed, axis=0), 0.0)
+    np.testing.assert_array_equal(_quiet_tail(hist, tiles, want_n[tiles]), want_tail)

@@ -165,6 +165,64 @@ def _tile_histograms(x, tile, step, n_tc, n_t):
     return hist, vmax
 
 
+@numba.njit(cache=True, nogil=True)
+def _tile_medians(hist):
+    """Per tile of ``hist`` (n_t, 256): its pixel count ``n`` (float64), median level ``j``
+    (the first level with at least half the pixels at or below it) and the share ``F`` of
+    pixels at or below ``j``, at most ``(n - 0.5) / n`` (an all-floor tile: a bound; 0 for
+    an empty tile). The cumulative sums are integers, so any order gives NumPy's values."""
+    n_t = hist.shape[0]
+    n = np.empty(n_t, np.float64)
+    j = np.zeros(n_t, np.int64)
+    F = np.zeros(n_t, np.float64)
+    for q in range(n_t):
+        tot = 0
+        for lv in range(256):
+            tot += hist[q, lv]
+        nq = np.float64(tot)
+        n[q] = nq
+        if tot == 0:
+            continue
+        half = 0.5 * nq
+        c = 0
+        for lv in range(256):
+            c += hist[q, lv]
+            if c >= half:
+                j[q] = lv
+                F[q] = min(c / nq, (nq - 0.5) / nq)
+                break
+    return n, j, F
+
+
+@numba.njit(cache=True, nogil=True)
+def _quiet_tail(hist, tiles, n):
+    """(257,) per grey level, the median over the tiles ``tiles`` of ``hist`` of their
+    share of pixels at or above it (``n``: those tiles' pixel counts); index 256: 0. The
+    median is NumPy's: the middle value, or the mean of the two middle values."""
+    m = tiles.size
+    acc = np.zeros(m, np.int64)  # pixels at or above the current level, per tile
+    vals = np.empty(m, np.float64)
+    # The tiles in order of their share, kept by insertion sort: from one level to the next
+    # the order barely changes (a general sort per level cost 1 us, 0.25 ms per image).
+    order = np.arange(m)
+    tail = np.zeros(257, np.float64)
+    h = m // 2
+    for lv in range(255, -1, -1):
+        for q in range(m):
+            acc[q] += hist[tiles[q], lv]
+            vals[q] = acc[q] / n[q]
+        for q in range(1, m):
+            o = order[q]
+            p = q
+            while p > 0 and vals[order[p - 1]] > vals[o]:
+                order[p] = order[p - 1]
+                p -= 1
+            order[p] = o
+        lo, hi = vals[order[h - 1]] if m > 1 else 0.0, vals[order[h]]
+        tail[lv] = hi if m % 2 else (lo + hi) / 2.0
+    return tail
+
+
 def _fill_db(clip_db: float, floor_db: float) -> float:
     """E[max(0, N + floor_db) | N < clip_db], N = 10 log10(E), E ~ Exp(1): the expected SNR
     (on the clamped scale) of a noise pixel known only to lie under the display floor,
@@ -219,15 +277,16 @@ def estimate_noise_floor(
             "image: gate='noise' models an 8-bit log display (grey levels 0..255) but the "
             f"image reaches {float(vmax):g}; rescale it to 8 bits or use gate='absolute'"
         )
-    cum = np.cumsum(hist, axis=1)  # cum[:, j] = pixels at or below level j
-    n = cum[:, -1].astype(np.float64)
+    # The per-tile statistics are compiled (a dozen NumPy calls on (64, 256) arrays cost
+    # 0.6 ms per image, ten times the work); the logarithms and the sort stay NumPy's, whose
+    # SIMD functions and tie order a compiled copy would not reproduce bit for bit.
+    n, j, F = _tile_medians(hist)
     ok = n >= 16  # edge tiles with a handful of pixels say little
     if not ok.any():
         ok = n > 0
-    cum, n = cum[ok], n[ok]
-    j = np.argmax(cum >= 0.5 * n[:, None], axis=1)  # the tile's median level
-    L = j + 1.0  # pixels below level L: cum[:, j]
-    F = np.minimum(cum[np.arange(j.size), j] / n, (n - 0.5) / n)  # an all-floor tile: a bound
+    tiles = np.flatnonzero(ok)
+    n, j, F = n[tiles], j[tiles], F[tiles]
+    L = j + 1.0  # pixels below level L: F n
     a_tiles = L - k * np.log10(-np.log1p(-F))
     # Order statistics without interpolation (np.quantile's overhead is 10x the work here).
     order = np.argsort(a_tiles)
@@ -238,9 +297,7 @@ def estimate_noise_floor(
     # of an echo (a buoy, the seabed's edge) would otherwise lift the free-space gate over
     # the echoes themselves (seen: gate 193 on a vertical image with a buoy at 190).
     quiet = order[: max(1, order.size // 4)]
-    hq = hist[ok][quiet]
-    exceed = np.cumsum(hq[:, ::-1], axis=1)[:, ::-1] / n[quiet][:, None]
-    tail = np.append(np.median(exceed, axis=0), 0.0)
+    tail = _quiet_tail(hist, tiles[quiet], n[quiet])
     return NoiseFloor(
         level, float(db_per_count), float(floor_db), _fill_db(clip_db, floor_db), tail
     )
