@@ -125,3 +125,56 @@ def test_ambiguity_matches_a_brute_force_loop(seed):
 def test_no_matches_or_no_vertical_features():
     assert unambiguous([], [], [], [9.0], [0.0], [0]).shape == (0,)
     assert unambiguous([9.0], [0.0], [0], [], [], []).tolist() == [True]
+
+
+def _numpy_unambiguous(r_h, el_m, clv_m, clh_m, r_v, el_v, cl_v, r_all, cl_h, tol, gap):
+    """The NumPy formulation the compiled test replaced: every match's window of sorted
+    (cluster, range) keys at once, one lexsort of all the windows' elevations."""
+
+    def windows(key_all, key_query):
+        order = np.argsort(key_all, kind="stable")
+        ks = key_all[order]
+        lo = np.searchsorted(ks, key_query - tol, "left")
+        return order, lo, np.searchsorted(ks, key_query + tol, "right") - lo
+
+    m = r_h.size
+    lo_r = min(r_v.min(), r_h.min(), r_all.min())
+    span = float(max(r_v.max(), r_h.max(), r_all.max()) - lo_r) + 4 * tol + 1
+    order, lo, n = windows(cl_v * span + (r_v - lo_r), clv_m * span + (r_h - lo_r))
+    _, _, n_h = windows(cl_h * span + (r_all - lo_r), clh_m * span + (r_h - lo_r))
+    owner = np.repeat(np.arange(m), n)
+    offset = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
+    cand = np.r_[el_v[order][lo[owner] + offset], el_m]
+    is_self = np.r_[np.zeros(owner.size, bool), np.ones(m, bool)]
+    owner = np.r_[owner, np.arange(m)]
+    srt = np.lexsort((cand, owner))
+    cand, owner, is_self = cand[srt], owner[srt], is_self[srt]
+    new_run = np.ones(cand.size, bool)
+    new_run[1:] = (owner[1:] != owner[:-1]) | (np.diff(cand) * r_h[owner[1:]] > gap)
+    run = np.cumsum(new_run) - 1
+    runs_per_owner = np.bincount(owner[new_run], minlength=m)
+    run_size = np.bincount(run)
+    taken = np.empty(m, np.intp)
+    taken[owner[is_self]] = run[is_self]
+    return ~((runs_per_owner > 1) & (n_h > run_size[taken]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.1, 0.25]))
+def test_ambiguity_equals_the_numpy_formulation(seed, gap):
+    # continuous ranges and elevations (windows cut anywhere), repeated elevations (ties
+    # with the match's own), noise labels (-1) and matches whose cluster has no features
+    rng = np.random.default_rng(seed)
+    n_v, n_h, m = rng.integers(1, 60), rng.integers(1, 60), rng.integers(1, 20)
+    r_v = rng.uniform(4.0, 4.3, n_v)
+    el_v = rng.choice(np.r_[rng.uniform(-0.15, 0.15, 8), 0.0], n_v)
+    cl_v = rng.integers(-1, 3, n_v).astype(np.int32)
+    r_all = rng.uniform(4.0, 4.3, n_h)
+    cl_h = rng.integers(-1, 3, n_h).astype(np.int32)
+    pick = rng.integers(0, n_v, m)
+    el_m = np.where(rng.random(m) < 0.7, el_v[pick], rng.uniform(-0.15, 0.15, m))
+    clv_m = np.where(rng.random(m) < 0.9, cl_v[pick], 5).astype(np.int32)
+    args = (r_v[pick] + rng.uniform(-0.03, 0.03, m), el_m, clv_m)
+    args += (rng.integers(-1, 3, m).astype(np.int32), r_v, el_v, cl_v, r_all, cl_h)
+    got = unambiguous_elevations(*args, 0.05, gap)
+    np.testing.assert_array_equal(got, _numpy_unambiguous(*args, 0.05, gap))

@@ -36,6 +36,7 @@ as they hold, so both keep their points.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from mapper.sonar import cartesian_to_spherical
@@ -68,13 +69,97 @@ def consistent_matches(
     return ok
 
 
-def _windows(key_all: np.ndarray, key_query: np.ndarray, half: float):
-    """Sorted order of ``key_all`` and, per query, the start and length of the window of
-    sorted keys within ``half`` of it."""
-    order = np.argsort(key_all, kind="stable")
-    ks = key_all[order]
-    lo = np.searchsorted(ks, key_query - half, "left")
-    return order, lo, np.searchsorted(ks, key_query + half, "right") - lo
+@numba.njit(cache=True, nogil=True)
+def _ambiguous(
+    r_h, elev_match, cl_v_match, cl_h_match, r_v, elev_v, cl_v, r_h_all, cl_h, by_elev, tol,
+    gap_m,
+):  # fmt: skip
+    """(M,) bool: match i is ambiguous (see :func:`unambiguous_elevations`; ``by_elev``:
+    the vertical features in order of elevation).
+
+    A match's candidates are the vertical features whose key ``cluster * span + (r -
+    lo_r)`` lies within ``tol`` of the match's (the NumPy form took them as a window of the
+    sorted keys; the keys are its arithmetic). Here each cluster's vertical features are
+    walked in order of elevation and those in the window kept, so that the candidates come
+    out sorted without a sort per match (the NumPy form's lexsort of every window at once
+    cost 1.5 ms a frame, and its thirty calls on a few hundred elements most of the rest);
+    the match's own elevation is merged in where it falls."""
+    m = r_h.size
+    out = np.zeros(m, np.bool_)
+    lo_r = min(r_v.min(), r_h.min(), r_h_all.min())
+    span = (max(r_v.max(), r_h.max(), r_h_all.max()) - lo_r) + 4 * tol + 1
+    # horizontal keys by cluster (a counting sort), to count each match's window
+    h_lo = min(cl_h.min(), cl_h_match.min())
+    n_hc = max(cl_h.max(), cl_h_match.max()) - h_lo + 1
+    h_start = np.zeros(n_hc + 1, np.int64)
+    for q in range(cl_h.size):
+        h_start[cl_h[q] - h_lo + 1] += 1
+    for c in range(n_hc):
+        h_start[c + 1] += h_start[c]
+    h_fill = h_start[:-1].copy()
+    key_h = np.empty(cl_h.size, np.float64)
+    for q in range(cl_h.size):
+        c = cl_h[q] - h_lo
+        key_h[h_fill[c]] = cl_h[q] * span + (r_h_all[q] - lo_r)
+        h_fill[c] += 1
+    # vertical features by cluster (a counting sort, stable: by elevation within each)
+    c_lo = min(cl_v.min(), cl_v_match.min())
+    n_c = max(cl_v.max(), cl_v_match.max()) - c_lo + 1
+    start = np.zeros(n_c + 1, np.int64)
+    for q in range(cl_v.size):
+        start[cl_v[q] - c_lo + 1] += 1
+    for c in range(n_c):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    key_seq = np.empty(cl_v.size, np.float64)
+    elev_seq = np.empty(cl_v.size, np.float64)
+    for q in by_elev:
+        c = cl_v[q] - c_lo
+        key_seq[fill[c]] = cl_v[q] * span + (r_v[q] - lo_r)
+        elev_seq[fill[c]] = elev_v[q]
+        fill[c] += 1
+    win = np.empty(cl_v.size + 1, np.float64)
+    for i in range(m):
+        kq = cl_h_match[i] * span + (r_h[i] - lo_r)
+        k_lo, k_hi = kq - tol, kq + tol
+        c = cl_h_match[i] - h_lo
+        n_h = 0
+        for p in range(h_start[c], h_start[c + 1]):
+            n_h += (k_lo <= key_h[p]) & (key_h[p] <= k_hi)
+        kq = cl_v_match[i] * span + (r_h[i] - lo_r)
+        k_lo, k_hi = kq - tol, kq + tol
+        e_self, r = elev_match[i], r_h[i]
+        c = cl_v_match[i] - c_lo
+        # the window's elevations in order: the cluster's, kept where the key is in range
+        nw = 0
+        for p in range(start[c], start[c + 1]):
+            win[nw] = elev_seq[p]
+            nw += (k_lo <= key_seq[p]) & (key_seq[p] <= k_hi)
+        # the match's own elevation merged in (ties: the same run either way, so where it
+        # goes among equals does not matter), then the runs
+        pos = 0
+        while pos < nw and win[pos] < e_self:
+            pos += 1
+        runs = 1
+        size = 0
+        self_size = 0
+        in_self = False  # the current run holds the match's own
+        prev = 0.0
+        for q in range(nw + 1):
+            e = win[q] if q < pos else (e_self if q == pos else win[q - 1])
+            if q > 0 and (e - prev) * r > gap_m:
+                if in_self:
+                    self_size = size
+                    in_self = False
+                runs += 1
+                size = 0
+            size += 1
+            in_self |= q == pos
+            prev = e
+        if in_self:
+            self_size = size
+        out[i] = runs > 1 and n_h > self_size
+    return out
 
 
 def unambiguous_elevations(
@@ -108,30 +193,10 @@ def unambiguous_elevations(
     m = r_h.size
     if m == 0 or r_v.size == 0:
         return np.ones(m, bool)
-    lo_r = min(r_v.min(), r_h.min(), r_h_all.min())
-    span = float(max(r_v.max(), r_h.max(), r_h_all.max()) - lo_r) + 4 * range_tolerance_m + 1
-    # One sorted key (cluster, range) per image: each match's candidates are one window.
-    order, lo, n = _windows(
-        cluster_v * span + (r_v - lo_r), cluster_v_match * span + (r_h - lo_r), range_tolerance_m
-    )
-    _, _, n_h = _windows(
-        cluster_h * span + (r_h_all - lo_r), cluster_h_match * span + (r_h - lo_r),
-        range_tolerance_m,
+    f8 = np.float64
+    return ~_ambiguous(
+        np.asarray(r_h, f8), np.asarray(elev_match, f8), np.asarray(cluster_v_match),
+        np.asarray(cluster_h_match), np.asarray(r_v, f8), np.asarray(elev_v, f8),
+        np.asarray(cluster_v), np.asarray(r_h_all, f8), np.asarray(cluster_h),
+        np.argsort(elev_v), float(range_tolerance_m), float(gap_m),
     )  # fmt: skip
-    owner = np.repeat(np.arange(m), n)
-    offset = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
-    cand = np.r_[elev_v[order][lo[owner] + offset], elev_match]
-    is_self = np.r_[np.zeros(owner.size, bool), np.ones(m, bool)]
-    owner = np.r_[owner, np.arange(m)]
-    srt = np.lexsort((cand, owner))
-    cand, owner, is_self = cand[srt], owner[srt], is_self[srt]
-    # Run ids: a new run at every owner change and at every gap wider than gap_m.
-    new_run = np.ones(cand.size, bool)
-    new_run[1:] = (owner[1:] != owner[:-1]) | (np.diff(cand) * r_h[owner[1:]] > gap_m)
-    run = np.cumsum(new_run) - 1
-    runs_per_owner = np.bincount(owner[new_run], minlength=m)
-    run_size = np.bincount(run)
-    taken = np.empty(m, np.intp)
-    taken[owner[is_self]] = run[is_self]
-    ambiguous = (runs_per_owner > 1) & (n_h > run_size[taken])
-    return ~ambiguous
