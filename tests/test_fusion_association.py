@@ -149,3 +149,79 @@ def test_feature_descriptors_are_the_numpy_means_bit_for_bit(seed, n_r, n_b, ker
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, exp)
     np.testing.assert_array_equal(f.r, row + 1.0)
+
+
+def _numpy_window_edges(D_h, D_v, groups, mode, k, threshold, rng):
+    """The NumPy formulation of the compiled window path of ``candidate_edges`` (one
+    block): sorted keys, searchsorted windows, repeat/cumsum slots, drawn offsets, costs."""
+    groups = [(hi, vi) for hi, vi in groups if hi.size and vi.size]
+    h_all = np.concatenate([hi for hi, _ in groups])
+    v_all = np.concatenate([vi for _, vi in groups])
+    g_h = np.repeat(np.arange(len(groups)), [hi.size for hi, _ in groups])
+    g_v = np.repeat(np.arange(len(groups)), [vi.size for _, vi in groups])
+    r_h, r_v = D_h[h_all, 0], D_v[v_all, 0]
+    lo_r = min(r_h.min(), r_v.min())
+    big = max(r_h.max(), r_v.max()) - lo_r + 4 * threshold + 1.0
+    key_h, key_v = g_h * big + (r_h - lo_r), g_v * big + (r_v - lo_r)
+    order = np.argsort(key_v, kind="stable")
+    v_sorted, key_sorted = v_all[order], key_v[order]
+    lo = np.searchsorted(key_sorted, key_h - threshold, side="left")
+    n = np.searchsorted(key_sorted, key_h + threshold, side="right") - lo
+    take = n if mode == "brute" else np.minimum(n, k)
+    rep = np.repeat(np.arange(h_all.size), take)
+    off = np.arange(rep.size) - np.repeat(np.cumsum(take) - take, take)
+    if mode == "fast":
+        off = np.where(n[rep] > k, rng.integers(0, np.maximum(n[rep], 1)), off)
+    vv, hh = v_sorted[lo[rep] + off], h_all[rep]
+    c2 = (D_h[hh, 0] - D_v[vv, 0]) ** 2 + (D_h[hh, 1] - D_v[vv, 1]) ** 2
+    c2 = c2 + (D_h[hh, 2] - D_v[vv, 2]) ** 2
+    c2 = c2 + (D_h[hh, 3] - D_v[vv, 3]) ** 2
+    ok = c2 < threshold * threshold
+    return hh[ok], vv[ok], np.sqrt(c2[ok])
+
+
+def _numpy_bijective(eh, ev, cost, n_h, n_v):
+    """The NumPy formulation of ``bijective_match``: lexsort, then rounds of np.minimum.at."""
+    order = np.lexsort((ev, eh, cost))
+    eh, ev, cost = eh[order], ev[order], cost[order]
+    out = [(eh[:0], ev[:0], cost[:0])]
+    while eh.size:
+        pos = np.arange(eh.size)
+        first_h, first_v = np.full(n_h, eh.size), np.full(n_v, eh.size)
+        np.minimum.at(first_h, eh, pos)
+        np.minimum.at(first_v, ev, pos)
+        mutual = (first_h[eh] == pos) & (first_v[ev] == pos)
+        out.append((eh[mutual], ev[mutual], cost[mutual]))
+        keep = ~(np.isin(eh, eh[mutual]) | np.isin(ev, ev[mutual]))
+        eh, ev, cost = eh[keep], ev[keep], cost[keep]
+    return tuple(np.concatenate([o[i] for o in out]) for i in range(3))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    mode=st.sampled_from(["brute", "fast"]),
+    k=st.sampled_from([1, 3, 10]),
+    levels=st.sampled_from([0, 4]),  # 0: continuous descriptors; 4: four values, many ties
+)
+def test_compiled_windows_and_matching_equal_the_numpy_formulation(seed, mode, k, levels):
+    rng = np.random.default_rng(seed)
+    n_h, n_v = int(rng.integers(1, 50)), int(rng.integers(1, 50))
+
+    def desc(n):
+        d = rng.random((n, 4)) * 0.3
+        return np.round(d * levels) / levels if levels else d
+
+    D_h, D_v = desc(n_h), desc(n_v)
+    lab_h, lab_v = rng.integers(0, 3, n_h), rng.integers(0, 3, n_v)
+    groups = [(np.flatnonzero(lab_h == a), np.flatnonzero(lab_v == b)) for a, b in [(0, 0), (1, 2)]]
+    if not any(hi.size and vi.size for hi, vi in groups):
+        return
+    got = candidate_edges(D_h, D_v, groups, mode, k, 0.2, np.random.default_rng(seed))
+    want = _numpy_window_edges(D_h, D_v, groups, mode, k, 0.2, np.random.default_rng(seed))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    for g, w in zip(
+        bijective_match(*got, n_h, n_v), _numpy_bijective(*want, n_h, n_v), strict=True
+    ):
+        np.testing.assert_array_equal(g, w)

@@ -14,10 +14,19 @@ Bijective matching: the locally-dominant rule. A pair is taken when it is the ch
 remaining pair of both its features; taken features leave; repeat. For distinct costs this
 gives the same matching as taking pairs globally in order of increasing cost, with no
 feature used twice, and it is order-independent and vectorised (a few rounds).
+
+The windows, the costs of their pairs and the matching rounds are compiled: a frame holds a
+few hundred features and a few thousand pairs, where the NumPy form's forty-odd calls cost
+more than the arithmetic (about 1.2 ms a frame in fast mode). The arithmetic and every
+order are the NumPy form's, and the random candidates are still NumPy's draws, so the
+edges and the matching are the same.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numba
 import numpy as np
 
 from mapper.fusion.features import Features
@@ -76,7 +85,7 @@ def candidate_edges(
     mode: str,
     k: int,
     threshold: float,
-    rng: np.random.Generator,
+    rng: np.random.Generator | Callable[[], np.random.Generator],
     sampling: str = "window",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate pairs (h index, v index, cost) below ``threshold`` within the groups.
@@ -88,17 +97,27 @@ def candidate_edges(
     ``fast`` draws ``k`` random candidates (with replacement, seeded): with
     ``sampling="window"`` among the window (a window of <= k is tested whole), with
     ``sampling="group"`` among the whole group as the paper words it, most of which then
-    fail the threshold on range alone.
+    fail the threshold on range alone. ``rng`` may be a function that makes the generator:
+    it is called only if a draw is needed (seeding one costs 0.1 ms, and brute mode never
+    draws).
     """
     hs, vs, cs = [], [], []
     groups = [(hi, vi) for hi, vi in groups if hi.size and vi.size]
+    gen = None
+
+    def generator() -> np.random.Generator:
+        nonlocal gen
+        if gen is None:
+            gen = rng if isinstance(rng, np.random.Generator) else rng()
+        return gen
+
     if mode == "fast" and sampling == "group":
         rest = []
         for hi, vi in groups:
             if vi.size <= k:  # a group no larger than k is tested whole, below
                 rest.append((hi, vi))
                 continue
-            pick = vi[rng.integers(0, vi.size, size=(hi.size, k))]
+            pick = vi[generator().integers(0, vi.size, size=(hi.size, k))]
             c = np.linalg.norm(D_h[hi][:, None, :] - D_v[pick], axis=2)
             a, b = np.nonzero(c < threshold)
             hs.append(hi[a])
@@ -106,90 +125,173 @@ def candidate_edges(
             cs.append(c[a, b])
         groups, mode = rest, "brute"
     if groups:
-        DhT, DvT = np.ascontiguousarray(D_h.T), np.ascontiguousarray(D_v.T)
-        t2 = threshold * threshold
-        h_all, v_all, key_h, key_v = _group_keys(D_h, D_v, groups, threshold)
-        order = np.argsort(key_v, kind="stable")
-        v_sorted, key_sorted = v_all[order], key_v[order]
-        lo = np.searchsorted(key_sorted, key_h - threshold, side="left")
-        n = np.searchsorted(key_sorted, key_h + threshold, side="right") - lo
+        D_h, D_v = np.ascontiguousarray(D_h, float), np.ascontiguousarray(D_v, float)
+        h_all = np.concatenate([hi for hi, _ in groups])
+        v_all = np.concatenate([vi for _, vi in groups])
+        g_h = np.repeat(np.arange(len(groups)), [hi.size for hi, _ in groups])
+        g_v = np.repeat(np.arange(len(groups)), [vi.size for _, vi in groups])
+        v_sorted, lo, n = _windows(D_h, D_v, h_all, v_all, g_h, g_v, float(threshold))
         take = n if mode == "brute" else np.minimum(n, k)
         total = int(take.sum())
         # Blocks of horizontal features so that no block holds more than _CHUNK pairs.
         ends = np.cumsum(take)
         cuts = np.searchsorted(ends, np.arange(_CHUNK, max(total, 1), _CHUNK), side="left") + 1
+        # Draws only if some window holds more than k (else every draw would be discarded)
+        draw = mode == "fast" and bool((n > k).any())
+        draws = np.zeros(0, np.int64)
         for s, e in zip(np.r_[0, cuts], np.r_[cuts, h_all.size], strict=True):
             tk = take[s:e]
             if total == 0 or tk.sum() == 0:
                 continue
-            rep = np.repeat(np.arange(s, e), tk)
-            start = np.cumsum(tk) - tk
-            off = np.arange(rep.size) - np.repeat(start, tk)
-            if mode == "fast":
-                rnd = n[rep] > k
-                off = np.where(rnd, rng.integers(0, np.maximum(n[rep], 1)), off)
-            vv = v_sorted[lo[rep] + off]
-            hh = h_all[rep]
-            # Squared cost one component at a time (1-D gathers from the transposed
-            # descriptors); after range and intensity most window pairs already fail.
-            d = DhT[0][hh] - DvT[0][vv]
-            c2 = d * d
-            d = DhT[1][hh] - DvT[1][vv]
-            c2 += d * d
-            keep = np.flatnonzero(c2 < t2)
-            hh, vv, c2 = hh[keep], vv[keep], c2[keep]
-            for j in (2, 3):
-                d = DhT[j][hh] - DvT[j][vv]
-                c2 += d * d
-            ok = c2 < t2
-            hs.append(hh[ok])
-            vs.append(vv[ok])
-            cs.append(np.sqrt(c2[ok]))
+            if draw:  # one per candidate slot (a window tested whole discards its own)
+                draws = generator().integers(0, np.maximum(np.repeat(n[s:e], tk), 1))
+            hh, vv, c = _window_pairs(
+                D_h, D_v, h_all, v_sorted, lo, n, take, s, e, k, draws, threshold * threshold
+            )
+            hs.append(hh)
+            vs.append(vv)
+            cs.append(c)
     if not hs:
         e = np.zeros(0, np.intp)
         return e, e, np.zeros(0)
     return np.concatenate(hs), np.concatenate(vs), np.concatenate(cs)
 
 
-def _group_keys(D_h, D_v, groups, threshold):
-    """Features of all groups with sort keys ``group * big + range``: one sorted array
-    holds every group's range-sorted vertical features, and no window crosses groups."""
-    h_all = np.concatenate([hi for hi, _ in groups])
-    v_all = np.concatenate([vi for _, vi in groups])
-    g_h = np.repeat(np.arange(len(groups)), [hi.size for hi, _ in groups])
-    g_v = np.repeat(np.arange(len(groups)), [vi.size for _, vi in groups])
-    r_h, r_v = D_h[h_all, 0], D_v[v_all, 0]
+@numba.njit(cache=True, nogil=True)
+def _windows(D_h, D_v, h_all, v_all, g_h, g_v, threshold):
+    """Every group's range-sorted vertical features in one array, by sort keys ``group *
+    big + range`` (no window crosses groups), and each horizontal feature's window in it:
+    (vertical features in key order, window starts, window lengths)."""
+    r_h = np.empty(h_all.size, np.float64)
+    for p in range(h_all.size):
+        r_h[p] = D_h[h_all[p], 0]
+    r_v = np.empty(v_all.size, np.float64)
+    for p in range(v_all.size):
+        r_v[p] = D_v[v_all[p], 0]
     lo = min(r_h.min(), r_v.min())
     big = max(r_h.max(), r_v.max()) - lo + 4 * threshold + 1.0
-    return h_all, v_all, g_h * big + (r_h - lo), g_v * big + (r_v - lo)
+    key_h = g_h * big + (r_h - lo)
+    key_v = g_v * big + (r_v - lo)
+    order = np.argsort(key_v, kind="mergesort")  # stable: a window's order is NumPy's
+    key_sorted = key_v[order]
+    start = np.searchsorted(key_sorted, key_h - threshold, "left")
+    length = np.searchsorted(key_sorted, key_h + threshold, "right") - start
+    return v_all[order], start, length
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_pairs(D_h, D_v, h_all, v_sorted, lo, n, take, s, e, k, draws, t2):
+    """The pairs of horizontal features ``h_all[s:e]`` with their windows' candidates whose
+    squared cost is below ``t2``: (h, v, cost), in window order. ``take[p]`` candidates of
+    window p: the first ones, or, where the window holds more than ``k`` and ``draws`` is
+    not empty, the drawn offsets (one per slot, in order). The squared cost adds the
+    components one at a time, range first, as the NumPy form did."""
+    total = 0
+    for p in range(s, e):
+        total += take[p]
+    hh = np.empty(total, np.intp)
+    vv = np.empty(total, np.intp)
+    cc = np.empty(total, np.float64)
+    rnd_ok = draws.size > 0
+    m = 0
+    slot = 0
+    for p in range(s, e):
+        h = h_all[p]
+        rnd = rnd_ok and n[p] > k
+        for t in range(take[p]):
+            off = draws[slot] if rnd else t
+            slot += 1
+            v = v_sorted[lo[p] + off]
+            d = D_h[h, 0] - D_v[v, 0]
+            c2 = d * d
+            d = D_h[h, 1] - D_v[v, 1]
+            c2 += d * d
+            if not c2 < t2:  # most window pairs fail on range and intensity
+                continue
+            d = D_h[h, 2] - D_v[v, 2]
+            c2 += d * d
+            d = D_h[h, 3] - D_v[v, 3]
+            c2 += d * d
+            if c2 < t2:
+                hh[m] = h
+                vv[m] = v
+                cc[m] = np.sqrt(c2)
+                m += 1
+    return hh[:m].copy(), vv[:m].copy(), cc[:m].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _match_rounds(eh, ev, cost, n_h, n_v):
+    """:func:`bijective_match` on edges sorted by (cost, h, v): each round takes the edges
+    that come first for both their features among those left, in order, and drops every
+    edge of a feature taken."""
+    e_n = eh.size
+    alive = np.arange(e_n)
+    n_alive = e_n
+    first_h = np.full(n_h, -1, np.int64)
+    first_v = np.full(n_v, -1, np.int64)
+    used_h = np.zeros(n_h, np.bool_)
+    used_v = np.zeros(n_v, np.bool_)
+    out = np.empty(e_n, np.int64)
+    n_out = 0
+    while n_alive:
+        for q in range(n_alive):
+            p = alive[q]
+            if first_h[eh[p]] < 0:
+                first_h[eh[p]] = p
+            if first_v[ev[p]] < 0:
+                first_v[ev[p]] = p
+        for q in range(n_alive):
+            p = alive[q]
+            if first_h[eh[p]] == p and first_v[ev[p]] == p:
+                out[n_out] = p
+                n_out += 1
+                used_h[eh[p]] = True
+                used_v[ev[p]] = True
+        kept = 0
+        for q in range(n_alive):
+            p = alive[q]
+            first_h[eh[p]] = -1
+            first_v[ev[p]] = -1
+            if not (used_h[eh[p]] or used_v[ev[p]]):
+                alive[kept] = p
+                kept += 1
+        n_alive = kept
+    return out[:n_out].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_order(eh, ev, cost):
+    """``np.lexsort((ev, eh, cost))``: a stable sort by cost, then each run of equal costs
+    (rare but for repeated draws of one pair) by (h, v), stably."""
+    order = np.argsort(cost, kind="mergesort")
+    a = 0
+    while a < order.size:
+        b = a + 1
+        while b < order.size and cost[order[b]] == cost[order[a]]:
+            b += 1
+        for q in range(a + 1, b):  # insertion sort of the run by (h, v), stable
+            o = order[q]
+            p = q
+            while p > a and (
+                eh[order[p - 1]] > eh[o] or (eh[order[p - 1]] == eh[o] and ev[order[p - 1]] > ev[o])
+            ):
+                order[p] = order[p - 1]
+                p -= 1
+            order[p] = o
+        a = b
+    return order
 
 
 def bijective_match(
     eh: np.ndarray, ev: np.ndarray, cost: np.ndarray, n_h: int, n_v: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Locally-dominant bijective matching of candidate edges; returns (h, v, cost)."""
-    order = np.lexsort((ev, eh, cost))
-    eh, ev, cost = eh[order], ev[order], cost[order]
-    out_h, out_v, out_c = [], [], []
-    big = np.iinfo(np.intp).max
-    while eh.size:
-        pos = np.arange(eh.size)
-        first_h = np.full(n_h, big)
-        first_v = np.full(n_v, big)
-        np.minimum.at(first_h, eh, pos)
-        np.minimum.at(first_v, ev, pos)
-        mutual = (first_h[eh] == pos) & (first_v[ev] == pos)
-        mh, mv = eh[mutual], ev[mutual]
-        out_h.append(mh)
-        out_v.append(mv)
-        out_c.append(cost[mutual])
-        used_h = np.zeros(n_h, bool)
-        used_v = np.zeros(n_v, bool)
-        used_h[mh] = True
-        used_v[mv] = True
-        keep = ~(used_h[eh] | used_v[ev])
-        eh, ev, cost = eh[keep], ev[keep], cost[keep]
-    if not out_h:
+    if eh.size == 0:
         e = np.zeros(0, np.intp)
         return e, e, np.zeros(0)
-    return np.concatenate(out_h), np.concatenate(out_v), np.concatenate(out_c)
+    eh, ev, cost = np.asarray(eh), np.asarray(ev), np.asarray(cost)
+    order = _edge_order(eh, ev, cost)
+    eh, ev, cost = eh[order], ev[order], cost[order]
+    taken = _match_rounds(eh, ev, cost, int(n_h), int(n_v))
+    return eh[taken], ev[taken], cost[taken]

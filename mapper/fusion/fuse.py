@@ -279,9 +279,16 @@ class OrthogonalFusion:
         timings["cluster"] = (t2 - t1) * 1e3
 
         D_h, D_v = normalised_descriptors(fh, fv, r_v_al, c.range_scale, c.range_norm)
-        rng = np.random.default_rng([self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)])
+        seed = [self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)]
         eh, ev, ec = candidate_edges(
-            D_h, D_v, groups, c.mode, c.k, c.threshold, rng, c.fast_sampling
+            D_h,
+            D_v,
+            groups,
+            c.mode,
+            c.k,
+            c.threshold,
+            lambda: np.random.default_rng(seed),  # seeded only if a draw is needed
+            c.fast_sampling,
         )
         mh, mv, mc = bijective_match(eh, ev, ec, fh.size, fv.size)
         t3 = time.perf_counter()
