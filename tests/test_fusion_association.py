@@ -225,3 +225,35 @@ def test_compiled_windows_and_matching_equal_the_numpy_formulation(seed, mode, k
         bijective_match(*got, n_h, n_v), _numpy_bijective(*want, n_h, n_v), strict=True
     ):
         np.testing.assert_array_equal(g, w)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    norm=st.sampled_from([(0.5, "shared"), (None, "shared"), (None, "per_image")]),
+    flat=st.booleans(),  # one intensity everywhere: a zero span
+)
+def test_compiled_descriptors_equal_the_numpy_formulation(seed, norm, flat):
+    from mapper.fusion.feature_association import _minmax, normalised_descriptors
+    from mapper.fusion.features import Features
+
+    rng = np.random.default_rng(seed)
+
+    def feats(n):
+        i = np.full((3, n), 77.0) if flat else rng.uniform(0, 255, (3, n))
+        z = np.zeros(n, np.intp)
+        return Features(z, z, rng.uniform(1, 9, n), z * 0.0, *i.astype(np.float32))
+
+    fh, fv = feats(int(rng.integers(1, 30))), feats(int(rng.integers(1, 30)))
+    r_v = rng.uniform(1, 9, fv.size)
+    scale, how = norm
+    got = normalised_descriptors(fh, fv, r_v, scale, how)
+    rr = np.concatenate([fh.r, r_v])
+    lo, hi = float(rr.min()), float(rr.max()) if scale is None else float(rr.min()) + scale
+    for f, r, swap, g in ((fh, fh.r, False, got[0]), (fv, r_v, True, got[1])):
+        inten = np.concatenate([f.gamma, f.mu_x, f.mu_y])
+        ilo, ihi = float(inten.min()), float(inten.max())
+        rn = _minmax(r, r.min(), r.max()) if how == "per_image" else _minmax(r, lo, hi)
+        mx, my = _minmax(f.mu_x, ilo, ihi), _minmax(f.mu_y, ilo, ihi)
+        want = np.column_stack([rn, _minmax(f.gamma, ilo, ihi), *((my, mx) if swap else (mx, my))])
+        np.testing.assert_array_equal(g, want)

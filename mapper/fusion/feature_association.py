@@ -39,6 +39,36 @@ def _minmax(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return (a - lo) / span if span > 0 else np.zeros_like(a, dtype=float)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _scaled32(a, lo, span):
+    """``_minmax`` of a float32 value: NumPy computes ``float32_array - lo`` and ``/ span``
+    in float32, the Python floats cast to float32 first."""
+    if not span > 0:
+        return 0.0
+    return np.float32(np.float32(a - np.float32(lo)) / np.float32(span))
+
+
+@numba.njit(cache=True, nogil=True)
+def _image_descriptors(r, gamma, mu_x, mu_y, lo, hi, per_image, swap):
+    """(n, 4) descriptors of one image's features (float32 intensities), as
+    :func:`normalised_descriptors` builds them."""
+    n = r.size
+    out = np.empty((n, 4), np.float64)
+    ilo = np.float64(min(gamma.min(), mu_x.min(), mu_y.min()))
+    ihi = np.float64(max(gamma.max(), mu_x.max(), mu_y.max()))
+    ispan = ihi - ilo
+    if per_image:
+        lo, hi = r.min(), r.max()
+    rspan = hi - lo
+    c_x, c_y = (3, 2) if swap else (2, 3)
+    for i in range(n):
+        out[i, 0] = (r[i] - lo) / rspan if rspan > 0 else 0.0
+        out[i, 1] = _scaled32(gamma[i], ilo, ispan)
+        out[i, c_x] = _scaled32(mu_x[i], ilo, ispan)
+        out[i, c_y] = _scaled32(mu_y[i], ilo, ispan)
+    return out
+
+
 def normalised_descriptors(
     fh: Features,
     fv: Features,
@@ -54,20 +84,25 @@ def normalised_descriptors(
     spans differ); a ``range_scale`` (m) instead fixes the scale (a range difference of
     ``range_scale`` costs 1), offset at the shared minimum.
     """
-    rr = np.concatenate([fh.r, r_v])
-    if rr.size == 0:
+    if fh.size + r_v.size == 0:
         return np.zeros((0, 4)), np.zeros((0, 4))
-    lo, hi = float(rr.min()), float(rr.max())
+    lo = min(fh.r.min(initial=np.inf), r_v.min(initial=np.inf))
+    hi = max(fh.r.max(initial=-np.inf), r_v.max(initial=-np.inf))
+    lo, hi = float(lo), float(hi)
     if range_scale is not None:
         hi = lo + range_scale
+    per_image = range_norm == "per_image" and range_scale is None
 
     def image(f: Features, r: np.ndarray, swap: bool) -> np.ndarray:
         if f.size == 0:
             return np.zeros((0, 4))
+        if f.gamma.dtype == f.mu_x.dtype == f.mu_y.dtype == np.float32:
+            r = np.asarray(r, np.float64)
+            return _image_descriptors(r, f.gamma, f.mu_x, f.mu_y, lo, hi, per_image, swap)
         inten = np.concatenate([f.gamma, f.mu_x, f.mu_y])
         ilo, ihi = float(inten.min()), float(inten.max())
         mx, my = _minmax(f.mu_x, ilo, ihi), _minmax(f.mu_y, ilo, ihi)
-        if range_norm == "per_image" and range_scale is None:
+        if per_image:
             rn = _minmax(r, float(r.min()), float(r.max()))
         else:
             rn = _minmax(r, lo, hi)
@@ -134,14 +169,17 @@ def candidate_edges(
         take = n if mode == "brute" else np.minimum(n, k)
         total = int(take.sum())
         # Blocks of horizontal features so that no block holds more than _CHUNK pairs.
-        ends = np.cumsum(take)
-        cuts = np.searchsorted(ends, np.arange(_CHUNK, max(total, 1), _CHUNK), side="left") + 1
+        bounds = [0, h_all.size]
+        if total > _CHUNK:
+            ends = np.cumsum(take)
+            cuts = np.searchsorted(ends, np.arange(_CHUNK, total, _CHUNK), side="left") + 1
+            bounds = [0, *cuts.tolist(), h_all.size]
         # Draws only if some window holds more than k (else every draw would be discarded)
         draw = mode == "fast" and bool((n > k).any())
         draws = np.zeros(0, np.int64)
-        for s, e in zip(np.r_[0, cuts], np.r_[cuts, h_all.size], strict=True):
+        for s, e in zip(bounds[:-1], bounds[1:], strict=True):
             tk = take[s:e]
-            if total == 0 or tk.sum() == 0:
+            if total == 0 or (len(bounds) > 2 and tk.sum() == 0):
                 continue
             if draw:  # one per candidate slot (a window tested whole discards its own)
                 draws = generator().integers(0, np.maximum(np.repeat(n[s:e], tk), 1))
