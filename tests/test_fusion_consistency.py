@@ -178,3 +178,22 @@ def test_ambiguity_equals_the_numpy_formulation(seed, gap):
     args += (rng.integers(-1, 3, m).astype(np.int32), r_v, el_v, cl_v, r_all, cl_h)
     got = unambiguous_elevations(*args, 0.05, gap)
     np.testing.assert_array_equal(got, _numpy_unambiguous(*args, 0.05, gap))
+
+
+def test_consistency_equals_the_numpy_formulation():
+    from mapper.sonar import cartesian_to_spherical
+    from mapper.transforms import apply
+
+    rng = np.random.default_rng(4)
+    n = 500
+    r = rng.uniform(1, 10, n)
+    p = spherical_to_cartesian(r, rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n))
+    p[0] = 0.0  # the origin: elevation 0
+    r_v = r + rng.uniform(-0.06, 0.06, n)
+    margin = np.deg2rad(0.5)
+    got = consistent_matches(r, r_v, p, T_H_V, HALF, HALF, 0.05, margin)
+    want = np.abs(r - r_v) <= 0.05
+    want &= np.abs(cartesian_to_spherical(p)[2]) <= HALF - margin
+    want &= np.abs(cartesian_to_spherical(apply(invert(T_H_V), p))[2]) <= HALF - margin
+    np.testing.assert_array_equal(got, want)
+    assert 0 < got.sum() < n

@@ -236,3 +236,31 @@ def test_config_is_strict():
     assert c.pfa == 0.1 and c.min_intensity == 65.0
     d = FusionConfig()
     assert (d.detector, d.mode, d.clustering, d.threshold, d.k) == ("soca", "fast", True, 0.1, 10)
+
+
+@pytest.mark.parametrize("iterations", [0, 3])
+def test_refine_vertical_and_fused_points_are_the_numpy_formulation(iterations):
+    from mapper.fusion.overlap import polar_points, refine_vertical
+    from mapper.sonar import spherical_to_cartesian
+
+    rig = _rig_skewed()
+    T_h_v = invert(rig.T_body_horizontal) @ rig.T_body_vertical
+    T_v_h = invert(T_h_v)
+    rng = np.random.default_rng(iterations)
+    n = 300
+    r_v, r_h = rng.uniform(0.5, 30, n), rng.uniform(0.5, 30, n)
+    beta, theta = rng.uniform(-0.8, 0.8, n), rng.uniform(-0.8, 0.8, n)
+    psi = np.zeros(n)
+    for it in range(iterations + 1):  # the NumPy formulation, call for call
+        r_al, _, el_al = cartesian_to_spherical(
+            apply(T_h_v, spherical_to_cartesian(r_v, beta, psi))
+        )
+        if it == iterations:
+            break
+        p_h = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al)
+        _, _, psi = cartesian_to_spherical(apply(T_v_h, p_h))
+    got_r, got_el = refine_vertical(r_v, beta, theta, r_h, T_h_v, iterations)
+    np.testing.assert_array_equal(got_r, r_al)
+    np.testing.assert_array_equal(got_el, el_al)
+    fused = polar_points(r_h, r_al, np.cos(el_al), np.sin(el_al), np.cos(theta), np.sin(theta))
+    np.testing.assert_array_equal(fused, spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al))

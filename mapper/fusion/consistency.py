@@ -39,7 +39,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from mapper.sonar import cartesian_to_spherical
+from mapper.fusion.overlap import range_and_sine
 from mapper.transforms import apply, invert
 
 
@@ -61,11 +61,30 @@ def consistent_matches(
     apertures and ``margin`` are in rad (out of each sonar's own fan)."""
     if len(points_h) == 0:
         return np.zeros(0, bool)
-    ok = np.abs(r_h - r_v_aligned) <= range_tolerance_m
-    _, _, elev_h = cartesian_to_spherical(points_h)
-    ok &= np.abs(elev_h) <= half_aperture_h - margin
-    _, _, out_of_plane_v = cartesian_to_spherical(apply(invert(T_h_v), points_h))
-    ok &= np.abs(out_of_plane_v) <= half_aperture_v - margin
+    # cartesian_to_spherical's elevations, without its bearings (see mapper.fusion.overlap)
+    points_h = np.asarray(points_h, np.float64)
+    elev_h = np.arcsin(range_and_sine(points_h)[1])
+    out_of_plane_v = np.arcsin(range_and_sine(apply(invert(T_h_v), points_h))[1])
+    return _consistent(
+        np.asarray(r_h, np.float64),
+        np.asarray(r_v_aligned, np.float64),
+        elev_h,
+        out_of_plane_v,
+        float(range_tolerance_m),
+        half_aperture_h - margin,
+        half_aperture_v - margin,
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def _consistent(r_h, r_v, elev_h, out_of_plane_v, tol, lim_h, lim_v):
+    ok = np.empty(r_h.size, np.bool_)
+    for i in range(r_h.size):
+        ok[i] = (
+            abs(r_h[i] - r_v[i]) <= tol
+            and abs(elev_h[i]) <= lim_h
+            and abs(out_of_plane_v[i]) <= lim_v
+        )
     return ok
 
 

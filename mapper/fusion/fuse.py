@@ -34,10 +34,11 @@ from mapper.fusion.overlap import (
     OverlapGeometry,
     check_overlap,
     compute_overlap,
+    polar_points,
     refine_vertical,
 )
 from mapper.rig import Rig
-from mapper.sonar import PolarImage, SonarPair, spherical_to_cartesian
+from mapper.sonar import PolarImage, SonarPair
 from mapper.transforms import apply
 
 
@@ -299,7 +300,8 @@ class OrthogonalFusion:
         r_al, el_al = refine_vertical(
             fv.r[mv], fv.angle[mv], theta, r_h, geom.T_h_v, c.refine_iterations
         )
-        p_s = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al).reshape(-1, 3)
+        # spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al), in fewer calls
+        p_s = polar_points(r_h, r_al, np.cos(el_al), np.sin(el_al), np.cos(theta), np.sin(theta))
         rejected = 0
         if c.consistency:
             tol = max(c.consistency_range_m, 2.0 * rows_h.bin_m)

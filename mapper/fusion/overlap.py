@@ -8,12 +8,21 @@ angle in its own frame, moved through the extrinsic ``T_h_v`` into the horizonta
 (any rotation and translation, not only the paper's 10 cm vertical offset) and converted back
 to (range, bearing, elevation) there. The zero out-of-plane guess is used for association only;
 :func:`refine_vertical` redoes the alignment with the horizontal bearing of the matched feature.
+
+:func:`refine_vertical` runs on a frame's hundred-odd matches, where the NumPy calls of
+``spherical_to_cartesian`` / ``cartesian_to_spherical`` (thirty a round) cost more than
+their arithmetic: the bearings' cosines and sines are computed once, the products and the
+square roots are compiled (:func:`polar_points`, :func:`range_and_sine`), and only the
+trigonometric functions and the transforms' matrix products stay NumPy's (its SIMD
+functions and BLAS are what the results were computed with, and a compiled copy would not
+round the same way), on arrays of the same layout: the same bits, a third of the calls.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from mapper.fusion.config import FusionError
@@ -86,6 +95,38 @@ def compute_overlap(
     return OverlapGeometry(_image_overlap(mask_h), _image_overlap(mask_v), T_h_v, r_h, el_h)
 
 
+@numba.njit(cache=True, nogil=True)
+def polar_points(r_a, r_b, cos_phi, sin_phi, cos_theta, sin_theta):
+    """:func:`~mapper.sonar.spherical_to_cartesian`'s arithmetic, (N, 3) float64, on the
+    angles' cosines and sines, at range ``r_a`` or, with ``r_b`` not empty, the mean
+    ``0.5 * (r_a + r_b)``."""
+    n = r_a.size
+    p = np.empty((n, 3), np.float64)
+    mean = r_b.size > 0
+    for i in range(n):
+        r = 0.5 * (r_a[i] + r_b[i]) if mean else r_a[i]
+        rc = r * cos_phi[i]
+        p[i, 0] = rc * cos_theta[i]
+        p[i, 1] = rc * sin_theta[i]
+        p[i, 2] = r * sin_phi[i]
+    return p
+
+
+@numba.njit(cache=True, nogil=True)
+def range_and_sine(q):
+    """:func:`~mapper.sonar.cartesian_to_spherical`'s range of (N, 3) points and the sine
+    of their elevation (``z / r``, 0 at the origin), whose arcsine is the elevation."""
+    n = q.shape[0]
+    r = np.empty(n, np.float64)
+    s = np.empty(n, np.float64)
+    for i in range(n):
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        ri = np.sqrt(x * x + y * y + z * z)
+        r[i] = ri
+        s[i] = z / ri if ri > 0 else 0.0
+    return r, s
+
+
 def refine_vertical(
     r_v: np.ndarray,
     beta_v: np.ndarray,
@@ -101,17 +142,24 @@ def refine_vertical(
     in the vertical frame and re-aligns the vertical feature with it. The true point is a
     fixed point, so exact feature pairs are recovered exactly through any extrinsic.
     """
+    r_v, beta_v, theta_h, r_h = (
+        np.ascontiguousarray(a, np.float64) for a in (r_v, beta_v, theta_h, r_h)
+    )
     T_v_h = invert(T_h_v)
+    none = np.zeros(0)
+    cos_b, sin_b = np.cos(beta_v), np.sin(beta_v)
+    cos_t, sin_t = np.cos(theta_h), np.sin(theta_h)
     psi = np.zeros_like(r_v)
     r_al = el_al = None
     for it in range(iterations + 1):
         # Vertical sonar frame: beam angle about its z, out-of-plane psi (its "elevation").
-        p_v = spherical_to_cartesian(r_v, beta_v, psi)
-        r_al, _, el_al = cartesian_to_spherical(apply(T_h_v, p_v))
+        p_v = polar_points(r_v, none, np.cos(psi), np.sin(psi), cos_b, sin_b)
+        r_al, sine = range_and_sine(apply(T_h_v, p_v))
+        el_al = np.arcsin(sine)
         if it == iterations:
             break
-        p_h = spherical_to_cartesian(0.5 * (r_h + r_al), theta_h, el_al)
-        _, _, psi = cartesian_to_spherical(apply(T_v_h, p_h))
+        p_h = polar_points(r_h, r_al, np.cos(el_al), np.sin(el_al), cos_t, sin_t)
+        psi = np.arcsin(range_and_sine(apply(T_v_h, p_h))[1])
     return r_al, el_al
 
 
