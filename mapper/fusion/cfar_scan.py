@@ -28,7 +28,7 @@ import numpy as np
 from numba.cpython.unsafe.numbers import trailing_zeros
 
 from mapper.fusion.cfar import _group_alpha
-from mapper.fusion.free_space import finish_runs, run_buffers
+from mapper.fusion.free_space import finish_runs, grown, run_buffers
 from mapper.fusion.gates import SnrScale
 
 _MODES = {"ca": 0, "soca": 1, "goca": 2}
@@ -89,10 +89,9 @@ def _scan(
     nw = (n_b + 7) // 8
     flags = np.zeros(nw * 8, np.uint8)
     words = flags.view(np.uint64)
-    rows = np.empty(n_r * n_b, np.intp)
-    cols = np.empty(n_r * n_b, np.intp)
+    feat = np.empty((4 * n_b + 16, 2), np.intp)  # (row, col), grown when full
     nf = 0
-    first, lo, hi, run_beam, run_lo, run_hi = run_buffers(n_r, n_b)
+    first, lo, hi, closed = run_buffers(n_b)
     k = 0
     a = g + t
     b = n_r - g - t
@@ -149,6 +148,12 @@ def _scan(
                 beta = np.float32(a1 * np.float32(r_lead1[j] - r_lead0[j]))
                 flags[j] = (v > g_min) & (_level(v, use_snr, s, off, fill) > beta)
         fm = fmask[i]
+        # room for a row's worth of features and runs (growing inside the pixel loop would
+        # make numba count references at every pixel)
+        if nf + n_b > feat.shape[0]:
+            feat = grown(feat)
+        if k + n_b > closed.shape[0]:
+            closed = grown(closed)
         for q in range(nw):
             wd = words[q]
             while wd:
@@ -157,8 +162,8 @@ def _scan(
                 wd &= wd - np.uint64(1)
                 v = np.float32(xi[j])
                 if fm[j] and v > g_feat:
-                    rows[nf] = i
-                    cols[nf] = j
+                    feat[nf, 0] = i
+                    feat[nf, 1] = j
                     nf += 1
                 if v > g_fr:
                     if want_det:
@@ -169,14 +174,14 @@ def _scan(
                         first[j] = i
                         lo[j] = i
                     elif i - h - 1 > gap:
-                        run_beam[k] = j
-                        run_lo[k] = lo[j]
-                        run_hi[k] = h
+                        closed[k, 0] = j
+                        closed[k, 1] = lo[j]
+                        closed[k, 2] = h
                         k += 1
                         lo[j] = i
                     hi[j] = i
-    fr, runs = finish_runs(first, lo, hi, run_beam, run_lo, run_hi, k, ranges)
-    return rows[:nf].copy(), cols[:nf].copy(), fr, runs
+    fr, runs = finish_runs(first, lo, hi, closed, k, ranges)
+    return feat[:nf, 0].copy(), feat[:nf, 1].copy(), fr, runs
 
 
 def scan_image(

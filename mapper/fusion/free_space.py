@@ -23,46 +23,56 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def finish_runs(first, lo, hi, run_beam, run_lo, run_hi, k, ranges):
+def grown(a):
+    """``a`` (K, ...) in an array of twice the rows, for a buffer that filled up (buffers
+    start small: a scan's worst-case buffers, megabytes, cost more to map than to use)."""
+    b = np.empty((2 * a.shape[0],) + a.shape[1:], a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@numba.njit(cache=True, nogil=True)
+def run_buffers(n_b):
+    """Per-beam state (first row, open run's lo and hi: -1) and a buffer of closed runs
+    ``[beam, lo, hi]`` (grown with :func:`grown`)."""
+    first = np.full(n_b, -1, np.int64)
+    lo = np.full(n_b, -1, np.int64)
+    hi = np.full(n_b, -1, np.int64)
+    return first, lo, hi, np.empty((4 * n_b + 16, 3), np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def finish_runs(first, lo, hi, closed, k, ranges):
     """Close every open run and lay the runs out beam-major (a counting sort: each beam's
     runs were closed in row order), in metres: (first returns (n_b,) float64, +inf where
     none; runs (K, 3) float32 ``[beam, r_lo, r_hi]``). ``first`` is each beam's first row
-    (-1: none)."""
+    (-1: none), ``closed[:k]`` the runs closed so far."""
     n_b = lo.size
+    if k + n_b > closed.shape[0]:
+        closed = grown(closed)
     for j in range(n_b):
         if hi[j] >= 0:
-            run_beam[k] = j
-            run_lo[k] = lo[j]
-            run_hi[k] = hi[j]
+            closed[k, 0] = j
+            closed[k, 1] = lo[j]
+            closed[k, 2] = hi[j]
             k += 1
     start = np.zeros(n_b + 1, np.int64)
     for q in range(k):
-        start[run_beam[q] + 1] += 1
+        start[closed[q, 0] + 1] += 1
     for j in range(n_b):
         start[j + 1] += start[j]
     out = np.empty((k, 3), np.float32)
     for q in range(k):
-        j = run_beam[q]
+        j = closed[q, 0]
         p = start[j]
         start[j] = p + 1
         out[p, 0] = np.float32(j)
-        out[p, 1] = np.float32(ranges[run_lo[q]])
-        out[p, 2] = np.float32(ranges[run_hi[q]])
+        out[p, 1] = np.float32(ranges[closed[q, 1]])
+        out[p, 2] = np.float32(ranges[closed[q, 2]])
     fr = np.empty(n_b, np.float64)
     for j in range(n_b):
         fr[j] = ranges[first[j]] if first[j] >= 0 else np.inf
     return fr, out
-
-
-@numba.njit(cache=True, nogil=True)
-def run_buffers(n_r, n_b):
-    """Per-beam state (first row, open run's lo and hi: -1) and room for every closed run
-    (a beam holds at most ``(n_r + 1) // 2`` runs: each takes a row and a row between)."""
-    first = np.full(n_b, -1, np.int64)
-    lo = np.full(n_b, -1, np.int64)
-    hi = np.full(n_b, -1, np.int64)
-    cap = (n_r + 1) // 2 * n_b
-    return first, lo, hi, np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -73,9 +83,11 @@ def _beam_runs(det, gap, ranges):
     makes them; the state is updated inline in both (a helper taking the state arrays
     doubled the cost of a detection: numba counts references at every call)."""
     n_r, n_b = det.shape
-    first, lo, hi, run_beam, run_lo, run_hi = run_buffers(n_r, n_b)
+    first, lo, hi, closed = run_buffers(n_b)
     k = 0
     for i in range(n_r):
+        if k + n_b > closed.shape[0]:  # room for a row's runs (not per pixel: see _scan)
+            closed = grown(closed)
         for j in range(n_b):
             if det[i, j]:
                 h = hi[j]
@@ -83,13 +95,13 @@ def _beam_runs(det, gap, ranges):
                     first[j] = i
                     lo[j] = i
                 elif i - h - 1 > gap:  # too far from the open run: close it
-                    run_beam[k] = j
-                    run_lo[k] = lo[j]
-                    run_hi[k] = h
+                    closed[k, 0] = j
+                    closed[k, 1] = lo[j]
+                    closed[k, 2] = h
                     k += 1
                     lo[j] = i
                 hi[j] = i
-    return finish_runs(first, lo, hi, run_beam, run_lo, run_hi, k, ranges)
+    return finish_runs(first, lo, hi, closed, k, ranges)
 
 
 def merge_gap_rows(ranges: np.ndarray, merge_gap_m: float) -> int:
