@@ -45,6 +45,7 @@ gate's rank check covers it); see ``benchmarks/display_gain.py`` for what it cos
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -223,6 +224,9 @@ def _quiet_tail(hist, tiles, n):
     return tail
 
 
+# The level is a function of a tile's integer counts: frames of one dive repeat it (75 of
+# 120 simulated images repeated an earlier one's), and this costs 20-30 us of SciPy calls.
+@functools.lru_cache(maxsize=1024)
 def _fill_db(clip_db: float, floor_db: float) -> float:
     """E[max(0, N + floor_db) | N < clip_db], N = 10 log10(E), E ~ Exp(1): the expected SNR
     (on the clamped scale) of a noise pixel known only to lie under the display floor,
