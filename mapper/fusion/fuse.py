@@ -9,6 +9,7 @@ object's seed and the frame stamp, so a frame always gives the same cloud).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -26,17 +27,18 @@ from mapper.fusion.feature_association import (
     normalised_descriptors,
 )
 from mapper.fusion.features import extract_features
-from mapper.fusion.free_space import beam_detections
+from mapper.fusion.free_space import beam_detections, merge_gap_rows
 from mapper.fusion.gates import estimate_noise_floor
 from mapper.fusion.overlap import (
     ImageOverlap,
     OverlapGeometry,
     check_overlap,
     compute_overlap,
+    polar_points,
     refine_vertical,
 )
 from mapper.rig import Rig
-from mapper.sonar import PolarImage, SonarPair, spherical_to_cartesian
+from mapper.sonar import PolarImage, SonarPair
 from mapper.transforms import apply
 
 
@@ -90,12 +92,14 @@ def _empty_cloud(stamp, detected_h, detected_v, timings) -> FusedCloud:
     )
 
 
-def _as_float(image: PolarImage, which: str) -> np.ndarray:
+def _grey_levels(image: PolarImage, which: str) -> np.ndarray:
+    """The image's grey levels, checked: uint8 as they are (the compiled stages read them
+    directly: a float32 copy of each image cost 0.1-0.2 ms), else float32."""
     x = image.intensities
     if not isinstance(x, np.ndarray) or x.ndim != 2:
         raise FusionError(f"pair.{which}.intensities: expected a 2-D array")
     if x.dtype == np.uint8:
-        return x.astype(np.float32)
+        return x
     if x.dtype != np.float32:
         raise FusionError(f"pair.{which}.intensities: dtype must be uint8 or float32 ({x.dtype})")
     if not np.isfinite(x).all():
@@ -104,6 +108,24 @@ def _as_float(image: PolarImage, which: str) -> np.ndarray:
 
 
 _RUN_MERGE_M = 0.1  # detections of one beam this close form one run (about a voxel)
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Per-geometry constants of one image's range bins, cached with the overlap (a median
+    and a search over the bins cost more than some stages of a frame)."""
+
+    blank: int  # ring-down rows (nearer than blanking_m)
+    merge_gap: int  # empty rows between two detections that still make one run
+    bin_m: float  # median bin width (m)
+
+    @classmethod
+    def of(cls, ranges: np.ndarray, config: FusionConfig) -> _Rows:
+        return cls(
+            int(np.searchsorted(ranges, config.blanking_m)),
+            merge_gap_rows(ranges, _RUN_MERGE_M),
+            float(np.median(np.diff(ranges))) if len(ranges) > 1 else math.nan,
+        )
 
 
 class OrthogonalFusion:
@@ -124,6 +146,7 @@ class OrthogonalFusion:
         self.T_body_v = rig.T_body_vertical
         self._geom_key: tuple | None = None
         self._geom: OverlapGeometry | None = None
+        self._rows: tuple[_Rows, _Rows] | None = None
 
     # ------------------------------------------------------------------
     def geometry(self, pair: SonarPair) -> OverlapGeometry:
@@ -139,10 +162,11 @@ class OrthogonalFusion:
         )
         if key != self._geom_key:
             self._geom = compute_overlap(h, v, self.T_body_h, self.T_body_v)
+            self._rows = (_Rows.of(h.ranges, self.config), _Rows.of(v.ranges, self.config))
             self._geom_key = key
         return self._geom
 
-    def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray):
+    def _detect(self, x: np.ndarray, ovl: ImageOverlap, ranges: np.ndarray, rows: _Rows):
         """Detections inside ``mask`` as (rows, cols), each beam's first return (m) and
         every detection at the first-return gate as runs (:func:`beam_detections`).
 
@@ -170,24 +194,36 @@ class OrthogonalFusion:
         else:
             g_feat, g_fr = c.min_intensity, c.first_return_min_intensity
             transform, snr = None, None
-        blank = int(np.searchsorted(ranges, c.blanking_m))  # ring-down rows
+        blank = rows.blank
         if c.window == "1d" and c.detector in SCAN_DETECTORS:
             s = scan_image(
-                x, c.detector, c.train, c.guard, c.pfa, c.exact, snr, blank, g_fr, g_feat, ovl.mask
+                x,
+                c.detector,
+                c.train,
+                c.guard,
+                c.pfa,
+                c.exact,
+                snr,
+                blank,
+                g_fr,
+                g_feat,
+                ovl.mask,
+                ranges,
+                rows.merge_gap,
             )
-            feat, det = (s.feat_rows, s.feat_cols), s.detections
-        else:
-            y = x if transform is None else transform(x)
-            # Every detection at the first-return gate, over the whole image: the map's
-            # carving stops at each beam's first and is vetoed around all of them.
-            det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
-            det[:blank] = False
-            feat_mask = det & ovl.mask
-            if g_feat is not None:
-                feat_mask &= x > g_feat
-            feat = np.nonzero(feat_mask)
-            if g_fr is not None:
-                det &= x > g_fr
+            return (s.feat_rows, s.feat_cols), s.first_return, s.runs
+        x = x.astype(np.float32, copy=False)  # gates compare in float32, as the scan does
+        y = x if transform is None else transform(x)
+        # Every detection at the first-return gate, over the whole image: the map's
+        # carving stops at each beam's first and is vetoed around all of them.
+        det = cfar_detect(y, *args, None, c.window, c.exact, c.os_rank)
+        det[:blank] = False
+        feat_mask = det & ovl.mask
+        if g_feat is not None:
+            feat_mask &= x > g_feat
+        feat = np.nonzero(feat_mask)
+        if g_fr is not None:
+            det &= x > g_fr
         return (feat, *beam_detections(det, ranges, _RUN_MERGE_M))
 
     def _first_only(self, x: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,7 +232,7 @@ class OrthogonalFusion:
         if x.size == 0:
             return np.full(x.shape[1], np.inf), np.zeros((0, 3), np.float32)
         ovl = ImageOverlap(np.zeros(x.shape, bool), 0, 0, np.zeros(0, np.intp))
-        return self._detect(x, ovl, ranges)[1:]
+        return self._detect(x, ovl, ranges, _Rows.of(ranges, self.config))[1:]
 
     def process(self, pair: SonarPair) -> FusedCloud:
         """Fuse one concurrent pair into a body-frame cloud (see :class:`FusedCloud`)."""
@@ -205,7 +241,7 @@ class OrthogonalFusion:
         c = self.config
         h, v = pair.horizontal, pair.vertical
         t0 = time.perf_counter()
-        xh, xv = _as_float(h, "horizontal"), _as_float(v, "vertical")
+        xh, xv = _grey_levels(h, "horizontal"), _grey_levels(v, "vertical")
         timings = {"cfar": 0.0, "cluster": 0.0, "associate": 0.0, "fuse": 0.0}
         if xh.size == 0 or xv.size == 0:
             # Nothing to fuse, but the image that has data still bounds its free space.
@@ -214,8 +250,9 @@ class OrthogonalFusion:
         geom = self.geometry(pair)
         check_overlap(geom)
 
-        px_h, fr_h, runs_h = self._detect(xh, geom.h, h.ranges)
-        px_v, fr_v, runs_v = self._detect(xv, geom.v, v.ranges)
+        rows_h, rows_v = self._rows
+        px_h, fr_h, runs_h = self._detect(xh, geom.h, h.ranges, rows_h)
+        px_v, fr_v, runs_v = self._detect(xv, geom.v, v.ranges, rows_v)
         fh = extract_features(xh, px_h, h.ranges, h.bearings, c.kernel)
         fv = extract_features(xv, px_v, v.ranges, v.bearings, c.kernel)
         t1 = time.perf_counter()
@@ -243,9 +280,16 @@ class OrthogonalFusion:
         timings["cluster"] = (t2 - t1) * 1e3
 
         D_h, D_v = normalised_descriptors(fh, fv, r_v_al, c.range_scale, c.range_norm)
-        rng = np.random.default_rng([self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)])
+        seed = [self.seed, int(round(abs(pair.stamp) * 1e6)) % (1 << 62)]
         eh, ev, ec = candidate_edges(
-            D_h, D_v, groups, c.mode, c.k, c.threshold, rng, c.fast_sampling
+            D_h,
+            D_v,
+            groups,
+            c.mode,
+            c.k,
+            c.threshold,
+            lambda: np.random.default_rng(seed),  # seeded only if a draw is needed
+            c.fast_sampling,
         )
         mh, mv, mc = bijective_match(eh, ev, ec, fh.size, fv.size)
         t3 = time.perf_counter()
@@ -256,10 +300,11 @@ class OrthogonalFusion:
         r_al, el_al = refine_vertical(
             fv.r[mv], fv.angle[mv], theta, r_h, geom.T_h_v, c.refine_iterations
         )
-        p_s = spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al).reshape(-1, 3)
+        # spherical_to_cartesian(0.5 * (r_h + r_al), theta, el_al), in fewer calls
+        p_s = polar_points(r_h, r_al, np.cos(el_al), np.sin(el_al), np.cos(theta), np.sin(theta))
         rejected = 0
         if c.consistency:
-            tol = max(c.consistency_range_m, 2.0 * float(np.median(np.diff(h.ranges))))
+            tol = max(c.consistency_range_m, 2.0 * rows_h.bin_m)
             keep = consistent_matches(
                 r_h,
                 r_al,
