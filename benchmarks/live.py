@@ -12,9 +12,9 @@ is seen only through it (counted as ``frames_unobserved``). ``mapper live`` publ
 version at most every ``--publish-interval`` s (default 0.05).
 
 CPU per frame: the ``mapper live`` process's user + system time (``/proc/<pid>/stat``, all
-its threads) over the measured window, divided by the frames integrated in it. The first
-``--warmup`` seconds of each rate are not measured (the pipeline's first frames compile and
-warm caches).
+its threads, and its child processes': the fusion child) over the measured window, divided
+by the frames integrated in it. The first ``--warmup`` seconds of each rate are not
+measured (the pipeline's first frames compile and warm caches).
 
 JSON: ``rows`` = ``[{"rate_hz", "latency_p50_ms", "latency_p99_ms", "cpu_ms_per_frame",
 "frames", ...}]``; the target is p99 <= 200 ms at 10 Hz.
@@ -82,8 +82,17 @@ class SendLog:
 
 
 def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU (s) of ``pid`` and its running descendants (the fusion child)."""
+    total = 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                total += _cpu_s(int(child))
+    except (FileNotFoundError, ProcessLookupError):
+        pass  # a child that ended between the listing and the read
+    return total
 
 
 def _rate(samples) -> float:
