@@ -1,6 +1,7 @@
 """Cluster and feature association: bijectivity (property test) and cluster constraints."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -257,3 +258,27 @@ def test_compiled_descriptors_equal_the_numpy_formulation(seed, norm, flat):
         mx, my = _minmax(f.mu_x, ilo, ihi), _minmax(f.mu_y, ilo, ihi)
         want = np.column_stack([rn, _minmax(f.gamma, ilo, ihi), *((my, mx) if swap else (mx, my))])
         np.testing.assert_array_equal(g, want)
+
+
+@pytest.mark.parametrize("kind", ["small", "windows", "wide"])
+def test_compiled_draws_are_numpys_draws_and_leave_the_same_state(kind):
+    from mapper.fusion.feature_association import integers_below
+
+    rs = np.random.default_rng(len(kind))
+    for trial in range(20):
+        n = int(rs.integers(0, 2000))
+        high = {
+            "small": rs.integers(1, 12, n),  # many single-value bounds (no draw)
+            "windows": rs.integers(1, 3000, n),
+            "wide": rs.integers(1, 2**32 - 1, n),  # frequent rejections
+        }[kind]
+        seed = [trial, int(rs.integers(0, 2**62))]
+        want_gen, got_gen = np.random.default_rng(seed), np.random.default_rng(seed)
+        if trial % 2:  # start with a buffered half of a 64-bit output
+            want_gen.integers(0, 7, 3)
+            got_gen.integers(0, 7, 3)
+        want = want_gen.integers(0, high)
+        got = integers_below(got_gen, high)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+        assert got_gen.bit_generator.state == want_gen.bit_generator.state

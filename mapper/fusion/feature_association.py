@@ -18,20 +18,72 @@ feature used twice, and it is order-independent and vectorised (a few rounds).
 The windows, the costs of their pairs and the matching rounds are compiled: a frame holds a
 few hundred features and a few thousand pairs, where the NumPy form's forty-odd calls cost
 more than the arithmetic (about 1.2 ms a frame in fast mode). The arithmetic and every
-order are the NumPy form's, and the random candidates are still NumPy's draws, so the
-edges and the matching are the same.
+order are the NumPy form's, and the random candidates are NumPy's draws (its bit generator,
+read by :func:`integers_below` with NumPy's bounded-integer rule), so the edges and the
+matching are the same.
 """
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from mapper.fusion.features import Features
 
 _CHUNK = 1 << 22  # cost-matrix entries per block in brute force
+
+
+@intrinsic
+def _next_uint32(typingctx, fn, state):
+    """Call a bit generator's ``next_uint32(state)`` C function by its address (addresses
+    are arguments, not constants, so that the compiled kernels can be cached)."""
+    sig = types.uint32(types.uintp, types.uintp)
+
+    def codegen(context, builder, signature, args):
+        vp = ir.IntType(8).as_pointer()
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.IntType(32), [vp]).as_pointer())
+        return builder.call(f, [builder.inttoptr(args[1], vp)])
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, nogil=True)
+def _lemire_below(fn, state, high):
+    """``Generator.integers(0, high)`` for int64 ``high`` in [1, 2**32): NumPy's Lemire
+    rejection on 32-bit draws, element by element, from the same bit generator."""
+    out = np.empty(high.size, np.int64)
+    for i in range(high.size):
+        rng = np.uint32(high[i] - 1)
+        if rng == 0:  # one value: NumPy draws nothing
+            out[i] = 0
+            continue
+        excl = np.uint64(rng) + np.uint64(1)
+        m = np.uint64(_next_uint32(fn, state)) * excl
+        if np.uint32(m & np.uint64(0xFFFFFFFF)) < excl:
+            threshold = np.uint32((np.uint32(0xFFFFFFFF) - rng) % np.uint32(excl))
+            while np.uint32(m & np.uint64(0xFFFFFFFF)) < threshold:
+                m = np.uint64(_next_uint32(fn, state)) * excl
+        out[i] = np.int64(m >> np.uint64(32))
+    return out
+
+
+def integers_below(gen: np.random.Generator, high: np.ndarray) -> np.ndarray:
+    """``gen.integers(0, high)`` (int64 ``high`` >= 1): the same draws and the same
+    generator state after, compiled (NumPy's broadcasting path spent 50 ns a draw, a
+    fifth of the association in fast mode); NumPy's own call beyond 32-bit bounds."""
+    high = np.asarray(high, np.int64)
+    if high.size == 0 or high.max() >= 1 << 32 or high.min() < 1:
+        return gen.integers(0, high)
+    bg = gen.bit_generator
+    fn = ctypes.cast(bg.ctypes.next_uint32, ctypes.c_void_p).value
+    with bg.lock:
+        return _lemire_below(fn, bg.ctypes.state_address, high)
 
 
 def _minmax(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -182,7 +234,7 @@ def candidate_edges(
             if total == 0 or (len(bounds) > 2 and tk.sum() == 0):
                 continue
             if draw:  # one per candidate slot (a window tested whole discards its own)
-                draws = generator().integers(0, np.maximum(np.repeat(n[s:e], tk), 1))
+                draws = integers_below(generator(), np.maximum(np.repeat(n[s:e], tk), 1))
             hh, vv, c = _window_pairs(
                 D_h, D_v, h_all, v_sorted, lo, n, take, s, e, k, draws, threshold * threshold
             )
