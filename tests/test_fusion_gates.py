@@ -128,18 +128,22 @@ def test_tile_statistics_are_the_numpy_formulation(seed):
         size = int(rng.choice([0, 3, 40, 1024]))
         levels = np.clip(rng.normal(rng.uniform(0, 200), rng.uniform(0.1, 30), size), 0, 255)
         np.add.at(hist[q], levels.astype(np.int64), 1)
-    n, j, F = _tile_medians(hist)
     cum = np.cumsum(hist, axis=1)
     want_n = cum[:, -1].astype(np.float64)
     full = want_n > 0
+    if not full.any():
+        return
+    ok = want_n >= 16
+    if not ok.any():
+        ok = full
     want_j = np.argmax(cum >= 0.5 * want_n[:, None], axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         want_F = np.minimum(cum[np.arange(n_t), want_j] / want_n, (want_n - 0.5) / want_n)
-    np.testing.assert_array_equal(n, want_n)
-    np.testing.assert_array_equal(j[full], want_j[full])
-    np.testing.assert_array_equal(F[full], want_F[full])
-    if not full.any():
-        return
+    tiles, n, L, neg_F = _tile_medians(hist, 16)
+    np.testing.assert_array_equal(tiles, np.flatnonzero(ok))
+    np.testing.assert_array_equal(n, want_n[ok])
+    np.testing.assert_array_equal(L, want_j[ok] + 1.0)
+    np.testing.assert_array_equal(neg_F, -want_F[ok])
     tiles = rng.permutation(np.flatnonzero(full))[: int(rng.integers(1, full.sum() + 1))]
     exceed = np.cumsum(hist[tiles][:, ::-1], axis=1)[:, ::-1] / want_n[tiles][:, None]
     want_tail = np.append(np.median(exceed, axis=0), 0.0)

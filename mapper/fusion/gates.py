@@ -167,32 +167,40 @@ def _tile_histograms(x, tile, step, n_tc, n_t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _tile_medians(hist):
-    """Per tile of ``hist`` (n_t, 256): its pixel count ``n`` (float64), median level ``j``
-    (the first level with at least half the pixels at or below it) and the share ``F`` of
-    pixels at or below ``j``, at most ``(n - 0.5) / n`` (an all-floor tile: a bound; 0 for
-    an empty tile). The cumulative sums are integers, so any order gives NumPy's values."""
+def _tile_medians(hist, min_count):
+    """The tiles of ``hist`` (n_t, 256) with at least ``min_count`` pixels (edge tiles with
+    a handful say little; if none has, those with any): their indices, pixel counts ``n``
+    (float64), ``L = j + 1`` for their median level ``j`` (the first level with at least
+    half the pixels at or below it) and ``-F``, F the share of pixels at or below ``j``, at
+    most ``(n - 0.5) / n`` (an all-floor tile: a bound). The cumulative sums are integers,
+    so any order gives NumPy's values."""
     n_t = hist.shape[0]
     n = np.empty(n_t, np.float64)
-    j = np.zeros(n_t, np.int64)
-    F = np.zeros(n_t, np.float64)
     for q in range(n_t):
         tot = 0
         for lv in range(256):
             tot += hist[q, lv]
-        nq = np.float64(tot)
-        n[q] = nq
-        if tot == 0:
-            continue
+        n[q] = np.float64(tot)
+    tiles = np.flatnonzero(n >= min_count)
+    if tiles.size == 0:
+        tiles = np.flatnonzero(n > 0)
+    m = tiles.size
+    n_ok = np.empty(m, np.float64)
+    L = np.empty(m, np.float64)
+    neg_F = np.empty(m, np.float64)
+    for p in range(m):
+        q = tiles[p]
+        nq = n[q]
+        n_ok[p] = nq
         half = 0.5 * nq
         c = 0
         for lv in range(256):
             c += hist[q, lv]
             if c >= half:
-                j[q] = lv
-                F[q] = min(c / nq, (nq - 0.5) / nq)
+                L[p] = lv + 1.0
+                neg_F[p] = -min(c / nq, (nq - 0.5) / nq)
                 break
-    return n, j, F
+    return tiles, n_ok, L, neg_F
 
 
 @numba.njit(cache=True, nogil=True)
@@ -284,14 +292,11 @@ def estimate_noise_floor(
     # The per-tile statistics are compiled (a dozen NumPy calls on (64, 256) arrays cost
     # 0.6 ms per image, ten times the work); the logarithms and the sort stay NumPy's, whose
     # SIMD functions and tie order a compiled copy would not reproduce bit for bit.
-    n, j, F = _tile_medians(hist)
-    ok = n >= 16  # edge tiles with a handful of pixels say little
-    if not ok.any():
-        ok = n > 0
-    tiles = np.flatnonzero(ok)
-    n, j, F = n[tiles], j[tiles], F[tiles]
-    L = j + 1.0  # pixels below level L: F n
-    a_tiles = L - k * np.log10(-np.log1p(-F))
+    tiles, n, L, a_tiles = _tile_medians(hist, 16)  # a_tiles = -F, then in place:
+    np.log1p(a_tiles, out=a_tiles)
+    np.negative(a_tiles, out=a_tiles)
+    np.log10(a_tiles, out=a_tiles)
+    a_tiles = L - k * a_tiles  # L - k log10(-ln(1 - F)); pixels below level L: F n
     # Order statistics without interpolation (np.quantile's overhead is 10x the work here).
     order = np.argsort(a_tiles)
     level = float(a_tiles[order[int(quantile * (order.size - 1))]])
