@@ -21,6 +21,7 @@ float32 as NumPy rounds it), so the detections are the same pixels
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -184,6 +185,14 @@ def _scan(
     return feat[:nf, 0].copy(), feat[:nf, 1].copy(), fr, runs
 
 
+@functools.lru_cache(maxsize=64)
+def _factors(detector: str, t: int, pfa: float, exact: bool) -> tuple[np.float32, np.float32]:
+    """float32 threshold factors on a sum of ``t`` cells: one group, both groups."""
+    a1 = np.float32(_group_alpha(detector, 1, t, pfa, exact) / t)
+    a2 = np.float32(_group_alpha(detector, 2, t, pfa, exact) / (t if detector != "ca" else 2 * t))
+    return a1, a2
+
+
 def scan_image(
     x: np.ndarray,
     detector: str,
@@ -208,8 +217,7 @@ def scan_image(
     path (module docstring).
     """
     t, g = int(train) // 2, int(guard) // 2
-    a1 = np.float32(_group_alpha(detector, 1, t, pfa, exact) / t)
-    a2 = np.float32(_group_alpha(detector, 2, t, pfa, exact) / (t if detector != "ca" else 2 * t))
+    a1, a2 = _factors(detector, t, float(pfa), bool(exact))
     det = np.zeros(x.shape if detection_image else (0, 0), bool)
     use = snr is not None
     sc = SnrScale(np.float32(1), np.float32(0), np.float32(0)) if snr is None else snr
