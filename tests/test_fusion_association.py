@@ -282,3 +282,16 @@ def test_compiled_draws_are_numpys_draws_and_leave_the_same_state(kind):
         assert got.dtype == want.dtype
         np.testing.assert_array_equal(got, want)
         assert got_gen.bit_generator.state == want_gen.bit_generator.state
+
+
+@pytest.mark.parametrize("layout", ["nearly_sorted", "random", "ties"])
+def test_stable_argsort_is_numpys(layout):
+    from mapper.fusion.feature_association import _stable_argsort
+
+    rng = np.random.default_rng(7)
+    key = {
+        "nearly_sorted": np.arange(3000) + rng.uniform(-5, 5, 3000),  # the insertion sort
+        "random": rng.random(3000),  # past the move budget: the merge sort
+        "ties": rng.integers(0, 20, 3000).astype(float),
+    }[layout]
+    np.testing.assert_array_equal(_stable_argsort(key), np.argsort(key, kind="stable"))
