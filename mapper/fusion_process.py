@@ -59,8 +59,14 @@ def _fusion_worker(setup, out, stop) -> None:
     """Child process of :class:`FusedStream`: import what fusion and the log reader need,
     wait for the job ``(rig, config, open_pairs, part)`` on ``setup``, then read (its
     ``part`` of the pairs, or all of them when ``part`` is None), fuse, send in order."""
+    import sys
+
     import mapper.logs  # noqa: F401 - the import overlaps the parent's own start-up work
 
+    # The compiled fusion kernels release the interpreter lock; getting it back from the
+    # log-reading thread took up to CPython's 5 ms switch interval each time (a pier pair's
+    # fusion measured 7.5 ms alone, 24 ms beside a busy thread, 16 ms at 0.5 ms).
+    sys.setswitchinterval(0.0005)
     parent = multiprocessing.parent_process()
 
     def send(msg) -> bool:
