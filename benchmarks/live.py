@@ -260,7 +260,7 @@ def main() -> int:
             f"1-min load {load_before:.1f} before, {payload['load_avg_1min_after']:.1f} after. "
             "Latency: GetStats read every 20 ms; the later ping of each pair's send time to the "
             "read that shows the frame. CPU: the mapper live process, all threads (its drivers, "
-            "the pipeline, the gRPC server answering those reads)."
+            "the pipeline, the gRPC server answering those reads), and its fusion child."
         ],  # fmt: skip
     )
     print(md.read_text())
