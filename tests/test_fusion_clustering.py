@@ -32,22 +32,26 @@ def test_labels_equal_scikit_learn(xy, eps, min_samples):
     assert (cluster_features(xy, eps, min_samples) == _sklearn(xy, eps, min_samples)).all()
 
 
-def test_labels_equal_scikit_learn_on_a_real_frame():
+def test_labels_equal_scikit_learn_on_a_real_frame(monkeypatch):
+    import mapper.fusion.fuse as fuse
     from mapper.fusion import FusionConfig, OrthogonalFusion
-    from mapper.fusion.features import extract_features
     from mapper.sim.dive import simulate_dive
 
+    seen = []
+
+    def spy(xy_h, xy_v, eps, min_samples):
+        seen.append((xy_h, xy_v, eps, min_samples))
+        return cluster_two_images(xy_h, xy_v, eps, min_samples)
+
+    monkeypatch.setattr(fuse, "cluster_two_images", spy)
     dive = simulate_dive("piling", seed=0, duration_s=2.0)
-    pair = dive.frame(5).pair
-    algo = OrthogonalFusion(dive.rig, FusionConfig(), 0)
-    geom = algo.geometry(pair)
-    x = np.asarray(pair.horizontal.intensities, np.float32)
-    px = algo._detect(x, geom.h, pair.horizontal.ranges)[0]
-    f = extract_features(x, px, pair.horizontal.ranges, pair.horizontal.bearings, 2)
-    assert f.size > 200
-    labels = cluster_features(f.xy(), 0.05, 5)
-    assert labels.max() >= 1
-    assert (labels == _sklearn(f.xy(), 0.05, 5)).all()
+    OrthogonalFusion(dive.rig, FusionConfig(), 0).process(dive.frame(5).pair)
+    ((xy_h, xy_v, eps, min_samples),) = seen
+    for xy in (xy_h, xy_v):
+        assert xy.shape[0] > 200
+        labels = cluster_features(xy, eps, min_samples)
+        assert labels.max() >= 1
+        assert (labels == _sklearn(xy, eps, min_samples)).all()
 
 
 def test_two_images_are_numbered_apart_as_one_call_would():

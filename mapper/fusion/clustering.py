@@ -25,14 +25,6 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def _find(parent, i):
-    while parent[i] != i:
-        parent[i] = parent[parent[i]]  # path halving keeps the trees flat
-        i = parent[i]
-    return i
-
-
-@numba.njit(cache=True, nogil=True)
 def _pairs(sk, sx, sy, width, eps, out_a, out_b):
     """Pairs (a < b) of sorted-order points within ``eps`` into ``out_a``/``out_b`` while
     they fit; their number (which may exceed the buffers' length). The points are sorted

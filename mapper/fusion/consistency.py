@@ -89,6 +89,17 @@ def _consistent(r_h, r_v, elev_h, out_of_plane_v, tol, lim_h, lim_v):
 
 
 @numba.njit(cache=True, nogil=True)
+def _bucket_starts(labels, lo, n):
+    """Where each label's bucket starts, (n + 1,), in a counting sort of ``labels - lo``."""
+    start = np.zeros(n + 1, np.int64)
+    for q in range(labels.size):
+        start[labels[q] - lo + 1] += 1
+    for c in range(n):
+        start[c + 1] += start[c]
+    return start
+
+
+@numba.njit(cache=True, nogil=True)
 def _ambiguous(
     r_h, elev_match, cl_v_match, cl_h_match, r_v, elev_v, cl_v, r_h_all, cl_h, by_elev, tol,
     gap_m,
@@ -110,11 +121,7 @@ def _ambiguous(
     # horizontal keys by cluster (a counting sort), to count each match's window
     h_lo = min(cl_h.min(), cl_h_match.min())
     n_hc = max(cl_h.max(), cl_h_match.max()) - h_lo + 1
-    h_start = np.zeros(n_hc + 1, np.int64)
-    for q in range(cl_h.size):
-        h_start[cl_h[q] - h_lo + 1] += 1
-    for c in range(n_hc):
-        h_start[c + 1] += h_start[c]
+    h_start = _bucket_starts(cl_h, h_lo, n_hc)
     h_fill = h_start[:-1].copy()
     key_h = np.empty(cl_h.size, np.float64)
     for q in range(cl_h.size):
@@ -124,11 +131,7 @@ def _ambiguous(
     # vertical features by cluster (a counting sort, stable: by elevation within each)
     c_lo = min(cl_v.min(), cl_v_match.min())
     n_c = max(cl_v.max(), cl_v_match.max()) - c_lo + 1
-    start = np.zeros(n_c + 1, np.int64)
-    for q in range(cl_v.size):
-        start[cl_v[q] - c_lo + 1] += 1
-    for c in range(n_c):
-        start[c + 1] += start[c]
+    start = _bucket_starts(cl_v, c_lo, n_c)
     fill = start[:-1].copy()
     key_seq = np.empty(cl_v.size, np.float64)
     elev_seq = np.empty(cl_v.size, np.float64)
