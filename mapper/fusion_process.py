@@ -383,7 +383,9 @@ class LiveFusion:
         while True:
             try:
                 seq, cloud, info = self._out.get(timeout=0.1)
-            except queue.Empty:
+            except Exception as e:  # empty, or a message cut short by the child's death
+                if not isinstance(e, queue.Empty) and self._proc.is_alive():
+                    self._proc.kill()  # what follows it in the pipe cannot be trusted
                 if self._proc.is_alive() and not (self._closed and not self.pending()):
                     continue
                 # The child is gone (or closing with nothing left): what is in flight
