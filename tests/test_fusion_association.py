@@ -285,8 +285,8 @@ def test_compiled_draws_are_numpys_draws_and_leave_the_same_state(kind):
 
 
 @pytest.mark.parametrize("layout", ["nearly_sorted", "random", "ties"])
-def test_stable_argsort_is_numpys(layout):
-    from mapper.fusion.feature_association import _stable_argsort
+def test_sorting_helpers_are_numpys(layout):
+    from mapper.fusion.sorting import search, stable_argsort
 
     rng = np.random.default_rng(7)
     key = {
@@ -294,4 +294,8 @@ def test_stable_argsort_is_numpys(layout):
         "random": rng.random(3000),  # past the move budget: the merge sort
         "ties": rng.integers(0, 20, 3000).astype(float),
     }[layout]
-    np.testing.assert_array_equal(_stable_argsort(key), np.argsort(key, kind="stable"))
+    np.testing.assert_array_equal(stable_argsort(key), np.argsort(key, kind="stable"))
+    a = np.sort(key)
+    for v in np.r_[key[:50], a[0] - 1, a[-1] + 1, a[100]]:
+        assert search(a, v, False) == np.searchsorted(a, v, "left")
+        assert search(a, v, True) == np.searchsorted(a, v, "right")

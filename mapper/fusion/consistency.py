@@ -89,6 +89,17 @@ def _consistent(r_h, r_v, elev_h, out_of_plane_v, tol, lim_h, lim_v):
 
 
 @numba.njit(cache=True, nogil=True)
+def _label_range(a, b):
+    """The smallest and largest label of two int64 arrays (one not empty)."""
+    lo, hi = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+    for q in range(a.size):
+        lo, hi = min(lo, a[q]), max(hi, a[q])
+    for q in range(b.size):
+        lo, hi = min(lo, b[q]), max(hi, b[q])
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
 def _ambiguous(
     r_h, elev_match, cl_v_match, cl_h_match, r_v, elev_v, cl_v, r_h_all, cl_h, by_elev, tol,
     gap_m,
@@ -105,11 +116,17 @@ def _ambiguous(
     the match's own elevation is merged in where it falls."""
     m = r_h.size
     out = np.zeros(m, np.bool_)
-    lo_r = min(r_v.min(), r_h.min(), r_h_all.min())
-    span = (max(r_v.max(), r_h.max(), r_h_all.max()) - lo_r) + 4 * tol + 1
+    lo_r, hi_r = np.inf, -np.inf
+    for q in range(r_v.size):
+        lo_r, hi_r = min(lo_r, r_v[q]), max(hi_r, r_v[q])
+    for q in range(m):
+        lo_r, hi_r = min(lo_r, r_h[q]), max(hi_r, r_h[q])
+    for q in range(r_h_all.size):
+        lo_r, hi_r = min(lo_r, r_h_all[q]), max(hi_r, r_h_all[q])
+    span = (hi_r - lo_r) + 4 * tol + 1
     # horizontal keys by cluster (a counting sort), to count each match's window
-    h_lo = min(cl_h.min(), cl_h_match.min())
-    n_hc = max(cl_h.max(), cl_h_match.max()) - h_lo + 1
+    h_lo, h_hi = _label_range(cl_h, cl_h_match)
+    n_hc = h_hi - h_lo + 1
     h_start = np.zeros(n_hc + 1, np.int64)
     for q in range(cl_h.size):
         h_start[cl_h[q] - h_lo + 1] += 1
@@ -122,8 +139,8 @@ def _ambiguous(
         key_h[h_fill[c]] = cl_h[q] * span + (r_h_all[q] - lo_r)
         h_fill[c] += 1
     # vertical features by cluster (a counting sort, stable: by elevation within each)
-    c_lo = min(cl_v.min(), cl_v_match.min())
-    n_c = max(cl_v.max(), cl_v_match.max()) - c_lo + 1
+    c_lo, c_hi = _label_range(cl_v, cl_v_match)
+    n_c = c_hi - c_lo + 1
     start = np.zeros(n_c + 1, np.int64)
     for q in range(cl_v.size):
         start[cl_v[q] - c_lo + 1] += 1
@@ -212,10 +229,10 @@ def unambiguous_elevations(
     m = r_h.size
     if m == 0 or r_v.size == 0:
         return np.ones(m, bool)
-    f8 = np.float64
+    f8, i8 = np.float64, np.int64  # one compiled signature
     return ~_ambiguous(
-        np.asarray(r_h, f8), np.asarray(elev_match, f8), np.asarray(cluster_v_match),
-        np.asarray(cluster_h_match), np.asarray(r_v, f8), np.asarray(elev_v, f8),
-        np.asarray(cluster_v), np.asarray(r_h_all, f8), np.asarray(cluster_h),
-        np.argsort(elev_v), float(range_tolerance_m), float(gap_m),
+        np.asarray(r_h, f8), np.asarray(elev_match, f8), np.asarray(cluster_v_match, i8),
+        np.asarray(cluster_h_match, i8), np.asarray(r_v, f8), np.asarray(elev_v, f8),
+        np.asarray(cluster_v, i8), np.asarray(r_h_all, f8), np.asarray(cluster_h, i8),
+        np.argsort(elev_v).astype(i8), float(range_tolerance_m), float(gap_m),
     )  # fmt: skip

@@ -35,6 +35,7 @@ from numba import types
 from numba.extending import intrinsic
 
 from mapper.fusion.features import Features
+from mapper.fusion.sorting import search, stable_argsort
 
 _CHUNK = 1 << 22  # cost-matrix entries per block in brute force
 
@@ -106,11 +107,15 @@ def _image_descriptors(r, gamma, mu_x, mu_y, lo, hi, per_image, swap):
     :func:`normalised_descriptors` builds them."""
     n = r.size
     out = np.empty((n, 4), np.float64)
-    ilo = np.float64(min(gamma.min(), mu_x.min(), mu_y.min()))
-    ihi = np.float64(max(gamma.max(), mu_x.max(), mu_y.max()))
+    ilo, ihi = np.inf, -np.inf
+    for i in range(n):
+        ilo = min(ilo, gamma[i], mu_x[i], mu_y[i])
+        ihi = max(ihi, gamma[i], mu_x[i], mu_y[i])
     ispan = ihi - ilo
     if per_image:
-        lo, hi = r.min(), r.max()
+        lo, hi = np.inf, -np.inf
+        for i in range(n):
+            lo, hi = min(lo, r[i]), max(hi, r[i])
     rspan = hi - lo
     c_x, c_y = (3, 2) if swap else (2, 3)
     for i in range(n):
@@ -248,46 +253,29 @@ def candidate_edges(
 
 
 @numba.njit(cache=True, nogil=True)
-def _stable_argsort(key):
-    """``np.argsort(key, kind="stable")``. Each group's vertical features come in image
-    order, nearly sorted by range, so an insertion sort finishes in a few moves per
-    element (a third of a merge sort's time); past 16 moves per element, the merge sort."""
-    n = key.size
-    order = np.arange(n)
-    moves = 0
-    for q in range(1, n):
-        o = order[q]
-        kv = key[o]
-        p = q
-        while p > 0 and key[order[p - 1]] > kv:
-            order[p] = order[p - 1]
-            p -= 1
-        order[p] = o
-        moves += q - p
-        if moves > 16 * n:
-            return np.argsort(key, kind="mergesort")
-    return order
-
-
-@numba.njit(cache=True, nogil=True)
 def _windows(D_h, D_v, h_all, v_all, g_h, g_v, threshold):
     """Every group's range-sorted vertical features in one array, by sort keys ``group *
     big + range`` (no window crosses groups), and each horizontal feature's window in it:
     (vertical features in key order, window starts, window lengths)."""
-    r_h = np.empty(h_all.size, np.float64)
+    lo, hi = np.inf, -np.inf
     for p in range(h_all.size):
-        r_h[p] = D_h[h_all[p], 0]
-    r_v = np.empty(v_all.size, np.float64)
+        lo, hi = min(lo, D_h[h_all[p], 0]), max(hi, D_h[h_all[p], 0])
     for p in range(v_all.size):
-        r_v[p] = D_v[v_all[p], 0]
-    lo = min(r_h.min(), r_v.min())
-    big = max(r_h.max(), r_v.max()) - lo + 4 * threshold + 1.0
-    key_h = g_h * big + (r_h - lo)
-    key_v = g_v * big + (r_v - lo)
-    order = _stable_argsort(key_v)  # stable: a window's order is NumPy's
+        lo, hi = min(lo, D_v[v_all[p], 0]), max(hi, D_v[v_all[p], 0])
+    big = hi - lo + 4 * threshold + 1.0
+    key_v = np.empty(v_all.size, np.float64)
+    for p in range(v_all.size):
+        key_v[p] = g_v[p] * big + (D_v[v_all[p], 0] - lo)
+    # Stable: a window's order is NumPy's. Each group's vertical features come in image
+    # order, nearly sorted by range, so this is mostly an insertion sort's few moves.
+    order = stable_argsort(key_v)
     key_sorted = key_v[order]
-    start = np.searchsorted(key_sorted, key_h - threshold, "left")
-    length = np.searchsorted(key_sorted, key_h + threshold, "right") - start
+    start = np.empty(h_all.size, np.int64)
+    length = np.empty(h_all.size, np.int64)
+    for p in range(h_all.size):
+        kh = g_h[p] * big + (D_h[h_all[p], 0] - lo)
+        start[p] = search(key_sorted, kh - threshold, False)
+        length[p] = search(key_sorted, kh + threshold, True) - start[p]
     return v_all[order], start, length
 
 
@@ -373,10 +361,10 @@ def _match_rounds(eh, ev, cost, n_h, n_v):
 
 
 @numba.njit(cache=True, nogil=True)
-def _edge_order(eh, ev, cost):
-    """``np.lexsort((ev, eh, cost))``: a stable sort by cost, then each run of equal costs
-    (rare but for repeated draws of one pair) by (h, v), stably."""
-    order = np.argsort(cost, kind="mergesort")
+def _edge_order(eh, ev, cost, order):
+    """``np.lexsort((ev, eh, cost))`` from ``order``, a stable sort by cost: each run of
+    equal costs (rare but for repeated draws of one pair) sorted by (h, v), stably."""
+    order = order.copy()
     a = 0
     while a < order.size:
         b = a + 1
@@ -403,7 +391,7 @@ def bijective_match(
         e = np.zeros(0, np.intp)
         return e, e, np.zeros(0)
     eh, ev, cost = np.asarray(eh), np.asarray(ev), np.asarray(cost)
-    order = _edge_order(eh, ev, cost)
+    order = _edge_order(eh, ev, cost, np.argsort(cost, kind="stable"))
     eh, ev, cost = eh[order], ev[order], cost[order]
     taken = _match_rounds(eh, ev, cost, int(n_h), int(n_v))
     return eh[taken], ev[taken], cost[taken]

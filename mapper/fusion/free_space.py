@@ -24,10 +24,12 @@ import numpy as np
 
 @numba.njit(cache=True, nogil=True)
 def grown(a):
-    """``a`` (K, ...) in an array of twice the rows, for a buffer that filled up (buffers
+    """``a`` (K, m) in an array of twice the rows, for a buffer that filled up (buffers
     start small: a scan's worst-case buffers, megabytes, cost more to map than to use)."""
-    b = np.empty((2 * a.shape[0],) + a.shape[1:], a.dtype)
-    b[: a.shape[0]] = a
+    b = np.empty((2 * a.shape[0], a.shape[1]), a.dtype)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            b[i, j] = a[i, j]
     return b
 
 

@@ -181,10 +181,19 @@ def _tile_medians(hist, min_count):
         for lv in range(256):
             tot += hist[q, lv]
         n[q] = np.float64(tot)
-    tiles = np.flatnonzero(n >= min_count)
-    if tiles.size == 0:
-        tiles = np.flatnonzero(n > 0)
-    m = tiles.size
+    m = 0
+    for q in range(n_t):
+        m += n[q] >= min_count
+    floor = min_count if m else 1  # none has min_count: those with any
+    if not m:
+        for q in range(n_t):
+            m += n[q] >= floor
+    tiles = np.empty(m, np.int64)
+    p = 0
+    for q in range(n_t):
+        if n[q] >= floor:
+            tiles[p] = q
+            p += 1
     n_ok = np.empty(m, np.float64)
     L = np.empty(m, np.float64)
     neg_F = np.empty(m, np.float64)
