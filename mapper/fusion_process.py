@@ -248,7 +248,7 @@ def fused_in_process(
     return FusedStream(workers, depth).start(rig, config, open_pairs)
 
 
-def _warm_up(fusion: OrthogonalFusion, rig: Rig) -> None:
+def warm_up(fusion: OrthogonalFusion, rig: Rig) -> None:
     """Fuse a synthetic pair (speckle and one echo per image), so that the compiled
     kernels are loaded before the first ping: seconds on a small machine, which would
     otherwise hold back the first frames of a dive."""
@@ -276,7 +276,7 @@ def _live_fusion_worker(rig, config, inbox, out, stop, ready) -> None:
     fusion refuses, until ``None`` arrives or the parent is gone."""
     parent = multiprocessing.parent_process()
     fusion = OrthogonalFusion(rig, config)
-    _warm_up(fusion, rig)
+    warm_up(fusion, rig)
     ready.set()
     while _alive(stop, parent):
         try:
