@@ -13,10 +13,13 @@ stays per-frame code.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import pickle
 import queue
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING
 
@@ -312,9 +315,6 @@ class LiveFusion:
         config: FusionConfig,
         on_fused: Callable[[SonarPair, tuple | None], None],
     ) -> None:
-        import threading
-        from collections import OrderedDict
-
         ctx = multiprocessing.get_context("spawn")
         self._stop, self._ready = ctx.Event(), ctx.Event()
         self._inbox, self._out = ctx.Queue(), ctx.Queue()
@@ -370,8 +370,6 @@ class LiveFusion:
         try:
             self._on_fused(pair, result)
         except Exception:  # a bad pair must not stop the hand-back of the others
-            import logging
-
             logging.getLogger("mapper.live").exception("live fusion: a pair was not taken")
         finally:
             # Out of flight only once taken: :meth:`oldest` never passes a pair that the
