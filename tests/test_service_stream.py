@@ -159,9 +159,16 @@ def test_stream_thread_safe(client):
 
 def test_deadline_cancel_and_stream_limit(server, client):
     good = _req([[2.0, 0.0, 0.0]])
-    # an expired deadline is honoured
+
+    # a deadline that expires while the stream is open is honoured (a 1 us deadline was
+    # sometimes met by a fast host: the three answers came first)
+    def slow():
+        yield good
+        time.sleep(1.0)
+        yield good
+
     with pytest.raises(grpc.RpcError) as e:
-        list(client.stub.StreamDistance(iter([good] * 3), timeout=1e-6))
+        list(client.stub.StreamDistance(slow(), timeout=0.3))
     assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
     # the limit (2 open streams here): a third gets RESOURCE_EXHAUSTED naming the method
     streams = [client.distance_stream() for _ in range(2)]
