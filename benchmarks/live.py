@@ -95,6 +95,28 @@ def _cpu_s(pid: int) -> float:
     return total
 
 
+_PREVIEWS = re.compile(
+    r"(\d+) frames carved ahead of their navigation, (\d+) moved when it came, (\d+) withdrawn"
+    r"(?: \(content shift cm: median ([\d.]+), p99 ([\d.]+), max ([\d.]+)\))?"
+)
+
+
+def _previews(output: str) -> dict:
+    """What ``mapper live`` says at the end of the frames it carved at a predicted pose:
+    how many, how many the map moved when their navigation came, and how far the
+    navigation moved their content (cm), over the whole session."""
+    m = _PREVIEWS.search(output)
+    if m is None:
+        return {}
+    keys = ("previewed", "preview_moved", "preview_withdrawn")
+    out = {k: int(v) for k, v in zip(keys, m.groups()[:3], strict=True)}
+    if m.group(4) is not None:
+        out.update(preview_shift_median_cm=float(m.group(4)),
+                   preview_shift_p99_cm=float(m.group(5)),
+                   preview_shift_max_cm=float(m.group(6)))  # fmt: skip
+    return out
+
+
 def _rate(samples) -> float:
     return (len(samples) - 1) / (samples[-1].stamp - samples[0].stamp)
 
@@ -140,7 +162,8 @@ def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> 
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
     autopilot = AutopilotEmulator(depth, mav, rate_hz=_rate(depth), clock="real")
     client = MapperClient(f"127.0.0.1:{port}", timeout=5)
     latencies: list[float] = []
@@ -194,6 +217,7 @@ def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> 
             emu.close()
         for h in heads:
             h.stop()
+        reader.join(10)
     frames = frames1 - frames0
     lat = np.array(latencies) * 1e3
     return {
@@ -206,6 +230,7 @@ def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> 
         "frames_observed": observed,
         "frames_unobserved": max(frames - observed, 0),
         "measured_s": seconds,
+        **_previews("".join(lines)),
     }
 
 

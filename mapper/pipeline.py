@@ -19,7 +19,7 @@ import heapq
 import time
 import tomllib
 from collections import defaultdict, deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -199,6 +199,12 @@ class DivePipeline:
         self._pending_kf: dict[int, np.ndarray] = {}  # moved keyframes, re-placement deferred
         # With defer_map: body points and fans of the frames the map has not seen yet.
         self._deferred: dict[int, tuple[np.ndarray, tuple[SonarFan, ...]]] = {}
+        # Live previews (preview_pair): stamp -> (frame id, pose the map holds it at).
+        self._previews: dict[float, tuple[int, np.ndarray]] = {}
+        #: Previewed frames, those moved when their navigation came, those whose pair
+        #: never came (removed), and how far each one's content moved (m, latest 4096).
+        self.preview_stats = {"previewed": 0, "moved": 0, "withdrawn": 0}
+        self.preview_shifts_m: deque[float] = deque(maxlen=4096)
         tol = self.config.replace_tolerance_m
         self._tolerance = self._map.config.resolution / 2 if tol is None else tol
         self._reach = max(rig.horizontal.range_m, rig.vertical.range_m)
@@ -309,6 +315,65 @@ class DivePipeline:
             fused.stamp, fused.horizontal, fused.vertical, fused.cloud, fused.fusion_ms
         )
 
+    def preview_pair(
+        self,
+        pair: SonarPair,
+        fused: tuple[FusedCloud, float],
+        imu_ahead: Sequence[ImuSample] = (),
+    ) -> FrameResult | None:
+        """Live maps: carve a pair fused ahead (its :meth:`fuse` result) at once, at the pose
+        navigation predicts for it (:meth:`Navigator.preview_pose`: dead reckoning carried
+        forward by the gyro of ``imu_ahead``, IMU samples received but not fed yet), before
+        the navigation up to its stamp has come (a DVL reports every 125-250 ms).
+
+        When the pair itself comes to :meth:`add_pair`, in time order, the frame keeps its
+        id and joins the pose graph as any other; the map moves it to that pose when its
+        content would shift by ``replace_tolerance_m`` or more, else leaves it (as it does
+        for small moves of the graph); :meth:`finish` with ``exact`` places it exactly. A
+        preview whose pair never comes is removed when a later frame comes. None (nothing
+        done) with ``defer_map``, before the first IMU sample, or for a stamp not after the
+        previous frame's or already previewed."""
+        stamp = float(pair.stamp)
+        if self.config.defer_map or stamp <= self._last_stamp or stamp in self._previews:
+            return None
+        T = self.navigator.preview_pose(stamp, imu_ahead)
+        if T is None:
+            return None
+        t0 = time.perf_counter()
+        cloud, t_fusion = fused
+        h, v = FanGeometry.of(pair.horizontal), FanGeometry.of(pair.vertical)
+        fans = self._fans(h, v, cloud) if self.config.carve else []
+        frame_id = self._next_frame_id
+        self._map.integrate_frame(frame_id, T, cloud.points, fans)
+        self._next_frame_id += 1
+        self._previews[stamp] = (frame_id, T)
+        self.preview_stats["previewed"] += 1
+        return FrameResult(
+            frame_id=frame_id,
+            stamp=stamp,
+            n_points=len(cloud.points),
+            keyframe_id=-1,
+            is_keyframe=False,
+            moved_frames=0,
+            T_map_body=T,
+            timings_ms={"fusion_ms": t_fusion, "preview_ms": _ms(t0)},
+            cloud=cloud,
+        )
+
+    def _withdraw_previews(self, before: float) -> None:
+        """Remove the previews stamped before ``before`` (s): their pairs never came."""
+        for stamp in [t for t in self._previews if t < before]:
+            fid, _ = self._previews.pop(stamp)
+            self._map.remove_frame(fid)
+            self.preview_stats["withdrawn"] += 1
+
+    def _content_shift(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+        """How far frames' content moves between poses ``old`` and ``new`` (F, 4, 4), m:
+        translation plus rotation at the sonar's reach."""
+        cos = (np.einsum("nij,nij->n", new[:, :3, :3], old[:, :3, :3]) - 1.0) / 2.0
+        shift = np.linalg.norm(new[:, :3, 3] - old[:, :3, 3], axis=1)
+        return shift + np.arccos(np.clip(cos, -1.0, 1.0)) * self._reach
+
     def _place_fused(
         self,
         stamp: float,
@@ -360,20 +425,33 @@ class DivePipeline:
             T, keyframe_id, is_keyframe = np.asarray(fixed_pose, np.float64), -1, False
             notes = ()
         timings["graph_ms"] = _ms(t0)
-        frame_id = self._next_frame_id
-        self._next_frame_id += 1
 
         t0 = time.perf_counter()
-        if self.config.defer_map:
-            self._deferred[frame_id] = (points, tuple(fans))
+        preview = self._previews.pop(stamp, None) if fixed_pose is None else None
+        if self._previews:
+            self._withdraw_previews(stamp)
+        placed_at = T
+        if preview is not None:
+            frame_id, placed_at = preview
+            shift = float(self._content_shift(T[None], placed_at[None])[0])
+            self.preview_shifts_m.append(shift)
+            if shift >= self._tolerance:
+                self._map.move_frames({frame_id: T})
+                placed_at = T
+                self.preview_stats["moved"] += 1
         else:
-            self._map.integrate_frame(frame_id, T, points, fans)
+            frame_id = self._next_frame_id
+            self._next_frame_id += 1
+            if self.config.defer_map:
+                self._deferred[frame_id] = (points, tuple(fans))
+            else:
+                self._map.integrate_frame(frame_id, T, points, fans)
         timings["map_ms"] = _ms(t0)
         if fixed_pose is None:
             self._anchor[frame_id] = (placement.keyframe_id, placement.T_keyframe_frame)
             self._frames_of[placement.keyframe_id].append(frame_id)
             if frame_id not in self._deferred:
-                self._placed[frame_id] = T
+                self._placed[frame_id] = placed_at
         else:
             self._anchor[frame_id] = (-1, T)
         self.stamps[frame_id] = stamp
@@ -422,10 +500,7 @@ class DivePipeline:
         ids = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
         new = np.stack([self._pending[i] for i in ids])
         old = np.stack([self._placed[i] for i in ids])
-        # How far the frame's content moves: translation plus rotation at the sonar's reach.
-        cos = (np.einsum("nij,nij->n", new[:, :3, :3], old[:, :3, :3]) - 1.0) / 2.0
-        shift = np.linalg.norm(new[:, :3, 3] - old[:, :3, 3], axis=1)
-        shift += np.arccos(np.clip(cos, -1.0, 1.0)) * self._reach
+        shift = self._content_shift(new, old)
         for fid in ids[shift < self._tolerance]:
             del self._pending[fid]
         order = ids[shift >= self._tolerance][np.argsort(-shift[shift >= self._tolerance])]
@@ -485,6 +560,7 @@ class DivePipeline:
         mapping live): the map is then the one a reconstruction of the same dive builds,
         voxel for voxel, at the cost of re-placing nearly every frame once."""
         t0 = time.perf_counter()
+        self._withdraw_previews(np.inf)
         self.navigator.finish()
         # Before the deferred frames join the map: what the graph reported moving is then
         # applied to the frames already in it only, and the new ones go in at their

@@ -175,7 +175,7 @@ def test_sixty_seconds_live_with_every_device_taken_away_and_back(tmp_path):
         assert not np.any((stamps > t_away + 0.5) & (stamps < t_back)), which
     kinds = {type(s) for s in log.nav()}
     assert {ImuSample, DepthSample, DvlSample} <= kinds
-    assert view.frames == session.frames
+    assert view.frames == session.frames - session.unplaced  # e.g. a pair before the IMU
     shown = last_messages(mcap, ["/map/voxels", "/cloud", "/sonar/h/polar"])
     assert set(shown) == {"/map/voxels", "/cloud", "/sonar/h/polar"}
     # the recording (unpaired pings included) rebuilds the live map

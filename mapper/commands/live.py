@@ -47,6 +47,14 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "the navigation (default: yes)",
     )
     p.add_argument(
+        "--preview",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="carve each fused pair into the map at once, at the pose navigation predicts "
+        "for it, and move it if need be when its navigation has come (with "
+        "--fusion-process; default: yes)",
+    )
+    p.add_argument(
         "--publish-interval",
         type=float,
         default=0.05,
@@ -73,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from mapper.live.session import LiveSession
+    from mapper.live.session import LiveSession, preview_summary
     from mapper.rig import load_rig
     from mapper.service.limits import ServiceError
     from mapper.service.server import MapperServer, ServerConfig
@@ -112,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
             from mapper.pipeline import PipelineConfig
 
             fusion = PipelineConfig().fusion  # the server's pipeline runs the defaults
-        session = LiveSession(rig, server, record=record, hold_s=args.hold, fusion=fusion)
+        session = LiveSession(
+            rig, server, record=record, hold_s=args.hold, fusion=fusion, preview=args.preview
+        )
     except BaseException:
         server.stop()
         if view is not None:
@@ -135,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
         if args.duration and time.monotonic() - t0 >= args.duration:
             break
     session.stop()
+    if session.previews:
+        print(f"mapper live: {preview_summary(session.previews)}", flush=True)
     server.stop()
     if view is not None:
         view.close()

@@ -17,10 +17,12 @@ import dataclasses
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 from grpc_health.v1 import health_pb2
 
 from mapper.devices.driver import DEGRADED, DeviceError, DeviceHealth, Driver
@@ -32,6 +34,7 @@ from mapper.live.time_order import TimeOrder
 from mapper.logs.codec import ns_to_stamp, stamp_to_ns
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.rig import Rig, SonarConfig
+from mapper.service.acks import Skipped
 from mapper.sonar import SonarPair
 
 log = logging.getLogger("mapper.live")
@@ -97,14 +100,37 @@ def sonar_driver_options(sonar: SonarConfig, status_port: int = STATUS_PORT) -> 
     return kw
 
 
+def _preview_record(pipeline: Any) -> dict[str, Any]:
+    stats = getattr(pipeline, "preview_stats", None)  # a worker process keeps its own
+    if stats is None:
+        return {}
+    return {**stats, "shifts_m": list(pipeline.preview_shifts_m)}
+
+
+def preview_summary(previews: dict[str, Any]) -> str:
+    """One line on what the previews of a session did (:attr:`LiveSession.previews`)."""
+    shifts = np.asarray(previews.get("shifts_m", ()), dtype=np.float64) * 100
+    line = (
+        f"{previews['previewed']} frames carved ahead of their navigation, "
+        f"{previews['moved']} moved when it came, {previews['withdrawn']} withdrawn"
+    )
+    if len(shifts):
+        p50, p99 = np.percentile(shifts, [50, 99])
+        line += f" (content shift cm: median {p50:.2f}, p99 {p99:.2f}, max {shifts.max():.2f})"
+    return line
+
+
 class LiveSession:
     """The devices of ``rig`` into ``server`` (a started
     :class:`~mapper.service.server.MapperServer`); ``record`` a ``*.bag`` path or None.
     ``hold_s`` (s) is how long items wait for a silent device before they are released
     in time order (see :class:`TimeOrder`); with ``fusion`` (the pipeline's
     :class:`FusionConfig`) each pair is fused in a child process as soon as it is paired,
-    while it waits for its time order. :meth:`start`, then :meth:`stop` (which submits
-    what is held, waits for the pipeline and closes the recording)."""
+    while it waits for its time order, and with ``preview`` it is carved into the map at
+    once, at the pose navigation predicts for it, and moved if need be when its time
+    order comes (:meth:`DivePipeline.preview_pair`): a planner sees a ping's voxels
+    without waiting for the DVL's next report. :meth:`start`, then :meth:`stop` (which
+    submits what is held, waits for the pipeline and closes the recording)."""
 
     def __init__(
         self,
@@ -115,12 +141,20 @@ class LiveSession:
         status_port: int = STATUS_PORT,
         clock: Callable[[], float] = time.time,
         fusion: FusionConfig | None = None,
+        preview: bool = True,
     ) -> None:
         from mapper.devices.nav import nav_drivers
         from mapper.devices.ping_pairing import PairedHeads
 
         self.rig, self._server, self._clock = rig, server, clock
         self._fusion = None
+        self._preview = preview and fusion is not None
+        # The newest IMU samples (about 1 s at 400 Hz), for the previews' attitude.
+        self._imu_recent: deque[ImuSample] = deque(maxlen=400)
+        self._imu_lock = threading.Lock()
+        #: What the previews did (:meth:`stop` fills it): ``DivePipeline.preview_stats``
+        #: and the content shifts (m) of the previewed frames when they were placed.
+        self.previews: dict[str, Any] = {}
         if fusion is not None:
             from mapper.fusion_process import LiveFusion
 
@@ -134,7 +168,9 @@ class LiveSession:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last = None
+        #: pairs handed to the pipeline, and those of them it did not place (see the log)
         self.frames = 0
+        self.unplaced = 0
         self.other_items = 0
         self.nav = nav_drivers(rig, self._take)
         self.heads = PairedHeads(
@@ -171,11 +207,20 @@ class LiveSession:
             self._order.push(item)
 
     def _fused(self, pair: SonarPair, result: tuple | None) -> None:
+        if self._preview and result is not None:
+            # Queued before the pair joins the time order, so it always runs first.
+            with self._imu_lock:
+                ahead = [s for s in self._imu_recent if s.stamp > pair.stamp - 1.0]
+            self._server.servicer.submit_preview(pair, result, ahead)
         self._order.push(_Prefused(pair.stamp, pair, result))
 
     def _take(self, item: object) -> None:
         if isinstance(item, _NAV):
-            self._order.push(_on_recording_clock(item), type(item).__name__)
+            item = _on_recording_clock(item)
+            if isinstance(item, ImuSample):
+                with self._imu_lock:
+                    self._imu_recent.append(item)
+            self._order.push(item, type(item).__name__)
         else:  # e.g. a DVL's own dead reckoning: received, not used by the pipeline
             self.other_items += 1
 
@@ -197,6 +242,7 @@ class LiveSession:
             if isinstance(item, SonarPair | _Prefused):
                 pair, fused = (item, None) if isinstance(item, SonarPair) else item[1:]
                 self._last = servicer.submit_item("pair", pair, fused)
+                self._last.add_done_callback(self._count_unplaced)
                 self.frames += 1
                 if self._writer is not None:
                     self._writer.write_pair(pair)
@@ -208,6 +254,17 @@ class LiveSession:
                 self._last = servicer.submit_item("nav", item)
                 if self._writer is not None:
                     self._record_nav[type(item)](item)
+
+    def _count_unplaced(self, fut: Any) -> None:
+        try:
+            result = fut.result()
+        except Exception as e:  # noqa: BLE001 - the pipeline refused the pair: say why
+            self.unplaced += 1
+            log.warning("live: a sonar pair was not placed: %s", e)
+            return
+        if isinstance(result, Skipped):  # e.g. before the IMU's first sample
+            self.unplaced += 1
+            log.info("live: %s", result.reason)
 
     def _feed(self) -> None:
         states: dict[str, str] = {}
@@ -284,5 +341,7 @@ class LiveSession:
                 self._server.store.submit(lambda p: p.finish(exact=True), mutates=True).result()
             except Exception as e:  # noqa: BLE001
                 log.warning("live: final optimisation failed: %s", e)
+            if self._preview:
+                self.previews = self._server.store.submit(_preview_record, mutates=False).result()
         if self._writer is not None:
             self._writer.close()

@@ -29,9 +29,11 @@ from __future__ import annotations
 import math
 import warnings
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.spatial.transform import Rotation
 
 from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry.attitude_step import attitude_step, quat_matrix, sample_ok
@@ -376,6 +378,28 @@ class DeadReckoner:
         T = np.eye(4)
         T[:3, :3] = self.R
         T[:3, 3] = x[:3] + M @ x[3:]
+        return T
+
+    def pose_ahead(self, t: float, imu_ahead: Sequence[ImuSample]) -> np.ndarray:
+        """:meth:`pose_at` ``t`` with the attitude carried past the newest IMU sample by the
+        gyro rates of ``imu_ahead``: samples received but not fed yet (live, they wait in
+        time order for the DVL's next report). Each rate turns the body over the interval
+        that ends at its sample; non-finite ones are skipped. Reads the state only."""
+        T = self.pose_at(t)
+        if self.t_imu is None or t <= self.t_imu:
+            return T
+        t_prev, R = self.t_imu, np.eye(3)
+        for s in sorted(imu_ahead, key=lambda s: s.stamp):
+            ts = float(s.stamp) + self._offset
+            w = np.asarray(s.angular_velocity, dtype=np.float64)
+            if ts <= t_prev or w.shape != (3,) or not np.isfinite(w).all():
+                continue
+            t_end = min(ts, t)
+            R = R @ Rotation.from_rotvec(self._R_body_imu @ w * (t_end - t_prev)).as_matrix()
+            t_prev = t_end
+            if ts >= t:
+                break
+        T[:3, :3] = T[:3, :3] @ R
         return T
 
     def velocity_body(self) -> np.ndarray:

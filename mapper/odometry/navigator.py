@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -253,6 +254,21 @@ class Navigator:
             T_map_body=self.graph.pose(kf.id) @ T_kf_frame,
             is_keyframe=is_kf,
         )
+
+    def preview_pose(self, stamp: float, imu_ahead: Sequence[ImuSample] = ()) -> np.ndarray | None:
+        """The ``T_map_body`` that :meth:`add_frame` would give a frame at ``stamp`` (s) if
+        the navigation stopped here, its attitude carried forward by the gyro of
+        ``imu_ahead`` (IMU samples received, not fed): a live map's first placement of a
+        frame whose navigation has not all come. None before the first IMU sample and for
+        a stamp not after the previous frame's. Changes nothing."""
+        stamp = float(stamp)
+        if not self.dr.has_imu or not math.isfinite(stamp) or stamp <= self._last_frame:
+            return None
+        T_dr = self._heading0.correct(self.dr.pose_ahead(stamp, imu_ahead))
+        if not self._kfs:
+            return T_dr
+        kf = self._kfs[-1]
+        return self.graph.pose(kf.id) @ invert(kf.T_dr) @ T_dr
 
     @property
     def ready(self) -> bool:

@@ -82,6 +82,20 @@ def ingest_job(
     return job
 
 
+def preview_job(pair: Any, fused: Any, imu_ahead: Any, note: Callable[[Any], None]) -> Callable:
+    """The writer job that carves a pair fused ahead at its predicted pose
+    (:meth:`DivePipeline.preview_pair`); returns the frame result or None (not previewed);
+    ``note(result)`` records a previewed frame."""
+
+    def job(p):
+        r = p.preview_pair(pair, fused, imu_ahead)
+        if r is not None:
+            note(r)
+        return r
+
+    return job
+
+
 def ingest_ack(seq: int, fut: Future, version: Callable[[], int]) -> pb.IngestAck:
     """The acknowledgement of the job behind ``fut`` (waits for it); ``version()`` is the
     published map version once the job's effect is visible."""

@@ -37,7 +37,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from mapper.errors import MapperError
 from mapper.export.formats import ExportOptions
 from mapper.service import budget, convert, packed, startup
-from mapper.service.acks import ingest_ack, ingest_job
+from mapper.service.acks import ingest_ack, ingest_job, preview_job
 from mapper.service.auth import BearerTokenInterceptor
 from mapper.service.export import export_file_name, write_export
 from mapper.service.guards import StampGuard, payload_stamp
@@ -264,6 +264,13 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             self.pair_observer(payload)
         job = ingest_job(kind, payload, self.store.note_frame, fused)
         return self.store.submit(job, mutates=kind in ("pair", "cloud"))
+
+    def submit_preview(self, pair: Any, fused: Any, imu_ahead: Any = ()):
+        """Queue a pair fused ahead to be carved at its predicted pose before its navigation
+        has come (live sessions; see :meth:`DivePipeline.preview_pair`); the pair itself
+        must still come through :meth:`submit_item`. Returns a Future."""
+        job = preview_job(pair, fused, tuple(imu_ahead), self.store.note_preview)
+        return self.store.submit(job, mutates=True)
 
     def _ack(self, seq: int, fut) -> pb.IngestAck:
         return ingest_ack(seq, fut, lambda: self.store.view.version)

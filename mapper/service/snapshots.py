@@ -454,6 +454,11 @@ class MapStore:
             self._changed.notify_all()
 
     # called on the writer thread by the server's jobs
+    def note_preview(self, result: Any) -> None:
+        """A frame carved ahead of its navigation (``preview_pair``): queryable now, so the
+        last update stamp moves; the frame observer hears of it once it is placed."""
+        self._last_stamp = max(self._last_stamp, float(result.stamp))
+
     def note_frame(self, result: Any) -> None:
         self._last_stamp = max(self._last_stamp, float(result.stamp))
         kid = getattr(result, "keyframe_id", None)

@@ -90,8 +90,8 @@ def _worker_main(
             if op == "stop":
                 conn.send((True, None))
                 return
-            if op == "add_pair":
-                value = p.add_pair(*args)
+            if op in ("add_pair", "preview_pair"):
+                value = getattr(p, op)(*args)
                 if not frame_clouds:
                     value = value and dataclasses.replace(value, cloud=None)
             elif op == "add_cloud":
@@ -218,6 +218,9 @@ class PipelineWorker:
     # the DivePipeline surface used by the server's jobs
     def add_pair(self, pair, fused=None):
         return self.call("add_pair", pair, fused)
+
+    def preview_pair(self, pair, fused, imu_ahead=()):
+        return self.call("preview_pair", pair, fused, tuple(imu_ahead))
 
     def add_cloud(self, stamp, points_body, T_map_body=None):
         return self.call("add_cloud", stamp, points_body, T_map_body)
