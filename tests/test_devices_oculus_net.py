@@ -425,11 +425,25 @@ def test_online_pairing_decides_as_the_log_reader_on_any_streams(th, tv, slop, r
     events.sort()
     p = OnlinePairer(slop, arrival_s=arrival)
     pairs = []
-    for now, which, t in events:
-        pairs += p.settle(now - 0.01) + p.push(which, _blank(t), now=now)
+    arrived: dict[tuple[str, float], int] = {}  # ping -> event index
+    decided, proposed = {}, {}  # (h stamp, v stamp) -> event index
+    for k, (now, which, t) in enumerate(events):
+        arrived[which, t] = k
+        new = p.settle(now - 0.01) + p.push(which, _blank(t), now=now)
+        pairs += new
+        decided.update(((q.horizontal.stamp, q.vertical.stamp), k) for q in new)
+        for q in p.tentative():
+            key = (q.horizontal.stamp, q.vertical.stamp)
+            assert key not in proposed and abs(key[0] - key[1]) <= slop
+            proposed[key] = k
     pairs += p.flush()
     want = [(th[i], tv[j]) for i, j in match_pairs(np.array(th), np.array(tv), slop)]
     assert [(q.horizontal.stamp, q.vertical.stamp) for q in pairs] == want
+    # a pair not decided on its later ping's arrival was proposed on it, before its decision
+    for key in want:
+        both = max(arrived["horizontal", key[0]], arrived["vertical", key[1]])
+        if decided.get(key, len(events)) > both:
+            assert proposed.get(key) == both, key
     assert p.late == {"horizontal": 0, "vertical": 0}
     lost = {(u.which, u.stamp) for u in p.take_unpaired()}
     paired = {("horizontal", a) for a, _ in want} | {("vertical", b) for _, b in want}

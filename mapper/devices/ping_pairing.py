@@ -30,6 +30,12 @@ from mapper.logs.reader import DiveLog, nearest
 from mapper.sonar import PolarImage, SonarPair
 
 
+def _pair(h: PolarImage, v: PolarImage) -> SonarPair:
+    if v.shape != h.shape:
+        v = DiveLog._resize_like(v, h)  # the reader's own resampling
+    return SonarPair(horizontal=h, vertical=v)
+
+
 @dataclass(frozen=True)
 class UnpairedPing:
     """A ping of the ``which`` sonar that got no partner; ``stamp`` (s) is its own."""
@@ -71,6 +77,7 @@ class OnlinePairer:
         self.late = {"horizontal": 0, "vertical": 0}
         self.paired = 0
         self._unpaired: list[UnpairedPing] = []
+        self._proposed: set[tuple[float, float]] = set()  # tentative pairs given out
 
     def _position(self, which: str) -> float:
         if self._now == math.inf:  # flushed (inf - inf would be NaN)
@@ -169,12 +176,31 @@ class OnlinePairer:
             if not (d_h[i] <= slop and known_h[i] and known_v[j] and nn_h[j] == i):
                 break
             open_h[i] = open_v[j] = False
-            vi = v[j]
-            if vi.shape != h[i].shape:
-                vi = DiveLog._resize_like(vi, h[i])  # the reader's own resampling
-            out.append(SonarPair(horizontal=h[i], vertical=vi))
+            out.append(_pair(h[i], v[j]))
         self.paired += len(out)
         self._prune()
+        return out
+
+    def tentative(self) -> list[SonarPair]:
+        """The undecided pairs whose pings are each other's nearest among the pings held,
+        within the slop: what :meth:`push` settles once both heads are past them, unless a
+        ping still to come is nearer (it then settles another pair, or none). Each pair
+        of pings is given once; a live map can carve it before the decision."""
+        h, v = self._pings["horizontal"], self._pings["vertical"]
+        if not (h and v):
+            return []
+        nn_v, d_h = nearest(np.array([im.stamp for im in h]), np.array([im.stamp for im in v]))
+        nn_h, _ = nearest(np.array([im.stamp for im in v]), np.array([im.stamp for im in h]))
+        out = []
+        for i, j in enumerate(nn_v):
+            key = (h[i].stamp, v[j].stamp)
+            if not (self._open["horizontal"][i] and self._open["vertical"][j]):
+                continue
+            if d_h[i] <= self.slop_s and nn_h[j] == i and key not in self._proposed:
+                self._proposed.add(key)
+                out.append(_pair(h[i], v[j]))
+        cut = self.watermark() - 2.0 * self.slop_s
+        self._proposed = {k for k in self._proposed if k[0] >= cut}
         return out
 
     def _prune(self) -> None:
@@ -197,9 +223,11 @@ class OnlinePairer:
 class PairedHeads:
     """The two sonars of a rig, each an :class:`OculusDriver` on its own address, paired
     online into ``sink(SonarPair)``, and the pings that got no partner into
-    ``sink(UnpairedPing)`` when ``unpaired`` is set. The sink is called on a driver's thread
-    under this object's lock, so items reach it in the order they were settled: keep it
-    quick. ``horizontal`` and ``vertical`` are the drivers' keyword arguments (address or
+    ``sink(UnpairedPing)`` when ``unpaired`` is set; with ``tentative``, each pair is
+    also handed to ``tentative(SonarPair)`` as soon as its pings are each other's nearest
+    so far (:meth:`OnlinePairer.tentative`), about a ping period before it is decided. The
+    sinks are called on a driver's thread under this object's lock, so items reach them in
+    the order they were settled: keep them quick. ``horizontal`` and ``vertical`` are the drivers' keyword arguments (address or
     part_number, port, fire, bearing_sign, ...); ``slop_s`` and ``arrival_s`` as
     :class:`OnlinePairer`; ``clock`` the host clock (s)."""
 
@@ -212,8 +240,10 @@ class PairedHeads:
         unpaired: bool = False,
         arrival_s: float = math.inf,
         clock: Callable[[], float] = time.time,
+        tentative: Callable[[SonarPair], None] | None = None,
     ) -> None:
         self._pairer = OnlinePairer(slop_s, arrival_s=arrival_s)
+        self._tentative = tentative
         self._lock = threading.Lock()
         self._sink = sink
         self._give_unpaired = unpaired
@@ -235,6 +265,9 @@ class PairedHeads:
         assert isinstance(item, OculusPing)
         with self._lock:
             self._emit(self._pairer.push(item.name, item.image, self._clock()))
+            if self._tentative is not None:
+                for pair in self._pairer.tentative():
+                    self._tentative(pair)
 
     def settle(self, now: float | None = None) -> float:
         """Settle what host time ``now`` (default: the clock) decides; returns the

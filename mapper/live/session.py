@@ -100,6 +100,19 @@ def sonar_driver_options(sonar: SonarConfig, status_port: int = STATUS_PORT) -> 
     return kw
 
 
+_FUSING, _DECIDED = object(), object()
+
+
+class _Early(NamedTuple):
+    """The fusion of a tentative pair, waiting for the pair's decision."""
+
+    result: tuple | None
+
+
+def _pings_of(pair: SonarPair) -> tuple[float, float]:
+    return (pair.horizontal.stamp, pair.vertical.stamp)
+
+
 def _preview_record(pipeline: Any) -> dict[str, Any]:
     stats = getattr(pipeline, "preview_stats", None)  # a worker process keeps its own
     if stats is None:
@@ -173,6 +186,10 @@ class LiveSession:
         self.unplaced = 0
         self.other_items = 0
         self.nav = nav_drivers(rig, self._take)
+        # Pairs fused before they were decided (PairedHeads' tentative pairs), by their
+        # pings' stamps: _FUSING, _DECIDED (decided while fusing) or _Early(result).
+        self._early: dict[tuple[float, float], Any] = {}
+        self._early_lock = threading.Lock()
         self.heads = PairedHeads(
             self._paired,
             horizontal=sonar_driver_options(rig.horizontal, status_port),
@@ -181,6 +198,7 @@ class LiveSession:
             unpaired=record is not None,
             arrival_s=hold_s,
             clock=clock,
+            tentative=self._tentative if self._preview else None,
         )
         self.unpaired = 0
         self._writer = None
@@ -199,20 +217,46 @@ class LiveSession:
     def drivers(self) -> list[Driver]:
         return [*self.heads.drivers.values(), *self.nav]
 
+    def _tentative(self, pair: SonarPair) -> None:
+        """A pair not decided yet (see :meth:`PairedHeads`): fused and previewed now, about
+        a ping period before its decision, which then takes its fusion."""
+        pair = _on_recording_clock(pair)
+        with self._early_lock:
+            self._early[_pings_of(pair)] = _FUSING
+        self._fusion.submit(pair)
+
     def _paired(self, item: SonarPair | UnpairedPing) -> None:
         item = _on_recording_clock(item)
-        if self._fusion is not None and isinstance(item, SonarPair):
-            self._fusion.submit(item)  # fused while it waits for its time order
-        else:
+        if self._fusion is None or not isinstance(item, SonarPair):
             self._order.push(item)
+            return
+        key = _pings_of(item)
+        with self._early_lock:
+            state = self._early.pop(key, None)
+            if state is _FUSING:
+                self._early[key] = _DECIDED  # its fusion hands it to the time order
+            for k in [k for k in self._early if k[0] < key[0] - 10.0]:
+                del self._early[k]  # tentative pairs decided otherwise
+        if state is None:
+            self._fusion.submit(item)  # fused while it waits for its time order
+        elif isinstance(state, _Early):
+            self._order.push(_Prefused(item.stamp, item, state.result))
 
     def _fused(self, pair: SonarPair, result: tuple | None) -> None:
+        key = _pings_of(pair)
+        with self._early_lock:
+            state = self._early.get(key)
+            if state is _FUSING:  # not decided yet: the decision takes the result
+                self._early[key] = _Early(result)
+            elif state is _DECIDED:
+                del self._early[key]
         if self._preview and result is not None:
             # Queued before the pair joins the time order, so it always runs first.
             with self._imu_lock:
                 ahead = [s for s in self._imu_recent if s.stamp > pair.stamp - 1.0]
             self._server.servicer.submit_preview(pair, result, ahead)
-        self._order.push(_Prefused(pair.stamp, pair, result))
+        if state is not _FUSING:
+            self._order.push(_Prefused(pair.stamp, pair, result))
 
     def _take(self, item: object) -> None:
         if isinstance(item, _NAV):
