@@ -199,8 +199,9 @@ class DivePipeline:
         self._pending_kf: dict[int, np.ndarray] = {}  # moved keyframes, re-placement deferred
         # With defer_map: body points and fans of the frames the map has not seen yet.
         self._deferred: dict[int, tuple[np.ndarray, tuple[SonarFan, ...]]] = {}
-        # Live previews (preview_pair): stamp -> (frame id, pose the map holds it at).
-        self._previews: dict[float, tuple[int, np.ndarray]] = {}
+        # Live previews (preview_pair): stamp -> (frame id, pose the map holds it at,
+        # vertical ping's stamp).
+        self._previews: dict[float, tuple[int, np.ndarray, float]] = {}
         #: Previewed frames, those moved when their navigation came, those whose pair
         #: never came (removed), and how far each one's content moved (m, latest 4096).
         self.preview_stats = {"previewed": 0, "moved": 0, "withdrawn": 0}
@@ -291,6 +292,9 @@ class DivePipeline:
         is placed there (e.g. a true pose, to evaluate the map without navigation error)
         and the pose graph neither sees nor moves it, as in :meth:`add_cloud`."""
         self._check_time(pair.stamp, "pair")
+        previewed = self._previews.get(pair.stamp)
+        if previewed is not None and previewed[2] != pair.vertical.stamp:
+            self._withdraw_preview(pair.stamp)  # previewed with another vertical ping
         fixed = None if T_map_body is None else self._fixed_pose(T_map_body)
         if fixed is None and self._waiting_for_navigation():
             return None
@@ -332,7 +336,9 @@ class DivePipeline:
         for small moves of the graph); :meth:`finish` with ``exact`` places it exactly. A
         preview whose pair never comes is removed when a later frame comes. None (nothing
         done) with ``defer_map``, before the first IMU sample, or for a stamp not after the
-        previous frame's or already previewed."""
+        previous frame's or already previewed. A pair previewed before it was decided
+        (:meth:`OnlinePairer.tentative`) that is decided with another vertical ping is
+        removed when that one comes."""
         stamp = float(pair.stamp)
         if self.config.defer_map or stamp <= self._last_stamp or stamp in self._previews:
             return None
@@ -346,7 +352,7 @@ class DivePipeline:
         frame_id = self._next_frame_id
         self._map.integrate_frame(frame_id, T, cloud.points, fans)
         self._next_frame_id += 1
-        self._previews[stamp] = (frame_id, T)
+        self._previews[stamp] = (frame_id, T, float(pair.vertical.stamp))
         self.preview_stats["previewed"] += 1
         return FrameResult(
             frame_id=frame_id,
@@ -363,9 +369,12 @@ class DivePipeline:
     def _withdraw_previews(self, before: float) -> None:
         """Remove the previews stamped before ``before`` (s): their pairs never came."""
         for stamp in [t for t in self._previews if t < before]:
-            fid, _ = self._previews.pop(stamp)
-            self._map.remove_frame(fid)
-            self.preview_stats["withdrawn"] += 1
+            self._withdraw_preview(stamp)
+
+    def _withdraw_preview(self, stamp: float) -> None:
+        fid, _, _ = self._previews.pop(stamp)
+        self._map.remove_frame(fid)
+        self.preview_stats["withdrawn"] += 1
 
     def _content_shift(self, new: np.ndarray, old: np.ndarray) -> np.ndarray:
         """How far frames' content moves between poses ``old`` and ``new`` (F, 4, 4), m:
@@ -427,12 +436,15 @@ class DivePipeline:
         timings["graph_ms"] = _ms(t0)
 
         t0 = time.perf_counter()
-        preview = self._previews.pop(stamp, None) if fixed_pose is None else None
+        # a previewed pair (a cloud, with no fans, never is) keeps its frame
+        preview = None
+        if fixed_pose is None and cloud is not None:
+            preview = self._previews.pop(stamp, None)
         if self._previews:
             self._withdraw_previews(stamp)
         placed_at = T
         if preview is not None:
-            frame_id, placed_at = preview
+            frame_id, placed_at, _ = preview
             shift = float(self._content_shift(T[None], placed_at[None])[0])
             self.preview_shifts_m.append(shift)
             if shift >= self._tolerance:

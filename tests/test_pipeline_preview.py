@@ -141,6 +141,10 @@ def test_preview_pose_changes_nothing(dive_items):
     rig, items = dive_items
     a, b = DivePipeline(rig, PipelineConfig()), DivePipeline(rig, PipelineConfig())
     assert a.navigator.preview_pose(items[0].stamp) is None  # no IMU sample yet
+    imu = next(s for s in items if isinstance(s, ImuSample))
+    a.add_nav(imu)
+    b.add_nav(imu)
+    assert a.navigator.preview_pose(imu.stamp + 0.1) is None  # no depth yet: z is a guess
     placed = []
     for k, item in enumerate(items[:400]):
         if isinstance(item, SonarPair):
@@ -151,7 +155,7 @@ def test_preview_pose_changes_nothing(dive_items):
                 b.navigator.add_frame(item.stamp, None),
             )
             placed.append((ra.T_map_body, rb.T_map_body))
-        else:
+        elif item is not imu:
             a.add_nav(item)
             b.add_nav(item)
     assert placed
@@ -200,3 +204,28 @@ def test_no_preview_without_attitude_or_when_the_map_is_deferred(dive_items):
             break
     later = next(it for it in items if isinstance(it, SonarPair) and it.stamp > pair.stamp + 1)
     assert d.preview_pair(later, d.fuse(later)) is None
+
+
+def test_a_preview_decided_with_another_vertical_ping_is_replaced(dive_items):
+    """A tentative pair (previewed before the pairer decided) whose horizontal ping is
+    decided with another vertical ping: the pair that comes replaces the preview."""
+    import dataclasses
+
+    rig, items = dive_items
+    pairs = [k for k, it in enumerate(items) if isinstance(it, SonarPair)]
+    k = pairs[4]
+    a, b = DivePipeline(rig, PipelineConfig()), DivePipeline(rig, PipelineConfig())
+    for it in items[:k]:
+        for p in (a, b):
+            if isinstance(it, SonarPair):
+                p.add_pair(it)
+            else:
+                p.add_nav(it)
+    pair = items[k]
+    other = SonarPair(pair.horizontal, dataclasses.replace(pair.vertical, stamp=pair.stamp + 0.01))
+    tentative = SonarPair(pair.horizontal, items[pairs[3]].vertical)  # an older ping's image
+    assert a.preview_pair(tentative, a.fuse(tentative)) is not None
+    a.add_pair(other)
+    b.add_pair(other)
+    assert a.preview_stats == {"previewed": 1, "moved": 0, "withdrawn": 1}
+    _assert_same_map(a, b)

@@ -259,10 +259,13 @@ class Navigator:
         """The ``T_map_body`` that :meth:`add_frame` would give a frame at ``stamp`` (s) if
         the navigation stopped here, its attitude carried forward by the gyro of
         ``imu_ahead`` (IMU samples received, not fed): a live map's first placement of a
-        frame whose navigation has not all come. None before the first IMU sample and for
-        a stamp not after the previous frame's. Changes nothing."""
+        frame whose navigation has not all come. None before the first IMU and depth
+        samples (until then the depth is a guess that the first fix moves by metres) and
+        for a stamp not after the previous frame's. Changes nothing."""
         stamp = float(stamp)
-        if not self.dr.has_imu or not math.isfinite(stamp) or stamp <= self._last_frame:
+        if not (self.dr.has_imu and self.dr.last_depth is not None and math.isfinite(stamp)):
+            return None
+        if stamp <= self._last_frame:
             return None
         T_dr = self._heading0.correct(self.dr.pose_ahead(stamp, imu_ahead))
         if not self._kfs:
