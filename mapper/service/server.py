@@ -794,6 +794,7 @@ class MapperServer:
     ) -> None:
         self.config = config or ServerConfig()
         self.rig = rig
+        self._fusion_config = getattr(pipeline_config, "fusion", None)
         packed.map_large_blocks_directly()
         self.config.map_dir.mkdir(parents=True, exist_ok=True)
         register_private_dir(self.config.map_dir, "<map-dir>")
@@ -907,12 +908,26 @@ class MapperServer:
         from mapper.voxel import kdtree
 
         kdtree.warm_up()  # numba's import and code load would stall the first queries
+        self._warm_fusion()
         self.store.start()
         self._server.start()
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         threading.Thread(target=self._watch_pipeline, name="pipeline-watch", daemon=True).start()
         log.info("mapper serving on %s (pid %d)", self.address, os.getpid())
+
+    def _warm_fusion(self) -> None:
+        """Fuse a synthetic pair before serving: the fusion's compiled kernels load (or, on
+        the first run after an install, compile: about 20-60 s), and the first ingested
+        pair does not wait for them past its client's deadline. A worker process loads
+        them from the cache this leaves."""
+        from mapper.fusion import FusionConfig, OrthogonalFusion
+        from mapper.fusion_process import warm_up
+
+        t0 = time.monotonic()
+        warm_up(OrthogonalFusion(self.rig, self._fusion_config or FusionConfig()), self.rig)
+        if time.monotonic() - t0 > 5.0:
+            log.info("fusion kernels compiled in %.0f s (once per install)", time.monotonic() - t0)
 
     def _watch_pipeline(self, period: float = 0.5) -> None:
         """While the pipeline worker is dead the mapper service is NOT_SERVING (ingest would
