@@ -16,8 +16,16 @@ its threads, and its child processes': the fusion child) over the measured windo
 by the frames integrated in it. The first ``--warmup`` seconds of each rate are not
 measured (the pipeline's first frames compile and warm caches).
 
+A frame is queryable when it is carved ahead of its navigation (``mapper live --preview``,
+the default): at the pose the navigation predicts, as soon as its pings are each other's
+nearest so far. ``mapper live`` reports at its end how many frames it carved so, how many
+the map moved when their navigation came, and how far (``previewed``, ``preview_moved``,
+``preview_shift_*_cm`` in each row).
+
 JSON: ``rows`` = ``[{"rate_hz", "latency_p50_ms", "latency_p99_ms", "cpu_ms_per_frame",
-"frames", ...}]``; the target is p99 <= 200 ms at 10 Hz.
+"frames", "preview", ...}]`` (``preview`` false: the ``--ordered-rates`` rows, measured
+with ``mapper live --no-preview``, where a frame is carved once its navigation has come);
+the target is p99 <= 200 ms at 10 Hz.
 """
 
 from __future__ import annotations
@@ -121,7 +129,9 @@ def _rate(samples) -> float:
     return (len(samples) - 1) / (samples[-1].stamp - samples[0].stamp)
 
 
-def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> dict:
+def measure(
+    rate_hz: float, seconds: float, warmup: float, dive, pairs, nav, preview: bool = True
+) -> dict:
     from mapper.client import MapperClient
     from mapper.devices.emulators.a50 import A50Emulator
     from mapper.devices.emulators.autopilot import AutopilotEmulator
@@ -158,7 +168,8 @@ def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> 
     port = _free_tcp_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "mapper.cli", "live", "--rig", str(rig), "--address",
-         f"127.0.0.1:{port}", "--map-dir", str(work / "maps")],
+         f"127.0.0.1:{port}", "--map-dir", str(work / "maps"),
+         "--preview" if preview else "--no-preview"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     lines: list[str] = []
@@ -222,6 +233,7 @@ def measure(rate_hz: float, seconds: float, warmup: float, dive, pairs, nav) -> 
     lat = np.array(latencies) * 1e3
     return {
         "rate_hz": rate_hz,
+        "preview": preview,
         "latency_p50_ms": round(float(np.percentile(lat, 50)), 1),
         "latency_p99_ms": round(float(np.percentile(lat, 99)), 1),
         "latency_max_ms": round(float(lat.max()), 1),
@@ -240,6 +252,13 @@ def main() -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[5.0, 10.0])
     ap.add_argument("--seconds", type=float, default=40.0, help="measured time per rate (s)")
     ap.add_argument("--warmup", type=float, default=10.0, help="unmeasured start (s)")
+    ap.add_argument(
+        "--ordered-rates",
+        type=float,
+        nargs="*",
+        default=[10.0],
+        help="rates also measured with --no-preview (frames carved once placed in time order)",
+    )
     args = ap.parse_args()
 
     from mapper.sim.dive import simulate_dive
@@ -249,10 +268,11 @@ def main() -> int:
     nav = list(dive.nav_samples())
     load_before = os.getloadavg()[0]
     rows = []
-    for rate in args.rates:
-        print(f"== {rate:g} Hz per sonar: {args.warmup:g} s warm-up, {args.seconds:g} s measured",
-              flush=True)  # fmt: skip
-        rows.append(measure(rate, args.seconds, args.warmup, dive, pairs, nav))
+    runs = [(rate, True) for rate in args.rates] + [(rate, False) for rate in args.ordered_rates]
+    for rate, preview in runs:
+        print(f"== {rate:g} Hz per sonar, preview {'on' if preview else 'off'}: "
+              f"{args.warmup:g} s warm-up, {args.seconds:g} s measured", flush=True)  # fmt: skip
+        rows.append(measure(rate, args.seconds, args.warmup, dive, pairs, nav, preview))
         print(rows[-1], flush=True)
     payload = {"rows": rows, "load_avg_1min_before": load_before,
                "load_avg_1min_after": os.getloadavg()[0], "target_p99_ms_at_10_hz": 200.0}  # fmt: skip
@@ -262,30 +282,40 @@ def main() -> int:
         [
             [
                 r["rate_hz"],
+                "on" if r["preview"] else "off",
                 r["latency_p50_ms"],
                 r["latency_p99_ms"],
                 r["latency_max_ms"],
                 r["cpu_ms_per_frame"],
                 r["frames"],
                 r["frames_unobserved"],
+                f"{r.get('preview_moved', '-')} / {r.get('previewed', '-')}",
+                r.get("preview_shift_p99_cm", "-"),
             ]
             for r in rows
         ],  # fmt: skip
         [
             "rate per sonar (Hz)",
+            "preview",
             "latency p50 (ms)",
             "p99 (ms)",
             "max (ms)",
             "CPU per frame (ms)",
             "frames",
             "unobserved",
+            "previews moved / carved",
+            "preview shift p99 (cm)",
         ],  # fmt: skip
         "Live latency: ping arrival to voxels queryable over gRPC (mapper live, emulated devices)",
         [
             f"1-min load {load_before:.1f} before, {payload['load_avg_1min_after']:.1f} after. "
             "Latency: GetStats read every 20 ms; the later ping of each pair's send time to the "
             "read that shows the frame. CPU: the mapper live process, all threads (its drivers, "
-            "the pipeline, the gRPC server answering those reads), and its fusion child."
+            "the pipeline, the gRPC server answering those reads), and its fusion child. "
+            "Previews (whole session, warm-up included): frames carved at the pose navigation "
+            "predicted, before their navigation had come; moved: those the map re-placed when "
+            "it came (content shift >= half a voxel); shift: how far navigation moved their "
+            "content (translation plus rotation at the sonar's reach)."
         ],  # fmt: skip
     )
     print(md.read_text())
