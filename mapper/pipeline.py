@@ -335,10 +335,10 @@ class DivePipeline:
         content would shift by ``replace_tolerance_m`` or more, else leaves it (as it does
         for small moves of the graph); :meth:`finish` with ``exact`` places it exactly. A
         preview whose pair never comes is removed when a later frame comes. None (nothing
-        done) with ``defer_map``, before the first IMU sample, or for a stamp not after the
-        previous frame's or already previewed. A pair previewed before it was decided
-        (:meth:`OnlinePairer.tentative`) that is decided with another vertical ping is
-        removed when that one comes."""
+        done) with ``defer_map``, before the first IMU and depth samples, or for a stamp
+        not after the previous frame's or already previewed. A pair previewed before it
+        was decided (:meth:`OnlinePairer.tentative`) that is decided with another vertical
+        ping is removed when that one comes."""
         stamp = float(pair.stamp)
         if self.config.defer_map or stamp <= self._last_stamp or stamp in self._previews:
             return None

@@ -39,6 +39,13 @@ def _assert_same_map(a: DivePipeline, b: DivePipeline) -> None:
     assert len(ka) > 10
 
 
+def _assert_same_final_map(a: DivePipeline, b: DivePipeline) -> None:
+    """After the final pass, every frame at its final pose: the same map."""
+    for pipe in (a, b):
+        pipe.finish(exact=True)
+    _assert_same_map(a, b)
+
+
 def _live(
     rig,
     items,
@@ -89,9 +96,7 @@ def test_previews_then_placement_give_the_map_of_placement_alone(dive_items):
     shifts = np.array(live.preview_shifts_m)
     assert len(shifts) == stats["previewed"]
     assert np.median(shifts) < 0.02 and stats["moved"] < 0.25 * stats["previewed"], shifts
-    for pipe in (ordered, live):
-        pipe.finish(exact=True)
-    _assert_same_map(live, ordered)
+    _assert_same_final_map(live, ordered)
     assert live.frames_integrated == ordered.frames_integrated
 
 
@@ -101,9 +106,7 @@ def test_previews_that_miss_by_the_tolerance_are_moved_when_placed(dive_items):
     ordered = _live(rig, items, HOLD_S, preview=False, config=strict)
     live = _live(rig, items, HOLD_S, preview=True, config=strict)
     assert live.preview_stats["moved"] == live.preview_stats["previewed"] > 30
-    for pipe in (ordered, live):
-        pipe.finish(exact=True)
-    _assert_same_map(live, ordered)
+    _assert_same_final_map(live, ordered)
 
 
 def test_the_gyro_ahead_makes_the_predicted_pose_the_placed_one(dive_items):
@@ -170,9 +173,7 @@ def test_a_preview_whose_pair_never_comes_is_withdrawn(dive_items):
     live = _live(rig, items, HOLD_S, preview=True, skip=lost)
     ordered = _live(rig, items, HOLD_S, preview=False, skip=lost)
     assert live.preview_stats["withdrawn"] == 2
-    for pipe in (ordered, live):
-        pipe.finish(exact=True)
-    _assert_same_map(live, ordered)
+    _assert_same_final_map(live, ordered)
 
 
 def test_a_preview_after_the_last_pair_is_withdrawn_at_the_end(dive_items):

@@ -227,9 +227,9 @@ class PairedHeads:
     also handed to ``tentative(SonarPair)`` as soon as its pings are each other's nearest
     so far (:meth:`OnlinePairer.tentative`), about a ping period before it is decided. The
     sinks are called on a driver's thread under this object's lock, so items reach them in
-    the order they were settled: keep them quick. ``horizontal`` and ``vertical`` are the drivers' keyword arguments (address or
-    part_number, port, fire, bearing_sign, ...); ``slop_s`` and ``arrival_s`` as
-    :class:`OnlinePairer`; ``clock`` the host clock (s)."""
+    the order they were settled: keep them quick. ``horizontal`` and ``vertical`` are the
+    drivers' keyword arguments (address or part_number, port, fire, bearing_sign, ...);
+    ``slop_s`` and ``arrival_s`` as :class:`OnlinePairer`; ``clock`` the host clock (s)."""
 
     def __init__(
         self,
