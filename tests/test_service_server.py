@@ -118,6 +118,27 @@ def test_planner_queries(client, ingested):
     assert np.isnan(pts[1]).all() and d[1] == pytest.approx(10.0)
 
 
+@pytest.mark.parametrize("n", [63, 64, 500])
+def test_a_batch_answers_as_its_points_one_by_one(client, ingested, n):
+    """Batches from 64 points travel as wire bytes (no Python float per value): the same
+    answers as single-point queries, and a NaN among them still names the field."""
+    rng = np.random.default_rng(n)
+    pts = np.vstack([[[2.0, 0.0, 0.0], [-20.0, 0.0, 0.0]], rng.uniform(-1, 5, (n - 2, 3))])
+    dist, grad, nearest = client.distance(pts, max_distance=2.0)
+    assert dist.shape == (n,) and grad.shape == (n, 3) and nearest.shape == (n, 3)
+    for i in (0, 1, n // 2, n - 1):
+        d1, g1, p1 = client.distance(pts[i : i + 1], max_distance=2.0)
+        np.testing.assert_array_equal(dist[i], d1[0])
+        np.testing.assert_array_equal(grad[i], g1[0])
+        np.testing.assert_array_equal(nearest[i], p1[0])
+    assert dist[0] < 2.0 and np.isnan(nearest[1]).all()
+    bad = pts.copy()
+    bad[n // 2, 1] = np.nan
+    with pytest.raises(MapperRpcError) as e:
+        client.distance(bad, max_distance=2.0)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT and "points" in e.value.details
+
+
 def test_bad_requests_get_documented_codes(client, ingested):
     def code(fn, *a, **k):
         with pytest.raises(MapperRpcError) as e:

@@ -68,8 +68,12 @@ _CODES = {
     NOT_FOUND: grpc.StatusCode.NOT_FOUND,
     FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
 }
-#: Values (or points) from which a request is read and answered through wire bytes.
+#: Request values (3 per point) from which the call's temporaries are given back to the OS.
 _PACKED_MIN_VALUES = 30_000
+#: Points from which a request is read, and a distance answer built, through wire bytes
+#: rather than a Python float per value: faster from about 16 points (10 000 points 3.4 ->
+#: 0.36 ms on an empty map); single-point planner queries keep the plain path.
+_PACKED_MIN_POINTS = 64
 #: ExportFormat -> the name of that format in mapper.export.formats
 _EXPORT_FORMATS = {
     pb.EXPORT_FORMAT_MESH_PLY: "mesh-ply",
@@ -348,7 +352,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
         n_values = len(msg.xyz)
-        if n_values < _PACKED_MIN_VALUES or n_values % 3:
+        if n_values < 3 * _PACKED_MIN_POINTS or n_values % 3:
             return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
         # large: read the wire bytes (no Python float per value), the same checks
         if n_values // 3 > self.limits.max_points_per_query:
@@ -417,7 +421,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         response = pb.DistanceResponse.FromString(data)
         response.map_version = view.version
         if context is not None:
-            context.add_callback(packed.give_back_memory)
+            _give_back_if_large(context, 3 * n)
         return response
 
     def _distance_answer(
@@ -438,7 +442,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         t2 = time.monotonic() if timer is not None else 0.0
-        if len(pts) < _PACKED_MIN_VALUES:
+        if len(pts) < _PACKED_MIN_POINTS:
             dist, grad, nearest = view.map.distance(
                 pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
             )
