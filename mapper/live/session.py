@@ -30,6 +30,7 @@ from mapper.devices.oculus_fire import FireConfig
 from mapper.devices.oculus_status import STATUS_PORT
 from mapper.devices.ping_pairing import UnpairedPing
 from mapper.fusion.config import FusionConfig
+from mapper.live.early_pairs import Decision, EarlyPairs
 from mapper.live.time_order import TimeOrder
 from mapper.logs.codec import ns_to_stamp, stamp_to_ns
 from mapper.measurements import DepthSample, DvlSample, ImuSample
@@ -98,19 +99,6 @@ def sonar_driver_options(sonar: SonarConfig, status_port: int = STATUS_PORT) -> 
         if port:
             kw["port"] = int(port)
     return kw
-
-
-_FUSING, _DECIDED = object(), object()
-
-
-class _Early(NamedTuple):
-    """The fusion of a tentative pair, waiting for the pair's decision."""
-
-    result: tuple | None
-
-
-def _pings_of(pair: SonarPair) -> tuple[float, float]:
-    return (pair.horizontal.stamp, pair.vertical.stamp)
 
 
 def _preview_record(pipeline: Any) -> dict[str, Any]:
@@ -186,10 +174,7 @@ class LiveSession:
         self.unplaced = 0
         self.other_items = 0
         self.nav = nav_drivers(rig, self._take)
-        # Pairs fused before they were decided (PairedHeads' tentative pairs), by their
-        # pings' stamps: _FUSING, _DECIDED (decided while fusing) or _Early(result).
-        self._early: dict[tuple[float, float], Any] = {}
-        self._early_lock = threading.Lock()
+        self._early = EarlyPairs()  # pairs fused before they were decided
         self.heads = PairedHeads(
             self._paired,
             horizontal=sonar_driver_options(rig.horizontal, status_port),
@@ -221,8 +206,7 @@ class LiveSession:
         """A pair not decided yet (see :meth:`PairedHeads`): fused and previewed now, about
         a ping period before its decision, which then takes its fusion."""
         pair = _on_recording_clock(pair)
-        with self._early_lock:
-            self._early[_pings_of(pair)] = _FUSING
+        self._early.propose(pair)
         self._fusion.submit(pair)
 
     def _paired(self, item: SonarPair | UnpairedPing) -> None:
@@ -230,32 +214,21 @@ class LiveSession:
         if self._fusion is None or not isinstance(item, SonarPair):
             self._order.push(item)
             return
-        key = _pings_of(item)
-        with self._early_lock:
-            state = self._early.pop(key, None)
-            if state is _FUSING:
-                self._early[key] = _DECIDED  # its fusion hands it to the time order
-            for k in [k for k in self._early if k[0] < key[0] - 10.0]:
-                del self._early[k]  # tentative pairs decided otherwise
-        if state is None:
+        decision, result = self._early.decide(item)
+        if decision is Decision.FUSE:
             self._fusion.submit(item)  # fused while it waits for its time order
-        elif isinstance(state, _Early):
-            self._order.push(_Prefused(item.stamp, item, state.result))
+        elif decision is Decision.READY:
+            self._order.push(_Prefused(item.stamp, item, result))
+        # Decision.WAIT: its fusion, running, hands it to the time order
 
     def _fused(self, pair: SonarPair, result: tuple | None) -> None:
-        key = _pings_of(pair)
-        with self._early_lock:
-            state = self._early.get(key)
-            if state is _FUSING:  # not decided yet: the decision takes the result
-                self._early[key] = _Early(result)
-            elif state is _DECIDED:
-                del self._early[key]
+        goes_on = self._early.fused(pair, result)  # else its decision takes the result
         if self._preview and result is not None:
             # Queued before the pair joins the time order, so it always runs first.
             with self._imu_lock:
                 ahead = [s for s in self._imu_recent if s.stamp > pair.stamp - 1.0]
             self._server.servicer.submit_preview(pair, result, ahead)
-        if state is not _FUSING:
+        if goes_on:
             self._order.push(_Prefused(pair.stamp, pair, result))
 
     def _take(self, item: object) -> None:
