@@ -46,6 +46,8 @@ from service_load import (  # noqa: E402
     cpu_seconds,
     free_port,
     planner_process,
+    stop_process,
+    wait_serving,
 )
 
 SERVICE = "mapper.v1.MapperService"
@@ -108,26 +110,10 @@ def serve_floor(port: int, batch: int) -> None:
     server.wait_for_termination()
 
 
-def _wait_serving(target: str, proc: subprocess.Popen) -> None:
-    from mapper.client import MapperClient, MapperRpcError
-
-    t0 = time.monotonic()
-    with MapperClient(target, timeout=5) as c:
-        while True:
-            try:
-                if c.health() == "SERVING":
-                    return
-            except MapperRpcError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > 120:
-                raise SystemExit(f"{target}: the server did not start")
-            time.sleep(0.2)
-
-
 def measure(name: str, cmd: list[str], target: str, args) -> dict:
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
-        _wait_serving(target, proc)
+        wait_serving(target, proc)
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
         schedule = ("stream", time.monotonic(), 0.0)
@@ -160,11 +146,7 @@ def measure(name: str, cmd: list[str], target: str, args) -> dict:
             "batch_points_per_s": round(float(rate)),
         }
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 30)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -123,6 +123,33 @@ class Counter:
                 self.messages.append(msg)
 
 
+def stop_process(proc: subprocess.Popen, timeout: float) -> None:
+    """SIGTERM, then SIGKILL after ``timeout`` s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def wait_serving(target: str, proc: subprocess.Popen, log=lambda: "") -> None:
+    """Until the server at ``target`` (run by ``proc``) is SERVING; ``log()`` says why not
+    when it ends or takes over 120 s."""
+    from mapper.client import MapperClient, MapperRpcError
+
+    t0 = time.monotonic()
+    with MapperClient(target, timeout=5) as c:
+        while True:
+            try:
+                if c.health() == "SERVING":
+                    return
+            except MapperRpcError:
+                pass
+            if proc.poll() is not None or time.monotonic() - t0 > 120:
+                raise SystemExit(f"{target}: the server did not start: {log()}")
+            time.sleep(0.2)
+
+
 def ingest(target: str, items, stop: threading.Event, errors: Counter, out: dict) -> None:
     from mapper.client import MapperClient, MapperRpcError
     from mapper.sonar import SonarPair
@@ -553,19 +580,9 @@ def main(argv: list[str] | None = None) -> int:
     errors = Counter()
     result: dict = {}
     try:
-        from mapper.client import MapperClient, MapperRpcError
+        from mapper.client import MapperClient
 
-        with MapperClient(target, timeout=5) as c:
-            t0 = time.monotonic()
-            while True:
-                try:
-                    if c.health() == "SERVING":
-                        break
-                except MapperRpcError:
-                    pass
-                if server.poll() is not None or time.monotonic() - t0 > 120:
-                    raise SystemExit(f"server did not start: {log_path.read_text()}")
-                time.sleep(0.2)
+        wait_serving(target, server, log_path.read_text)
         stop = threading.Event()
         lat: list[float] = []
         client_probe: list[tuple] = []
@@ -725,11 +742,7 @@ def main(argv: list[str] | None = None) -> int:
             },
         }
     finally:
-        server.terminate()
-        try:
-            server.wait(60)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_process(server, 60)
     if args.timings and result and timing_path.exists():
         result["stages"] = stage_report(timing_path, lat, t_start, t_end)
         cp = np.array([p for p in client_probe if t_start <= p[0] <= t_end]).reshape(-1, 2)
