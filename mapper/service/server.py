@@ -929,7 +929,11 @@ class MapperServer:
         from mapper.fusion_process import warm_up
 
         t0 = time.monotonic()
-        warm_up(OrthogonalFusion(self.rig, self._fusion_config or FusionConfig()), self.rig)
+        try:
+            warm_up(OrthogonalFusion(self.rig, self._fusion_config or FusionConfig()), self.rig)
+        except Exception:  # noqa: BLE001 - the first real pair will say what is wrong
+            log.warning("the fusion could not be warmed up on this rig", exc_info=True)
+            return
         if time.monotonic() - t0 > 5.0:
             log.info("fusion kernels compiled in %.0f s (once per install)", time.monotonic() - t0)
 
