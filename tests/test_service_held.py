@@ -173,7 +173,7 @@ def test_a_mixed_load_of_every_kind_of_call_has_no_errors(loaded):
     """A short version of the 300 s mixed soak (36,953 calls, 0 errors): ingest, every
     query, a planner stream, map updates, export, stats and map management at once."""
     srv, _ = loaded
-    stop, calls, errors = threading.Event(), [], []
+    stop, errors = threading.Event(), []
     rng = np.random.default_rng(6)
     pts = rng.uniform(-1, 6, (200, 3))
     clock = iter(np.arange(10.0, 1e6, 0.05))
@@ -216,15 +216,23 @@ def test_a_mixed_load_of_every_kind_of_call_has_no_errors(loaded):
         time.sleep(0.2)
 
     jobs = [ingest, queries, queries, planner, watch, manage]
-    threads = [threading.Thread(target=_loop, args=(stop, f, calls, errors)) for f in jobs]
+    rounds = [[] for _ in jobs]
+    threads = [
+        threading.Thread(target=_loop, args=(stop, f, n, errors))
+        for f, n in zip(jobs, rounds, strict=True)
+    ]
     for t in threads:
         t.start()
-    time.sleep(3.0)
+    # At least 3 s, and until every kind of job has run 5 rounds beside the others (about
+    # 400 rounds in 3 s alone; a busy CI core can take ten times longer), or 60 s.
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60 and (time.monotonic() - t0 < 3.0 or min(map(len, rounds)) < 5):
+        time.sleep(0.1)
     stop.set()
     for t in threads:
         t.join(30)
     c.close()
     assert not errors, errors[:3]
-    assert len(calls) >= 40, len(calls)  # rounds of calls; about 200 on 2 shared cores
+    assert min(map(len, rounds)) >= 5, [len(n) for n in rounds]
     with MapperClient(srv.address, timeout=5.0) as after:
         assert after.health() == "SERVING" and after.stats()["frames_integrated"] > 3
