@@ -271,6 +271,10 @@ def warm_up(fusion: OrthogonalFusion, rig: Rig) -> None:
         fusion.process(SonarPair(*images))
     except FusionError:  # a rig whose fans miss each other: its real pairs will say so
         pass
+    except Exception:  # noqa: BLE001 - the same: the first real pair reports the error
+        logging.getLogger("mapper.fusion").warning(
+            "the fusion could not be warmed up on this rig", exc_info=True
+        )
 
 
 def _live_fusion_worker(rig, config, inbox, out, stop, ready) -> None:

@@ -273,7 +273,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         """Queue a pair fused ahead to be carved at its predicted pose before its navigation
         has come (live sessions; see :meth:`DivePipeline.preview_pair`); the pair itself
         must still come through :meth:`submit_item`. Returns a Future."""
-        job = preview_job(pair, fused, tuple(imu_ahead), self.store.note_preview)
+        job = preview_job(pair, fused, imu_ahead, self.store.note_preview)
         return self.store.submit(job, mutates=True)
 
     def _ack(self, seq: int, fut) -> pb.IngestAck:
@@ -912,7 +912,8 @@ class MapperServer:
         from mapper.voxel import kdtree
 
         kdtree.warm_up()  # numba's import and code load would stall the first queries
-        self._warm_fusion()
+        if not self.config.ingest_process:  # a pipeline worker warms its own fusion
+            self._warm_fusion()
         self.store.start()
         self._server.start()
         for name in ("", SERVICE_NAME):
@@ -923,17 +924,12 @@ class MapperServer:
     def _warm_fusion(self) -> None:
         """Fuse a synthetic pair before serving: the fusion's compiled kernels load (or, on
         the first run after an install, compile: about 20-60 s), and the first ingested
-        pair does not wait for them past its client's deadline. A worker process loads
-        them from the cache this leaves."""
+        pair does not wait for them past its client's deadline."""
         from mapper.fusion import FusionConfig, OrthogonalFusion
         from mapper.fusion_process import warm_up
 
         t0 = time.monotonic()
-        try:
-            warm_up(OrthogonalFusion(self.rig, self._fusion_config or FusionConfig()), self.rig)
-        except Exception:  # noqa: BLE001 - the first real pair will say what is wrong
-            log.warning("the fusion could not be warmed up on this rig", exc_info=True)
-            return
+        warm_up(OrthogonalFusion(self.rig, self._fusion_config or FusionConfig()), self.rig)
         if time.monotonic() - t0 > 5.0:
             log.info("fusion kernels compiled in %.0f s (once per install)", time.monotonic() - t0)
 

@@ -80,6 +80,11 @@ def _worker_main(
     except Exception as e:
         conn.send((False, (type(e).__name__, str(e), isinstance(e, ValueError))))
         return
+    from mapper.fusion_process import warm_up
+
+    # Before "ready": the first ingested pair must not wait for the kernels to load (or,
+    # on the first run after an install, to compile: 20-60 s) past its client's deadline.
+    warm_up(p.fusion, rig)
     conn.send((True, "ready"))
     while True:
         try:
