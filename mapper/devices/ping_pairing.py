@@ -189,8 +189,9 @@ class OnlinePairer:
         h, v = self._pings["horizontal"], self._pings["vertical"]
         if not (h and v):
             return []
-        nn_v, d_h = nearest(np.array([im.stamp for im in h]), np.array([im.stamp for im in v]))
-        nn_h, _ = nearest(np.array([im.stamp for im in v]), np.array([im.stamp for im in h]))
+        th, tv = np.array([im.stamp for im in h]), np.array([im.stamp for im in v])
+        nn_v, d_h = nearest(th, tv)
+        nn_h, _ = nearest(tv, th)
         out = []
         for i, j in enumerate(nn_v):
             key = (h[i].stamp, v[j].stamp)
