@@ -44,7 +44,7 @@ from mapper.pipeline import (
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
 from mapper.sim.scene_record import scene_record
-from mapper.transforms import apply, quat_to_matrix, rpy_to_matrix
+from mapper.transforms import apply, planar_alignment, quat_to_matrix
 from mapper.voxel.rebuild_pool import close_pool, rebuild_pool
 
 MAP_FILE = "map.vmap"
@@ -95,15 +95,6 @@ def _write_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = No
         pcd.colors = o3d.utility.Vector3dVector(np.repeat(g[:, None], 3, axis=1))
     if not o3d.io.write_point_cloud(str(path), pcd):
         raise PipelineError(f"{path}: Open3D could not write the cloud; is the folder writable?")
-
-
-def _heading_alignment(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
-    """The x-y translation and yaw rotation taking the estimated pose onto the true one."""
-    yaw = math.atan2(T_true[1, 0], T_true[0, 0]) - math.atan2(T_est[1, 0], T_est[0, 0])
-    T = np.eye(4)
-    T[:3, :3] = rpy_to_matrix(0.0, 0.0, yaw)
-    T[:2, 3] = T_true[:2, 3] - (T[:3, :3] @ T_est[:3, 3])[:2]
-    return T
 
 
 @dataclass
@@ -295,7 +286,7 @@ def reconstruct(
         # vehicle's first pose: express it in the scene frame through the true first pose's
         # position and heading only, so that neither drift nor attitude error is aligned away.
         i_gt = int(np.argmin(np.abs(gt[0] - stamps[0])))
-        T_align = _heading_alignment(gt[1][i_gt], poses[0])
+        T_align = planar_alignment(gt[1][i_gt], poses[0])
         aligned = (stamps, T_align @ poses)
         aligned_dr = (dr_stamps, T_align @ dr_poses)
         eval_points = apply(T_align, points)

@@ -7,6 +7,8 @@ roll), angles in radians. Positive pitch turns the x axis towards -z, i.e. nose 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -53,3 +55,14 @@ def invert(T: np.ndarray) -> np.ndarray:
 def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]
+
+
+def planar_alignment(T_to: np.ndarray, T_from: np.ndarray) -> np.ndarray:
+    """The x-y translation and rotation about z taking pose ``T_from`` onto ``T_to`` in
+    position and heading (both (4, 4) in level frames, z up): what relates two frames that
+    share gravity and depth but not their horizontal origin and heading."""
+    yaw = math.atan2(T_to[1, 0], T_to[0, 0]) - math.atan2(T_from[1, 0], T_from[0, 0])
+    T = np.eye(4)
+    T[:3, :3] = rpy_to_matrix(0.0, 0.0, yaw)
+    T[:2, 3] = T_to[:2, 3] - (T[:3, :3] @ T_from[:3, 3])[:2]
+    return T

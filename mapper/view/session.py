@@ -46,11 +46,11 @@ def _aligned(
     """The true track in the map frame: the map starts at the vehicle's first pose, the
     truth is in the scene's frame; they are tied at the first frame by x, y and heading only
     (as ``mapper reconstruct``'s report does), so the view shows the drift."""
-    from mapper.reconstruct import _heading_alignment
+    from mapper.transforms import planar_alignment
 
     t, T = truth
     i = int(np.argmin(np.abs(t - stamp0)))
-    return t, _heading_alignment(T_est0, T[i]) @ T
+    return t, planar_alignment(T_est0, T[i]) @ T
 
 
 class DiveView:
