@@ -56,7 +56,10 @@ class DiveSpec:
     ``clocks`` is the timing: a profile name (``"legacy"``, ``"realistic"``) or a
     :class:`~mapper.sim.clocks.ClockProfile`. With ``"legacy"`` the vertical sonar pings
     ``vertical_delay_s`` after the horizontal one; other profiles set both sonars' clocks
-    (``sonar_rate_hz`` is the horizontal one's nominal rate in the named profiles)."""
+    (``sonar_rate_hz`` is the horizontal one's nominal rate in the named profiles).
+    ``start_deg``, ``direction`` and ``standoff_m`` place a loop dive (pier, mooring) on its
+    loop: where it starts (deg about the field centre), which way it goes (+1 / -1) and how
+    far out (m); None keeps the trajectory's defaults."""
 
     scene: str
     trajectory: str
@@ -71,6 +74,18 @@ class DiveSpec:
     surface: bool = True
     ground_truth_rate_hz: float = 50.0
     clocks: str | ClockProfile = LEGACY
+    start_deg: float | None = None
+    direction: int = 1
+    standoff_m: float | None = None
+
+    def trajectory_options(self) -> dict:
+        """The keywords of :func:`~mapper.sim.trajectories.make_trajectory` this spec sets."""
+        options = {
+            "start_deg": self.start_deg,
+            "direction": None if self.direction == 1 else self.direction,
+            "standoff": self.standoff_m,
+        }
+        return {k: v for k, v in options.items() if v is not None}
 
     def __post_init__(self) -> None:
         if isinstance(self.clocks, dict):  # as recorded by dataclasses.asdict in a dive log
@@ -102,6 +117,21 @@ class DiveSpec:
             raise SimError(f"pitch_deg: must be within [-90, 90] (got {self.pitch_deg})")
         if int(self.seed) != self.seed or self.seed < 0:
             raise SimError(f"seed: must be a non-negative integer (got {self.seed})")
+        if self.trajectory_options() and self.trajectory not in ("pier", "mooring"):
+            raise SimError(
+                f"start_deg, direction, standoff_m: only loop dives (pier, mooring) have "
+                f"them, not the {self.trajectory!r} trajectory"
+            )
+        if self.direction not in (1, -1):
+            raise SimError(f"direction: must be +1 or -1 (got {self.direction})")
+        if self.standoff_m is not None and not (
+            math.isfinite(self.standoff_m) and self.standoff_m > 0
+        ):
+            raise SimError(
+                f"standoff_m: must be a positive number of metres (got {self.standoff_m})"
+            )
+        if self.start_deg is not None and not math.isfinite(self.start_deg):
+            raise SimError(f"start_deg: must be a finite angle in degrees (got {self.start_deg})")
 
 
 DIVES: dict[str, DiveSpec] = {
@@ -198,7 +228,9 @@ class SimulatedDive:
         self.scene: Scene = make_scene(
             spec.scene, floor=spec.floor, walls=spec.walls, surface=spec.surface
         )
-        self.trajectory: Trajectory = make_trajectory(spec.trajectory, self.scene, spec.duration_s)
+        self.trajectory: Trajectory = make_trajectory(
+            spec.trajectory, self.scene, spec.duration_s, **spec.trajectory_options()
+        )
         seed = int(spec.seed)
         r = self.rig
         self.clocks: ClockProfile = (

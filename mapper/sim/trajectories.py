@@ -176,7 +176,10 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
       about 5-8 m out all the way round), or instead ``depth`` (m, a fixed depth; the
       default without a floor is 3.7), ``speed`` (m/s along the loop, default 0.3) and
       ``sweep_deg`` / ``sweep_period_s`` (a yaw sweep about the look-at heading, default
-      0 deg / 30 s).
+      0 deg / 30 s), ``start_deg`` (where on the loop the dive starts: the angle about the
+      field centre, default 180 i.e. at -x) and ``direction`` (+1 anticlockwise seen from
+      above, the default, or -1): the dives of one survey campaign start at different
+      places and headings.
     * mooring: the same loop around the mooring field (semi-axes standoff, default 7.0,
       and 6/7 standoff: 3-4 m outside the outermost objects), at ``altitude`` 1.0 m by
       default, with a +-20 deg yaw sweep so the vertical sonar's 20 deg fan passes over
@@ -223,6 +226,10 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
         speed = float(kw.pop("speed", 0.3))
         sweep = np.deg2rad(float(kw.pop("sweep_deg", 0.0 if pier else 20.0)))
         sweep_period = float(kw.pop("sweep_period_s", 30.0))
+        start = np.deg2rad(float(kw.pop("start_deg", 180.0)))
+        direction = kw.pop("direction", 1)
+        if direction not in (1, -1):
+            raise TrajectoryError(f"direction: must be +1 or -1 (got {direction!r})")
         if kw:
             raise TrajectoryError(f"{sorted(kw)[0]}: unknown keyword for trajectory {kind!r}")
         if standoff <= 0 or speed <= 0 or altitude <= 0 or sweep_period <= 0:
@@ -240,7 +247,8 @@ def make_trajectory(kind: str, scene, duration: float, **kw) -> Trajectory:
                 return floor_z(xy) + altitude
 
         traj = _loop(c, standoff, 0.8 * standoff if pier else 6.0 / 7.0 * standoff, speed,
-                     height, sweep, sweep_period, wobble, kind, duration)  # fmt: skip
+                     height, sweep, sweep_period, wobble, kind, duration,
+                     start, direction)  # fmt: skip
         return Trajectory(kind, float(duration), traj.position, traj.rpy, scene)
     raise TrajectoryError(
         f"trajectory: unknown kind {kind!r}; choose one of "
@@ -274,16 +282,20 @@ def _loop(
     wobble: bool,
     kind: str,
     duration: float,
+    start: float = np.pi,
+    direction: int = 1,
 ) -> Trajectory:
     """An ellipse (semi-axes ``a`` along x, ``b`` along y, m) around ``c`` at mean speed
     ``speed`` (m/s), heading at ``c`` with a yaw sweep of +-``sweep`` (rad): every loop
-    passes the same places. ``height(xy)`` gives z (m): a fixed depth, or the floor plane
+    passes the same places. It starts at the ellipse angle ``start`` (rad) and runs
+    anticlockwise (``direction`` +1) or clockwise (-1). ``height(xy)`` gives z (m): a fixed
+    depth, or the floor plane
     plus an altitude (the pilot holds altitude on the DVL; a plane keeps it smooth)."""
     perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
-    omega = 2 * np.pi * speed / perimeter
+    omega = direction * 2 * np.pi * speed / perimeter
 
     def position(t: np.ndarray) -> np.ndarray:
-        s = np.pi + omega * t
+        s = start + omega * t
         xy = np.stack([c[0] + a * np.cos(s), c[1] + b * np.sin(s)], axis=-1)
         z = height(xy) + _wobble(t, 0.05, 19.0, 0.4)
         return np.concatenate([xy, z[:, None]], axis=-1)
@@ -291,7 +303,7 @@ def _loop(
     def rpy(t: np.ndarray) -> np.ndarray:
         p = position(t)
         # Look at the centre; the angle is unwrapped analytically by following s.
-        s = np.pi + omega * t
+        s = start + omega * t
         look = np.arctan2(c[1] - p[:, 1], c[0] - p[:, 0])
         base = s + np.pi
         yaw = base + np.angle(np.exp(1j * (look - base))) + _wobble(t, np.deg2rad(5), 21, 0)
