@@ -200,9 +200,12 @@ class OccupancyMap:
         frames: Mapping[int, tuple[np.ndarray, np.ndarray, Sequence[SonarFan]]],
         processes: int = 1,
         pool: Executor | None = None,
+        keep: bool = True,
     ) -> int:
         """Integrate many frames ``{frame_id: (T_map_body (4, 4), points_body (N, 3) body
-        frame m, fans)}`` at once; returns how many. Integer counts make the map the same
+        frame m, fans)}`` at once; returns how many. With ``keep=False`` only their evidence
+        is added, not their inputs: the map cannot re-place or remove them afterwards, and
+        holds no memory for them (a site map merged from dives whose own maps keep them). Integer counts make the map the same
         as :meth:`integrate_frame` on each in turn; each frame is checked as there, and
         all of them before any is added. The contributions are added as in a rebuild
         (:meth:`move_frames`): summed in ``processes`` processes when there are enough
@@ -230,6 +233,10 @@ class OccupancyMap:
                 self._remove(self._frames.pop(rec.frame_id))
         self._bump()
         self._add_frames(records, processes, pool)
+        if not keep:
+            for rec in records:
+                del self._frames[rec.frame_id]
+            self._frames_only = False  # counts that no kept frame accounts for
         self._dropped += n_bad
         return len(records)
 
@@ -378,6 +385,14 @@ class OccupancyMap:
         if frame_id not in self._frames:
             raise MapError(f"frame_id: {frame_id} was never integrated")
         return self._frames[frame_id].points_body.copy()
+
+    def frame(self, frame_id: int) -> FrameRecord:
+        """The frame's kept inputs: pose ``T_map_body``, body points and sonar fans (the
+        map's own arrays, read-only by convention: re-place a frame with
+        :meth:`move_frames`)."""
+        if frame_id not in self._frames:
+            raise MapError(f"frame_id: {frame_id} was never integrated")
+        return self._frames[frame_id]
 
     # ------------------------------------------------------------------ generic sensors
     def insert_pointcloud(
