@@ -78,6 +78,8 @@ class MergeResult:
     peak_rss_children_mb: float
     notes: list[str]
     frames: int = 0
+    #: per dive (F, 4, 4): frame k of the dive's map sits at ``corrections[d][k] @ T_dive_body``
+    corrections: list[np.ndarray] = field(default_factory=list)
 
 
 def _peak_rss_mb(who: int) -> float:
@@ -293,6 +295,7 @@ def merge_dives(
         _peak_rss_mb(resource.RUSAGE_CHILDREN),
         notes,
         n_frames,
+        corrections,
     )
     _write_summary(result, dives, site)
     return result

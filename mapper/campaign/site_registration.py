@@ -47,7 +47,9 @@ class MatchConfig:
     yaw_step_deg: float = 1.0
     steep_weight: float = 5.0
     distinct_m: float = 1.0
-    max_ambiguity: float = 0.9  # runner-up / best correlation above this: no match
+    # runner-up / best correlation above this: no match (right matches of the simulated pier
+    # campaign: 0.59-0.73; a row of 13 identical pilings shifted by one spacing: 0.89)
+    max_ambiguity: float = 0.85
     min_fitness: float = 0.5
     match_every: int = 2  # segment matches: every 2nd segment of the overlap
     match_halfwidth: int = 1  # segments either side merged into a match's source
