@@ -14,6 +14,7 @@ import importlib
 import json
 import math
 import multiprocessing
+import os
 import socket
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -102,6 +103,12 @@ def test_a_batch_equals_its_dives_alone_survives_a_bad_log_and_resumes(
 ):
     client, address = cluster
     dive_a, dive_b, broken = logs
+    # Each local worker has its own core (where the machine has two).
+    cores = sorted(os.sched_getaffinity(0))
+    pinned = sorted(tuple(c) for c in client.run(lambda: sorted(os.sched_getaffinity(0))).values())
+    assert all(len(c) == 1 for c in pinned)
+    if len(cores) >= 2:
+        assert len(set(pinned)) == 2
     out = tmp_path / "campaign"
     # This process loads the pipeline, then reconstructs dive_b alone, beside the cluster's
     # work: with the campaign's two dives first, with the one the command reprocesses then.

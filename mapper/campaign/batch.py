@@ -66,6 +66,7 @@ class DiveOutcome:
     mae_cm: float | None
     ate_m: float | None
     wall_s: float
+    cpu_s: float = 0.0  # the task's CPU time (s), 0 when not measured
 
 
 @dataclass
@@ -205,6 +206,7 @@ def reconstruct_dive(
     worker whose :func:`code_version` is ``code`` (None: any). Never raises: returns the
     outcome's fields, a failure as its one-line error."""
     t0 = time.perf_counter()
+    cpu0 = _process_cpu_s()
     with _ONE_DIVE:
         try:
             # The manifest records the client's code version as the one that made the dive.
@@ -243,7 +245,19 @@ def reconstruct_dive(
         "mae_cm": _finite(result.metrics.get("mae_cm")),
         "ate_m": _finite(result.metrics.get("ate_rmse_m")),
         "wall_s": time.perf_counter() - t0,
+        "cpu_s": _process_cpu_s() - cpu0,
     }
+
+
+def _process_cpu_s() -> float:
+    """CPU time (s) of this process and of its finished children: a task's own cost."""
+    import resource
+
+    own, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _outcome(job: _Job, fields: dict) -> DiveOutcome:
@@ -258,6 +272,7 @@ def _outcome(job: _Job, fields: dict) -> DiveOutcome:
         mae_cm=fields.get("mae_cm"),
         ate_m=fields.get("ate_m"),
         wall_s=float(fields.get("wall_s") or 0.0),
+        cpu_s=float(fields.get("cpu_s") or 0.0),
     )
 
 
@@ -302,6 +317,29 @@ def _cores() -> int:
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
+
+
+def _pin(cores: set[int]) -> list[int]:
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, cores)
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
+def _pin_workers(client, threads_per_task: int) -> None:
+    """Give each local worker process its own ``threads_per_task`` cores (CPU affinity).
+
+    Why: a dive on "one core" still runs a log-reading thread, the map's carving threads
+    and native libraries' pools beside its main loop (about 1.2 cores when it has the
+    machine to itself), so unpinned workers oversubscribe the machine, and a campaign on
+    two workers ran no faster than on one. Pinned, a task uses exactly its share. Workers
+    beyond the cores share them round-robin; where affinity is not available nothing is
+    pinned."""
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    for k, address in enumerate(sorted(client.scheduler_info()["workers"])):
+        own = {cores[(k * threads_per_task + c) % len(cores)] for c in range(threads_per_task)}
+        client.run(_pin, own, workers=[address])
 
 
 @contextlib.contextmanager
@@ -353,6 +391,7 @@ def connect(
         try:
             client = Client(cluster)
             try:
+                _pin_workers(client, threads_per_task)
                 yield client, cluster.scheduler_address
             finally:
                 client.close()
