@@ -24,6 +24,7 @@ import contextlib
 import json
 import math
 import resource
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -80,6 +81,9 @@ class MergeResult:
     frames: int = 0
     #: per dive (F, 4, 4): frame k of the dive's map sits at ``corrections[d][k] @ T_dive_body``
     corrections: list[np.ndarray] = field(default_factory=list)
+    #: what the registration submaps of all dives held (bytes), the one part that grows with
+    #: the number of dives
+    submap_bytes: int = 0
 
 
 def _peak_rss_mb(who: int) -> float:
@@ -223,6 +227,9 @@ def merge_dives(
     dives, notes = find_dives(dirs)
     priors = {d.name: d.prior for d in dives}
     out.mkdir(parents=True, exist_ok=True)
+    if (out / SITE_MAP_FILE).exists():  # a replaced site keeps no dive it no longer has
+        for old in ("trajectories", "clouds"):
+            shutil.rmtree(out / old, ignore_errors=True)
 
     noise, T_bs = _registration_noise()
     subs: list[DiveSubmap] = []
@@ -244,6 +251,7 @@ def merge_dives(
     stage["align_s"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
+    submap_bytes = sum(sub.nbytes() for sub in subs)
     segment_site = _first_placement(subs, alignments)
     dive_priors = [priors[d.name] for d in dives]
     matches: list[DiveMatch] = []
@@ -296,6 +304,7 @@ def merge_dives(
         notes,
         n_frames,
         corrections,
+        submap_bytes,
     )
     _write_summary(result, dives, site)
     return result
@@ -357,6 +366,7 @@ def _write_summary(result: MergeResult, dives: list[DiveFolder], site) -> None:
         "stage_s": result.stage_s,
         "peak_rss_mb": result.peak_rss_mb,
         "peak_rss_children_mb": result.peak_rss_children_mb,
+        "submap_mb": result.submap_bytes / 1e6,
         "notes": result.notes,
     }
     from mapper.export.atomic import atomic_file
