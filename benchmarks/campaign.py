@@ -56,17 +56,11 @@ def lpt_makespan(times: list[float], workers: int) -> float:
 
 
 def _truth(log: Path):
+    from mapper.eval.trajectory import poses_from_samples
     from mapper.logs import DiveLog
-    from mapper.transforms import quat_to_matrix
 
     with DiveLog.open(log) as lg:
-        gt = lg.ground_truth()
-    stamps = np.array([s.stamp for s in gt])
-    poses = np.tile(np.eye(4), (len(gt), 1, 1))
-    for k, s in enumerate(gt):
-        poses[k, :3, :3] = quat_to_matrix(s.orientation)
-        poses[k, :3, 3] = s.position
-    return stamps, poses
+        return poses_from_samples(lg.ground_truth())
 
 
 def _cloud(path: Path) -> np.ndarray:

@@ -25,6 +25,7 @@ from mapper.eval.trajectory import (
     evaluate,
     loop_closure_errors,
     poses_at,
+    poses_from_samples,
     write_tum,
 )
 from mapper.logs import DiveLog, LogError
@@ -44,7 +45,7 @@ from mapper.pipeline import (
 from mapper.report import ReportData, write_report
 from mapper.rig import Rig
 from mapper.sim.scene_record import scene_record
-from mapper.transforms import apply, planar_alignment, quat_to_matrix
+from mapper.transforms import apply, planar_alignment
 from mapper.voxel.rebuild_pool import close_pool, rebuild_pool
 
 MAP_FILE = "map.vmap"
@@ -67,15 +68,6 @@ class ReconstructionResult:
     @property
     def realtime_factor(self) -> float:
         return self.dive_s / self.wall_s if self.wall_s > 0 else float("inf")
-
-
-def _poses_from_samples(samples) -> tuple[np.ndarray, np.ndarray]:
-    stamps = np.array([s.stamp for s in samples], dtype=np.float64)
-    poses = np.tile(np.eye(4), (len(samples), 1, 1))
-    for i, s in enumerate(samples):
-        poses[i, :3, :3] = quat_to_matrix(s.orientation)
-        poses[i, :3, 3] = s.position
-    return stamps, poses
 
 
 _EMPTY_PLY = (
@@ -277,7 +269,7 @@ def reconstruct(
     metrics: dict[str, float] = {}
     structure = None
     gt_samples = log.ground_truth()
-    gt = _poses_from_samples(gt_samples) if gt_samples else None
+    gt = poses_from_samples(gt_samples) if gt_samples else None
     aligned = (stamps, poses)
     aligned_dr = (dr_stamps, dr_poses)
     eval_points = points

@@ -52,6 +52,18 @@ def associate(
     return np.flatnonzero(ok), j[ok]
 
 
+def poses_from_samples(samples) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (N,) s and poses (N, 4, 4) of ``PoseSample``s (a log's ground truth)."""
+    from mapper.transforms import quat_to_matrix
+
+    stamps = np.array([s.stamp for s in samples], dtype=np.float64)
+    poses = np.tile(np.eye(4), (len(samples), 1, 1))
+    for i, s in enumerate(samples):
+        poses[i, :3, :3] = quat_to_matrix(s.orientation)
+        poses[i, :3, 3] = s.position
+    return stamps, poses
+
+
 def poses_at(stamps: np.ndarray, stamps_gt: np.ndarray, poses_gt: np.ndarray) -> np.ndarray:
     """(N, 4, 4) ground-truth poses at ``stamps`` (s): positions linear, rotations slerped
     between the two neighbouring samples; stamps outside the samples take the end ones."""

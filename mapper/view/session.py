@@ -107,11 +107,11 @@ class DiveView:
 
     def truth_from(self, dive_log: Any) -> None:
         """The log's ground truth, if it has any (simulated dives)."""
-        from mapper.reconstruct import _poses_from_samples
+        from mapper.eval.trajectory import poses_from_samples
 
         samples = dive_log.ground_truth()
         if samples:
-            self.set_truth(*_poses_from_samples(samples))
+            self.set_truth(*poses_from_samples(samples))
 
     def pair(self, pair: SonarPair) -> None:
         """A sonar pair arrived (ingest, replay or a log reader); published at the image
