@@ -16,8 +16,9 @@ from mapper.errors import MapperError
 UNKNOWN, FREE, OCCUPIED = -1, 0, 1
 """Voxel states returned as int8 by the queries."""
 
-DISTANCE_METHODS = ("field", "exact")
-"""Distance query paths: the distance field (``esdf``) and the exact KD-tree."""
+DISTANCE_METHODS = ("field", "exact", "live")
+"""Distance query paths: the distance field rebuilt per version (``esdf``), the exact
+KD-tree and the incrementally maintained distance field (``esdf_live``)."""
 
 
 class MapError(MapperError, ValueError):
@@ -40,11 +41,12 @@ class MapConfig:
     other sonar from carving: the detection says where an object begins, not how deep it
     is, so an object seen by one sonar only is not erased behind its leading edge. ``max_box_voxels`` bounds dense box queries.
     ``distance_method`` is the default path of ``OccupancyMap.distance``: "exact" (KD-tree,
-    cheap to build per version) or "field" (distance field: ~1.8x faster queries, a 70x
-    slower build; see ``OccupancyMap.distance``); the distance field covers
-    ``distance_field_reach`` m around the obstacles (at most 127 voxels) and is not built
-    above ``distance_field_max_bytes`` (4 bytes per voxel of the padded obstacle box),
-    where queries take the exact path.
+    cheap to build per version), "field" (distance field: ~1.8x faster queries, a 70x
+    slower build; see ``OccupancyMap.distance``) or "live" (a distance field updated per
+    changed block: the field's query speed on a map that changes every frame); the
+    distance fields cover ``distance_field_reach`` m around the obstacles (at most 127
+    voxels, 112 live) and are not built above ``distance_field_max_bytes`` (4 bytes per
+    voxel of the padded obstacle box), where queries take the exact path.
     """
 
     resolution: float = 0.10

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import nullcontext
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,7 +42,10 @@ from mapper.voxel.queries import (
     states_of,
 )
 from mapper.voxel.raycast_insert import scan_blocks
-from mapper.voxel.store import VoxelStore, _pack, _unpack
+from mapper.voxel.store import BLOCK_VOXELS, VoxelStore, _pack, _unpack
+
+if TYPE_CHECKING:
+    from mapper.voxel.esdf_live import LiveDistanceField
 
 _MIN_FRAMES_PER_PROCESS = 64  # below this a rebuild is not worth starting processes for
 
@@ -115,6 +119,9 @@ class OccupancyMap:
         self._dropped = 0
         self._last_update_stamp: float | None = None
         self._cache: dict[str, tuple[int, object]] = {}
+        # live distance fields (method "live"), keyed by unknown_as_occupied: kept across
+        # versions and brought up to date from the block stamps
+        self._live: dict[bool, LiveDistanceField] = {}
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -505,6 +512,95 @@ class OccupancyMap:
             return self._cached("field", build(lambda: self._voxels_with(OCCUPIED)))
         return self._cached("field_unknown", build(self._frontier_keys))
 
+    def update_distance_field(self, unknown_as_occupied: bool = False) -> dict:
+        """Bring the live distance field (``method="live"`` of :meth:`distance`) up to the
+        current version now, e.g. in the writer right after a frame, so that the next query
+        does not pay for it; queries do it themselves otherwise (once per version). Returns
+        what the update did: ``blocks`` examined, obstacle voxels ``inserted`` / ``removed``,
+        ``ms``, and ``rebuild`` when it started over."""
+        return dict(self._live_field(bool(unknown_as_occupied)).last_update)
+
+    def _live_field(self, unknown_as_occupied: bool) -> LiveDistanceField:
+        """The live field of obstacles (occupied voxels, or the frontier set), updated from
+        the blocks whose stamp is newer than the version it holds."""
+        f = self._live.get(unknown_as_occupied)
+        if f is None:
+            from mapper.voxel.esdf_live import LiveDistanceField  # numba: on first use
+
+            cfg = self.config
+            f = LiveDistanceField(
+                cfg.resolution, cfg.distance_field_reach, cfg.distance_field_max_bytes
+            )
+            self._live[unknown_as_occupied] = f
+        if f.version == self._version and f.reset_version == self._reset_version:
+            return f
+        buf, keys = self._store.active()
+        if f.version < 0 or f.reset_version != self._reset_version:
+            changed = None
+        else:
+            changed = keys[self._store.stamps_view()[buf, 0] > f.version]
+            # Re-placing most frames rewrites every block: starting over is then cheaper
+            # than a raise over the whole map.
+            if len(changed) > f.rebuild_fraction * len(keys):
+                changed = None
+        if changed is None:
+            obstacles = (
+                self._frontier_keys() if unknown_as_occupied else self._voxels_with(OCCUPIED)
+            )
+            f.rebuild(obstacles)
+        elif len(changed):
+            if unknown_as_occupied:
+                # a block's frontier voxels depend on its face neighbours' states
+                steps = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                                  [0, 0, 1], [0, 0, -1]], np.int32)  # fmt: skip
+                changed = _unpack(np.unique(_pack((changed[:, None] + steps).reshape(-1, 3))))
+            f.update_blocks(changed, self._obstacle_masks(changed, unknown_as_occupied))
+        else:
+            f.last_update = {"blocks": 0, "inserted": 0, "removed": 0, "ms": 0.0}
+        f.version, f.reset_version = self._version, self._reset_version
+        return f
+
+    def _block_states(self, bkeys: np.ndarray) -> np.ndarray:
+        """(T, 512) int8 states of blocks ``bkeys`` (T, 3); UNKNOWN where not stored."""
+        out = np.full((len(bkeys), BLOCK_VOXELS), UNKNOWN, np.int8)
+        buf, found = self._store.find(bkeys)
+        if found.any():
+            counts = self._store.counts_view()[buf[found]]
+            out[found] = states_of(counts.transpose(0, 2, 1), self.config)
+        return out
+
+    def _obstacle_masks(self, bkeys: np.ndarray, unknown_as_occupied: bool) -> np.ndarray:
+        """(T, 512) bool obstacle voxels of blocks ``bkeys``: the occupied ones, plus (with
+        ``unknown_as_occupied``) the unknown ones face-adjacent to a known voxel, as
+        :meth:`_frontier_keys`."""
+        own = self._block_states(bkeys)
+        if not unknown_as_occupied:
+            return own == OCCUPIED
+        n = len(bkeys)
+        pad = np.full((n, 10, 10, 10), UNKNOWN, np.int8)
+        pad[:, 1:9, 1:9, 1:9] = own.reshape(n, 8, 8, 8)
+        inner = slice(1, 9)
+        for axis in range(3):
+            for s in (-1, 1):
+                step = np.zeros(3, np.int32)
+                step[axis] = s
+                nb = self._block_states(bkeys + step).reshape(n, 8, 8, 8)
+                # the neighbour's layer touching this block, placed in the padding
+                src = [slice(None)] * 3
+                src[axis] = 0 if s > 0 else 7
+                dst = [inner] * 3
+                dst[axis] = 9 if s > 0 else 0
+                pad[(slice(None), *dst)] = nb[(slice(None), *src)]
+        known = pad != UNKNOWN
+        touch = np.zeros((n, 8, 8, 8), bool)
+        for axis in range(3):
+            for s in (0, 2):
+                sl = [inner] * 3
+                sl[axis] = slice(s, s + 8)
+                touch |= known[(slice(None), *sl)]
+        own3 = own.reshape(n, 8, 8, 8)
+        return ((own3 == OCCUPIED) | ((own3 == UNKNOWN) & touch)).reshape(n, BLOCK_VOXELS)
+
     def distance(
         self,
         points: np.ndarray,
@@ -535,7 +631,17 @@ class OccupancyMap:
         one-voxel map at 0.05 m with a 5 m reach. It pays off after roughly 75 M queries per
         version, i.e. for static maps or query-heavy planners (set
         ``distance_method="field"``), not for a live map whose every version is queried a few
-        thousand times."""
+        thousand times.
+
+        ``"live"`` answers from a distance field kept current across versions
+        (:mod:`mapper.voxel.esdf_live`): at the first live query of a new version (or at
+        :meth:`update_distance_field`) only the blocks changed since the version it holds are
+        applied, as obstacle insertions (a lowering wave) and removals (a raise). It answers
+        as ``"field"`` does: the exact distance to a real obstacle centre, never below the true
+        minimum; the error bound and its proof are in that module (tested: within
+        ``sqrt(3) * resolution``). A reset, or a change of more than half of the blocks,
+        rebuilds it. A :meth:`snapshot` does not share it (it builds its own on its first
+        live query)."""
         p, _ = _check_points(points, "points", allow_nonfinite=False)
         if not (np.isfinite(max_distance) and max_distance > 0):
             raise MapError(f"max_distance: must be a positive number of metres, got {max_distance}")
@@ -550,6 +656,8 @@ class OccupancyMap:
 
         if method == "exact":
             dist, grad, nearest = exact(p, md)
+        elif method == "live":
+            dist, grad, nearest = self._live_field(unknown_as_occupied).query(p, md, exact)
         else:
             dist, grad, nearest = self._distance_field(unknown_as_occupied).query(p, md, exact)
         if unknown_as_occupied and len(p):
@@ -756,6 +864,9 @@ class OccupancyMap:
         snap._dropped = self._dropped
         snap._last_update_stamp = self._last_update_stamp
         snap._cache = dict(self._cache)
+        # A live field is updated in place by the map that owns it: a copy would cost its
+        # whole grid per snapshot, so a snapshot builds its own on its first "live" query.
+        snap._live = {}
         return snap
 
     # ------------------------------------------------------------------ persistence, export
