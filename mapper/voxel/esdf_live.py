@@ -84,10 +84,13 @@ ExactFallback = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray, np.n
 
 
 @numba.njit(cache=True, nogil=True)
-def _lower(F, seeds, r2max, nbd, nbs):
+def _lower(F, shape, bmax, seeds, r2max, nbd, nbs):
     """FIFO wave from ``seeds`` (flat voxel indices, already flagged queued) over the
-    26-neighbourhood of the (N, 4) int8 grid ``F``; ``nbd`` (26, 3) neighbour steps,
-    ``nbs`` (26,) the same as flat offsets. Returns (voxels popped, entries lowered).
+    26-neighbourhood of the (N, 4) int8 grid ``F`` of ``shape``; ``nbd`` (26, 3) neighbour
+    steps, ``nbs`` (26,) the same as flat offsets; ``bmax`` (blocks) is raised to bound the
+    squared distances stored in each block. Returns (voxels popped, entries lowered).
+    (Feeding the seeds in spatial chunks, each wave run out before the next, was measured
+    slower: later waves redo what earlier ones lowered.)
     No bounds checks: an entry within ``Ri`` of an obstacle is at least one voxel inside
     the grid (the grid pads every obstacle by ``Ri + 1``)."""
     cap = 1 << 16
@@ -98,6 +101,7 @@ def _lower(F, seeds, r2max, nbd, nbs):
     head, tail = 0, len(seeds)
     pops = 0
     lowered = 0
+    ny, nz = shape[1], shape[2]
     while head < tail:
         u = q[head & (cap - 1)]
         head += 1
@@ -108,6 +112,9 @@ def _lower(F, seeds, r2max, nbd, nbs):
             continue
         oy = np.int64(F[u, 1])
         oz = np.int64(F[u, 2])
+        ux = u // (ny * nz)
+        uy = (u // nz) % ny
+        uz = u % nz
         for k in range(26):
             cx = ox - nbd[k, 0]
             cy = oy - nbd[k, 1]
@@ -126,6 +133,11 @@ def _lower(F, seeds, r2max, nbd, nbs):
             F[w, 1] = cy
             F[w, 2] = cz
             lowered += 1
+            bx = (ux + nbd[k, 0]) >> 3
+            by = (uy + nbd[k, 1]) >> 3
+            bz = (uz + nbd[k, 2]) >> 3
+            if bmax[bx, by, bz] < d2:
+                bmax[bx, by, bz] = d2
             f = F[w, 3]
             if (f & _QUEUED) == 0:
                 F[w, 3] = f | _QUEUED
@@ -143,13 +155,18 @@ def _lower(F, seeds, r2max, nbd, nbs):
 
 
 @numba.njit(cache=True, nogil=True)
-def _raise(F, shape, rblocks, boffs, mark, nbs):
+def _raise(F, shape, rblocks, boffs, bgap2, bmax, mark, nbs):
     """Reset every entry of the blocks within reach of the grid blocks ``rblocks`` (R, 3)
-    (block offsets ``boffs`` (K, 3)) whose obstacle no longer carries the obstacle flag;
-    ``mark`` is a zeroed uint8 grid of blocks (left zeroed). Returns (blocks scanned,
-    entries reset, seeds: valid unqueued neighbours of reset entries, now flagged queued)."""
+    (block offsets ``boffs`` (K, 3), ``bgap2`` (K,) a lower bound on the squared distance
+    between voxels of blocks that far apart) whose obstacle no longer carries the obstacle
+    flag. A block is scanned only if ``bmax`` (its stored squared distances' bound) reaches
+    that gap. ``mark`` is a zeroed uint8 grid of blocks (left zeroed). Returns (blocks
+    scanned, entries reset, seeds: valid unqueued neighbours of reset entries, now flagged
+    queued)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     gx, gy, gz = nx // 8, ny // 8, nz // 8
+    for r in range(len(rblocks)):
+        mark[rblocks[r, 0], rblocks[r, 1], rblocks[r, 2]] |= 2  # lost obstacles
     todo = np.empty((len(rblocks) * len(boffs), 3), np.int64)
     n_todo = 0
     for r in range(len(rblocks)):
@@ -159,36 +176,57 @@ def _raise(F, shape, rblocks, boffs, mark, nbs):
             bz = rblocks[r, 2] + boffs[k, 2]
             if bx < 0 or by < 0 or bz < 0 or bx >= gx or by >= gy or bz >= gz:
                 continue
-            if mark[bx, by, bz] == 0:
-                mark[bx, by, bz] = 1
+            if bmax[bx, by, bz] < bgap2[k]:
+                continue
+            if (mark[bx, by, bz] & 1) == 0:
+                mark[bx, by, bz] |= 1
                 todo[n_todo, 0], todo[n_todo, 1], todo[n_todo, 2] = bx, by, bz
                 n_todo += 1
     reset = np.empty(1024, np.int64)
     n_reset = 0
     syz = ny * nz
-    for t in range(n_todo):
-        bx, by, bz = todo[t, 0], todo[t, 1], todo[t, 2]
-        mark[bx, by, bz] = 0
+    # in memory order: the blocks of one (x, y) column are scanned row by row, so that
+    # each row's runs are contiguous (the scan is bound by memory, not arithmetic)
+    todo = todo[:n_todo]
+    todo = todo[np.argsort((todo[:, 0] * gy + todo[:, 1]) * gz + todo[:, 2])]
+    t0 = 0
+    while t0 < n_todo:
+        t1 = t0
+        while t1 < n_todo and todo[t1, 0] == todo[t0, 0] and todo[t1, 1] == todo[t0, 1]:
+            t1 += 1
+        bx, by = todo[t0, 0], todo[t0, 1]
         for x in range(8 * bx, 8 * bx + 8):
             for y in range(8 * by, 8 * by + 8):
                 row = x * syz + y * nz
-                for z in range(8 * bz, 8 * bz + 8):
-                    v = row + z
-                    ox = np.int64(F[v, 0])
-                    if ox == _SENTINEL:
-                        continue
-                    tgt = v + ox * syz + np.int64(F[v, 1]) * nz + np.int64(F[v, 2])
-                    if F[tgt, 3] & _OBSTACLE:
-                        continue
-                    F[v, 0] = _SENTINEL
-                    F[v, 1] = 0
-                    F[v, 2] = 0
-                    if n_reset == len(reset):
-                        r2 = np.empty(2 * len(reset), np.int64)
-                        r2[:n_reset] = reset
-                        reset = r2
-                    reset[n_reset] = v
-                    n_reset += 1
+                for t in range(t0, t1):
+                    zb = 8 * todo[t, 2]
+                    for z in range(zb, zb + 8):
+                        v = row + z
+                        ox = np.int64(F[v, 0])
+                        if ox == _SENTINEL:
+                            continue
+                        oy = np.int64(F[v, 1])
+                        oz = np.int64(F[v, 2])
+                        # the block table is small and cached: only entries pointing into a
+                        # block that lost obstacles read their obstacle's flag
+                        if (mark[(x + ox) >> 3, (y + oy) >> 3, (z + oz) >> 3] & 2) == 0:
+                            continue
+                        if F[v + ox * syz + oy * nz + oz, 3] & _OBSTACLE:
+                            continue
+                        F[v, 0] = _SENTINEL
+                        F[v, 1] = 0
+                        F[v, 2] = 0
+                        if n_reset == len(reset):
+                            r2 = np.empty(2 * len(reset), np.int64)
+                            r2[:n_reset] = reset
+                            reset = r2
+                        reset[n_reset] = v
+                        n_reset += 1
+        t0 = t1
+    for t in range(n_todo):
+        mark[todo[t, 0], todo[t, 1], todo[t, 2]] = 0
+    for r in range(len(rblocks)):
+        mark[rblocks[r, 0], rblocks[r, 1], rblocks[r, 2]] = 0
     seeds = np.empty(1024, np.int64)
     n_seeds = 0
     for i in range(n_reset):
@@ -310,7 +348,10 @@ class LiveDistanceField:
         g = -(-self.Ri // BLOCK)
         b = np.stack(np.meshgrid(*[np.arange(-g, g + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
         gap = BLOCK * np.maximum(np.abs(b) - 1, 0)
-        self._boffs = np.ascontiguousarray(b[(gap**2).sum(axis=1) <= self.Ri**2], np.int64)
+        keep = (gap**2).sum(axis=1) <= self.Ri**2
+        self._boffs = np.ascontiguousarray(b[keep], np.int64)
+        self._bgap2 = np.ascontiguousarray((gap[keep] ** 2).sum(axis=1), np.int64)
+        self._bmax: np.ndarray | None = None  # per grid block: bound on stored d^2
 
     # ------------------------------------------------------------------ state
     @property
@@ -355,25 +396,30 @@ class LiveDistanceField:
         if 4 * int(np.prod(shape)) > self.max_bytes:
             self.too_large = True
             self.F = None
-            self._mark = None
+            self._mark = self._bmax = None
             return False
         F = np.zeros((int(np.prod(shape)), 4), np.int8)
         F[:, 0] = _SENTINEL
+        blocks = tuple(int(s) // BLOCK for s in shape)
+        bmax = np.zeros(blocks, np.int64)
         if self.F is not None:
             a = self.lo - lo
             old = self.F.reshape(*(int(s) for s in self.shape), 4)
             new = F.reshape(*(int(s) for s in shape), 4)
             sx, sy, sz = (int(s) for s in self.shape)
             new[a[0] : a[0] + sx, a[1] : a[1] + sy, a[2] : a[2] + sz] = old
-        self.F, self.lo, self.shape = F, lo, shape
-        self._mark = np.zeros(tuple(int(s) // BLOCK for s in shape), np.uint8)
+            ab = a // BLOCK
+            gx, gy, gz = self._bmax.shape
+            bmax[ab[0] : ab[0] + gx, ab[1] : ab[1] + gy, ab[2] : ab[2] + gz] = self._bmax
+        self.F, self.lo, self.shape, self._bmax = F, lo, shape, bmax
+        self._mark = np.zeros(blocks, np.uint8)
         return True
 
     # ------------------------------------------------------------------ updates
     def rebuild(self, keys: np.ndarray) -> None:
         """Start over with the obstacle voxels ``keys`` (M, 3) int (unique)."""
         t0 = time.perf_counter()
-        self.F, self._mark, self.too_large = None, None, False
+        self.F, self._mark, self._bmax, self.too_large = None, None, None, False
         self.n_obstacles = int(len(keys))
         if len(keys) == 0 or not self._cover(np.asarray(keys, np.int64)):
             self.last_update = {"rebuild": True, "ms": 1e3 * (time.perf_counter() - t0)}
@@ -381,7 +427,7 @@ class LiveDistanceField:
         idx = self._flat(np.asarray(keys, np.int64))
         self.F[idx, :3] = 0
         self.F[idx, 3] = _OBSTACLE | _QUEUED
-        pops, lowered = _lower(self.F, idx, self.Ri**2, _NB, self._steps())
+        pops, lowered = _lower(self.F, self.shape, self._bmax, idx, self.Ri**2, _NB, self._steps())
         self.last_update = {
             "rebuild": True,
             "inserted": int(len(idx)),
@@ -435,10 +481,13 @@ class LiveDistanceField:
                 self.shape,
                 np.ascontiguousarray(rblocks),
                 self._boffs,
+                self._bgap2,
+                self._bmax,
                 self._mark,
                 self._steps(),
             )
             info.update(scanned_blocks=int(n_scan), reset=int(n_reset))
+            info["raise_ms"] = 1e3 * (time.perf_counter() - t0)
             seeds.append(s)
         if len(ins_keys):
             idx = self._flat(ins_keys)
@@ -449,7 +498,7 @@ class LiveDistanceField:
             seeds.append(fresh)
         seeds = np.concatenate(seeds)
         if len(seeds):
-            pops, _ = _lower(F, seeds, self.Ri**2, _NB, self._steps())
+            pops, _ = _lower(F, self.shape, self._bmax, seeds, self.Ri**2, _NB, self._steps())
             info["popped"] = int(pops)
         info["ms"] = 1e3 * (time.perf_counter() - t0)
         self.last_update = info
