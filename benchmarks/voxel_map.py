@@ -14,7 +14,10 @@ with its load, which is recorded; CPU-time variants are given beside them):
   distance_queries_per_s (map of >= 1 M occupied voxels, batches of 100 k: the default
   path), with _exact (KD-tree) and _field (distance field) measured on the same map and
   batches, the field's build time and bytes, and its error vs the exact path; and the
-  search alone of pykdtree (a library KD-tree) on the same centres and batches, as a peer.
+  search alone of pykdtree (a library KD-tree) on the same centres and batches, as a peer;
+  distance_queries_per_s_live (the live field, ``esdf_live``, answering batches of 100 k
+  between the frames of a 10 Hz ingest on the same kind of map) and esdf_update_ms_per_frame
+  (its update per frame: median, p95), with its error vs the exact path.
 
 Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [--quick]
 """
@@ -22,6 +25,7 @@ Usage: python benchmarks/voxel_map.py --json benchmarks/results/voxel_map.json [
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -222,17 +226,27 @@ class _PykdtreeSearch:
         self.tree.query(rel, k=1, distance_upper_bound=cap)
 
 
+def _terrain_z(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return -2.0 + 0.5 * np.sin(x / 7.0) * np.cos(y / 5.0)
+
+
+def _terrain_map(res: float, target_occupied: int) -> tuple[OccupancyMap, float]:
+    """A rolling seabed with about ``target_occupied`` occupied voxels (one per column),
+    integrated as frame 0; and the side (m) of its square."""
+    side = np.sqrt(target_occupied * 1.1) * res
+    g = np.arange(-side / 2, side / 2, res / 2)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    pts = np.c_[X.ravel(), Y.ravel(), _terrain_z(X, Y).ravel()]
+    m = OccupancyMap(MapConfig(resolution=res))
+    m.integrate_frame(0, np.eye(4), pts)
+    return m, side
+
+
 def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int) -> dict:
     """Both distance paths and the pykdtree peer on the same map and the same batches,
     paired per batch (they answer a batch back to back, alternating which goes first)."""
     rng = np.random.default_rng(0)
-    side = np.sqrt(target_occupied * 1.1) * res  # one occupied voxel per column of a terrain
-    g = np.arange(-side / 2, side / 2, res / 2)
-    X, Y = np.meshgrid(g, g, indexing="ij")
-    Z = -2.0 + 0.5 * np.sin(X / 7.0) * np.cos(Y / 5.0)
-    pts = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
-    m = OccupancyMap(MapConfig(resolution=res))
-    m.integrate_frame(0, np.eye(4), pts)
+    m, side = _terrain_map(res, target_occupied)
     n_occ = m.stats()["occupied"]
     default = MapConfig().distance_method
     q0 = _terrain_queries(rng, side, batch, False)
@@ -305,12 +319,115 @@ def bench_distance(res: float, target_occupied: int, n_batches: int, batch: int)
     return out
 
 
+def _sonar_returns(rng, x: float, heading: float, n_beams: int = 512) -> np.ndarray:
+    """Map-frame returns (N, 3) of one horizontal + vertical fan pair from a vehicle at
+    (x, 0) m heading ``heading``: each beam's first return lies on the seabed (5 cm range
+    noise), one in ten on something standing up to 0.4 m off it."""
+    b = heading + np.deg2rad(np.linspace(-65, 65, n_beams))
+    r = rng.uniform(3.0, 9.0, n_beams)
+    h = np.c_[x + r * np.cos(b), r * np.sin(b)]
+    along = np.linspace(2.0, 10.0, n_beams)  # vertical fan: a line on the seabed ahead
+    v = np.c_[x + along * np.cos(heading), along * np.sin(heading) + rng.normal(0, 0.05, n_beams)]
+    xy = np.r_[h, v]
+    z = _terrain_z(xy[:, 0], xy[:, 1]) + rng.normal(0, 0.05, len(xy))
+    up = rng.random(len(xy)) < 0.1
+    z[up] += rng.uniform(0.1, 0.4, up.sum())
+    return np.c_[xy, z]
+
+
+def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: int = 100_000):
+    """The live distance field while the map ingests at 10 Hz, in one process: each 100 ms
+    a sonar frame pair's returns are integrated and an earlier frame is re-placed (a pose
+    correction: its evidence is removed and added again 3 cm away), the field is brought
+    up to date (timed), and batches of ``batch`` queries (bench_distance's distribution,
+    5 m cap) are answered from it until the next frame is due."""
+    rng = np.random.default_rng(1)
+    m, side = _terrain_map(res, target_occupied)
+    a, b = time.perf_counter(), time.process_time()
+    m.update_distance_field()
+    build_s, build_cpu_s = time.perf_counter() - a, time.process_time() - b
+    field = m._live[False]
+    out: dict = {
+        "distance_live_map_occupied_voxels": int(field.n_obstacles),
+        "distance_live_build_s": build_s,
+        "distance_live_build_cpu_s": build_cpu_s,
+        "distance_live_bytes": field.nbytes,
+        "distance_live_grid": [int(v) for v in field.shape],
+        "distance_live_reach_m": field.reach,
+    }
+    m.distance(_terrain_queries(rng, side, batch, False), 5.0, method="live")  # warm
+    x0 = -side / 4
+    update_ms, ingest_ms, blocks, inserted, removed, rates = [], [], [], [], [], []
+    poses = {}
+    next_frame = time.perf_counter()
+    frame_t = []
+    for i in range(1, n_frames + 1):
+        while True:  # queries until the frame is due (at least one batch per frame)
+            q = _terrain_queries(rng, side, batch, False)
+            t = time.perf_counter()
+            m.distance(q, max_distance=5.0, method="live")
+            rates.append(batch / (time.perf_counter() - t))
+            if time.perf_counter() >= next_frame:
+                break
+        next_frame += 0.1
+        t = time.perf_counter()
+        frame_t.append(t)
+        x = x0 + 0.1 * i  # 1 m/s
+        T = make_transform(np.array([x, 0.0, -0.5]), np.eye(3))
+        pts_body = _sonar_returns(rng, x, 0.05 * np.sin(0.3 * i)) - T[:3, 3]
+        m.integrate_frame(i, T, pts_body)
+        poses[i] = T
+        if i > 5:  # a pose-graph correction of the frame from half a second ago
+            T2 = poses[i - 5].copy()
+            T2[:3, 3] += rng.normal(0, 0.03, 3)
+            m.move_frames({i - 5: T2})
+        ingest_ms.append(1e3 * (time.perf_counter() - t))
+        info = m.update_distance_field()
+        update_ms.append(info["ms"])
+        blocks.append(info.get("blocks", 0))
+        inserted.append(info.get("inserted", 0))
+        removed.append(info.get("removed", 0))
+    q = _terrain_queries(rng, side, batch, False)
+    d_live = m.distance(q, max_distance=5.0, method="live")[0]
+    exact_index_built = "dist" in m._cache  # a far row would have built the KD-tree
+    d_exact = m.distance(q, max_distance=5.0, method="exact")[0]
+    e = d_live - d_exact
+    out.update(
+        {
+            "distance_live_frames": n_frames,
+            "distance_live_frames_per_s": (n_frames - 1) / (frame_t[-1] - frame_t[0]),
+            "esdf_update_ms_per_frame": float(np.median(update_ms)),
+            "esdf_update_ms_p95": float(np.percentile(update_ms, 95)),
+            "esdf_update_ms_max": float(np.max(update_ms)),
+            "distance_live_ingest_ms_median": float(np.median(ingest_ms)),
+            "distance_live_blocks_per_frame": float(np.median(blocks)),
+            "distance_live_inserted_per_frame": float(np.median(inserted)),
+            "distance_live_removed_per_frame": float(np.median(removed)),
+            "distance_queries_per_s_live": float(np.median(rates)),
+            "distance_queries_per_s_live_p10": float(np.percentile(rates, 10)),
+            "distance_live_batches": len(rates),
+            "distance_live_exact_fallback": bool(exact_index_built),
+            "distance_live_error_max_m": float(e.max()),
+            "distance_live_error_min_m": float(e.min()),
+            "distance_live_exact_fraction": float(np.mean(np.abs(e) < 1e-9)),
+            "distance_live_error_bound_m": float(np.sqrt(3.0) * res),
+            "distance_live_load_avg_1min": os.getloadavg()[0],
+        }
+    )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/voxel_map.json"))
     ap.add_argument("--quick", action="store_true", help="small sizes for a smoke run")
+    ap.add_argument("--live-only", action="store_true", help="only the live distance field")
     args = ap.parse_args(argv)
     quick = args.quick
+    if args.live_only:
+        out = bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 50)
+        print(json.dumps(out, indent=1, default=float))
+        return 0
     scene = build_scene()
     out: dict = {"resolution_insert_m": 0.10, "max_range_m": 10.0}
     out.update(bench_insert(scene, 0.10, 10.0, 4 if quick else 12, quick))
@@ -323,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     out["carve_geometry_ms_median_5cm"] = c5["geometry_ms_median"]
     out["carve_free_voxels_5cm"] = c5["free_voxels_median"]
     out.update(bench_distance(0.10, 200_000 if quick else 1_100_000, 3 if quick else 10, 100_000))
+    out.update(bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 50))
     targets = {
         "ratio_vs_octomap": (">=", 5.0),
         "jaccard_vs_octomap": (">=", 0.9),
@@ -330,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
         "distance_queries_per_s": (">=", 1_000_000.0),
         "distance_queries_per_s_field": (">=", 1_000_000.0),
         "distance_queries_per_s_exact": (">=", 1_000_000.0),
+        "distance_queries_per_s_live": (">=", 5_000_000.0),
     }
     rows = []
     for k, v in out.items():
