@@ -67,6 +67,7 @@ _SENTINEL = -128
 _OBSTACLE = 1  # flag byte bits
 _QUEUED = 2
 _MAX_INTERNAL = 127  # int8 offsets
+_AHEAD = 4  # rows a query reads ahead
 MAX_REACH_VOXELS = int(_MAX_INTERNAL / C26)
 """Largest reach (voxels) whose internal reach ``ceil(C26 R)`` fits the int8 offsets."""
 _NB = np.array(
@@ -252,8 +253,20 @@ def _query_impl(points, lo, shape, res, F, cap, dist, grad, nearest, far):
     nx, ny, nz = shape[0], shape[1], shape[2]
     syz = ny * nz
     n_chunks = (n + _kd._CHUNK - 1) // _kd._CHUNK
+    inv = 1.0 / res
+    touched = np.zeros(n_chunks, np.int64)
     for ch in numba.prange(n_chunks):
-        for i in range(ch * _kd._CHUNK, min(n, (ch + 1) * _kd._CHUNK)):
+        touch = 0
+        end = min(n, (ch + 1) * _kd._CHUNK)
+        for i in range(ch * _kd._CHUNK, end):
+            # Read ahead: the dual cell of the query _AHEAD rows on, whose cache lines are
+            # then in flight while this one is answered (the loads are independent).
+            j = min(i + _AHEAD, end - 1)
+            tx = min(max(np.int64(points[j, 0] * inv - lo[0] - 0.5), 0), nx - 2)
+            ty = min(max(np.int64(points[j, 1] * inv - lo[1] - 0.5), 0), ny - 2)
+            tz = min(max(np.int64(points[j, 2] * inv - lo[2]), 0), nz - 1)
+            t0 = tx * syz + ty * nz + tz
+            touch += F[t0, 0] + F[t0 + nz, 0] + F[t0 + syz, 0] + F[t0 + syz + nz, 0]
             qx = points[i, 0] / res - lo[0]
             qy = points[i, 1] / res - lo[1]
             qz = points[i, 2] / res - lo[2]
@@ -305,6 +318,8 @@ def _query_impl(points, lo, shape, res, F, cap, dist, grad, nearest, far):
                 nearest[i, 0], nearest[i, 1], nearest[i, 2] = n0, n1, n2
                 if r > 0:
                     grad[i, 0], grad[i, 1], grad[i, 2] = e0 / r, e1 / r, e2 / r
+        touched[ch] = touch
+    return touched.sum()
 
 
 _query_parallel = numba.njit(parallel=True, cache=True, nogil=True)(
