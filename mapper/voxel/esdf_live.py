@@ -18,6 +18,11 @@ moves two wavefronts:
 The cost follows the change: the raise scans the blocks within ``Ri`` of the blocks that lost
 obstacles, the lower wave visits the voxels whose obstacle changes (and their neighbours).
 
+A rebuild (the first version, a reset, most blocks rewritten) runs the exact transform
+instead of a wave: three 1-D passes in place (nearest obstacle along x, then the lower
+envelopes of Felzenszwalb & Huttenlocher along y and z), 4 s against 38 s for the wave on a
+1.25 M-voxel seabed; its state is a converged wave's (every voxel holds its nearest).
+
 Storage: one dense grid of int32 (three int8 offsets and a flag byte: obstacle, queued) over
 the obstacle voxels' key box padded by ``Ri + 1`` voxels and one block, block-aligned; it
 grows (with slack) when obstacles appear near its edge and is not kept above
@@ -246,6 +251,136 @@ def _raise(F, shape, rblocks, boffs, bgap2, bmax, mark, nbs):
     return n_todo, n_reset, seeds[:n_seeds]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _envelope(f, n, v, zb, best):
+    """Felzenszwalb & Huttenlocher's lower envelope: ``best[q]`` = the sample ``p`` that
+    minimises ``(q - p)^2 + f[p]`` over the finite ``f[:n]`` (-1 if none is finite)."""
+    k = -1
+    for q in range(n):
+        if f[q] < 0:
+            continue
+        if k < 0:
+            k = 0
+            v[0] = q
+            zb[0] = -np.inf
+            zb[1] = np.inf
+            continue
+        while True:  # zb[0] = -inf ends this at k = 0 at the latest
+            p = v[k]
+            sx = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+            if sx > zb[k]:
+                break
+            k -= 1
+        k += 1
+        v[k] = q
+        zb[k] = sx
+        zb[k + 1] = np.inf
+    if k < 0:
+        for q in range(n):
+            best[q] = -1
+        return
+    k = 0
+    for q in range(n):
+        while zb[k + 1] < q:
+            k += 1
+        best[q] = v[k]
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _exact_field(F, shape, bmax, r2max):
+    """The exact field from the obstacle flags alone, by three 1-D passes (x: nearest
+    obstacle of each row, y and z: lower envelopes of the previous pass's squared
+    distances), in place; entries beyond ``r2max`` get the sentinel. Also sets ``bmax``."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    syz = ny * nz
+    big = 1 << 20
+    for y in numba.prange(ny):  # x: forward then backward sweep, nearest obstacle
+        last = np.empty(nz, np.int64)
+        last[:] = -big
+        for x in range(nx):
+            row = x * syz + y * nz
+            for z in range(nz):
+                if F[row + z, 3] & _OBSTACLE:
+                    last[z] = x
+                d = x - last[z]
+                F[row + z, 0] = _SENTINEL if d * d > r2max else -d
+        last[:] = 2 * big
+        for x in range(nx - 1, -1, -1):
+            row = x * syz + y * nz
+            for z in range(nz):
+                if F[row + z, 3] & _OBSTACLE:
+                    last[z] = x
+                d = last[z] - x
+                if d * d <= r2max:
+                    cur = np.int64(F[row + z, 0])
+                    if cur == _SENTINEL or d < -cur:
+                        F[row + z, 0] = d
+    for x in numba.prange(nx):  # y: envelope of dx^2 along each (x, z) column
+        f = np.empty(ny, np.float64)
+        v = np.empty(ny, np.int64)
+        zb = np.empty(ny + 1, np.float64)
+        best = np.empty(ny, np.int64)
+        col = np.empty(ny, np.int8)
+        for z in range(nz):
+            for y in range(ny):
+                c = F[x * syz + y * nz + z, 0]
+                col[y] = c
+                f[y] = -1.0 if c == _SENTINEL else np.float64(c) * c
+            _envelope(f, ny, v, zb, best)
+            for y in range(ny):
+                w = x * syz + y * nz + z
+                b = best[y]
+                if b < 0:
+                    F[w, 0] = _SENTINEL
+                    continue
+                dx = np.int64(col[b])
+                dy = b - y
+                if dx * dx + dy * dy > r2max:
+                    F[w, 0] = _SENTINEL
+                else:
+                    F[w, 0] = dx
+                    F[w, 1] = dy
+    for bx in numba.prange(nx // 8):  # z: envelope of dx^2 + dy^2 along each row
+        f = np.empty(nz, np.float64)
+        v = np.empty(nz, np.int64)
+        zb = np.empty(nz + 1, np.float64)
+        best = np.empty(nz, np.int64)
+        cx = np.empty(nz, np.int8)
+        cy = np.empty(nz, np.int8)
+        for x in range(8 * bx, 8 * bx + 8):
+            for y in range(ny):
+                row = x * syz + y * nz
+                for z in range(nz):
+                    cx[z] = F[row + z, 0]
+                    cy[z] = F[row + z, 1]
+                    f[z] = (
+                        -1.0
+                        if cx[z] == _SENTINEL
+                        else np.float64(cx[z]) * cx[z] + np.float64(cy[z]) * cy[z]
+                    )
+                _envelope(f, nz, v, zb, best)
+                for z in range(nz):
+                    w = row + z
+                    b = best[z]
+                    if b < 0:
+                        F[w, 0] = _SENTINEL
+                        F[w, 1] = F[w, 2] = 0
+                        continue
+                    dx = np.int64(cx[b])
+                    dy = np.int64(cy[b])
+                    dz = b - z
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 > r2max:
+                        F[w, 0] = _SENTINEL
+                        F[w, 1] = F[w, 2] = 0
+                    else:
+                        F[w, 0] = dx
+                        F[w, 1] = dy
+                        F[w, 2] = dz
+                        if bmax[bx, y >> 3, z >> 3] < d2:
+                            bmax[bx, y >> 3, z >> 3] = d2
+
+
 def _query_impl(points, lo, shape, res, F, cap, dist, grad, nearest, far):
     """Answers for map-frame points (n, 3): dual-cell candidates, exact float64 distance
     to the best one; ``far`` marks rows whose own voxel holds no obstacle."""
@@ -440,14 +575,16 @@ class LiveDistanceField:
             self.last_update = {"rebuild": True, "ms": 1e3 * (time.perf_counter() - t0)}
             return
         idx = self._flat(np.asarray(keys, np.int64))
-        self.F[idx, :3] = 0
-        self.F[idx, 3] = _OBSTACLE | _QUEUED
-        pops, lowered = _lower(self.F, self.shape, self._bmax, idx, self.Ri**2, _NB, self._steps())
+        self.F[idx, 3] = _OBSTACLE
+        # From scratch the exact transform is faster than a wave (3 passes in place, on the
+        # map's threads) and is a converged wave's state: every voxel holds its nearest.
+        with _kd._PARALLEL_LOCK:
+            numba.set_num_threads(min(_kd._THREADS, numba.config.NUMBA_NUM_THREADS))
+            _exact_field(self.F, self.shape, self._bmax, self.Ri**2)
         self.last_update = {
             "rebuild": True,
             "inserted": int(len(idx)),
             "removed": 0,
-            "popped": int(pops),
             "ms": 1e3 * (time.perf_counter() - t0),
         }
 
