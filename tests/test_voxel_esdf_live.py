@@ -96,6 +96,24 @@ def test_incremental_updates_match_brute_force_and_a_rebuild():
     assert np.mean(stored - true_held < 1e-9) >= 0.999  # measured: the wave is exact here
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_rebuild_is_the_exact_transform(seed):
+    rng = np.random.default_rng(seed)
+    keys = np.unique(np.r_[rng.integers(-30, 30, (300, 3)), terrain_keys(40)], axis=0)
+    field = LiveDistanceField(RES, 1.2)
+    field.rebuild(keys)
+    stored, true_held, true_empty = stored_vs_exact(field, keys)
+    np.testing.assert_allclose(stored, true_held, atol=1e-9)
+    assert (true_held <= field.Ri + 1e-9).all() and true_empty.min() > field.Ri
+    # the per-block bound the raise relies on
+    F = field.F.reshape(*(int(s) for s in field.shape), 4)
+    d2 = (F[..., :3].astype(np.int64) ** 2).sum(axis=-1) * (F[..., 0] != -128)
+    g = [int(s) // 8 for s in field.shape]
+    per_block = d2.reshape(g[0], 8, g[1], 8, g[2], 8).max(axis=(1, 3, 5))
+    assert (per_block <= field._bmax).all()
+    assert not (F[..., 3] & 2).any()  # nothing left queued
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     st.lists(st.tuples(*[st.integers(-12, 12)] * 3), min_size=0, max_size=40, unique=True),
