@@ -358,15 +358,17 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
     m.distance(_terrain_queries(rng, side, batch, False), 5.0, method="live")  # warm
     x0 = -side / 4
     update_ms, ingest_ms, blocks, inserted, removed, rates = [], [], [], [], [], []
+    cpu_rates = []
     poses = {}
     next_frame = time.perf_counter()
     frame_t = []
     for i in range(1, n_frames + 1):
         while True:  # queries until the frame is due (at least one batch per frame)
             q = _terrain_queries(rng, side, batch, False)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             m.distance(q, max_distance=5.0, method="live")
             rates.append(batch / (time.perf_counter() - t))
+            cpu_rates.append(batch / max(time.process_time() - c, 1e-9))
             if time.perf_counter() >= next_frame:
                 break
         next_frame += 0.1
@@ -405,6 +407,8 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
             "distance_live_removed_per_frame": float(np.median(removed)),
             "distance_queries_per_s_live": float(np.median(rates)),
             "distance_queries_per_s_live_p10": float(np.percentile(rates, 10)),
+            # CPU time of both threads: the figure that moves least with another job's load
+            "distance_queries_per_cpu_s_live": float(np.median(cpu_rates)),
             "distance_live_batches": len(rates),
             "distance_live_exact_fallback": bool(exact_index_built),
             "distance_live_error_max_m": float(e.max()),
@@ -425,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     quick = args.quick
     if args.live_only:
-        out = bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 50)
+        out = bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 100)
         print(json.dumps(out, indent=1, default=float))
         return 0
     scene = build_scene()
@@ -440,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     out["carve_geometry_ms_median_5cm"] = c5["geometry_ms_median"]
     out["carve_free_voxels_5cm"] = c5["free_voxels_median"]
     out.update(bench_distance(0.10, 200_000 if quick else 1_100_000, 3 if quick else 10, 100_000))
-    out.update(bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 50))
+    out.update(bench_distance_live(0.10, 200_000 if quick else 1_100_000, 10 if quick else 100))
     targets = {
         "ratio_vs_octomap": (">=", 5.0),
         "jaccard_vs_octomap": (">=", 0.9),

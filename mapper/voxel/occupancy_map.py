@@ -641,7 +641,19 @@ class OccupancyMap:
         minimum; the error bound and its proof are in that module (tested: within
         ``sqrt(3) * resolution``). A reset, or a change of more than half of the blocks,
         rebuilds it. A :meth:`snapshot` does not share it (it builds its own on its first
-        live query)."""
+        live query). The writer brings it up to date eagerly with
+        :meth:`update_distance_field` after each frame (the field is map state, so the single
+        writer updates it, and no reader's query pays for it); a query that finds it behind
+        updates it first, so an answer never comes from an older version.
+
+        Why ``"exact"`` stays the default although ``"live"`` answers faster and costs less
+        per version on a live map (benchmarks/voxel_map.py, 1.25 M occupied voxels: a 47 ms
+        median update per 10 Hz sonar frame against 0.4 s to rebuild the KD-tree per
+        version): its grid holds 4 bytes per voxel within ``Ri`` of the obstacles (0.9 GB for
+        a 120 x 120 m seabed at 0.10 m with a 5 m reach, against tens of MB for the tree), it
+        costs a 4 s rebuild to start, and every snapshot (what the service's readers query)
+        would build its own. Set ``distance_method="live"`` for an in-process planner on the
+        writer's map."""
         p, _ = _check_points(points, "points", allow_nonfinite=False)
         if not (np.isfinite(max_distance) and max_distance > 0):
             raise MapError(f"max_distance: must be a positive number of metres, got {max_distance}")
