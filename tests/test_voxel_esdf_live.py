@@ -254,6 +254,24 @@ def test_map_live_path_follows_every_kind_of_change(uao):
     compare_with_exact(m, rng, uao)
 
 
+def test_a_replica_fed_by_changes_keeps_its_live_field_current():
+    rng = np.random.default_rng(7)
+    writer = live_map()
+    writer.integrate_frame(0, np.eye(4), rng.uniform(-2, 2, (400, 3)))
+    replica = live_map()
+    replica.apply_changes(writer.export_changes(0))
+    compare_with_exact(replica, rng, False)
+    replica._live[False].rebuild_fraction = 10.0
+    for i in range(1, 4):
+        since = writer.version
+        writer.integrate_frame(i, np.eye(4), rng.uniform(-2, 2, (100, 3)))
+        writer.remove_frame(i - 1)
+        replica.apply_changes(writer.export_changes(since))
+        compare_with_exact(replica, rng, False)
+        info = replica._live[False].last_update
+        assert "rebuild" not in info and info["removed"] > 0 and info["inserted"] > 0
+
+
 def test_the_live_field_updates_once_per_version_and_eagerly_on_request():
     rng = np.random.default_rng(3)
     m = live_map(distance_method="live")
