@@ -339,8 +339,9 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
     """The live distance field while the map ingests at 10 Hz, in one process: each 100 ms
     a sonar frame pair's returns are integrated and an earlier frame is re-placed (a pose
     correction: its evidence is removed and added again 3 cm away), the field is brought
-    up to date (timed), and batches of ``batch`` queries (bench_distance's distribution,
-    5 m cap) are answered from it until the next frame is due."""
+    up to date (timed; by the writer, or in one frame of ten by the first query), and
+    batches of ``batch`` queries (bench_distance's distribution, 5 m cap) are answered from
+    it until the next frame is due."""
     rng = np.random.default_rng(1)
     m, side = _terrain_map(res, target_occupied)
     a, b = time.perf_counter(), time.process_time()
@@ -362,13 +363,27 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
     poses = {}
     next_frame = time.perf_counter()
     frame_t = []
+    lazy_ms, eager_ms = [], []
+    lazy = False
     for i in range(1, n_frames + 1):
+        first = True
         while True:  # queries until the frame is due (at least one batch per frame)
             q = _terrain_queries(rng, side, batch, False)
             t, c = time.perf_counter(), time.process_time()
             m.distance(q, max_distance=5.0, method="live")
-            rates.append(batch / (time.perf_counter() - t))
-            cpu_rates.append(batch / max(time.process_time() - c, 1e-9))
+            dt = time.perf_counter() - t
+            if first:  # the first batch's latency after a frame, with or without the update
+                (lazy_ms if lazy else eager_ms).append(1e3 * dt)
+            if not (first and lazy):  # a lazy first batch times the update too
+                rates.append(batch / dt)
+                cpu_rates.append(batch / max(time.process_time() - c, 1e-9))
+            else:
+                info = dict(m._live[False].last_update)
+                update_ms.append(info["ms"])
+                blocks.append(info.get("blocks", 0))
+                inserted.append(info.get("inserted", 0))
+                removed.append(info.get("removed", 0))
+            first = False
             if time.perf_counter() >= next_frame:
                 break
         next_frame += 0.1
@@ -384,11 +399,14 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
             T2[:3, 3] += rng.normal(0, 0.03, 3)
             m.move_frames({i - 5: T2})
         ingest_ms.append(1e3 * (time.perf_counter() - t))
-        info = m.update_distance_field()
-        update_ms.append(info["ms"])
-        blocks.append(info.get("blocks", 0))
-        inserted.append(info.get("inserted", 0))
-        removed.append(info.get("removed", 0))
+        # one frame in ten is left to the first query (the lazy update), to compare
+        lazy = i % 10 == 5
+        if not lazy:
+            info = m.update_distance_field()
+            update_ms.append(info["ms"])
+            blocks.append(info.get("blocks", 0))
+            inserted.append(info.get("inserted", 0))
+            removed.append(info.get("removed", 0))
     q = _terrain_queries(rng, side, batch, False)
     d_live = m.distance(q, max_distance=5.0, method="live")[0]
     exact_index_built = "dist" in m._cache  # a far row would have built the KD-tree
@@ -402,6 +420,10 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
             "esdf_update_ms_p95": float(np.percentile(update_ms, 95)),
             "esdf_update_ms_max": float(np.max(update_ms)),
             "distance_live_ingest_ms_median": float(np.median(ingest_ms)),
+            # the first 100 k batch after a frame: the writer updated the field (eager), or
+            # the batch did (lazy, one frame in ten)
+            "distance_live_first_batch_ms_eager": float(np.median(eager_ms)),
+            "distance_live_first_batch_ms_lazy": float(np.median(lazy_ms)) if lazy_ms else None,
             "distance_live_blocks_per_frame": float(np.median(blocks)),
             "distance_live_inserted_per_frame": float(np.median(inserted)),
             "distance_live_removed_per_frame": float(np.median(removed)),
