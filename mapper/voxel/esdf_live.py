@@ -16,7 +16,10 @@ moves two wavefronts:
   distances, so no ties are broken by rounding) and within ``Ri``.
 
 The cost follows the change: the raise scans the blocks within ``Ri`` of the blocks that lost
-obstacles, the lower wave visits the voxels whose obstacle changes (and their neighbours).
+obstacles (skipping those whose stored distances, bounded per block as the waves write them,
+cannot reach that far), the lower wave visits the voxels whose obstacle changes and their
+neighbours. Measured (benchmarks/voxel_map.py, 1.25 M-voxel seabed, 5 m reach at 0.10 m, a
+sonar frame pair per update: ~190 blocks, ~310 obstacle voxels in and ~100 out): 47 ms median.
 
 A rebuild (the first version, a reset, most blocks rewritten) runs the exact transform
 instead of a wave: three 1-D passes in place (nearest obstacle along x, then the lower
@@ -24,9 +27,9 @@ envelopes of Felzenszwalb & Huttenlocher along y and z), 4 s against 38 s for th
 1.25 M-voxel seabed; its state is a converged wave's (every voxel holds its nearest).
 
 Storage: one dense grid of int32 (three int8 offsets and a flag byte: obstacle, queued) over
-the obstacle voxels' key box padded by ``Ri + 1`` voxels and one block, block-aligned; it
-grows (with slack) when obstacles appear near its edge and is not kept above
-``max_bytes`` (queries then take the exact path). The grid holds the obstacle set itself (the
+the obstacle voxels' key box padded by ``Ri + 1`` voxels and one block, block-aligned (0.92
+GB for that seabed); it grows (with slack) when obstacles appear near its edge and is not
+kept above ``max_bytes`` (queries then take the exact path). The grid holds the obstacle set itself (the
 flag), so a block's previous obstacles are read from it when the block changes.
 
 Error bound (proved for the converged wave, which every update reaches). Write ``d(c)`` for
@@ -36,16 +39,17 @@ chamfer length (steps 1, sqrt 2, sqrt 3) to the Euclidean length. After a wave e
 of neighbours (w, u) satisfies ``d(w) <= |w - n(u)|`` whenever ``|w - n(u)| <= Ri``
 (a voxel whose obstacle changed was queued and offered to its neighbours). Along a shortest
 26-path from c's nearest obstacle to c each step then adds at most its own length, so
-``d(c) <= C26 d*(c)`` and c holds an obstacle whenever ``d*(c) <= Ri / C26 = R``, the reach
-that is reported. Every stored obstacle is a current one (removals are found by the scan).
+``d(c) <= C26 d*(c)`` and c holds an obstacle whenever ``d*(c) <= Ri / C26``, which is at
+least ``R``, the reach that is reported (``Ri = ceil(C26 R)``). Every stored obstacle is a current one (removals are found by the scan).
 A query at p answers the exact distance to the best obstacle stored at the 8 voxel centres
 around p (its dual cell, as :mod:`mapper.voxel.esdf`): never below the true distance, and
 with c p's own voxel centre (|p - c| <= h = sqrt(3)/2 voxel)
 ``d(p) <= h + d(c) <= d*(p) + (C26 - 1) d*(c) + 2 h``. Where the wave found c's true nearest
-obstacle (a propagated field misses it only where the lattice cell of that obstacle is
-split, Danielsson 1980), this is the static field's ``d*(p) + sqrt(3) voxel``; that tighter
-bound is what the tests check against brute force after random insertions and removals, and
-the benchmark measures how often the answer is exact.
+obstacle, this is the static field's ``d*(p) + sqrt(3) voxel``. A propagated field can miss
+it, rarely, as any vector propagation does (Danielsson 1980); a rebuild never does. That
+tighter bound is what the tests check against brute force after random insertions and
+removals (and they find >= 99.9 % of the stored entries exact); the benchmark measured the
+answers 99.5 % exact, at most 0.020 m off at 0.10 m voxels.
 
 Points whose own voxel holds no obstacle (or lie outside the grid) are at least
 ``R - h`` from every obstacle: capped when ``max_distance`` does not exceed that, otherwise
