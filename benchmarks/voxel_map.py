@@ -359,7 +359,7 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
     m.distance(_terrain_queries(rng, side, batch, False), 5.0, method="live")  # warm
     x0 = -side / 4
     update_ms, ingest_ms, blocks, inserted, removed, rates = [], [], [], [], [], []
-    cpu_rates = []
+    cpu_rates, rebuilds = [], 0
     poses = {}
     next_frame = time.perf_counter()
     frame_t = []
@@ -379,6 +379,7 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
                 cpu_rates.append(batch / max(time.process_time() - c, 1e-9))
             else:
                 info = dict(m._live[False].last_update)
+                rebuilds += bool(info.get("rebuild"))
                 update_ms.append(info["ms"])
                 blocks.append(info.get("blocks", 0))
                 inserted.append(info.get("inserted", 0))
@@ -403,6 +404,7 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
         lazy = i % 10 == 5
         if not lazy:
             info = m.update_distance_field()
+            rebuilds += bool(info.get("rebuild"))
             update_ms.append(info["ms"])
             blocks.append(info.get("blocks", 0))
             inserted.append(info.get("inserted", 0))
@@ -420,6 +422,7 @@ def bench_distance_live(res: float, target_occupied: int, n_frames: int, batch: 
             "esdf_update_ms_p95": float(np.percentile(update_ms, 95)),
             "esdf_update_ms_max": float(np.max(update_ms)),
             "distance_live_ingest_ms_median": float(np.median(ingest_ms)),
+            "distance_live_rebuilds": rebuilds,  # frames whose update started over
             # the first 100 k batch after a frame: the writer updated the field (eager), or
             # the batch did (lazy, one frame in ten)
             "distance_live_first_batch_ms_eager": float(np.median(eager_ms)),
