@@ -19,7 +19,8 @@ The cost follows the change: the raise scans the blocks within ``Ri`` of the blo
 obstacles (skipping those whose stored distances, bounded per block as the waves write them,
 cannot reach that far), the lower wave visits the voxels whose obstacle changes and their
 neighbours. Measured (benchmarks/voxel_map.py, 1.25 M-voxel seabed, 5 m reach at 0.10 m, a
-sonar frame pair per update: ~190 blocks, ~310 obstacle voxels in and ~100 out): 47 ms median.
+sonar frame pair per update: ~190 blocks, ~320 obstacle voxels in and ~100 out): 49 ms median,
+76 ms p95.
 
 A rebuild (the first version, a reset, most blocks rewritten) runs the exact transform
 instead of a wave: three 1-D passes in place (nearest obstacle along x, then the lower
@@ -49,7 +50,7 @@ obstacle, this is the static field's ``d*(p) + sqrt(3) voxel``. A propagated fie
 it, rarely, as any vector propagation does (Danielsson 1980); a rebuild never does. That
 tighter bound is what the tests check against brute force after random insertions and
 removals (and they find >= 99.9 % of the stored entries exact); the benchmark measured the
-answers 99.5 % exact, at most 0.020 m off at 0.10 m voxels.
+answers 99.5 % exact, at most 0.02 m off at 0.10 m voxels.
 
 Points whose own voxel holds no obstacle (or lie outside the grid) are at least
 ``R - h`` from every obstacle: capped when ``max_distance`` does not exceed that, otherwise
