@@ -254,6 +254,31 @@ def test_map_live_path_follows_every_kind_of_change(uao):
     compare_with_exact(m, rng, uao)
 
 
+@pytest.mark.parametrize("fraction", [0.5, 10.0])
+def test_re_placing_every_frame_rewrites_every_block(fraction):
+    """A pose-graph update moving all frames zeroes and re-adds every block: the field
+    starts over (the default) or, forced to, takes it as one incremental update."""
+    rng = np.random.default_rng(8)
+    m = live_map()
+    for i in range(4):
+        m.integrate_frame(i, np.eye(4), rng.uniform(-2, 2, (150, 3)))
+    compare_with_exact(m, rng, False)
+    field = m._live[False]
+    field.rebuild_fraction = fraction
+    moved = {}
+    for i in range(4):
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(0, 0.15, 3)
+        moved[i] = T
+    assert m.move_frames(moved) == 4
+    compare_with_exact(m, rng, False)
+    info = field.last_update
+    if fraction < 1:
+        assert info.get("rebuild")
+    else:
+        assert "rebuild" not in info and info["removed"] > 100 and info["inserted"] > 100
+
+
 def test_a_replica_fed_by_changes_keeps_its_live_field_current():
     rng = np.random.default_rng(7)
     writer = live_map()
