@@ -292,4 +292,8 @@ def test_mapper_merge_command(campaign, tmp_path, capsys):
     assert "merged 2 dives" in printed and "1 of 1 overlapping dive pairs aligned" in printed
     assert main(["merge", str(folders[0]), "--out", str(out), "--quiet"]) == 2
     assert "--force" in capsys.readouterr().err
+    # A dive that meets no other stays where its fix puts it.
+    alone = merge_dives([folders[0]], tmp_path / "alone", progress=False, processes=1)
+    assert (alone.pairs, alone.matches) == ([], [])
+    assert np.allclose(alone.poses[0], alone.fixes[0], atol=1e-6)
     assert main(["simulate", "--campaign", "0", "--out", str(tmp_path / "c")]) == 2
