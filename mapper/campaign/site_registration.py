@@ -21,6 +21,11 @@ Only the parts of the dives that looked at the same place are registered: the se
 each dive whose vehicle position passes within ``overlap_radius_m`` of the other dive's path
 (as placed by the fixes). A pier piling seen from the north and from the south shows two
 different half-cylinders, which ICP would pull together.
+
+A pair so aligned seeds the segment matches (:func:`segment_matches`): every other segment
+of one dive in the overlap, with its neighbours, registered by GICP onto the other dive's
+segments around it. Those are the factors of the site graph, so that a dive can bend where
+its own navigation drifted; they are matched again from the graph's first solution.
 """
 
 from __future__ import annotations
