@@ -20,7 +20,6 @@ every registration with its figures and verdict) and ``report.md`` with ``site.p
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import resource
@@ -286,8 +285,10 @@ def merge_dives(
     site.save(out / SITE_MAP_FILE)
     stage["integrate_s"] = time.perf_counter() - t3
     t4 = time.perf_counter()
-    with contextlib.suppress(Exception):  # an empty site has no surface to mesh
+    if site.stats()["occupied"]:
         site.export_mesh(out / "mesh.ply")
+    else:
+        notes.append("no occupied voxel in the site: no mesh.ply written")
     stage["mesh_s"] = time.perf_counter() - t4
     stage["total_s"] = time.perf_counter() - t0
     result = MergeResult(
