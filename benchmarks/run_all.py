@@ -25,6 +25,7 @@ SCRIPTS = [
     ],
     ["reconstruct.py"],
     ["live.py"],
+    ["campaign.py"],
 ]
 
 
