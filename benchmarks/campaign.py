@@ -2,8 +2,9 @@
 on 1 and on 2 Dask workers, then ``mapper merge`` into one site map.
 
 Measured:
-  * batch wall time on 1 and 2 workers of a ``LocalCluster`` (one core per dive) and the
-    speed-up (target >= 1.8x);
+  * batch wall time on 1 and 2 workers of a ``LocalCluster`` (one core per dive), the median
+    of ``--repeats`` runs each (1 and 2 workers in turn), and the speed-up, the ratio of the
+    medians (target >= 1.8x), beside each repeat's own ratio;
   * the merged map's MAE against the true surfaces, in the site frame after one common gauge
     (the level transform that best fits all dives' site trajectories onto the truth: the site
     frame is only known to the fixes' metre), against the best single dive's MAE measured
@@ -78,6 +79,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=120.0, help="longest dive (s); others 0.5-1x")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default=None, help="scratch folder (default: a temporary one)")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="batch runs per worker count (median; default 3)"
+    )
     args = ap.parse_args()
 
     from mapper.campaign.batch import run_batch
@@ -108,21 +112,30 @@ def main() -> int:
 
     load_before = os.getloadavg()[0]
     runs = {}
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    tasks: dict[int, list[tuple[list[float], list[float]]]] = {1: [], 2: []}
+    for rep in range(args.repeats):
+        for n in (1, 2):
+            out = work / f"batch_{n}"
+            shutil.rmtree(out, ignore_errors=True)
+            t0 = time.perf_counter()
+            summary = run_batch(logs, out, workers=n, progress=True, write_frame_clouds=False)
+            wall = time.perf_counter() - t0
+            failed = [d.name for d in summary.dives if d.status != "done"]
+            if failed:
+                raise SystemExit(f"batch on {n} workers: {failed} did not finish")
+            walls[n].append(wall)
+            tasks[n].append(([d.wall_s for d in summary.dives], [d.cpu_s for d in summary.dives]))
+            print(f"batch on {n} worker(s), run {rep + 1}: {wall:.1f} s", flush=True)
     for n in (1, 2):
-        out = work / f"batch_{n}"
-        t0 = time.perf_counter()
-        summary = run_batch(logs, out, workers=n, progress=True, write_frame_clouds=False)
-        wall = time.perf_counter() - t0
-        failed = [d.name for d in summary.dives if d.status != "done"]
-        if failed:
-            raise SystemExit(f"batch on {n} workers: {failed} did not finish")
+        mid = int(np.argsort(walls[n])[len(walls[n]) // 2])  # the median run's tasks
         runs[n] = {
-            "wall_s": wall,
-            "task_s": [d.wall_s for d in summary.dives],
-            "task_cpu_s": [d.cpu_s for d in summary.dives],
-            "out": out,
+            "wall_s": float(np.median(walls[n])),
+            "task_s": tasks[n][mid][0],
+            "task_cpu_s": tasks[n][mid][1],
+            "out": work / f"batch_{n}",
         }
-        print(f"batch on {n} worker(s): {wall:.1f} s", flush=True)
+    speedups = [a / b for a, b in zip(walls[1], walls[2], strict=True)]
     speedup = runs[1]["wall_s"] / runs[2]["wall_s"]
 
     # Merge in its own process, so that its peak memory is its own.
@@ -184,6 +197,9 @@ def main() -> int:
         "wall_1_worker_s": t1["wall_s"],
         "wall_2_workers_s": t2["wall_s"],
         "speedup_2_workers": speedup,
+        "walls_1_worker_s": walls[1],
+        "walls_2_workers_s": walls[2],
+        "speedups_per_repeat": speedups,
         "task_s_1_worker": t1["task_s"],
         "task_s_2_workers": t2["task_s"],
         "task_cpu_s_1_worker": t1["task_cpu_s"],
@@ -216,8 +232,9 @@ def main() -> int:
         "load_avg_after": os.getloadavg()[0],
     }
     rows = [
-        ["batch wall, 1 / 2 workers", f"{t1['wall_s']:.1f} / {t2['wall_s']:.1f} s", ""],
-        ["speed-up on 2 workers", f"{speedup:.2f}x", ">= 1.8x"],
+        ["batch wall, 1 / 2 workers (median)", f"{t1['wall_s']:.1f} / {t2['wall_s']:.1f} s", ""],
+        ["speed-up on 2 workers (ratio of medians; per run)",
+         f"{speedup:.2f}x; " + ", ".join(f"{x:.2f}" for x in speedups), ">= 1.8x"],
         ["projected speed-up, 64 workers (512 dives / 8 dives)", f"{proj64:.1f}x / {proj64_small:.1f}x", ""],
         ["merged map MAE", f"{merged['mae_cm']:.2f} cm", ""],
         ["best single dive MAE", f"{best_single:.2f} cm", ""],
