@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapper._open3d import o3d
 from mapper.eval.trajectory import (
     count_false_closures,
     evaluate,
@@ -28,6 +27,7 @@ from mapper.eval.trajectory import (
     poses_from_samples,
     write_tum,
 )
+from mapper.export.points import write_cloud
 from mapper.logs import DiveLog, LogError
 from mapper.logs.preflight import navigation_problems
 from mapper.observer import DiveObserver
@@ -70,25 +70,6 @@ class ReconstructionResult:
         return self.dive_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-_EMPTY_PLY = (
-    "ply\nformat ascii 1.0\nelement vertex 0\n"
-    "property double x\nproperty double y\nproperty double z\nend_header\n"
-)
-
-
-def _write_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
-    if not len(points):
-        # Open3D refuses to write a cloud without points; an empty result is still a file.
-        path.write_text(_EMPTY_PLY)
-        return
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    if intensity is not None and len(intensity):
-        g = np.clip(np.asarray(intensity, np.float64) / 255.0, 0, 1)
-        pcd.colors = o3d.utility.Vector3dVector(np.repeat(g[:, None], 3, axis=1))
-    if not o3d.io.write_point_cloud(str(path), pcd):
-        raise PipelineError(f"{path}: Open3D could not write the cloud; is the folder writable?")
-
-
 @dataclass
 class _PlacedClouds:
     """Every frame at its final pose: stamps (s), poses (F, 4, 4) ``T_map_body``, the merged
@@ -118,10 +99,10 @@ def _write_clouds(pipeline: DivePipeline, out: Path, per_frame: bool) -> _Placed
         body_clouds.append((stamps[k], cloud.points))
         merged_intensity.append(cloud.intensity)
         if per_frame:
-            _write_ply(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
+            write_cloud(clouds_dir / f"frame_{fid:06d}.ply", pts, cloud.intensity)
     points = np.vstack(merged) if merged else np.zeros((0, 3))
     intensity = np.concatenate(merged_intensity) if merged_intensity else np.zeros(0)
-    _write_ply(out / "cloud.ply", points, intensity)
+    write_cloud(out / "cloud.ply", points, intensity)
     return _PlacedClouds(stamps, poses, points, body_clouds)
 
 

@@ -62,6 +62,27 @@ def empty_ply(properties: Sequence[str] = PROPERTIES) -> bytes:
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
+_XYZ = PROPERTIES[:3]
+
+
+def write_cloud(path: str | Path, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
+    """Write points (N, 3) m as a PLY through Open3D, grey by ``intensity`` (N,) 0-255 when
+    given; an empty cloud is still a valid file (Open3D writes no empty geometry). Not
+    atomic: a reconstruction writes one per frame."""
+    from mapper._open3d import o3d
+
+    path = Path(path)
+    if not len(points):
+        path.write_bytes(empty_ply(_XYZ))
+        return
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if intensity is not None and len(intensity):
+        g = np.clip(np.asarray(intensity, np.float64) / 255.0, 0, 1)
+        pcd.colors = o3d.utility.Vector3dVector(np.repeat(g[:, None], 3, axis=1))
+    if not o3d.io.write_point_cloud(str(path), pcd):
+        raise ExportError(f"{path}: Open3D could not write the cloud; is the folder writable?")
+
+
 def write_points(m: Any, path: str | Path, what: str = "out") -> None:
     """Write the occupied voxel centres with ``probability`` and ``observations`` as a
     binary PLY (Open3D's tensor point cloud writes the extra properties); atomically."""
