@@ -45,13 +45,13 @@ from mapper.odometry.pcm import LoopCandidate, PairwiseConsistency
 from mapper.odometry.registration import (
     Registration,
     SonarCloud,
-    SonarNoise,
-    SurfaceModel,
     body_covariances,
     constrain_observable,
     covariance_from_information,
     register_gicp,
     restrict_observable,
+    sonar_noise,
+    surface_model,
 )
 from mapper.rig import Rig
 from mapper.transforms import invert
@@ -133,15 +133,8 @@ class Navigator:
         self._last_loop_try = -(10**9)
         # Frames since the last keyframe: (stamp, T_dr, cloud in that frame's body).
         self._recent: deque[tuple[float, np.ndarray, SonarCloud]] = deque()
-        self._noise = SonarNoise(
-            config.icp_sigma_range_m or rig.horizontal.range_resolution_m,
-            math.radians(config.icp_sigma_bearing_deg),
-            math.radians(config.icp_sigma_elevation_deg),
-        )
-        self._surface = SurfaceModel(
-            in_plane_sigma_m=config.icp_in_plane_sigma_m,
-            normal_radius_voxels=config.icp_normal_radius_voxels,
-        )
+        self._noise = sonar_noise(config, rig)
+        self._surface = surface_model(config)
         self.pcm = PairwiseConsistency(
             self._odometry_covariance,
             chi2=config.loop_pcm_chi2,

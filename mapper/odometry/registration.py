@@ -43,6 +43,16 @@ class SonarNoise:
     sigma_elevation_rad: float
 
 
+def sonar_noise(config, rig) -> SonarNoise:
+    """The registration's per-point noise from a ``NavConfig``'s ``icp_sigma_*`` (a range
+    sigma of 0 means the rig's horizontal sonar's range bin)."""
+    return SonarNoise(
+        config.icp_sigma_range_m or rig.horizontal.range_resolution_m,
+        math.radians(config.icp_sigma_bearing_deg),
+        math.radians(config.icp_sigma_elevation_deg),
+    )
+
+
 def sonar_covariances(points_sonar: np.ndarray, noise: SonarNoise) -> np.ndarray:
     """(N, 3, 3) covariances (m^2) of points ``(N, 3)`` given in the sonar frame (x boresight).
 
@@ -209,6 +219,15 @@ class SurfaceModel:
     in_plane_sigma_m: float = 0.8
     normal_eps: float = 0.05
     normal_radius_voxels: float = 2.0
+
+
+def surface_model(config) -> SurfaceModel:
+    """The GICP surface model of a ``NavConfig`` (``icp_in_plane_sigma_m``,
+    ``icp_normal_radius_voxels``)."""
+    return SurfaceModel(
+        in_plane_sigma_m=config.icp_in_plane_sigma_m,
+        normal_radius_voxels=config.icp_normal_radius_voxels,
+    )
 
 
 # ---------------------------------------------------------------------- registration
