@@ -57,11 +57,20 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def yaw_of(R: np.ndarray) -> float | np.ndarray:
+    """Heading (rad) of a body-to-map rotation or pose (3, 3) / (4, 4), or of a stack of
+    them: the angle of the body x axis about the map's z."""
+    if np.ndim(R) == 2:  # one rotation: scalar maths (dead reckoning calls it per sample)
+        return math.atan2(R[1, 0], R[0, 0])
+    R = np.asarray(R)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
 def planar_alignment(T_to: np.ndarray, T_from: np.ndarray) -> np.ndarray:
     """The x-y translation and rotation about z taking pose ``T_from`` onto ``T_to`` in
     position and heading (both (4, 4) in level frames, z up): what relates two frames that
     share gravity and depth but not their horizontal origin and heading."""
-    yaw = math.atan2(T_to[1, 0], T_to[0, 0]) - math.atan2(T_from[1, 0], T_from[0, 0])
+    yaw = yaw_of(T_to) - yaw_of(T_from)
     T = np.eye(4)
     T[:3, :3] = rpy_to_matrix(0.0, 0.0, yaw)
     T[:2, 3] = T_to[:2, 3] - (T[:3, :3] @ T_from[:3, 3])[:2]

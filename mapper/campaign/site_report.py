@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mapper.eval.trajectory import read_tum  # noqa: E402
+from mapper.transforms import yaw_of  # noqa: E402
 
 _MAX_VOXELS = 80_000
 
@@ -70,8 +71,7 @@ def write_site_report(result, site) -> Path:
     lines += ["| dive | fix x, y (m) | fix heading (deg) | site x, y (m) | heading (deg) | "
               "moved from fix (m) |", "|---|---|---|---|---|---|"]  # fmt: skip
     for name, fx, T in zip(result.dives, result.fixes, result.poses, strict=True):
-        yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]))
-        fyaw = math.degrees(math.atan2(fx[1, 0], fx[0, 0]))
+        yaw, fyaw = math.degrees(yaw_of(T)), math.degrees(yaw_of(fx))
         moved = float(np.linalg.norm(T[:3, 3] - fx[:3, 3]))
         lines.append(f"| {name} | {fx[0, 3]:.2f}, {fx[1, 3]:.2f} | {fyaw:.1f} | "
                      f"{T[0, 3]:.2f}, {T[1, 3]:.2f} | {yaw:.1f} | {moved:.2f} |")  # fmt: skip

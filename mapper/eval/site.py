@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapper.eval.trajectory import poses_at
+from mapper.transforms import yaw_of
 
 
 @dataclass(frozen=True)
@@ -28,10 +29,6 @@ class DiveAlignment:
     rms_m: float
     max_m: float
     heading_rms_deg: float
-
-
-def _yaw(T: np.ndarray) -> np.ndarray:
-    return np.arctan2(T[..., 1, 0], T[..., 0, 0])
 
 
 def fit_gauge(est: Sequence[np.ndarray], true: Sequence[np.ndarray]) -> np.ndarray:
@@ -68,7 +65,7 @@ def site_alignment(
     for name, P, T in zip(names, est, true, strict=True):
         GP = G @ P
         d = np.linalg.norm(GP[:, :3, 3] - T[:, :3, 3], axis=1)
-        dyaw = np.angle(np.exp(1j * (_yaw(GP) - _yaw(T))))
+        dyaw = np.angle(np.exp(1j * (yaw_of(GP) - yaw_of(T))))
         out.append(
             DiveAlignment(
                 name,

@@ -39,6 +39,7 @@ from mapper.measurements import DepthSample, DvlSample, ImuSample
 from mapper.odometry.attitude_step import attitude_step, quat_matrix, sample_ok
 from mapper.odometry.config import NavConfig, NavError
 from mapper.rig import Rig
+from mapper.transforms import yaw_of
 
 _NO_QUAT = np.zeros(4)  # placeholder for "no orientation" in the compiled step
 _EYE3 = np.eye(3)
@@ -49,10 +50,6 @@ _IMU_HISTORY = 256
 
 class NavWarning(RuntimeWarning):
     """Navigation input was dropped (emitted once per reason; see ``Navigator.stats``)."""
-
-
-def _yaw(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])
 
 
 def _rz(a: float) -> np.ndarray:
@@ -189,7 +186,7 @@ class DeadReckoner:
             # The orientation output starts after the first samples: align its yaw to the
             # attitude integrated so far, so the heading carries on without a jump.
             R_raw = quat_matrix(q) @ self._R_imu_body
-            self._R_align = _rz(_yaw(self.R) - _yaw(R_raw))
+            self._R_align = _rz(yaw_of(self.R) - yaw_of(R_raw))
         # The AHRS attitude (smoothed with the gyro) when the IMU gives one, else the gyro
         # with an accelerometer tilt correction; M gains this step's trapezoid.
         self.R = attitude_step(
@@ -216,7 +213,7 @@ class DeadReckoner:
     def _init_attitude(self, q: np.ndarray | None, f_b: np.ndarray) -> None:
         if q is not None:
             R_raw = quat_matrix(q) @ self._R_imu_body
-            self._R_align = _rz(-_yaw(R_raw))
+            self._R_align = _rz(-yaw_of(R_raw))
             self.R = self._R_align @ R_raw
         else:  # level from gravity, yaw 0
             u = f_b / max(np.linalg.norm(f_b), 1e-9)

@@ -25,11 +25,7 @@ import math
 import numpy as np
 
 from mapper.odometry.attitude_step import so3_exp
-
-
-def yaw_of(R: np.ndarray) -> float:
-    """Heading (rad) of a body-to-map rotation: the angle of its x axis about the map's z."""
-    return math.atan2(R[1, 0], R[0, 0])
+from mapper.transforms import yaw_of
 
 
 def yaw_rotation(yaw: float) -> np.ndarray:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mapper.sim.dive import DIVES, DiveSpec, SimError, simulate_dive
+from mapper.transforms import yaw_of
 
 CAMPAIGN_FILE = "campaign.json"
 CAMPAIGN_SCENES = ("pier", "mooring")
@@ -109,7 +110,7 @@ def write_campaign(
         # The fix is of the vehicle at the start of the dive's trajectory (its first pose).
         T0 = dive.trajectory.pose(np.zeros(1))[0]
         x, y, z = (float(v) for v in T0[:3, 3])
-        yaw = math.degrees(math.atan2(T0[1, 0], T0[0, 0]))
+        yaw = math.degrees(yaw_of(T0))
         ex, ey, eyaw = dive_plan.fix_error
         SitePrior(
             x_m=x + ex,
