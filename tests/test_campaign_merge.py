@@ -179,11 +179,11 @@ def test_the_site_map_is_every_frame_integrated_at_its_site_pose(campaign, merge
 
 
 def test_a_wrong_match_is_dropped_and_changes_nothing(campaign, merged):
-    from mapper.campaign.merge import MergeConfig, _registration_noise
+    from mapper.campaign.merge import MergeConfig, _registration_models
     from mapper.campaign.submaps import dive_submap
 
     dives, _ = find_dives([*campaign[3][:2], campaign[4]])
-    noise, T_bs = _registration_noise()
+    noise, T_bs, _ = _registration_models()
     cfg = MergeConfig()
     subs = [dive_submap(d, noise, cfg.segment_s, cfg.submap_voxel_m, T_bs) for d in dives]
     good = [m for m in merged.matches if m.accepted]

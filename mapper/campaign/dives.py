@@ -17,11 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from mapper.campaign import CampaignError
-from mapper.campaign.manifest import MANIFEST_FILE
+from mapper.campaign.manifest import MANIFEST_FILE, MAP_FILE, TRAJECTORY_FILE
 from mapper.campaign.site_prior import DIVE_PRIOR_FILE, SitePrior, sidecar_path
-
-MAP_FILE = "map.vmap"  # as mapper.reconstruct writes them (not imported: it loads the pipeline)
-TRAJECTORY_FILE = "trajectory.tum"
 
 
 @dataclass(frozen=True)

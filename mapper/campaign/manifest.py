@@ -32,8 +32,9 @@ FORMAT = 1
 #: the code version covers).
 DEFAULT = "default"
 #: What a finished reconstruction leaves in its folder (see :mod:`mapper.reconstruct`): a
-#: dive missing any of them is reconstructed again.
-OUTPUTS = ("map.vmap", "trajectory.tum", "report.md")
+#: dive missing any of them is reconstructed again; a merge reads the first two.
+MAP_FILE, TRAJECTORY_FILE, REPORT_FILE = "map.vmap", "trajectory.tum", "report.md"
+OUTPUTS = (MAP_FILE, TRAJECTORY_FILE, REPORT_FILE)
 STATUSES = ("pending", "done", "failed")
 
 _CHUNK = 1 << 20  # logs can be GBs: hashed 1 MiB at a time

@@ -1,13 +1,15 @@
 """Dives of one site merged into one site map: the ``mapper merge`` job.
 
-1. Each dive is read once and reduced to a registration submap
-   (:mod:`mapper.campaign.submaps`); its frames are dropped at once.
+1. Each dive's map is read and reduced to a registration submap
+   (:mod:`mapper.campaign.submaps`); its frames are dropped at once (step 4 reads the map
+   again: two reads of every file buy never holding two dives' frames).
 2. Dives whose paths, as their fixes place them, come close are registered pairwise
    (:mod:`mapper.campaign.site_registration`).
-3. One pose per dive is solved in a robust pose graph with the fixes as priors
-   (:mod:`mapper.campaign.site_graph`).
+3. One pose per dive segment is solved in a robust pose graph with the fixes as priors and
+   segment-to-segment registrations between dives (:mod:`mapper.campaign.site_graph`).
 4. The site's occupancy is integrated again from every frame's own contribution at its
-   site pose ``T_site_dive @ T_dive_body``, dive after dive: integer hit and miss counts
+   site pose (its segment's correction applied to ``T_dive_body``), dive after dive: integer
+   hit and miss counts
    add, so the site map is exactly what integrating all frames into one map would give,
    never a blend of the dives' clamped maps. One dive's frames are in memory at a time,
    beside the site's blocks; the site map keeps the evidence, not the frames (re-merge from
@@ -44,6 +46,7 @@ from mapper.campaign.site_registration import (
     segment_matches,
 )
 from mapper.campaign.submaps import DiveSubmap, dive_submap
+from mapper.transforms import yaw_of
 
 SITE_MAP_FILE = "site.vmap"
 
@@ -89,36 +92,15 @@ def _peak_rss_mb(who: int) -> float:
     return resource.getrusage(who).ru_maxrss / 1024.0  # Linux reports kB
 
 
-def _registration_noise():
+def _registration_models():
+    """The dives' own registration settings: per-point sonar noise, the horizontal sonar's
+    mount (for frames without fans) and the GICP surface model."""
     from mapper.odometry.config import NavConfig
-    from mapper.odometry.registration import SonarNoise
+    from mapper.odometry.registration import sonar_noise, surface_model
     from mapper.rig import default_rig
 
     c, rig = NavConfig(), default_rig()
-    return SonarNoise(
-        c.icp_sigma_range_m or rig.horizontal.range_resolution_m,
-        math.radians(c.icp_sigma_bearing_deg),
-        math.radians(c.icp_sigma_elevation_deg),
-    ), rig.T_body_horizontal
-
-
-def _surface():
-    from mapper.odometry.config import NavConfig
-    from mapper.odometry.registration import SurfaceModel
-
-    c = NavConfig()
-    return SurfaceModel(c.icp_in_plane_sigma_m, normal_radius_voxels=c.icp_normal_radius_voxels)
-
-
-def _write_cloud(path: Path, points: np.ndarray) -> None:
-    from mapper._open3d import o3d
-    from mapper.export.atomic import atomic_file
-
-    with atomic_file(path, "SITE") as tmp:
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        if len(points) == 0 or not o3d.io.write_point_cloud(str(tmp), pcd):
-            tmp.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
-                           "property float y\nproperty float z\nend_header\n")  # fmt: skip
+    return sonar_noise(c, rig), rig.T_body_horizontal, surface_model(c)
 
 
 def _first_placement(subs: list[DiveSubmap], alignments: list[PairAlignment]) -> list[np.ndarray]:
@@ -160,6 +142,7 @@ def _integrate(
     (one (F, 4, 4) array per dive, frames in the map's order), one dive in memory at a time;
     each dive's trajectory and cloud are written in the site frame on the way."""
     from mapper.eval.trajectory import write_tum
+    from mapper.export.points import write_cloud
     from mapper.voxel import OccupancyMap
     from mapper.voxel.rebuild_pool import close_pool, rebuild_pool
 
@@ -189,7 +172,7 @@ def _integrate(
             site.integrate_frames(frames, processes=processes, pool=pool, keep=False)
             stamps, traj = dive.trajectory()
             write_tum(out / "trajectories" / f"{dive.name}.tum", stamps, C[: len(traj)] @ traj)
-            _write_cloud(
+            write_cloud(
                 out / "clouds" / f"{dive.name}.ply",
                 np.concatenate(clouds) if clouds else np.zeros((0, 3)),
             )
@@ -230,7 +213,7 @@ def merge_dives(
         for old in ("trajectories", "clouds"):
             shutil.rmtree(out / old, ignore_errors=True)
 
-    noise, T_bs = _registration_noise()
+    noise, T_bs, surface = _registration_models()
     subs: list[DiveSubmap] = []
     for d in tqdm(dives, desc="read dives", unit="dive", disable=not progress):
         subs.append(dive_submap(d, noise, cfg.segment_s, cfg.submap_voxel_m, T_bs))
@@ -240,7 +223,6 @@ def merge_dives(
     m = cfg.match
     widest = max(math.hypot(p.sigma_xy_m, p.sigma_xy_m) for p in priors.values())
     pairs = candidate_pairs(subs, m.overlap_radius_m + m.n_sigma * widest)
-    surface = _surface()
     alignments: list[PairAlignment] = []
     for i, j in tqdm(pairs, desc="align dives", unit="pair", disable=not progress):
         pair = align_dives(i, j, subs[i], subs[j], relative_sigma(subs[i], subs[j], priors),
@@ -285,7 +267,8 @@ def merge_dives(
     site.save(out / SITE_MAP_FILE)
     stage["integrate_s"] = time.perf_counter() - t3
     t4 = time.perf_counter()
-    if site.stats()["occupied"]:
+    map_stats = site.stats()
+    if map_stats["occupied"]:
         site.export_mesh(out / "mesh.ply")
     else:
         notes.append("no occupied voxel in the site: no mesh.ply written")
@@ -298,7 +281,7 @@ def merge_dives(
         poses,
         alignments,
         matches,
-        site.stats(),
+        map_stats,
         stage,
         _peak_rss_mb(resource.RUSAGE_SELF),
         _peak_rss_mb(resource.RUSAGE_CHILDREN),
@@ -316,7 +299,7 @@ def _pose_dict(T: np.ndarray) -> dict:
         "x_m": float(T[0, 3]),
         "y_m": float(T[1, 3]),
         "z_m": float(T[2, 3]),
-        "yaw_deg": math.degrees(math.atan2(T[1, 0], T[0, 0])),
+        "yaw_deg": math.degrees(yaw_of(T)),
     }
 
 

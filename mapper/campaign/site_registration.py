@@ -37,6 +37,7 @@ import numpy as np
 from scipy import fft, ndimage
 
 from mapper.campaign.submaps import DiveSubmap
+from mapper.odometry.config import NavConfig
 from mapper.odometry.registration import SurfaceModel, register_gicp
 from mapper.transforms import invert, rpy_to_matrix
 
@@ -59,7 +60,7 @@ class MatchConfig:
     match_every: int = 2  # segment matches: every 2nd segment of the overlap
     match_halfwidth: int = 1  # segments either side merged into a match's source
     levels: tuple[tuple[float, float], ...] = ((0.4, 1.0), (0.2, 0.5), (0.1, 0.3))
-    cov_inflation: float = 100.0  # as the dives' own loop closures (NavConfig)
+    cov_inflation: float = NavConfig.icp_cov_inflation  # as the dives' own loop closures
 
 
 @dataclass

@@ -82,7 +82,12 @@ def dive_submap(
     ids = m.frame_ids()
     T_fix = dive_in_site(dive.prior, stamps, poses)
     # Frames and trajectory rows are both in frame order; the trajectory gives their times.
-    frame_t = stamps[: len(ids)] if len(stamps) >= len(ids) else np.arange(len(ids)) * 0.2
+    if len(stamps) != len(ids):
+        raise CampaignError(
+            f"{dive.folder}: trajectory.tum has {len(stamps)} poses but map.vmap {len(ids)} "
+            "frames; the folder is not one reconstruction, reconstruct the dive again"
+        )
+    frame_t = stamps
     seg = np.floor((frame_t - frame_t[0]) / segment_s).astype(int) if len(ids) else np.zeros(0)
     positions, clouds, refs = [], [], []
     frame_segment = np.zeros(len(ids), int)
@@ -97,7 +102,7 @@ def dive_submap(
             cov = body_covariances(rec.points_body, T_bs, noise)
             parts.append(SonarCloud(rec.points_body, cov).transformed(rec.T_map_body))
             where.append(rec.T_map_body[:3, 3])
-        if not parts:  # no points: the frames ride with the previous segment
+        if not parts:  # no points: the frames ride with the previous segment (or the first)
             frame_segment[members] = max(len(refs) - 1, 0)
             continue
         frame_segment[members] = len(refs)
