@@ -165,6 +165,17 @@ def _lower(F, shape, bmax, seeds, r2max, nbd, nbs):
     return pops, lowered
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _append(buf, n, v):
+    """``buf`` with ``v`` at index ``n``, doubled first when full (a growable int64 list)."""
+    if n == len(buf):
+        grown = np.empty(2 * len(buf), np.int64)
+        grown[:n] = buf
+        buf = grown
+    buf[n] = v
+    return buf
+
+
 @numba.njit(cache=True, nogil=True)
 def _raise(F, shape, rblocks, boffs, bgap2, bmax, mark, nbs):
     """Reset every entry of the blocks within reach of the grid blocks ``rblocks`` (R, 3)
@@ -227,11 +238,7 @@ def _raise(F, shape, rblocks, boffs, bgap2, bmax, mark, nbs):
                         F[v, 0] = _SENTINEL
                         F[v, 1] = 0
                         F[v, 2] = 0
-                        if n_reset == len(reset):
-                            r2 = np.empty(2 * len(reset), np.int64)
-                            r2[:n_reset] = reset
-                            reset = r2
-                        reset[n_reset] = v
+                        reset = _append(reset, n_reset, v)
                         n_reset += 1
         t0 = t1
     for t in range(n_todo):
@@ -247,11 +254,7 @@ def _raise(F, shape, rblocks, boffs, bgap2, bmax, mark, nbs):
             if F[w, 0] == _SENTINEL or (F[w, 3] & _QUEUED):
                 continue
             F[w, 3] = F[w, 3] | _QUEUED
-            if n_seeds == len(seeds):
-                s2 = np.empty(2 * len(seeds), np.int64)
-                s2[:n_seeds] = seeds
-                seeds = s2
-            seeds[n_seeds] = w
+            seeds = _append(seeds, n_seeds, w)
             n_seeds += 1
     return n_todo, n_reset, seeds[:n_seeds]
 
