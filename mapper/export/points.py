@@ -62,18 +62,21 @@ def empty_ply(properties: Sequence[str] = PROPERTIES) -> bytes:
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
-_XYZ = PROPERTIES[:3]
+# Open3D writes no empty geometry; an empty cloud is still a valid file.
+_EMPTY_CLOUD = (
+    "ply\nformat ascii 1.0\nelement vertex 0\n" + "\n".join(PROPERTIES[:3]) + "\nend_header\n"
+)
 
 
 def write_cloud(path: str | Path, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
     """Write points (N, 3) m as a PLY through Open3D, grey by ``intensity`` (N,) 0-255 when
-    given; an empty cloud is still a valid file (Open3D writes no empty geometry). Not
-    atomic: a reconstruction writes one per frame."""
+    given; an empty cloud is an ASCII PLY with no vertex. Not atomic: a reconstruction
+    writes one per frame."""
     from mapper._open3d import o3d
 
     path = Path(path)
     if not len(points):
-        path.write_bytes(empty_ply(_XYZ))
+        path.write_text(_EMPTY_CLOUD)
         return
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if intensity is not None and len(intensity):
