@@ -146,6 +146,13 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="niceness of the pipeline worker process, 0-19 (default %(default)s)",
     )
     p.add_argument(
+        "--pipeline-idle",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="run the pipeline worker under SCHED_IDLE on Linux, so that any query preempts "
+        "it at once (default: yes)",
+    )
+    p.add_argument(
         "--publish-interval",
         type=float,
         default=0.2,
@@ -281,6 +288,7 @@ def run(args: argparse.Namespace) -> int:
         ingest_process=args.ingest_process,
         publish_interval=args.publish_interval,
         pipeline_nice=args.pipeline_nice,
+        pipeline_idle=args.pipeline_idle,
         timing_log=Path(args.timing_log) if args.timing_log else None,
         switch_interval=args.switch_interval,
         query_threads=max(0, args.query_threads),

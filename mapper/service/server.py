@@ -190,6 +190,9 @@ class ServerConfig:
     ingest_process: bool = False
     #: CPU niceness added to that process (planner queries first when CPU is short).
     pipeline_nice: int = 19
+    #: Run that process under SCHED_IDLE too (Linux): it then yields the core at once to any
+    #: woken query thread, where niceness alone lets it finish its time slice first.
+    pipeline_idle: bool = True
     #: Python thread switch interval of the serving process (s; ``sys.setswitchinterval``).
     #: CPython's 5 ms. Measured under load (benchmarks/service_load.py, both APIs
     #: alternating): 0.5 ms gave a stream p99 of 22 ms and a map 10 s behind ingest, 5 ms
@@ -815,6 +818,7 @@ class MapperServer:
                     self.config.pipeline_nice,
                     env=self.config.pipeline_env,
                     frame_clouds=self.config.frame_clouds,
+                    idle=self.config.pipeline_idle,
                 )
         else:
             from mapper.pipeline import DivePipeline

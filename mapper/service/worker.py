@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import multiprocessing as mp
+import os
 import threading
 from pathlib import Path
 from typing import Any
@@ -42,9 +43,15 @@ class RemoteFailure(MapperError):
 
 # ------------------------------------------------------------------------------ child side
 def _worker_main(
-    conn, rig, pipeline_config, map_path, niceness: int = 0, env=None, frame_clouds=False
+    conn,
+    rig,
+    pipeline_config,
+    map_path,
+    niceness: int = 0,
+    env=None,
+    frame_clouds=False,
+    idle: bool = False,
 ) -> None:
-    import os
     import warnings
 
     for key, value in (env or {}).items():  # before any library reads it
@@ -59,6 +66,8 @@ def _worker_main(
             os.nice(niceness)
         except OSError:
             pass
+    if idle:
+        _schedule_idle()
 
     from mapper.pipeline import DivePipeline
     from mapper.voxel import OccupancyMap
@@ -130,6 +139,23 @@ def _worker_main(
             conn.send((False, (type(e).__name__, str(e), isinstance(e, ValueError))))
 
 
+def _schedule_idle() -> bool:
+    """Put this process under Linux's ``SCHED_IDLE`` policy; False where there is none.
+
+    Niceness only weights the CPU shares: a niced worker in the middle of its time slice
+    still keeps a woken query thread waiting for the core. A ``SCHED_IDLE`` task is
+    preempted as soon as any normal task wakes, so the pipeline runs on what the server and
+    the planners leave (measured, benchmarks/service_load.py: stream p99 4.4 -> 3.0 ms
+    while ingesting), and unprivileged processes may lower themselves to it."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except OSError:
+        return False
+    return True
+
+
 # ----------------------------------------------------------------------------- parent side
 class _RemoteMap:
     """The worker's live map as the MapStore jobs see it (``p.map.clear_box`` ...)."""
@@ -161,9 +187,12 @@ class PipelineWorker:
         niceness: int = 19,
         env: dict | None = None,
         frame_clouds: bool = False,
+        idle: bool = True,
     ):
         """``env``: environment changes for the child (value None: unset), applied before
-        it imports the pipeline. ``frame_clouds``: frame results keep their fused cloud."""
+        it imports the pipeline. ``frame_clouds``: frame results keep their fused cloud.
+        ``idle``: the child runs under ``SCHED_IDLE`` where the OS has it (Linux), beside
+        its ``niceness``."""
         # The worker's answers unpickle to pipeline types (frame results ...): import their
         # modules now, before serving, not on the first ingest message (an import holds the
         # GIL for seconds and would stall every planner query meanwhile).
@@ -181,6 +210,7 @@ class PipelineWorker:
                 niceness,
                 dict(env or {}),
                 frame_clouds,
+                idle,
             ),
             name="mapper-pipeline",
             daemon=True,
@@ -214,6 +244,11 @@ class PipelineWorker:
             return value
         name, msg, is_value = value
         raise (RemoteRejection if is_value else RemoteFailure)(f"{name}: {msg}")
+
+    @property
+    def pid(self) -> int | None:
+        """The worker process's id."""
+        return self._proc.pid
 
     @property
     def alive(self) -> bool:
