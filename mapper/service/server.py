@@ -70,10 +70,7 @@ _CODES = {
 }
 #: Request values (3 per point) from which the call's temporaries are given back to the OS.
 _PACKED_MIN_VALUES = 30_000
-#: Points from which a request is read, and a distance answer built, through wire bytes
-#: rather than a Python float per value: faster from about 16 points (10 000 points 3.4 ->
-#: 0.36 ms on an empty map); single-point planner queries keep the plain path.
-_PACKED_MIN_POINTS = 64
+_PACKED_MIN_POINTS = packed.PACKED_MIN_POINTS
 #: ExportFormat -> the name of that format in mapper.export.formats
 _EXPORT_FORMATS = {
     pb.EXPORT_FORMAT_MESH_PLY: "mesh-ply",
