@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from mapper.service import packed
-from mapper.service.client import _pts
+from mapper.service.client import _pts  # the request builder (convert.points_to_proto)
 from mapper.service.proto_gen import mapper_pb2 as pb
 
 _ANY_DOUBLE = st.floats(allow_nan=True, allow_infinity=True, width=64)

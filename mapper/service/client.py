@@ -21,7 +21,7 @@ import numpy as np
 
 from mapper.errors import MapperError
 from mapper.measurements import DepthSample, DvlSample, ImuSample
-from mapper.service import convert, packed
+from mapper.service import convert
 from mapper.service.limits import ServiceLimits
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.service.proto_gen import mapper_pb2_grpc as pb_grpc
@@ -111,11 +111,7 @@ def _pts(points, name: str) -> pb.Points:
         p = p[None, :]
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"{name}: expected shape (N, 3), got {p.shape}")
-    if len(p) >= packed.PACKED_MIN_POINTS:
-        # the same message from its wire bytes: .tolist() made a Python float per value
-        # (1.3 ms for 10 000 points, a fifth of a batch call through loopback)
-        return pb.Points.FromString(packed.doubles_bytes(1, p.ravel()))
-    return pb.Points(xyz=p.ravel().tolist())
+    return convert.points_to_proto(p)
 
 
 def _vec3(values, name: str) -> list[float]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from mapper.measurements import DepthSample, DvlSample, ImuSample
+from mapper.service import packed
 from mapper.service.limits import RESOURCE_EXHAUSTED, RequestError
 from mapper.service.proto_gen import mapper_pb2 as pb
 from mapper.sonar import PolarImage, SonarError, SonarPair
@@ -68,6 +69,10 @@ def points_to_proto(points: np.ndarray) -> pb.Points:
     p = np.ascontiguousarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points: expected shape (N, 3), got {p.shape}")
+    if len(p) >= packed.PACKED_MIN_POINTS:
+        # the same message from its wire bytes: .tolist() made a Python float per value
+        # (1.3 ms for 10 000 points, a fifth of a batch distance call through loopback)
+        return pb.Points.FromString(packed.doubles_bytes(1, p.ravel()))
     return pb.Points(xyz=p.ravel().tolist())
 
 
