@@ -434,3 +434,20 @@ def test_replay_of_an_unreadable_log_reports_failed(inproc, tmp_path):
     assert str(tmp_path) not in s["replay_error"] and "not-a-bag.bag" in s["replay_error"]
     assert c.health(HEALTH_NAME) == "NOT_SERVING"
     assert c.health() == "SERVING"  # the server itself goes on
+
+
+def test_a_large_distance_answer_is_the_small_answers_with_the_map_version(client):
+    # >= 64 points: the server answers with wire bytes built from numpy; below, a message
+    client.integrate_cloud(now(), wall_cloud(x=6.0), pose())
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([2.0, -3.0, -3.0], [9.0, 3.0, 3.0], size=(300, 3))
+    big = client.distance_response(pts, max_distance=2.0)
+    small = [client.distance_response(pts[i : i + 50], max_distance=2.0) for i in range(0, 300, 50)]
+    assert big.map_version == client.stats()["map_version"] > 0
+    np.testing.assert_array_equal(
+        np.asarray(big.distance), np.concatenate([np.asarray(s.distance) for s in small])
+    )
+    np.testing.assert_array_equal(
+        np.asarray(big.nearest), np.concatenate([np.asarray(s.nearest) for s in small])
+    )
+    assert (np.asarray(big.distance) < 2.0).any()  # the wall is within reach of some points

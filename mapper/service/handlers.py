@@ -48,6 +48,16 @@ def _decoder(cls: Any) -> Callable[[bytes], Any]:
     return decode
 
 
+def _encoder(cls: Any) -> Callable[[Any], bytes]:
+    def encode(response) -> bytes:
+        # A handler may hand back the wire bytes themselves: a large answer is built as
+        # bytes from numpy arrays, and parsing it into a message only for gRPC to write
+        # it out again cost 0.25 ms per 10 000-point distance answer.
+        return response if isinstance(response, bytes) else cls.SerializeToString(response)
+
+    return encode
+
+
 def _checked_iterator(requests: Iterator, context: grpc.ServicerContext) -> Iterator:
     for i, r in enumerate(requests):
         if isinstance(r, Malformed):
@@ -109,7 +119,7 @@ def add_servicer(servicer: Any, server: grpc.Server) -> None:
         handlers[m.name] = _KINDS[streams](
             _wrap(getattr(servicer, m.name), *streams),
             request_deserializer=_decoder(req),
-            response_serializer=resp.SerializeToString,
+            response_serializer=_encoder(resp),
         )
     server.add_generic_rpc_handlers(
         (grpc.method_handlers_generic_handler(SERVICE.full_name, handlers),)

@@ -399,9 +399,10 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
             )
         return pts, md, bool(request.unknown_as_occupied)
 
-    def _large_distance_answer(self, view, pts, md, unknown_as_occupied, context):
+    def _large_distance_answer(self, view, pts, md, unknown_as_occupied, context) -> bytes:
         """A large distance query in chunks (bounded temporaries; the call's end stops it),
-        its response built from wire bytes; the freed memory goes back to the OS."""
+        answered as the response's wire bytes (the handlers' serializer passes bytes
+        through); the freed memory goes back to the OS."""
         n = len(pts)
         dist, grad, nearest = np.empty(n), np.empty((n, 3)), np.empty((n, 3))
 
@@ -416,13 +417,12 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
                 packed.doubles_bytes(1, dist),
                 packed.doubles_bytes(2, grad.ravel()),
                 packed.doubles_bytes(3, nearest.ravel()),
+                pb.DistanceResponse(map_version=view.version).SerializeToString(),
             )
         )
-        response = pb.DistanceResponse.FromString(data)
-        response.map_version = view.version
         if context is not None:
             _give_back_if_large(context, 3 * n)
-        return response
+        return data
 
     def _distance_answer(
         self,
@@ -430,10 +430,10 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         pin,
         client_send: float = float("nan"),
         context: grpc.ServicerContext | None = None,
-    ) -> pb.DistanceResponse:
+    ) -> pb.DistanceResponse | bytes:
         """The one implementation of a distance query: validate ``request``, read the view
-        that ``pin()`` returns (one consistent map version), build the response. Records the
-        stages when timing is on."""
+        that ``pin()`` returns (one consistent map version), build the response (a large
+        one as its wire bytes). Records the stages when timing is on."""
         timer = self.timer
         t0 = time.monotonic() if timer is not None else 0.0
         pts, md, unknown_as_occupied = self._distance_args(request)
