@@ -36,6 +36,11 @@ Then, with ingest finished, ``--batch-seconds`` (5) of back-to-back batch QueryD
 ``frames_ingested`` (frames the server acknowledged as integrated), ``frames_in_map`` (the
 server's count afterwards), ``query_p50_ms``, ``query_p99_ms``, ``batch_points_per_s``.
 
+All of it is repeated ``--repeats`` times (3), each with a fresh server, and the latencies,
+CPU per query, batch rate and ack lag are reported as medians over the runs (the machine is
+shared and a single run's p99 moved by +-0.5 ms from one run to the next); every run's
+figures are kept under ``runs``.
+
 The pairs are rendered by the simulator before the timed part: one render per
 ``1/--render-hz`` s of the trajectory (2 Hz); the 10 Hz stream reuses the nearest render, so
 the images trail the navigation by at most 0.25 s of vehicle motion. Rendering 600 distinct
@@ -508,63 +513,52 @@ def stage_report(path: Path, lat: list, t_start: float, t_end: float) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", default="benchmarks/results/service_load.json")
-    ap.add_argument("--duration", type=float, default=60.0, help="ingest + query phase (s)")
-    ap.add_argument(
-        "--rate", type=float, default=10.0, help="frame pairs per second (0: no ingest)"
-    )
-    ap.add_argument("--clients", type=int, default=16, help="concurrent planner clients")
-    ap.add_argument("--query-hz", type=float, default=50.0, help="calls/s per planner client")
-    ap.add_argument(
-        "--client-mode",
-        choices=("aio", "threads"),
-        default="aio",
-        help="planner clients as grpc.aio coroutines (one channel each) or as threads of "
-        "the sync client (default %(default)s)",
-    )
-    ap.add_argument(
-        "--procs",
-        type=int,
-        default=None,
-        help="planner processes the clients are split over (default: 1 with aio, 4 with threads)",
-    )
-    ap.add_argument(
-        "--query-api",
-        choices=("stream", "unary"),
-        default="stream",
-        help="planner queries on a StreamDistance stream or as QueryDistance calls "
-        "(default %(default)s)",
-    )
-    ap.add_argument(
-        "--compare-window",
-        type=float,
-        default=0.0,
-        help="planners alternate between the default and the other API in windows of this "
-        "many seconds (0: the default API only)",
-    )
-    ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
-    ap.add_argument("--batch-seconds", type=float, default=5.0)
-    ap.add_argument(
-        "--baseline-seconds", type=float, default=10.0, help="planners-only phase first (s)"
-    )
-    ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
-    ap.add_argument("--serve-arg", action="append", default=[], help="extra mapper serve args")
-    ap.add_argument(
-        "--timings",
-        action="store_true",
-        help="log server-side stage timings and report where slow queries spent their time",
-    )
-    args = ap.parse_args(argv)
-    if not (0 < args.duration <= 600):
-        ap.error("--duration: must be in (0, 600] s")
-    if args.compare_window < 0:
-        ap.error("--compare-window: must be >= 0")
+#: Figures given as the median over the runs (each run's are kept under ``runs``).
+MEDIAN_KEYS = (
+    "query_p50_ms",
+    "query_p99_ms",
+    "stream_query_p50_ms",
+    "stream_query_p99_ms",
+    "unary_query_p50_ms",
+    "unary_query_p99_ms",
+    "stream_server_cpu_ms_per_query",
+    "unary_server_cpu_ms_per_query",
+    "stream_planner_cpu_ms_per_query",
+    "unary_planner_cpu_ms_per_query",
+    "batch_points_per_s",
+    "baseline_query_p50_ms",
+    "baseline_query_p99_ms",
+    "ack_lag_p50_ms",
+    "ack_lag_p99_ms",
+)
 
-    items, n_pairs = (
-        simulate(args.duration, args.rate, args.render_hz) if args.rate > 0 else ([], 0)
-    )
+
+def combine_runs(runs: list[dict]) -> dict:
+    """One result from repeated runs: the run whose ``query_p99_ms`` is the median for
+    the details, ``MEDIAN_KEYS`` as medians over the runs, the errors summed, the frame
+    counts of the worst run, the load of the first and last, and every run's figures
+    under ``runs``."""
+    order = sorted(range(len(runs)), key=lambda i: runs[i].get("query_p99_ms") or 0.0)
+    out = dict(runs[order[len(runs) // 2]])
+    for key in MEDIAN_KEYS:
+        values = [r[key] for r in runs if r.get(key) is not None]
+        out[key] = float(np.median(values)) if values else None
+    out["errors"] = sum(r.get("errors", 0) for r in runs)
+    worst = min(runs, key=lambda r: r.get("frames_in_map", 0) - r.get("frames_ingested", 0))
+    out["frames_ingested"], out["frames_in_map"] = worst["frames_ingested"], worst["frames_in_map"]
+    out["load_avg_1min_start"] = runs[0].get("load_avg_1min_start")
+    out["load_avg_1min_end"] = runs[-1].get("load_avg_1min_end")
+    out["repeats"] = len(runs)
+    out["runs"] = [
+        {k: r.get(k) for k in ("errors", "frames_in_map", "load_avg_1min_start", *MEDIAN_KEYS)}
+        for r in runs
+    ]
+    return out
+
+
+def measure(args, items: list, n_pairs: int) -> dict:
+    """One run: serve, planners alone, then planners while ingesting, then the batch
+    rate; the figures of that run (the ``result`` keys described above)."""
     port = free_port()
     target = f"127.0.0.1:{port}"
     tmp = tempfile.mkdtemp(prefix="mapper-bench-")
@@ -753,6 +747,81 @@ def main(argv: list[str] | None = None) -> int:
             round(float(cp[:, 1].max() * 1e3), 3) if len(cp) else 0.0
         )
         print(json.dumps(result["stages"], indent=1))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", default="benchmarks/results/service_load.json")
+    ap.add_argument("--duration", type=float, default=60.0, help="ingest + query phase (s)")
+    ap.add_argument(
+        "--rate", type=float, default=10.0, help="frame pairs per second (0: no ingest)"
+    )
+    ap.add_argument("--clients", type=int, default=16, help="concurrent planner clients")
+    ap.add_argument("--query-hz", type=float, default=50.0, help="calls/s per planner client")
+    ap.add_argument(
+        "--client-mode",
+        choices=("aio", "threads"),
+        default="aio",
+        help="planner clients as grpc.aio coroutines (one channel each) or as threads of "
+        "the sync client (default %(default)s)",
+    )
+    ap.add_argument(
+        "--procs",
+        type=int,
+        default=None,
+        help="planner processes the clients are split over (default: 1 with aio, 4 with threads)",
+    )
+    ap.add_argument(
+        "--query-api",
+        choices=("stream", "unary"),
+        default="stream",
+        help="planner queries on a StreamDistance stream or as QueryDistance calls "
+        "(default %(default)s)",
+    )
+    ap.add_argument(
+        "--compare-window",
+        type=float,
+        default=0.0,
+        help="planners alternate between the default and the other API in windows of this "
+        "many seconds (0: the default API only)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs (a fresh server each); the headline figures are their medians (default "
+        "%(default)s)",
+    )
+    ap.add_argument("--batch", type=int, default=10_000, help="points per batch query")
+    ap.add_argument("--batch-seconds", type=float, default=5.0)
+    ap.add_argument(
+        "--baseline-seconds", type=float, default=10.0, help="planners-only phase first (s)"
+    )
+    ap.add_argument("--render-hz", type=float, default=2.0, help="distinct simulated pings/s")
+    ap.add_argument("--serve-arg", action="append", default=[], help="extra mapper serve args")
+    ap.add_argument(
+        "--timings",
+        action="store_true",
+        help="log server-side stage timings and report where slow queries spent their time",
+    )
+    args = ap.parse_args(argv)
+    if not (0 < args.duration <= 600):
+        ap.error("--duration: must be in (0, 600] s")
+    if args.compare_window < 0:
+        ap.error("--compare-window: must be >= 0")
+    if args.repeats < 1:
+        ap.error("--repeats: must be >= 1")
+
+    items, n_pairs = (
+        simulate(args.duration, args.rate, args.render_hz) if args.rate > 0 else ([], 0)
+    )
+    runs = []
+    for k in range(args.repeats):
+        if args.repeats > 1:
+            print(f"run {k + 1} of {args.repeats}", flush=True)
+        runs.append(measure(args, items, n_pairs))
+    result = combine_runs(runs)
     targets = {
         "errors": ("== 0", result.get("errors") == 0),
         "frames_in_map": (
@@ -761,6 +830,9 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "query_p99_ms": ("<= 10", result.get("query_p99_ms", 1e9) <= 10.0),
         "batch_points_per_s": (">= 500000", result.get("batch_points_per_s", 0) >= 5e5),
+        # the speed issue's targets
+        "stream_query_p99_ms": ("<= 2", (result.get("stream_query_p99_ms") or 1e9) <= 2.0),
+        "batch_points_per_s_2M": (">= 2000000", result.get("batch_points_per_s", 0) >= 2e6),
     }
     rows = []
     for key in (
@@ -778,6 +850,7 @@ def main(argv: list[str] | None = None) -> int:
         "stream_planner_cpu_ms_per_query",
         "unary_planner_cpu_ms_per_query",
         "batch_points_per_s",
+        "batch_points_per_s_2M",
         "queries",
         "baseline_query_p50_ms",
         "baseline_query_p99_ms",
@@ -786,7 +859,7 @@ def main(argv: list[str] | None = None) -> int:
         "ack_lag_p50_ms",
         "ack_lag_p99_ms",
     ):
-        v = result.get(key)
+        v = result.get(key.removesuffix("_2M"))
         tgt, ok = targets.get(key, ("", None))
         rows.append(
             [
@@ -818,6 +891,14 @@ def main(argv: list[str] | None = None) -> int:
         "of the planner processes, sampled at the window boundaries, over the queries "
         "answered in one API's windows of the ingest phase; it includes the ingest stream's "
         "share of the serving process, the same in both APIs' windows.",
+        f"{len(runs)} runs, each with a fresh server; latencies, CPU per query, the batch rate "
+        "and the ack lag are medians over the runs (each run's figures are in the JSON, "
+        "`runs`): "
+        + "; ".join(
+            f"p99 {r['query_p99_ms']:.2f} ms, batch {r['batch_points_per_s'] / 1e6:.2f} M/s"
+            for r in result["runs"]
+        )
+        + ".",
     ]
     md = write_results(
         args.json,
