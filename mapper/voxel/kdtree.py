@@ -294,7 +294,10 @@ class CentreTree:
             self._start, self._stop, self._child, self._depth, float(max_distance),
             dist, grad, nearest,
         )  # fmt: skip
-        if n >= _PARALLEL_MIN and _THREADS > 1:
+        # A large batch takes the parallel build even with one thread: it runs faster than
+        # the serial one (10 000 queries on 1 200 centres: 2.7 against 4.1 ms on one
+        # thread, 1.4 ms on two; measured on this project's 2-core machine).
+        if n >= _PARALLEL_MIN:
             with _PARALLEL_LOCK:
                 numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))
                 _search_parallel(*args)
