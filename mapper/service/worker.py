@@ -146,7 +146,9 @@ def _schedule_idle() -> bool:
     still keeps a woken query thread waiting for the core. A ``SCHED_IDLE`` task is
     preempted as soon as any normal task wakes, so the pipeline runs on what the server and
     the planners leave (measured, benchmarks/service_load.py: stream p99 4.4 -> 3.0 ms
-    while ingesting), and unprivileged processes may lower themselves to it."""
+    while ingesting), and unprivileged processes may lower themselves to it. The price: if
+    queries ever keep every core busy, the map falls behind ingest (the acks say so), where
+    niceness alone would still give the pipeline a small share (``--no-pipeline-idle``)."""
     if not hasattr(os, "SCHED_IDLE"):
         return False
     try:
