@@ -8,8 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mapper.service import packed
-from mapper.service.client import _pts  # the request builder (convert.points_to_proto)
+from mapper.service import convert, packed
 from mapper.service.proto_gen import mapper_pb2 as pb
 
 _ANY_DOUBLE = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -19,7 +18,7 @@ _ANY_DOUBLE = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @given(arrays(np.float64, st.tuples(st.integers(0, 200), st.just(3)), elements=_ANY_DOUBLE))
 def test_client_points_are_the_plain_message_byte_for_byte(p):
     plain = pb.Points(xyz=p.ravel().tolist())
-    assert _pts(p, "points").SerializeToString() == plain.SerializeToString()
+    assert convert.points_to_proto(p).SerializeToString() == plain.SerializeToString()
 
 
 @settings(max_examples=60, deadline=None)

@@ -70,7 +70,6 @@ _CODES = {
 }
 #: Request values (3 per point) from which the call's temporaries are given back to the OS.
 _PACKED_MIN_VALUES = 30_000
-_PACKED_MIN_POINTS = packed.PACKED_MIN_POINTS
 #: ExportFormat -> the name of that format in mapper.export.formats
 _EXPORT_FORMATS = {
     pb.EXPORT_FORMAT_MESH_PLY: "mesh-ply",
@@ -352,7 +351,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
 
     def _points(self, msg: pb.Points, field: str) -> np.ndarray:
         n_values = len(msg.xyz)
-        if n_values < 3 * _PACKED_MIN_POINTS or n_values % 3:
+        if n_values < 3 * packed.PACKED_MIN_POINTS or n_values % 3:
             return convert.points_from_proto(msg, field, self.limits.max_points_per_query)
         # large: read the wire bytes (no Python float per value), the same checks
         if n_values // 3 > self.limits.max_points_per_query:
@@ -442,7 +441,7 @@ class MapperServicer(pb_grpc.MapperServiceServicer):
         if not len(pts):
             return pb.DistanceResponse(map_version=view.version)
         t2 = time.monotonic() if timer is not None else 0.0
-        if len(pts) < _PACKED_MIN_POINTS:
+        if len(pts) < packed.PACKED_MIN_POINTS:
             dist, grad, nearest = view.map.distance(
                 pts, max_distance=md, unknown_as_occupied=unknown_as_occupied
             )

@@ -66,8 +66,8 @@ def _worker_main(
             os.nice(niceness)
         except OSError:
             pass
-    if idle:
-        _schedule_idle()
+    if idle and not _schedule_idle():
+        log.info("no SCHED_IDLE here: the pipeline worker runs niced only")
 
     from mapper.pipeline import DivePipeline
     from mapper.voxel import OccupancyMap
@@ -145,8 +145,8 @@ def _schedule_idle() -> bool:
     Niceness only weights the CPU shares: a niced worker in the middle of its time slice
     still keeps a woken query thread waiting for the core. A ``SCHED_IDLE`` task is
     preempted as soon as any normal task wakes, so the pipeline runs on what the server and
-    the planners leave (measured, benchmarks/service_load.py: stream p99 4.4 -> 3.0 ms
-    while ingesting), and unprivileged processes may lower themselves to it. The price: if
+    the planners leave (benchmarks/service_load.py, medians of 3 runs: stream p99 while
+    ingesting 4.62 ms niced only, 2.66 ms idle too), and unprivileged processes may lower themselves to it. The price: if
     queries ever keep every core busy, the map falls behind ingest (the acks say so), where
     niceness alone would still give the pipeline a small share (``--no-pipeline-idle``)."""
     if not hasattr(os, "SCHED_IDLE"):
