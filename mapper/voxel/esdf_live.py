@@ -586,9 +586,7 @@ class LiveDistanceField:
         self.F[idx, 3] = _OBSTACLE
         # From scratch the exact transform is faster than a wave (3 passes in place, on the
         # map's threads) and is a converged wave's state: every voxel holds its nearest.
-        with _kd._PARALLEL_LOCK:
-            numba.set_num_threads(min(_kd._THREADS, numba.config.NUMBA_NUM_THREADS))
-            _exact_field(self.F, self.shape, self._bmax, self.Ri**2)
+        _kd.run_parallel(_exact_field, self.F, self.shape, self._bmax, self.Ri**2)
         self.last_update = {
             "rebuild": True,
             "inserted": int(len(idx)),
@@ -695,10 +693,10 @@ class LiveDistanceField:
             nearest,
             far,
         )
+        # (on one thread the parallel build is no faster here, unlike the KD-tree's:
+        # 10 000 queries 0.94 against 0.96 ms)
         if n >= _kd._PARALLEL_MIN and _kd._THREADS > 1:
-            with _kd._PARALLEL_LOCK:
-                numba.set_num_threads(min(_kd._THREADS, numba.config.NUMBA_NUM_THREADS))
-                _query_parallel(*args)
+            _kd.run_parallel(_query_parallel, *args)
         else:
             _query_serial(*args)
         if max_distance > self.reach - self.half_diag:

@@ -58,6 +58,14 @@ _PARALLEL_LOCK = threading.Lock()
 _CHUNK = 256  # queries per parallel work item
 
 
+def run_parallel(kernel, *args):
+    """``kernel(*args)`` (a ``parallel=True`` numba kernel) on the map's threads, one
+    parallel kernel at a time (see ``_PARALLEL_LOCK``)."""
+    with _PARALLEL_LOCK:
+        numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))
+        return kernel(*args)
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _swap(pts, idx, i, j):
     idx[i], idx[j] = idx[j], idx[i]
@@ -298,9 +306,7 @@ class CentreTree:
         # the serial one (10 000 queries on 1 200 centres: 2.7 against 4.1 ms on one
         # thread, 1.4 ms on two; measured on this project's 2-core machine).
         if n >= _PARALLEL_MIN:
-            with _PARALLEL_LOCK:
-                numba.set_num_threads(min(_THREADS, numba.config.NUMBA_NUM_THREADS))
-                _search_parallel(*args)
+            run_parallel(_search_parallel, *args)
         else:
             _search_serial(*args)
         return dist, grad, nearest
