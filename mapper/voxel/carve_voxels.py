@@ -34,6 +34,9 @@ from mapper.voxel.scratch import scratch
 from mapper.voxel.store import _LOCAL, BLOCK, BLOCK_VOXELS
 
 _SQRT3_2 = float(np.sqrt(3.0) / 2)
+# m added to a block's bound before the range test: far above float32 rounding at the
+# fan's reach (~1e-6 m), so the bound never drops a voxel the exact test would carve.
+_BOUND_SLACK_M = 1e-3
 # Blocks per pass: the pass's float32 arrays stay in the core's L2 cache. The chunks are
 # also what the float64 products below see, as in the NumPy form (same rounding).
 _CHUNK_BLOCKS = 65_536 // BLOCK_VOXELS
@@ -50,18 +53,26 @@ def carve_voxels(
     half_beam: float,
     lobe: float,
     bk: np.ndarray,
+    bound: np.ndarray,
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Block keys (K, 3) int32 and masks (K, 512) of the voxels of blocks ``bk`` (P, 3) that
     the fan proves empty, keeping the blocks with at least one, as lists of chunks. ``R``,
     ``t``: the sonar's map-frame rotation and position; ``limits``: span tables of the
-    beams' carve limits (m); ``reach`` (m) the largest limit; ``half_beam``, ``lobe`` (rad)
-    as in :mod:`mapper.voxel.carving`."""
+    beams' carve limits (m); ``reach`` (m) the largest limit; ``bound`` (P,) each block's
+    greatest limit over the beams it reaches (m; :func:`classify_blocks`), which no voxel
+    of it beyond is tested against; ``half_beam``, ``lobe`` (rad) as in
+    :mod:`mapper.voxel.carving`."""
     lr = ((_LOCAL * res) @ R).astype(np.float32)  # voxel offsets in the sonar frame
     rv = _SQRT3_2 * res
     half_ap = fan.vertical_aperture / 2
     s, c = np.sin(half_ap), np.cos(half_ap)
+    reach2 = np.float32((reach - rv) ** 2)
+    # Most voxels of a block that is carved in part lie behind what its beams saw: the
+    # block's own bound leaves them out before their bearings are computed.
+    reach2_b = np.minimum(
+        reach2, (np.maximum(bound - rv + _BOUND_SLACK_M, 0.0) ** 2).astype(np.float32)
+    )
     sphere = (
-        np.float32((reach - rv) ** 2),
         np.float32((fan.min_range + rv) ** 2),
         np.float32(rv * rv),
         np.float32(c),
@@ -80,7 +91,7 @@ def carve_voxels(
         chunk = bk[s0 : s0 + _CHUNK_BLOCKS]
         # voxel centre in the sonar frame: R^T((8 bk + 0.5) res - t) + R^T(local res)
         base = (((chunk * BLOCK + 0.5) * res - t) @ R).astype(np.float32)
-        k = _sphere_candidates(base, lr, *sphere, *cand)
+        k = _sphere_candidates(base, lr, reach2_b[s0 : s0 + _CHUNK_BLOCKS], *sphere, *cand)
         idx, x, y, q, r = (c[:k] for c in cand)
         mask = np.zeros((len(chunk), BLOCK_VOXELS), bool)
         if k:
@@ -100,7 +111,7 @@ def carve_voxels(
 def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs, ys, qs, rs):
     """Voxels (base (P, 3) + lr (512, 3), float32 sonar frame) whose bounding sphere (radius
     ``rv``) lies within range and aperture, tested on squared distances: range below
-    ``sqrt(reach2)``, at least ``sqrt(min2)``, off the z axis, and
+    ``sqrt(reach2[p])`` for block ``p``, at least ``sqrt(min2)``, off the z axis, and
     ``sin(a) r_xy - cos(a) |z| >= rv``. Writes their flat indices (p * 512 + l), x, y,
     ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range to
     the front of ``idx``, ``xs``, ``ys``, ``qs``, ``rs`` (room for P * 512); returns how many."""
@@ -111,6 +122,7 @@ def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs
     k = 0
     for p in range(base.shape[0]):
         bx, by, bz = base[p, 0], base[p, 1], base[p, 2]
+        reach2_p = reach2[p]
         for j in range(n_loc):  # the test alone, without branches: it vectorises
             x = bx + lx[j]
             y = by + ly[j]
@@ -118,7 +130,7 @@ def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs
             rxy2 = x * x + y * y
             r2 = z * z + rxy2
             zc = abs(z) * cos_ap + rv
-            ok[j] = (r2 < reach2) & (r2 >= min2) & (rxy2 > rv2) & (rxy2 * sin2_ap >= zc * zc)
+            ok[j] = (r2 < reach2_p) & (r2 >= min2) & (rxy2 > rv2) & (rxy2 * sin2_ap >= zc * zc)
         for j in range(n_loc):
             if ok[j]:
                 x = bx + lx[j]

@@ -138,11 +138,13 @@ def carve_fan(
         elev = np.arcsin(np.clip(pc[:, 2] / rc, -1, 1))
     theta = np.arctan2(pc[:, 1], pc[:, 0])
     beams, tables = beam_table(b), span_tables(limit)
-    full, part = classify_blocks(
+    full, part, bound = classify_blocks(
         rc, rxy, ang, ang_xy, elev, theta, rho, reach, fan.min_range, half_ap,
         b[0] - half_bw, b[-1] + half_bw, lobe, beams, tables,
     )  # fmt: skip
-    keys, masks = carve_voxels(fan, R, t, beams, tables, reach, resolution, half_bw, lobe, bk[part])
+    keys, masks = carve_voxels(
+        fan, R, t, beams, tables, reach, resolution, half_bw, lobe, bk[part], bound[part]
+    )
     out_keys = [bk[full].astype(np.int32), *keys]
     out_masks = [np.ones((int(full.sum()), BLOCK_VOXELS), bool), *masks]
     return BlockMasks(np.concatenate(out_keys), np.concatenate(out_masks))
