@@ -25,6 +25,7 @@ from mapper.logs import schema
 from mapper.logs.bag1_layout import bounded_decompressor, check_layout
 from mapper.logs.codec import (
     MAX_PING_PIXELS,
+    NS_PER_S,
     ImageDecodeError,
     centideg_to_bearings,
     decode_image,
@@ -33,6 +34,7 @@ from mapper.logs.codec import (
     ranges_from_resolution,
 )
 from mapper.logs.errors import LogArgumentError, LogError
+from mapper.logs.imu_wire import ImuColumns, imu_columns
 from mapper.logs.schema import Topics, ros1_name
 from mapper.measurements import DepthSample, DvlSample, ImuSample, NavSample, PoseSample
 from mapper.rig import Rig, SonarConfig, default_rig
@@ -74,6 +76,14 @@ MAX_SCENE_DEPTH = 16
 QUAT_NORM_TOLERANCE = 0.01
 """A logged quaternion whose norm is off by more than this is not a rotation (float32
 rounding and driver normalisation stay far below it); within it, it is passed on as recorded."""
+_WHY_GYRO = f"angular_velocity beyond {MAX_GYRO_RAD_S} rad/s"
+_WHY_ACCEL = f"linear_acceleration beyond {MAX_ACCEL_M_S2} m/s^2"
+_WHY_QUAT = f"orientation not a unit quaternion (norm off by > {QUAT_NORM_TOLERANCE})"
+
+
+def _not_unit(quat: Sequence[float]) -> bool:
+    """Whether a quaternion's norm (summed exactly) is off 1 by more than the tolerance."""
+    return abs(math.sqrt(math.fsum(c * c for c in quat)) - 1.0) > QUAT_NORM_TOLERANCE
 
 
 def nearest(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -394,11 +404,11 @@ class DiveLog:
         if self._reader is None:
             raise LogError(f"{self.path}: the log is closed")
 
-    def _messages(
+    def _raw_messages(
         self, topics: list[str], wanted: Callable[[str, int], bool] | None = None
-    ) -> Iterator[tuple[str, int, object]]:
-        """(topic, per-topic index, message) in bag order, with errors turned into LogError;
-        with ``wanted``, only the messages it accepts are deserialised and yielded."""
+    ) -> Iterator[tuple[object, int, bytes]]:
+        """(connection, per-topic index, serialised message) in bag order, with read errors
+        turned into LogError; with ``wanted``, only the messages it accepts."""
         self._check_open()
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
@@ -421,14 +431,24 @@ class DiveLog:
             counters[conn.topic] = idx + 1
             if wanted is not None and not wanted(conn.topic, idx):
                 continue
-            try:
-                msg = self._reader.deserialize(raw, conn.msgtype)
-            except Exception as e:  # noqa: BLE001
-                raise LogError(
-                    f"{self.path}: topic {conn.topic}: message {idx} "
-                    f"({ros1_name(conn.msgtype)}) does not deserialise ({e}); it is corrupt"
-                ) from None
-            yield conn.topic, idx, msg
+            yield conn, idx, raw
+
+    def _deserialize(self, topic: str, idx: int, raw: bytes, msgtype: str) -> object:
+        try:
+            return self._reader.deserialize(raw, msgtype)
+        except Exception as e:  # noqa: BLE001
+            raise LogError(
+                f"{self.path}: topic {topic}: message {idx} "
+                f"({ros1_name(msgtype)}) does not deserialise ({e}); it is corrupt"
+            ) from None
+
+    def _messages(
+        self, topics: list[str], wanted: Callable[[str, int], bool] | None = None
+    ) -> Iterator[tuple[str, int, object]]:
+        """(topic, per-topic index, message) in bag order, with errors turned into LogError;
+        with ``wanted``, only the messages it accepts are deserialised and yielded."""
+        for conn, idx, raw in self._raw_messages(topics, wanted):
+            yield conn.topic, idx, self._deserialize(conn.topic, idx, raw, conn.msgtype)
 
     def _topic_times(self) -> dict[str, np.ndarray]:
         """Bag record times (ns) per topic, from the ROS 1 index or by a pass over the data."""
@@ -637,10 +657,10 @@ class DiveLog:
         # A glitched sample (a bit flip, a saturated burst) is what a vehicle's IMU does now
         # and then: it is dropped and counted, not allowed to end the dive.
         if max(map(abs, gyro)) > MAX_GYRO_RAD_S:
-            self._drop(topic, f"angular_velocity beyond {MAX_GYRO_RAD_S} rad/s")
+            self._drop(topic, _WHY_GYRO)
             return None
         if max(map(abs, acc)) > MAX_ACCEL_M_S2:
-            self._drop(topic, f"linear_acceleration beyond {MAX_ACCEL_M_S2} m/s^2")
+            self._drop(topic, _WHY_ACCEL)
             return None
         q = msg.orientation
         quat = (float(q.x), float(q.y), float(q.z), float(q.w))
@@ -649,15 +669,56 @@ class DiveLog:
         else:
             if not all(map(math.isfinite, quat)):
                 _finite(topic, idx, stamp, "orientation", quat)
-            norm = math.sqrt(math.fsum(c * c for c in quat))
-            if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
-                self._drop(
-                    topic,
-                    f"orientation not a unit quaternion (norm off by > {QUAT_NORM_TOLERANCE})",
-                )
+            if _not_unit(quat):
+                self._drop(topic, _WHY_QUAT)
                 return None
             orientation = np.array(quat)  # as recorded: a round trip stays bit-exact
         return ImuSample(stamp, np.array(gyro), np.array(acc), orientation)
+
+    def _imu_batch(self, topic: str, items: list[tuple[int, bytes]]) -> list[ImuSample]:
+        """The samples of the ROS 1 IMU messages ``items`` ((index, wire bytes)) that
+        :meth:`_imu` keeps, and the same drop counts: read as columns
+        (:mod:`mapper.logs.imu_wire`) when every message is whole and finite, else one by
+        one, which names the first damaged message."""
+        cols = imu_columns([raw for _, raw in items])
+        samples = None if cols is None else self._imu_from_columns(topic, cols)
+        if samples is not None:
+            return samples
+        decoded = (
+            self._imu(topic, idx, self._deserialize(topic, idx, raw, schema.IMU))
+            for idx, raw in items
+        )
+        return [s for s in decoded if s is not None]
+
+    def _imu_from_columns(self, topic: str, c: ImuColumns) -> list[ImuSample] | None:
+        """:meth:`_imu` over columns; None where a value is not finite (an error that the
+        one-by-one path reports with the message's index and stamp)."""
+        w, a, q = c.angular_velocity, c.linear_acceleration, c.orientation
+        if not (np.isfinite(w).all() and np.isfinite(a).all()):
+            return None
+        bad_w = np.abs(w).max(axis=1) > MAX_GYRO_RAD_S
+        bad_a = ~bad_w & (np.abs(a).max(axis=1) > MAX_ACCEL_M_S2)
+        has_q = (c.orientation_cov0 != -1.0) & q.any(axis=1)
+        tested = has_q & ~bad_w & ~bad_a
+        if not np.isfinite(q[tested]).all():
+            return None
+        off = np.abs(np.sqrt((q * q).sum(axis=1)) - 1.0)
+        bad_q = tested & (off > QUAT_NORM_TOLERANCE)
+        # the one-by-one test sums with math.fsum: within rounding of the tolerance, ask it
+        for i in np.flatnonzero(tested & (np.abs(off - QUAT_NORM_TOLERANCE) < 1e-12)):
+            bad_q[i] = _not_unit(q[i].tolist())
+        for bad, why in ((bad_w, _WHY_GYRO), (bad_a, _WHY_ACCEL), (bad_q, _WHY_QUAT)):
+            n = int(bad.sum())
+            if n:
+                key = f"{topic}: {why}"
+                self.dropped[key] = self.dropped.get(key, 0) + n
+        stamps = [
+            ns_to_stamp(sec * NS_PER_S + ns)
+            for sec, ns in zip(c.sec.tolist(), c.nanosec.tolist(), strict=True)
+        ]
+        keep = np.flatnonzero(~(bad_w | bad_a | bad_q)).tolist()
+        with_q = has_q.tolist()
+        return [ImuSample(stamps[i], w[i], a[i], q[i] if with_q[i] else None) for i in keep]
 
     def _dvl(self, topic: str, idx: int, msg) -> DvlSample:
         stamp = ns_to_stamp(header_stamp_ns(msg.header))
@@ -708,10 +769,21 @@ class DiveLog:
             convert = {t.imu: self._imu, t.dvl: self._dvl, t.depth: self._depth}
             streams: dict[str, list[NavSample]] = {t.imu: [], t.dvl: [], t.depth: []}
             self.dropped = {}
-            for topic, idx, msg in self._messages([t.imu, t.dvl, t.depth]):
-                sample = convert[topic](topic, idx, msg)
+            # ROS 1 IMU messages, ~95 % of the navigation, are read as columns at the end
+            imu_wire: list[tuple[int, bytes]] = []
+            wire_ok = not self._reader.is2
+            for conn, idx, raw in self._raw_messages([t.imu, t.dvl, t.depth]):
+                topic = conn.topic
+                if topic == t.imu and wire_ok and conn.msgtype == schema.IMU:
+                    imu_wire.append((idx, raw))
+                    continue
+                sample = convert[topic](
+                    topic, idx, self._deserialize(topic, idx, raw, conn.msgtype)
+                )
                 if sample is not None:
                     streams[topic].append(sample)
+            if imu_wire:
+                streams[t.imu].extend(self._imu_batch(t.imu, imu_wire))
             self._nav = (list(streams.values()), dict(self.dropped))
         lists, dropped = self._nav
         self.dropped = dict(dropped)
