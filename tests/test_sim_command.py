@@ -1,20 +1,38 @@
-"""``mapper simulate``: the log it writes reads back exactly, in time order; parallel
-rendering gives the same frames."""
+"""``mapper simulate``: the log it writes reads back exactly (its pings as the JPEG a real
+driver records, or lossless PNG), in time order; parallel rendering gives the same frames."""
 
 import numpy as np
 import pytest
 
 from mapper.cli import main
 from mapper.logs import DiveLog
+from mapper.logs.codec import decode_image, encode_image
 from mapper.sim.dive import simulate_dive
 from mapper.sim.scenes import Scene, make_scene
 
 
-def test_simulate_writes_a_log_that_reads_back(tmp_path, capsys):
+def assert_recorded(got: np.ndarray, made: np.ndarray, ping_format: str) -> None:
+    """``got`` is ``made`` as the log holds it: exactly (PNG) or as its JPEG decodes, which
+    was encoded in the device's column order (either way round)."""
+    if ping_format == "png":
+        np.testing.assert_array_equal(got, made)
+        return
+
+    def jpeg(img):
+        return decode_image(encode_image(img, "jpeg"))
+
+    assert np.array_equal(got, jpeg(made)) or np.array_equal(got, jpeg(made[:, ::-1])[:, ::-1])
+
+
+@pytest.mark.parametrize("ping_format", [None, "png"])
+def test_simulate_writes_a_log_that_reads_back(tmp_path, capsys, ping_format):
     out = tmp_path / "piling.bag"
+    extra = [] if ping_format is None else ["--ping-format", ping_format]
     rc = main(
         ["simulate", "--scene", "piling", "--duration", "1.2", "--seed", "3", "--out", str(out)]
+        + extra
     )
+    fmt = ping_format or "jpeg"  # the default: what the public driver records
     assert rc == 0 and out.exists()
     assert "6 sonar pairs" in capsys.readouterr().out
     dive = simulate_dive("piling", duration_s=1.2, seed=3)
@@ -26,8 +44,8 @@ def test_simulate_writes_a_log_that_reads_back(tmp_path, capsys):
     assert len(pairs) == dive.n_frames == 6
     for k, pair in enumerate(pairs):
         f = dive.frame(k, truth=False)
-        np.testing.assert_array_equal(pair.horizontal.intensities, f.pair.horizontal.intensities)
-        np.testing.assert_array_equal(pair.vertical.intensities, f.pair.vertical.intensities)
+        for got, made in ((pair.horizontal, f.pair.horizontal), (pair.vertical, f.pair.vertical)):
+            assert_recorded(got.intensities, made.intensities, fmt)
         assert pair.horizontal.stamp == pytest.approx(f.stamp, abs=1e-9)
         assert pair.vertical.stamp == pytest.approx(f.pair.vertical.stamp, abs=1e-9)
     assert len(nav) == len(dive.imu) + len(dive.dvl) + len(dive.depth)

@@ -66,6 +66,13 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=None,
         help="processes rendering pings (default: min(2, CPUs)); the log is the same for any",
     )
+    p.add_argument(
+        "--ping-format",
+        choices=("jpeg", "png"),
+        default="jpeg",
+        help="how pings are recorded: jpeg (default; quality 80, as the public Oculus driver "
+        "records them, artefacts included) or png (lossless)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite FILE.bag if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=run)
@@ -109,7 +116,14 @@ def run(args: argparse.Namespace) -> int:
         from mapper.sim.sonar_model import SimError
 
         raise SimError(f"--workers: must be >= 1 (got {workers})")
-    counts = write_dive(dive, out, overwrite=args.force, progress=not args.quiet, workers=workers)
+    counts = write_dive(
+        dive,
+        out,
+        overwrite=args.force,
+        progress=not args.quiet,
+        workers=workers,
+        ping_format=args.ping_format,
+    )
     if not args.quiet:
         n = sum(counts.values())
         size = out.stat().st_size / 1e6
@@ -152,6 +166,7 @@ def _run_campaign(args: argparse.Namespace) -> int:
         overwrite=args.force,
         progress=not args.quiet,
         workers=workers,
+        ping_format=args.ping_format,
     )
     if not args.quiet:
         total = sum(d["spec"]["duration_s"] for d in record["dives"])

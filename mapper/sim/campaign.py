@@ -88,6 +88,7 @@ def write_campaign(
     overwrite: bool = False,
     progress: bool = False,
     workers: int = 1,
+    ping_format: str = "jpeg",
 ) -> dict:
     """Simulate and write every dive of ``plan`` into ``out_dir``: ``<name>.bag``,
     ``<name>.site.json`` and ``campaign.json``; returns what ``campaign.json`` holds."""
@@ -106,7 +107,14 @@ def write_campaign(
         dive = simulate_dive(dive_plan.spec, rig)
         if progress:
             print(f"dive {k + 1}/{len(plan)}: {bag.name}, {dive_plan.spec.duration_s:g} s")
-        write_dive(dive, bag, overwrite=overwrite, progress=progress, workers=workers)
+        write_dive(
+            dive,
+            bag,
+            overwrite=overwrite,
+            progress=progress,
+            workers=workers,
+            ping_format=ping_format,
+        )
         # The fix is of the vehicle at the start of the dive's trajectory (its first pose).
         T0 = dive.trajectory.pose(np.zeros(1))[0]
         x, y, z = (float(v) for v in T0[:3, 3])

@@ -76,9 +76,13 @@ def write_dive(
     progress: bool = False,
     timings: dict | None = None,
     workers: int = 1,
+    ping_format: str = "jpeg",
 ) -> dict[str, int]:
     """Write ``dive`` to a ROS 1 bag at ``path`` through
-    :class:`~mapper.logs.writer.DiveLogWriter`; returns the message count per topic.
+    :class:`~mapper.logs.writer.DiveLogWriter`; returns the message count per topic. Pings
+    are recorded as ``ping_format`` images: by default JPEG at quality 80, as the public
+    Oculus driver records them, so that what reads the log meets the codec's artefacts as
+    on a real dive (``"png"``: lossless).
     ``timings`` (a dict) receives ``render_s`` (ping simulation) and ``total_s``."""
     from mapper.logs.writer import DiveLogWriter
 
@@ -91,7 +95,7 @@ def write_dive(
     # Every ping records the display gain and gamma its image was made with.
     model = dive.image_model
     display = {"gain_db": model.display_gain_db, "gamma": model.display_gamma}
-    with DiveLogWriter(path, dive.rig, overwrite=overwrite) as w:
+    with DiveLogWriter(path, dive.rig, ping_format, overwrite=overwrite) as w:
         w.write_scene(scene_record(dive))
         for _, kind, item in stream:
             if kind == _H:
