@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING
 from mapper.fusion.config import FusionConfig, FusionError
 from mapper.fusion.fuse import OrthogonalFusion
 from mapper.fusion.fused_pair import FusedPair
-from mapper.prefetch import prefetched
 from mapper.rig import Rig
 from mapper.sonar import SonarPair
 
@@ -98,7 +97,13 @@ def _fusion_worker(setup, out, stop) -> None:
     try:
         fusion = OrthogonalFusion(rig, config)
         pairs = open_pairs() if part is None else open_pairs(part=part)
-        for pair in prefetched(pairs, depth=8, stop=stop):
+        # Read and decode on this thread, not a prefetching one: with a worker per core
+        # there is no core to overlap on, and the two threads' handovers of the interpreter
+        # lock doubled each pair's fusion time (JPEG pings of the 10-minute pier dive: 7.1
+        # against 3.3-4.0 ms per pair, 43.3-43.7 against 40.7-41.6 s in all).
+        for pair in pairs:
+            if stop.is_set():
+                return
             t0 = time.perf_counter()
             cloud = fusion.process(pair)
             if not send(("item", FusedPair.of(pair, cloud, _ms(t0)))):
