@@ -38,6 +38,12 @@ def main() -> int:
     ap.add_argument("--scene", default="pier")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--processes", type=int, default=None, help="cores to use (default: up to 2)")
+    ap.add_argument(
+        "--ping-format",
+        choices=("jpeg", "png"),
+        default="jpeg",
+        help="how the simulated log records pings (default jpeg, as the public driver)",
+    )
     ap.add_argument("--view", default=None, help="also measure with the live view on [HOST:]PORT")
     ap.add_argument("--mcap", default=None, help="also measure with the view recorded to FILE")
     args = ap.parse_args()
@@ -48,11 +54,13 @@ def main() -> int:
 
     cache = RESULTS / "cache"
     cache.mkdir(parents=True, exist_ok=True)
-    bag = cache / f"{args.scene}_{int(args.duration)}s_seed{args.seed}.bag"
+    bag = cache / f"{args.scene}_{int(args.duration)}s_seed{args.seed}_{args.ping_format}.bag"
     if not bag.exists():
         print(f"simulating {args.duration:.0f} s {args.scene} dive into {bag} ...", flush=True)
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
-        write_dive(dive, bag, overwrite=True, progress=True, workers=2)
+        write_dive(
+            dive, bag, overwrite=True, progress=True, workers=2, ping_format=args.ping_format
+        )
 
     def cpu_s(who: int) -> float:
         r = resource.getrusage(who)
@@ -72,6 +80,7 @@ def main() -> int:
     load_after = os.getloadavg()[0]
     payload = {
         "scene": args.scene,
+        "ping_format": args.ping_format,
         "frames": result.frames,
         "points": result.points,
         "dive_s": result.dive_s,
