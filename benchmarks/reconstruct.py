@@ -1,8 +1,8 @@
 """End-to-end throughput: a simulated 10-minute pier dive (5 Hz, both sonars) through
 ``mapper reconstruct``. Writes ``{"dive_s", "wall_s", "realtime_factor", "stage_ms",
 "metrics"}`` (``metrics`` holds the map's MAE at the optimised poses, ``mae_cm``, and of the
-same clouds at their true poses, ``true_pose_mae_cm``, and their ratio), plus
-the CPU time of this process and of its children (the fusion processes and the rebuild worker)
+same clouds at their true poses, ``true_pose_mae_cm``, and their ratio), medians of
+``--repeats`` reconstructions of the same log (each run in ``runs``), plus the CPU time of this process and of its children (the fusion processes and the rebuild worker)
 and the load average before and after, since a shared machine slows the wall time.
 
 With ``--view [HOST:]PORT`` and/or ``--mcap FILE`` the dive is reconstructed a second time
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -38,6 +39,9 @@ def main() -> int:
     ap.add_argument("--scene", default="pier")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--processes", type=int, default=None, help="cores to use (default: up to 2)")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="reconstructions to take the medians of (default 3)"
+    )
     ap.add_argument(
         "--ping-format",
         choices=("jpeg", "png"),
@@ -67,15 +71,25 @@ def main() -> int:
         return r.ru_utime + r.ru_stime
 
     load_before = os.getloadavg()[0]
-    cpu0 = cpu_s(resource.RUSAGE_SELF), cpu_s(resource.RUSAGE_CHILDREN)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = reconstruct(
-            bag, tmp, progress=True, write_frame_clouds=True, processes=args.processes
+    runs = []
+    for _ in range(max(1, args.repeats)):
+        cpu0 = cpu_s(resource.RUSAGE_SELF), cpu_s(resource.RUSAGE_CHILDREN)
+        with tempfile.TemporaryDirectory() as tmp:
+            result = reconstruct(
+                bag, tmp, progress=True, write_frame_clouds=True, processes=args.processes
+            )
+        runs.append(
+            {
+                "wall_s": result.wall_s,
+                "main_s": cpu_s(resource.RUSAGE_SELF) - cpu0[0],
+                "children_s": cpu_s(resource.RUSAGE_CHILDREN) - cpu0[1],
+                "stage_ms": result.stage_ms,
+            }
         )
-    cpu = {
-        "main_s": cpu_s(resource.RUSAGE_SELF) - cpu0[0],
-        "children_s": cpu_s(resource.RUSAGE_CHILDREN) - cpu0[1],
-    }
+    med = statistics.median
+    wall = med(r["wall_s"] for r in runs)
+    cpu = {k: med(r[k] for r in runs) for k in ("main_s", "children_s")}
+    stage_ms = {k: med(r["stage_ms"][k] for r in runs) for k in result.stage_ms}
     view_table = measure_view(args, bag, result) if (args.view or args.mcap) else None
     load_after = os.getloadavg()[0]
     payload = {
@@ -84,19 +98,21 @@ def main() -> int:
         "frames": result.frames,
         "points": result.points,
         "dive_s": result.dive_s,
-        "wall_s": result.wall_s,
-        "realtime_factor": result.realtime_factor,
-        "stage_ms": result.stage_ms,
+        "wall_s": wall,
+        "realtime_factor": result.dive_s / wall,
+        "stage_ms": stage_ms,
         "metrics": result.metrics,
         "cpu": cpu,
+        "runs": runs,
         "load_avg_1min": {"before": load_before, "after": load_after},
     }
     if view_table is not None:
         payload["view"] = view_table
     rows = [
         ["dive (s)", f"{result.dive_s:.1f}"],
-        ["wall (s)", f"{result.wall_s:.1f}"],
-        ["real-time factor", f"{result.realtime_factor:.2f}"],
+        ["wall (s), median", f"{wall:.1f}"],
+        ["wall (s), each run", ", ".join(f"{r['wall_s']:.1f}" for r in runs)],
+        ["real-time factor (target >= 20)", f"{result.dive_s / wall:.2f}"],
         ["frames", result.frames],
         ["CPU, main process (s)", f"{cpu['main_s']:.1f}"],
         ["CPU, fusion and rebuild processes (s)", f"{cpu['children_s']:.1f}"],
@@ -113,7 +129,7 @@ def main() -> int:
                 f"{m['ate_rmse_m']:.3f} / {m.get('ate_dead_reckoning_m', float('nan')):.3f}",
             ],
         ]
-    rows += [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in result.stage_ms.items()]
+    rows += [[f"stage {k} (median ms)", f"{v:.2f}"] for k, v in stage_ms.items()]
     if view_table is not None:
         rows += [
             ["wall with the view (s)", f"{view_table['wall_with_s']:.1f}"],
@@ -137,8 +153,9 @@ def main() -> int:
         f"Reconstruction throughput: {args.scene} dive",
         notes=[
             (
-                "Wall time from opening the log to the last artefact written (the accuracy "
-                "figures and the report come after it). Work split (same frames, same order "
+                f"Medians of {len(runs)} reconstructions of the same log (the stages: of each "
+                "run's medians). Wall time from opening the log to the last artefact written "
+                "(the accuracy figures and the report come after it). Work split (same frames, same order "
                 "as one process): the sonar images are decoded and fused in one child process "
                 "per core, taking turns (fusion_ms is measured there, per pair and worker; "
                 "they start while the main process reads and checks the navigation), while "
