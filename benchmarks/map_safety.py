@@ -47,13 +47,15 @@ from _common import write_results  # noqa: E402
 from fusion import seen_by_both, voxel_down  # noqa: E402
 
 from mapper.eval.surface import surface_metrics  # noqa: E402
+from mapper.logs.codec import decode_image, encode_image  # noqa: E402
 from mapper.pipeline import DivePipeline, PipelineConfig  # noqa: E402
 from mapper.sim.dive import simulate_dive  # noqa: E402
-from mapper.sonar import cartesian_to_spherical  # noqa: E402
+from mapper.sonar import SonarPair, cartesian_to_spherical  # noqa: E402
 from mapper.transforms import apply, invert  # noqa: E402
 from mapper.voxel import FREE, OCCUPIED, UNKNOWN  # noqa: E402
 
 SCENES = ("piling", "bop", "pier", "mooring")
+PING_FORMAT = "jpeg"  # what the public Oculus driver records; the figure shows this row
 GAINS_DB = (-10.0, -5.0, 0.0, 5.0)
 SAMPLE_SPACING_M = 0.02
 VIEW_STRIDE = 3
@@ -117,7 +119,22 @@ def water_voxels_occupied(m, scene) -> tuple[float, int]:
     return (float(is_occ[water].mean()) if n else float("nan")), n
 
 
-def run_scene(name: str, gains, n_frames: int, seed: int, progress: bool) -> list[dict]:
+def as_recorded(pair: SonarPair, ping_format: str) -> SonarPair:
+    """``pair`` as a log gives it back: each image through the recording's codec (``jpeg``:
+    quality 80, what the public Oculus driver records; ``png`` is lossless; ``none``: the
+    images as displayed, never encoded)."""
+    if ping_format == "none":
+        return pair
+    images = [
+        dataclasses.replace(im, intensities=decode_image(encode_image(im.intensities, ping_format)))
+        for im in (pair.horizontal, pair.vertical)
+    ]
+    return SonarPair(*images)
+
+
+def run_scene(
+    name: str, gains, n_frames: int, seed: int, progress: bool, ping_format: str = "jpeg"
+) -> list[dict]:
     dive = simulate_dive(name, seed=seed)
     rig = dive.rig
     idx = np.unique(np.linspace(0, dive.n_frames - 1, n_frames).round().astype(int))
@@ -137,7 +154,7 @@ def run_scene(name: str, gains, n_frames: int, seed: int, progress: bool) -> lis
         clouds, map_ms, fuse_ms = [], [], []
         for fp in powers:
             f = fp.displayed(model)
-            res = pipe.add_pair(f.pair, T_map_body=f.T_map_body_h)
+            res = pipe.add_pair(as_recorded(f.pair, ping_format), T_map_body=f.T_map_body_h)
             clouds.append(apply(f.T_map_body_h, res.cloud.points))
             map_ms.append(res.timings_ms["map_ms"])
             fuse_ms.append(res.timings_ms["fusion_ms"])
@@ -156,6 +173,7 @@ def run_scene(name: str, gains, n_frames: int, seed: int, progress: bool) -> lis
             "scene": name,
             "gain_db": float(g),
             "poses": "true",
+            "ping_format": ping_format,
             "frames": len(powers),
             "points": int(len(pts)),
             "mae_cm": float(err.mean() * 100) if len(err) else float("nan"),
@@ -191,7 +209,7 @@ def run_scene(name: str, gains, n_frames: int, seed: int, progress: bool) -> lis
                 f"{100 * water_occ:.2f} %",
                 flush=True,
             )
-        if name == "mooring" and g == 0.0:
+        if name == "mooring" and g == 0.0 and ping_format == PING_FORMAT:
             figure(dive.scene, samples, in_view, st, Path(FIGURE))
     return rows
 
@@ -241,11 +259,18 @@ def main(argv=None) -> int:
     ap.add_argument("--gains", nargs="+", type=float, default=list(GAINS_DB))
     ap.add_argument("--frames", type=int, default=120, help="frames per dive (spread evenly)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--ping-format",
+        choices=("jpeg", "png", "none"),
+        default=PING_FORMAT,
+        help="the codec each image passes through before fusion (default: jpeg, quality 80, "
+        "as the public driver records; none: never encoded)",
+    )
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     rows = []
     for name in a.scenes:
-        rows += run_scene(name, a.gains, a.frames, a.seed, not a.quiet)
+        rows += run_scene(name, a.gains, a.frames, a.seed, not a.quiet, a.ping_format)
     failures = []
     for r in rows:
         for key, (op, limit) in TARGETS.items():
@@ -274,7 +299,13 @@ def main(argv=None) -> int:
         for r in rows
     ]
     notes = [
-        "Frames at their true poses (no navigation error), default configuration. Targets on "
+        "Frames at their true poses (no navigation error), default configuration; "
+        + {
+            "jpeg": "every image through JPEG at quality 80, as the public driver records it",
+            "png": "every image through PNG (lossless)",
+            "none": "the images as displayed, never encoded",
+        }[a.ping_format]
+        + ". Targets on "
         "every row: obstacle FREE <= 1 %, thin FREE <= 2 %, water OCCUPIED <= 2 %, "
         "completeness >= 0.5, points > 0.5 m from the surface <= 0.3 %.",
         "Targets missed: " + ("; ".join(failures) if failures else "none."),
