@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         raise SimError(f"--duration: must be a positive number of seconds (got {args.duration})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bag = out / f"{args.scene}_{args.duration:g}s_seed{args.seed}.bag"
+    # named by its ping format too: a log simulated before pings were JPEG is not reused
+    bag = out / f"{args.scene}_{args.duration:g}s_seed{args.seed}_jpeg.bag"
     if not bag.exists():
         print(f"simulating a {args.duration:g} s {args.scene} dive -> {bag}")
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
