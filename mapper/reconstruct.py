@@ -106,6 +106,12 @@ def _write_clouds(pipeline: DivePipeline, out: Path, per_frame: bool) -> _Placed
     return _PlacedClouds(stamps, poses, points, body_clouds)
 
 
+def _then(items, action):
+    """Yield ``items``, then call ``action`` (on the thread that iterates)."""
+    yield from items
+    action()
+
+
 def recorded_rig(log: DiveLog) -> Rig:
     """The log's rig with the range preset and sonar pitch that a simulated log records
     beside its scene; the log's own rig when it records none (real recordings: pass --rig)."""
@@ -149,14 +155,20 @@ def reconstruct(
     out = Path(out_dir)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))
     # Child processes take seconds to import what they run: spawned first, they do it while
-    # this process opens and verifies the log. The rebuild's workers wait for the end.
-    # The backlog (2048 pairs, 45 kB each) holds what the workers fuse while this process
-    # reads and checks the navigation (10-30 s), so that they never wait for it.
+    # this process opens and verifies the log. The backlog (2048 pairs, 45 kB each) holds
+    # what the workers fuse while this process reads and checks the navigation, so that they
+    # never wait for it.
     fused = pool = None
     done = False
+
+    def start_rebuild() -> None:
+        nonlocal pool
+        pool = rebuild_pool(n_proc)
+
     try:
         fused = FusedStream(workers=n_proc, depth=2048) if fusion_process and n_proc > 1 else None
-        pool = rebuild_pool(n_proc)
+        if fused is None:
+            start_rebuild()
         log = DiveLog.open(log_path, rig)
         if rig is None:
             recorded = recorded_rig(log)
@@ -201,7 +213,10 @@ def reconstruct(
             if observer is not None:
                 observer.frame(result, pipeline)
 
-        pairs = log.pairs() if fused is None else fused
+        # The rebuild's workers start when the fusion workers have sent their last pair:
+        # their imports (seconds) then take the core that fusion left, while this process
+        # still places the frames fused ahead; spawned at the start, they slowed its start.
+        pairs = log.pairs() if fused is None else _then(fused, start_rebuild)
         nav = log.nav()
         nav_dropped = sum(log.dropped.values())
         # Navigation samples are ~40 per frame: handed over in batches, not one by one.
