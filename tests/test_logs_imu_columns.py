@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_logs import ping
 
 import mapper.logs.reader as reader_module
 from mapper.logs import DiveLog, DiveLogWriter, LogError, schema
@@ -14,7 +15,7 @@ from mapper.logs.codec import make_header
 from mapper.logs.imu_wire import imu_columns
 from mapper.logs.schema import Topics
 from mapper.rig import default_rig
-from mapper.sonar import PolarImage, SonarPair
+from mapper.sonar import SonarPair
 
 TOPIC = Topics.from_rig(default_rig()).imu
 T0_NS = 1_700_000_000 * 10**9 + 123_456_789  # beyond 2^53 ns: the stamps' rounding matters
@@ -47,13 +48,6 @@ def write_imu_bag(path, rows, frame_ids=None) -> None:
                 linear_acceleration_covariance=np.zeros(9),
             )
             w._put(TOPIC, schema.IMU, ns, msg)
-
-
-def ping(sonar, stamp: float, rng) -> PolarImage:
-    img = rng.integers(0, 256, (sonar.n_ranges, sonar.n_beams), dtype=np.uint8)
-    ranges = sonar.range_resolution_m * (1.0 + np.arange(sonar.n_ranges))
-    half = sonar.horizontal_aperture_rad / 2
-    return PolarImage(img, ranges, np.linspace(-half, half, sonar.n_beams), stamp)
 
 
 def one_by_one(monkeypatch, path):

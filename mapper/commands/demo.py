@@ -44,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # named by its ping format too: a log simulated before pings were JPEG is not reused
-    bag = out / f"{args.scene}_{args.duration:g}s_seed{args.seed}_jpeg.bag"
+    ping_format = "jpeg"
+    bag = out / f"{args.scene}_{args.duration:g}s_seed{args.seed}_{ping_format}.bag"
     if not bag.exists():
         print(f"simulating a {args.duration:g} s {args.scene} dive -> {bag}")
         dive = simulate_dive(args.scene, duration_s=args.duration, seed=args.seed)
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
             overwrite=True,
             progress=not args.quiet,
             workers=min(2, os.cpu_count() or 1),
+            ping_format=ping_format,
         )
         partial.replace(bag)  # a half-written log is never mistaken for a finished one
     else:

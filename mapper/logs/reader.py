@@ -638,9 +638,9 @@ class DiveLog:
                 yield SonarPair(horizontal=h, vertical=v)
 
     # -- navigation ------------------------------------------------------------------------
-    def _drop(self, topic: str, why: str) -> None:
+    def _drop(self, topic: str, why: str, n: int = 1) -> None:
         key = f"{topic}: {why}"
-        self.dropped[key] = self.dropped.get(key, 0) + 1
+        self.dropped[key] = self.dropped.get(key, 0) + n
 
     def _imu(self, topic: str, idx: int, msg) -> ImuSample | None:
         # Plain floats until the sample is kept: a dive has ~10^5 of them, and NumPy's
@@ -708,10 +708,8 @@ class DiveLog:
         for i in np.flatnonzero(tested & (np.abs(off - QUAT_NORM_TOLERANCE) < 1e-12)):
             bad_q[i] = _not_unit(q[i].tolist())
         for bad, why in ((bad_w, _WHY_GYRO), (bad_a, _WHY_ACCEL), (bad_q, _WHY_QUAT)):
-            n = int(bad.sum())
-            if n:
-                key = f"{topic}: {why}"
-                self.dropped[key] = self.dropped.get(key, 0) + n
+            if bad.any():
+                self._drop(topic, why, int(bad.sum()))
         stamps = [
             ns_to_stamp(sec * NS_PER_S + ns)
             for sec, ns in zip(c.sec.tolist(), c.nanosec.tolist(), strict=True)
