@@ -85,13 +85,15 @@ def test_recorded_frames_match_the_numpy_carving(threads):
 
 # ------------------------------------------------------------------ random fans
 
-BEARING_TABLES = ("even 256", "even 64", "uneven 96", "17", "2", "1")
+BEARING_TABLES = ("even 256", "even 64", "uneven 96", "17", "2", "1", "wide 64")
 RETURNS = ("surface", "surface", "scattered", "none", "before min range")
 
 
 def bearing_table(kind: str, rng: np.random.Generator) -> np.ndarray:
-    """Strictly increasing bearings (rad): even, or uneven with gaps wider than a lobe."""
-    half = rng.uniform(0.3, 1.2)
+    """Strictly increasing bearings (rad): even, or uneven with gaps wider than a lobe, or
+    wide: spanning nearly or more than half a turn (where the carving's wedge test of
+    candidate voxels stops being one)."""
+    half = rng.uniform(0.3, 1.2) if not kind.startswith("wide") else rng.uniform(1.5, 1.7)
     if kind == "1":
         return np.array([rng.uniform(-0.3, 0.3)])
     if kind == "uneven 96":

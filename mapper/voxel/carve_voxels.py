@@ -40,6 +40,10 @@ _BOUND_SLACK_M = 1e-3
 # Blocks per pass: the pass's float32 arrays stay in the core's L2 cache. The chunks are
 # also what the float64 products below see, as in the NumPy form (same rounding).
 _CHUNK_BLOCKS = 65_536 // BLOCK_VOXELS
+# m a voxel centre may lie outside the plane of the fan's outer beam edge and still be a
+# candidate: far above float32 rounding of the products (~1e-6 m at the fan's reach) and of
+# arctan2 (1 ulp), so the wedge test never drops a voxel whose bearing is inside the edges.
+_WEDGE_SLACK_M = 1e-4
 
 
 def carve_voxels(
@@ -72,15 +76,17 @@ def carve_voxels(
     reach2_b = np.minimum(
         reach2, (np.maximum(bound - rv + _BOUND_SLACK_M, 0.0) ** 2).astype(np.float32)
     )
+    b = fan.bearings
+    edge_lo, edge_hi = b[0] - half_beam, b[-1] + half_beam
     sphere = (
         np.float32((fan.min_range + rv) ** 2),
         np.float32(rv * rv),
         np.float32(c),
         np.float32(rv),
         np.float32(s * s),
+        *_wedge(edge_lo, edge_hi),
     )
-    b = fan.bearings
-    lobes = (b[0] - half_beam, b[-1] + half_beam, np.float32(lobe), np.float32(rv), beams, limits)
+    lobes = (edge_lo, edge_hi, np.float32(lobe), np.float32(rv), beams, limits)
     cap = min(len(bk), _CHUNK_BLOCKS) * BLOCK_VOXELS
     cand = (
         scratch("carve.idx", cap, np.int64),
@@ -107,14 +113,35 @@ def carve_voxels(
     return keys, masks
 
 
+def _wedge(edge_lo: float, edge_hi: float) -> tuple[np.float32, ...]:
+    """The outer beams' edges (rad) as the cosines and sines of :func:`_sphere_candidates`'
+    wedge test, and its tolerance (m); infinite (no test) for a fan of half a turn or
+    more, which is no convex wedge."""
+    if edge_hi - edge_lo >= np.pi:
+        return (np.float32(0),) * 4 + (np.float32(np.inf),)
+    return (
+        np.float32(np.cos(edge_lo)),
+        np.float32(np.sin(edge_lo)),
+        np.float32(np.cos(edge_hi)),
+        np.float32(np.sin(edge_hi)),
+        np.float32(_WEDGE_SLACK_M),
+    )
+
+
 @numba.njit(cache=True, nogil=True)
-def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs, ys, qs, rs):
+def _sphere_candidates(
+    base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, cos_lo, sin_lo, cos_hi, sin_hi, slack,
+    idx, xs, ys, qs, rs,
+):  # fmt: skip
     """Voxels (base (P, 3) + lr (512, 3), float32 sonar frame) whose bounding sphere (radius
     ``rv``) lies within range and aperture, tested on squared distances: range below
-    ``sqrt(reach2[p])`` for block ``p``, at least ``sqrt(min2)``, off the z axis, and
-    ``sin(a) r_xy - cos(a) |z| >= rv``. Writes their flat indices (p * 512 + l), x, y,
-    ``min(1, rv / r_xy)`` (the sine of the sphere's half angle in bearing) and range to
-    the front of ``idx``, ``xs``, ``ys``, ``qs``, ``rs`` (room for P * 512); returns how many."""
+    ``sqrt(reach2[p])`` for block ``p``, at least ``sqrt(min2)``, off the z axis,
+    ``sin(a) r_xy - cos(a) |z| >= rv``, and the centre at most ``slack`` outside either
+    plane of the outer beams' edges (:func:`_wedge`): the carving test needs the bearing
+    between them, and an eighth of the voxels left had it outside, behind the fan's sides.
+    Writes their flat indices (p * 512 + l), x, y, ``min(1, rv / r_xy)`` (the sine of the
+    sphere's half angle in bearing) and range to the front of ``idx``, ``xs``, ``ys``,
+    ``qs``, ``rs`` (room for P * 512); returns how many."""
     n_loc = lr.shape[0]
     lx, ly, lz = lr[:, 0].copy(), lr[:, 1].copy(), lr[:, 2].copy()
     ok = np.empty(n_loc, np.bool_)
@@ -130,7 +157,16 @@ def _sphere_candidates(base, lr, reach2, min2, rv2, cos_ap, rv, sin2_ap, idx, xs
             rxy2 = x * x + y * y
             r2 = z * z + rxy2
             zc = abs(z) * cos_ap + rv
-            ok[j] = (r2 < reach2_p) & (r2 >= min2) & (rxy2 > rv2) & (rxy2 * sin2_ap >= zc * zc)
+            above_lo = y * cos_lo - x * sin_lo  # the distance (m) beyond each edge's
+            below_hi = x * sin_hi - y * cos_hi  # plane, positive inside the wedge
+            ok[j] = (
+                (r2 < reach2_p)
+                & (r2 >= min2)
+                & (rxy2 > rv2)
+                & (rxy2 * sin2_ap >= zc * zc)
+                & (above_lo >= -slack)
+                & (below_hi >= -slack)
+            )
         for j in range(n_loc):
             if ok[j]:
                 x = bx + lx[j]
