@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from mapper.errors import MapperError
 from mapper.transforms import apply, invert
@@ -140,6 +139,8 @@ def polar_to_cartesian_image(
     T = np.arctan2(Y, X)
     ri = np.interp(R, image.ranges, np.arange(len(image.ranges)), left=-1, right=-1)
     bi = np.interp(T, image.bearings, np.arange(len(image.bearings)), left=-1, right=-1)
+    from scipy import ndimage  # here: the fusion workers never remap, and it is slow to import
+
     out = ndimage.map_coordinates(image.as_float(), [ri, bi], order=1, cval=fill)
     out[(ri < 0) | (bi < 0)] = fill
     return out, (float(ys[0]), float(ys[-1]), float(xs[-1]), float(xs[0]))

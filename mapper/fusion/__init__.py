@@ -4,10 +4,27 @@ simulator, the odometry or the voxel map. :mod:`mapper.fusion_process`, beside t
 pipeline, runs the same fusion in child processes for offline work.
 """
 
-from mapper.fusion.baseline import BaselineCloud, BaselineConfig, WestmanKaessBaseline
+from typing import TYPE_CHECKING
+
 from mapper.fusion.cfar import cfar_detect, cfar_threshold
 from mapper.fusion.config import PRESETS, FusionConfig, FusionError
 from mapper.fusion.fuse import FusedCloud, OrthogonalFusion
+
+if TYPE_CHECKING:
+    from mapper.fusion.baseline import BaselineCloud, BaselineConfig, WestmanKaessBaseline
+
+_BASELINE = ("BaselineCloud", "BaselineConfig", "WestmanKaessBaseline")
+
+
+def __getattr__(name: str):
+    # The baseline loads on first use: the fusion workers never run it, and its imports
+    # (scipy.ndimage) were a fifth of their start-up.
+    if name in _BASELINE:
+        from mapper.fusion import baseline
+
+        return getattr(baseline, name)
+    raise AttributeError(f"module 'mapper.fusion' has no attribute {name!r}")
+
 
 __all__ = [
     "PRESETS",

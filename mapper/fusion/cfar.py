@@ -24,7 +24,6 @@ from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
-from scipy import integrate, optimize, special, stats
 
 from mapper.fusion.config import DETECTORS, WINDOWS, FusionError
 
@@ -39,6 +38,10 @@ def alpha_exact(detector: str, n_groups: int, n_per_group: int, pfa: float) -> f
     """Exact factor applied to the smallest (SOCA) / largest (GOCA) of ``n_groups`` means."""
     if n_groups == 1 or detector == "ca":
         return alpha_ca(n_groups * n_per_group, pfa)
+    # here, not at the top: the fusion workers never solve it (the paper's Eq. 5 is the
+    # default) and scipy.stats and scipy.integrate took a third of their start-up
+    from scipy import integrate, optimize, stats
+
     g = stats.gamma(a=n_per_group, scale=1.0 / n_per_group)  # mean of n unit exponentials
     m = n_groups
 
@@ -64,6 +67,8 @@ def alpha_exact(detector: str, n_groups: int, n_per_group: int, pfa: float) -> f
 @lru_cache(maxsize=256)
 def alpha_os(n_cells: int, rank: int, pfa: float) -> float:
     """OS-CFAR factor on the ``rank``-th smallest of ``n_cells`` (1-based)."""
+    from scipy import optimize, special
+
     n, k = n_cells, rank
 
     def log_pfa(t: float) -> float:
