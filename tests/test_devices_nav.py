@@ -451,9 +451,14 @@ def test_decoders_take_any_bytes_without_other_errors():
 
 def test_a_missing_device_is_reported_not_raised(tmp_path):
     sink = Sink()
+    # The A50 speaks TCP: a port held bound without listening refuses every connection,
+    # and no other test's server can take it meanwhile (a port only found free could be,
+    # by another xdist worker: then this driver connected and never said "cannot connect").
+    held = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    held.bind(("127.0.0.1", 0))
     drivers = [
         Vn100Driver(str(tmp_path / "no_such_port"), sink, **FAST),
-        A50Driver(f"127.0.0.1:{free_udp_port()}", sink, **FAST),  # nothing listens there
+        A50Driver(f"127.0.0.1:{held.getsockname()[1]}", sink, **FAST),
     ]
     for d in drivers:
         d.start()
@@ -464,3 +469,4 @@ def test_a_missing_device_is_reported_not_raised(tmp_path):
     finally:
         for d in drivers:
             d.stop()
+        held.close()
