@@ -484,15 +484,16 @@ def stage_report(path: Path, lat: list, t_start: float, t_end: float) -> dict:
             (ms, enter - t_send, dec - enter, pin - dec, qry - pin, built - qry, t_recv - built)
         )
     out: dict = {"joined_calls": len(rows)}
-    if not rows:
-        return out
-    a = np.array(rows)
-    a[:, 1:] *= 1e3
-    names = ["total", "pre", "decode", "pin", "query", "build", "post"]
-    out["p50"] = {n: _pct(a[:, i], 50) for i, n in enumerate(names)}
-    out["p99"] = {n: _pct(a[:, i], 99) for i, n in enumerate(names)}
-    slow = a[a[:, 0] >= np.percentile(a[:, 0], 99)]
-    out["slowest_1pct_mean"] = {n: round(float(slow[:, i].mean()), 3) for i, n in enumerate(names)}
+    if rows:  # the probe and the writer's events below hold for stream calls too
+        a = np.array(rows)
+        a[:, 1:] *= 1e3
+        names = ["total", "pre", "decode", "pin", "query", "build", "post"]
+        out["p50"] = {n: _pct(a[:, i], 50) for i, n in enumerate(names)}
+        out["p99"] = {n: _pct(a[:, i], 99) for i, n in enumerate(names)}
+        slow = a[a[:, 0] >= np.percentile(a[:, 0], 99)]
+        out["slowest_1pct_mean"] = {
+            n: round(float(slow[:, i].mean()), 3) for i, n in enumerate(names)
+        }
     probe = np.array([p for p in log["probe"] if t_start <= p[0] <= t_end]).reshape(-1, 2)
     span = max(t_end - t_start, 1e-9)
     out["probe_late_over_2ms_per_s"] = round(float((probe[:, 1] > 0.002).sum()) / span, 2)
