@@ -29,7 +29,12 @@ from hypothesis import strategies as st
 from mapper.transforms import make_transform, rpy_to_matrix
 from mapper.voxel import SonarFan
 from mapper.voxel.beam_index import beam_of, beam_span, beam_table, span_max, span_min, span_tables
-from mapper.voxel.carve_voxels import _mark_free
+from mapper.voxel.carve_voxels import (
+    ESTIMATE_MARGIN_RAD,
+    _drop_unfree,
+    _mark_free,
+    bearing_estimate,
+)
 from mapper.voxel.carving import carve_fan, fan_veto
 from mapper.voxel.frames import frame_contribution
 from mapper.voxel.store import union_blocks
@@ -338,3 +343,68 @@ def test_first_pass_rejection_is_exact(kind, seed):
         args = (edge_lo, edge_hi, lobe, rv, beams, span_tables(limit), *work)
         _mark_free(mask, np.arange(n), theta, a, r, *args)
         assert (mask == want).all()
+
+
+_estimate = numba.njit(lambda y, x: bearing_estimate(y, x))
+
+
+def test_bearing_estimate_is_within_a_third_of_its_margin():
+    """Every octant and both axes, at the ranges of a voxel grid, and the signed zeros."""
+    rng = np.random.default_rng(7)
+    angles = np.r_[np.linspace(-np.pi, np.pi, 20_001), rng.uniform(-np.pi, np.pi, 20_000)]
+    radii = np.geomspace(0.01, 200.0, len(angles))
+    rng.shuffle(radii)
+    y = (radii * np.sin(angles)).astype(np.float32)
+    x = (radii * np.cos(angles)).astype(np.float32)
+    y = np.r_[y, np.float32(0), np.float32(-0.0), np.float32(0), np.float32(-0.0)]
+    x = np.r_[x, np.float32(-1), np.float32(-1), np.float32(1), np.float32(1)]
+    got = np.array([_estimate(a, b) for a, b in zip(y, x, strict=True)], np.float64)
+    want = np.arctan2(y, x).astype(np.float64)
+    assert np.abs(got - want).max() <= ESTIMATE_MARGIN_RAD / 3
+
+
+@SETTINGS
+@given(kind=st.sampled_from(BEARING_TABLES[:3]), seed=st.integers(0, 2**16))
+def test_dropping_by_the_estimate_changes_no_mark(kind, seed):
+    """Candidates whose lobe interval ends on a beam centre, whose far side is on a carve
+    limit, or whose bearing is on the fan's edges: the marks of the exact test are the
+    same with or without the candidates that the estimated bearing dropped first."""
+    rng = np.random.default_rng(seed)
+    b = bearing_table(kind, rng)
+    b32 = b.astype(np.float32)
+    step = np.diff(b).min()
+    lobe, rv = np.float32(rng.uniform(0.3, 2.5) * step), np.float32(0.05)
+    n = 6000
+    j = rng.integers(0, len(b), n)
+    r_xy = rng.uniform(0.1, 6.0, n)
+    q = np.minimum(1, rv / r_xy).astype(np.float32)
+    a = np.arcsin(q)
+    ends = rng.choice([-1, 1], n) * (a + lobe + rng.integers(0, 6, n) * step)
+    theta = b32[j] + ends + rng.normal(0, 1e-6, n) * (rng.uniform(0, 1, n) < 0.5)
+    edge_lo, edge_hi = b[0] - 0.5 * step, b[-1] + 0.5 * step
+    on_edge = rng.uniform(0, 1, n) < 0.1
+    theta[on_edge] = (
+        rng.choice([edge_lo, edge_hi], on_edge.sum())
+        + rng.choice([-1, 1], on_edge.sum()) * a[on_edge]
+    )
+    x = (r_xy * np.cos(theta)).astype(np.float32)
+    y = (r_xy * np.sin(theta)).astype(np.float32)
+    limit = np.where(rng.uniform(0, 1, len(b)) < 0.3, -1.0, rng.uniform(1, 5, len(b)))
+    r = np.where(rng.uniform(0, 1, n) < 0.5, limit[j] - rv, rng.uniform(0.2, 6.0, n)).astype(
+        np.float32
+    )
+    tab, limits = beam_table(b), span_tables(limit)
+
+    def marks(idx, x, y, q, r):
+        k = len(idx)
+        mask = np.zeros(n, bool)
+        work = [np.empty(k, np.float32) for _ in range(3)] + [np.empty(k, np.int64)]
+        th, half = np.arctan2(y, x), np.arcsin(q)
+        _mark_free(mask, idx, th, half, r, edge_lo, edge_hi, lobe, rv, tab, limits, *work)
+        return mask
+
+    want = marks(np.arange(n), x, y, q, r)
+    cand = [np.arange(n, dtype=np.int64), x.copy(), y.copy(), q.copy(), r.copy()]
+    m = _drop_unfree(n, *cand, edge_lo, edge_hi, lobe, rv, tab, limits)
+    assert 0 < m < n and want.any()
+    assert (marks(*(c[:m] for c in cand)) == want).all()
