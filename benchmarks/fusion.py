@@ -17,7 +17,9 @@ simulator's per-pixel truth) with a segmented point within 5 cm. ``points_per_fr
 counts all points, ``object_points_per_frame`` the segmented ones. ``ms_per_frame`` is the
 median wall-clock time of one ``process`` call (both CFARs, clustering, association,
 fusion) on 512 beams x 500 bins; ``cpu_ms_per_frame`` the median CPU time of the calling
-thread, which is what the code costs when other jobs share the machine's cores.
+thread, which is what the code costs when other jobs share the machine's cores. Both are
+medians over ``--repeats`` timed passes over the frames (each pass's median in
+``*_runs``); the accuracy is the first pass's.
 
 Each fusion configuration runs twice: ``variant="default"`` (FusionConfig defaults: range
 component on a fixed 0.5 m scale, fast candidates drawn among those that can pass) and
@@ -128,6 +130,7 @@ def run_scene(
     with_baseline: bool,
     base: dict,
     literal: bool = True,
+    repeats: int = 3,
 ):
     from mapper.sim.dive import simulate_dive
 
@@ -151,15 +154,21 @@ def run_scene(
         algos = {"westman": WestmanKaessBaseline(rig, BaselineConfig.from_dict(base)), **algos}
     rows = []
     for cname, algo in algos.items():
-        pts, ms, cpu, counts = [], [], [], []
-        for f in frames:
-            arg = f.pair.horizontal if cname == "westman" else f.pair
-            t0, c0 = time.perf_counter(), time.thread_time()
-            cloud = algo.process(arg)
-            ms.append((time.perf_counter() - t0) * 1e3)
-            cpu.append((time.thread_time() - c0) * 1e3)
-            pts.append(apply(f.T_map_body_h, cloud.points))
-            counts.append(cloud.points.shape[0])
+        pts, counts = [], []
+        ms_runs, cpu_runs = [], []
+        for rep in range(repeats):  # each pass over the frames times them again
+            ms, cpu = [], []
+            for f in frames:
+                arg = f.pair.horizontal if cname == "westman" else f.pair
+                t0, c0 = time.perf_counter(), time.thread_time()
+                cloud = algo.process(arg)
+                ms.append((time.perf_counter() - t0) * 1e3)
+                cpu.append((time.thread_time() - c0) * 1e3)
+                if rep == 0:
+                    pts.append(apply(f.T_map_body_h, cloud.points))
+                    counts.append(cloud.points.shape[0])
+            ms_runs.append(float(np.median(ms)))
+            cpu_runs.append(float(np.median(cpu)))
         P = np.vstack(pts)
         inside = obj.inside(P)
         m = surface_metrics(P[inside], obj.sdf, ref, radius=0.05)
@@ -175,8 +184,10 @@ def run_scene(
                 "mae_all_cm": m_all["mae_cm"],
                 "points_per_frame": float(np.mean(counts)),
                 "object_points_per_frame": float(inside.sum() / len(frames)),
-                "ms_per_frame": float(np.median(ms)),
-                "cpu_ms_per_frame": float(np.median(cpu)),
+                "ms_per_frame": float(np.median(ms_runs)),
+                "cpu_ms_per_frame": float(np.median(cpu_runs)),
+                "ms_per_frame_runs": ms_runs,
+                "cpu_ms_per_frame_runs": cpu_runs,
                 "frames": len(frames),
             }
         )
@@ -221,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenes", default="piling,bop")
     ap.add_argument("--no-literal", action="store_true", help="skip the paper-literal rows")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="timed passes over the frames (default 3)"
+    )
     ap.add_argument("--set", nargs="*", default=[], help="FusionConfig overrides key=value")
     ap.add_argument("--base", nargs="*", default=[], help="BaselineConfig overrides key=value")
     args = ap.parse_args(argv)
@@ -235,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
             name == "piling",
             _parse_set(args.base),
             not args.no_literal,
+            max(1, args.repeats),
         )
     table = []
     for r in rows:
@@ -250,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
               "completeness", "MAE all cm", "points/frame", "object points/frame",
               "ms/frame (median wall)", "ms/frame (median CPU)"]  # fmt: skip
     payload = {"rows": rows, "frames_per_scene": args.frames, "seed": args.seed,
-               "overrides": overrides, "paper_literal": LITERAL,
+               "repeats": max(1, args.repeats), "overrides": overrides, "paper_literal": LITERAL,
                "fusion_defaults": _json_safe(vars(FusionConfig()))}  # fmt: skip
     md = write_results(args.json, payload, table, header, "Fusion: paper Tables I and II replica")
     print(f"wrote {args.json} and {md}")
