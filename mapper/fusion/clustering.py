@@ -86,7 +86,9 @@ def _dbscan(sk, order, sx, sy, width, eps, min_samples):
     original indices; ``sx``/``sy`` their coordinates in sorted order)."""
     n = sk.shape[0]
     # One pass into a buffer of a typical frame's size; a second only when it overflows.
-    cap = 16 * n + 16
+    # (The buffer is not cleared, so room is free: at 16 pairs per point, 93 % of the BOP
+    # mock-up's images overflowed it, at a median of 21, and paid for the search twice.)
+    cap = 48 * n + 16
     pa = np.empty(cap, np.int64)
     pb = np.empty(cap, np.int64)
     m = _pairs(sk, sx, sy, width, eps, pa, pb)
