@@ -224,13 +224,13 @@ def _drop_unfree(n, idx, xs, ys, qs, rs, edge_lo, edge_hi, lobe, rv, beams, limi
     if last < 1 or not beams.own_beams:
         return n
     eps = np.float32(ESTIMATE_MARGIN_RAD)
-    first, per_rad, half = beams.first, beams.beams_per_rad, np.float32(0.5)
+    per_rad, half = beams.beams_per_rad, np.float32(0.5)
     lo_edge, hi_edge = np.float32(edge_lo), np.float32(edge_hi)
     m = 0
     for k in range(n):  # no branch: a table lookup in a branch costs reference counting
         x, y, q, r = xs[k], ys[k], qs[k], rs[k]
         th = bearing_estimate(y, x)
-        e = min(max(np.intp((th - first) * per_rad + half), 0), last)
+        e = guess_beam(th, beams)
         reach = q + lobe - eps  # the lobe interval is th +- at least this
         w = max(np.intp(reach * per_rad - half), 0)
         j0, j1 = max(e - w, 0), min(e + w, last)
