@@ -15,8 +15,8 @@ import pytest
 from test_logs import oculus_ping_msg, ping, raw_bag, small_rig
 
 from mapper.cli import main
-from mapper.logs import DiveLog, DiveLogWriter, LogError, schema
-from mapper.logs.bag1_layout import MAX_CHUNK_BYTES
+from mapper.logs import DiveLog, DiveLogWriter, LogError, bag1_layout, schema
+from mapper.logs.bag1_layout import MAX_CHUNK_BYTES, check_layout
 from mapper.logs.codec import ImageDecodeError, decode_image, encode_image
 from mapper.measurements import ImuSample
 from mapper.sonar import SonarPair
@@ -241,3 +241,51 @@ def test_jpeg_ping_declaring_a_huge_frame_is_refused(tmp_path, capsys):
     path.write_bytes(bytes(data))
     code, _, err = inspect(capsys, path, "--check")
     assert_one_line_error(code, err, str(path), "ping 0", "20000 x 20000")
+
+
+def _chunk_messages(path) -> dict:
+    """Each uncompressed chunk's messages as the layout walk reads them."""
+    out = {}
+    with open(path, "rb") as f:
+        for pos, _ in check_layout(path).items():
+            f.seek(pos)
+            (hl,) = struct.unpack("<I", f.read(4))
+            header = f.read(hl)
+            (dl,) = struct.unpack("<I", f.read(4))
+            rec = bag1_layout._Record(pos, 5, bag1_layout._fields(header, ""), pos + 8 + hl, dl)
+            out[pos] = bag1_layout._check_chunk(f, rec, str(path))[2]
+    return out
+
+
+def test_message_headers_read_by_their_layout_match_the_general_reading(
+    tmp_path, plain, monkeypatch
+):
+    """The walk reads a message header laid out as writers lay it out (op, conn, time) by
+    its fixed offsets; the general field parser gives the same messages, and a header with
+    its fields in another order still passes the walk through the general parser."""
+    path = tmp_path / "plain.bag"
+    path.write_bytes(plain)
+    fast = _chunk_messages(path)
+    inner = [
+        r
+        for c in records(plain)
+        if c["op"] == 5
+        for r in records(plain, c["pos"] + 8 + c["hl"], c["pos"] + 8 + c["hl"] + c["dl"])
+    ]
+    assert sum(map(len, fast.values())) == sum(r["op"] == 2 for r in inner) > 10
+    with monkeypatch.context() as m:
+        m.setattr(bag1_layout, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
+        assert _chunk_messages(path) == fast
+    data = bytearray(plain)
+    chunk = next(r for r in records(plain) if r["op"] == 5)
+    begin = chunk["pos"] + 8 + chunk["hl"]
+    n = 0
+    for r in records(plain, begin, begin + chunk["dl"]):
+        if r["op"] != 2 or r["hl"] != 38:
+            continue
+        h = r["header"]  # op (8 bytes), conn (13), time (17) -> time, op, conn
+        data[r["pos"] + 4 : r["pos"] + 42] = h[21:] + h[:8] + h[8:21]
+        n += 1
+    assert n > 0
+    path.write_bytes(bytes(data))
+    assert _chunk_messages(path) == fast

@@ -45,6 +45,14 @@ OP_NAMES = {
 _NEXT = {3: {5, 6, 7}, 5: {4}, 4: {4, 5, 6, 7}, 7: {6, 7}, 6: {6}}
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
+# A message record as writers lay it out: header_len 38, the fields op=0x02, conn (uint32)
+# and time (2 x uint32), then data_len; the offsets of its parts from the record's start.
+_MESSAGE_HEAD = b"\x26\x00\x00\x00\x04\x00\x00\x00op=\x02\x09\x00\x00\x00conn="
+_TIME = b"\x0d\x00\x00\x00time="
+_CONN_AT = len(_MESSAGE_HEAD)
+_TIME_AT = _CONN_AT + 4
+_STAMP_AT = _TIME_AT + len(_TIME)
+_MESSAGE_BYTES = _STAMP_AT + 8 + 4
 
 
 def _fields(header: bytes, where: str) -> dict[str, bytes]:
@@ -85,25 +93,36 @@ class _Record:
 
 def _read_record(f: BinaryIO, pos: int, limit: int, label: str, scope: str) -> _Record:
     """The record at ``pos``; it must end by ``limit`` (the file's or its chunk's end)."""
-    where = f"{label}: {scope}record at offset {pos}"
     f.seek(pos)
     raw = f.read(4)
-    if len(raw) < 4:
-        raise LogError(f"{where}: header_len is cut off; the file is truncated or corrupt")
-    (hl,) = _U32.unpack(raw)
+    if len(raw) == 4 and _U32.unpack(raw)[0] <= MAX_HEADER_BYTES:
+        raw += f.read(_U32.unpack(raw)[0] + 4)
+    return _parse_record(raw, 0, pos, limit, label, scope)
+
+
+def _parse_record(buf: bytes, o: int, pos: int, limit: int, label: str, scope: str) -> _Record:
+    """The record at ``buf[o:]``, which lies at file offset ``pos``; it must end by
+    ``limit`` (a file offset). ``buf`` holds at least the record's header."""
+    if o + 4 > len(buf):
+        raise LogError(
+            f"{label}: {scope}record at offset {pos}: header_len is cut off; the file is "
+            "truncated or corrupt"
+        )
+    (hl,) = _U32.unpack_from(buf, o)
     if hl > MAX_HEADER_BYTES or pos + 8 + hl > limit:
         raise LogError(
-            f"{where}: header_len {hl:#x} runs past the end ({limit - pos} bytes left); "
-            "the file is truncated or corrupt"
+            f"{label}: {scope}record at offset {pos}: header_len {hl:#x} runs past the end "
+            f"({limit - pos} bytes left); the file is truncated or corrupt"
         )
-    header = f.read(hl)
-    (dl,) = _U32.unpack(f.read(4))
+    header = buf[o + 4 : o + 4 + hl]
+    (dl,) = _U32.unpack_from(buf, o + 4 + hl)
     data_pos = pos + 8 + hl
     if dl > limit - data_pos:
         raise LogError(
-            f"{where}: data_len {dl:#x} runs past the end ({limit - data_pos} bytes left); "
-            "the file is truncated or corrupt"
+            f"{label}: {scope}record at offset {pos}: data_len {dl:#x} runs past the end "
+            f"({limit - data_pos} bytes left); the file is truncated or corrupt"
         )
+    where = f"{label}: {scope}record at offset {pos}"
     fields = _fields(header, where)
     op_raw = fields.get("op")
     if op_raw is None or len(op_raw) != 1 or op_raw[0] not in OP_NAMES:
@@ -127,9 +146,23 @@ def _check_chunk(
                 f"{where}: declares size {size:#x} but holds {rec.data_len} uncompressed bytes"
             )
         messages: dict[int, tuple[bytes, bytes]] | None = {}
+        # One read per chunk: a seek and three reads per message were most of the walk.
+        f.seek(rec.data_pos)
+        data = f.read(rec.data_len)
+        scope = f"chunk at offset {rec.pos}: "
         pos = rec.data_pos
         while pos < rec.end:
-            inner = _read_record(f, pos, rec.end, label, f"chunk at offset {rec.pos}: ")
+            o = pos - rec.data_pos
+            if data.startswith(_MESSAGE_HEAD, o) and data.startswith(_TIME, o + _TIME_AT):
+                # the header every writer gives a message (~all of a bag's records): its
+                # fields without _fields' general loop
+                (dl,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
+                if dl <= rec.end - (pos + _MESSAGE_BYTES):
+                    conn = data[o + _CONN_AT : o + _CONN_AT + 4]
+                    messages[o] = (conn, data[o + _STAMP_AT : o + _STAMP_AT + 8])
+                    pos += _MESSAGE_BYTES + dl
+                    continue
+            inner = _parse_record(data, o, pos, rec.end, label, scope)
             if inner.op not in (2, 7):
                 raise LogError(
                     f"{label}: chunk at offset {rec.pos}: record at offset {pos} is "
