@@ -289,3 +289,36 @@ def test_message_headers_read_by_their_layout_match_the_general_reading(
     assert n > 0
     path.write_bytes(bytes(data))
     assert _chunk_messages(path) == fast
+
+
+def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, monkeypatch):
+    """The navigation is read by the index with the message layout writers use, and
+    through rosbags where a record is laid out otherwise: the same samples either way."""
+    from mapper.logs import bag1_messages
+
+    def samples(path):
+        with DiveLog.open(path, small_rig()) as log:
+            return [(s.stamp, s.angular_velocity.tolist()) for s in log.nav()]
+
+    path = tmp_path / "plain.bag"
+    path.write_bytes(plain)
+    with DiveLog.open(path, small_rig()) as log:
+        conn = log._conns[log.topics.imu][0]
+        assert len(bag1_messages.connection_messages(conn.owner, conn.id)) == 10
+    by_index = samples(path)
+    assert len(by_index) == 10
+    with monkeypatch.context() as m:
+        m.setattr(bag1_messages, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
+        assert samples(path) == by_index
+    data = bytearray(plain)
+    for c in (r for r in records(plain) if r["op"] == 5):
+        begin = c["pos"] + 8 + c["hl"]
+        for r in records(plain, begin, begin + c["dl"]):
+            if r["op"] == 2 and r["hl"] == 38:  # fields reordered: time, op, conn
+                h = r["header"]
+                data[r["pos"] + 4 : r["pos"] + 42] = h[21:] + h[:8] + h[8:21]
+    path.write_bytes(bytes(data))
+    with DiveLog.open(path, small_rig()) as log:
+        conn = log._conns[log.topics.imu][0]
+        assert bag1_messages.connection_messages(conn.owner, conn.id) is None
+    assert samples(path) == by_index

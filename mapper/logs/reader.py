@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from mapper.logs import schema
 from mapper.logs.bag1_layout import bounded_decompressor, check_layout
+from mapper.logs.bag1_messages import connection_messages
 from mapper.logs.codec import (
     MAX_PING_PIXELS,
     NS_PER_S,
@@ -433,6 +434,27 @@ class DiveLog:
                 continue
             yield conn, idx, raw
 
+    def _topics_raw(self, topics: list[str]) -> Iterator[tuple[object, int, bytes]]:
+        """(connection, per-topic index, serialised message), each topic in the order it
+        was recorded, one topic after the other: a ROS 1 topic of one connection read by
+        its index (:func:`~mapper.logs.bag1_messages.connection_messages`), any other
+        through rosbags."""
+        for topic in topics:
+            conns = self._conns.get(topic, [])
+            raws = None
+            if len(conns) == 1 and not self._reader.is2:
+                try:
+                    raws = connection_messages(conns[0].owner, conns[0].id)
+                except OSError as e:
+                    raise LogError(
+                        f"{self.path}: cannot read messages on {topic} ({e}); the file is "
+                        "truncated or corrupt"
+                    ) from None
+            if raws is None:
+                yield from self._raw_messages([topic])
+            else:
+                yield from ((conns[0], idx, raw) for idx, raw in enumerate(raws))
+
     def _deserialize(self, topic: str, idx: int, raw: bytes, msgtype: str) -> object:
         try:
             return self._reader.deserialize(raw, msgtype)
@@ -770,7 +792,7 @@ class DiveLog:
             # ROS 1 IMU messages, ~95 % of the navigation, are read as columns at the end
             imu_wire: list[tuple[int, bytes]] = []
             wire_ok = not self._reader.is2
-            for conn, idx, raw in self._raw_messages([t.imu, t.dvl, t.depth]):
+            for conn, idx, raw in self._topics_raw([t.imu, t.dvl, t.depth]):
                 topic = conn.topic
                 if topic == t.imu and wire_ok and conn.msgtype == schema.IMU:
                     imu_wire.append((idx, raw))
