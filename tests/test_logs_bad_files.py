@@ -322,3 +322,43 @@ def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, m
         conn = log._conns[log.topics.imu][0]
         assert bag1_messages.connection_messages(conn.owner, conn.id) is None
     assert samples(path) == by_index
+
+
+def _pillow_decode(raw: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(raw)) as pil:
+        return np.asarray(pil.convert("L"))
+
+
+@pytest.mark.parametrize("quality", [30, 75, 95])
+def test_grey_jpeg_pings_decode_to_pillows_pixels(quality):
+    """Grey JPEG pings are decoded straight into an array (simplejpeg); colour ones by
+    Pillow: either way the pixels Pillow gives."""
+    import io
+
+    from PIL import Image
+
+    rng = np.random.default_rng(quality)
+    yy, xx = np.mgrid[0:50, 0:64]
+    floor = 60 + 40 * np.sin(yy / 7.0) * np.cos(xx / 9.0) + rng.gamma(2.0, 4.0, (50, 64))
+    img = np.clip(floor, 0, 255).astype(np.uint8)
+    img[20:24, 10:50] = 230  # an arc
+    for mode in ("L", "RGB"):
+        buf = io.BytesIO()
+        pil = Image.fromarray(img).convert(mode)
+        pil.save(buf, format="JPEG", quality=quality)
+        raw = buf.getvalue()
+        got = decode_image(raw, (50, 64))
+        assert got.dtype == np.uint8 and got.shape == (50, 64) and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, _pillow_decode(raw))
+        assert np.abs(got.astype(int) - img).mean() < 12  # lossy, the same picture
+
+
+def test_truncated_grey_jpeg_is_refused_not_half_decoded():
+    raw = encode_image(np.full((50, 64), 90, np.uint8), "jpeg").tobytes()
+    for cut in (len(raw) // 2, len(raw) - 2):
+        with pytest.raises(ImageDecodeError, match="cannot decode"):
+            decode_image(raw[:cut], (50, 64))

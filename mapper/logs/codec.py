@@ -120,6 +120,25 @@ def declared_size(data: bytes) -> tuple[int, int] | None:
     raise ImageDecodeError("JPEG without a start-of-frame header")
 
 
+def _decode_grey_jpeg(raw: bytes) -> np.ndarray | None:
+    """A single-channel JPEG decoded by libjpeg-turbo straight into an array (simplejpeg):
+    the same pixels as Pillow's decoder (the same library and IDCT), without its image
+    object and the copy out of it, which were a fifth of a ping's read time. None for a
+    JPEG with colour or a header it cannot read: Pillow decodes those (or says why not)."""
+    import simplejpeg
+
+    try:
+        h, w, space, _ = simplejpeg.decode_jpeg_header(raw)
+    except ValueError:
+        return None
+    if space != "Gray":
+        return None
+    try:
+        return simplejpeg.decode_jpeg(raw, colorspace="GRAY", strict=True).reshape(h, w)
+    except ValueError as e:
+        raise ImageDecodeError(f"cannot decode the image (JPEG: {e})") from None
+
+
 def decode_image(data: np.ndarray | bytes, expected: tuple[int, int] | None = None) -> np.ndarray:
     """Compressed JPEG/PNG bytes -> uint8 ``(h, w)``. Colour images are converted to grey.
 
@@ -140,6 +159,10 @@ def decode_image(data: np.ndarray | bytes, expected: tuple[int, int] | None = No
                 f"the image header declares {w} x {h} pixels, more than the {MAX_PING_PIXELS} "
                 "a ping may have; not decoded"
             )
+    if raw[:2] == b"\xff\xd8":
+        grey = _decode_grey_jpeg(raw)
+        if grey is not None:
+            return grey
     try:
         with Image.open(io.BytesIO(raw)) as pil:
             pil.load()
