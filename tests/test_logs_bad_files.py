@@ -362,3 +362,24 @@ def test_truncated_grey_jpeg_is_refused_not_half_decoded():
     for cut in (len(raw) // 2, len(raw) - 2):
         with pytest.raises(ImageDecodeError, match="cannot decode"):
             decode_image(raw[:cut], (50, 64))
+
+
+@pytest.mark.parametrize("cut", [3, 10])
+def test_chunk_ending_inside_a_message_header_is_refused_with_the_offset(
+    tmp_path, capsys, plain, cut
+):
+    """A chunk whose declared length ends inside its last message's header (its stamp
+    or its data_len cut off) is refused naming that record, not read past."""
+    data = bytearray(plain)
+    chunk = next(r for r in records(plain) if r["op"] == 5)
+    begin = chunk["pos"] + 8 + chunk["hl"]
+    last = records(plain, begin, begin + chunk["dl"])[-1]
+    assert last["op"] == 2 and last["hl"] == 38
+    new_len = last["pos"] + 46 - cut - begin  # ends `cut` bytes before the message's data
+    struct.pack_into("<I", data, chunk["pos"] + 4 + chunk["hl"], new_len)
+    size_at = chunk["pos"] + 4 + chunk["header"].find(b"size=") + 5
+    struct.pack_into("<I", data, size_at, new_len)
+    path = tmp_path / "cut.bag"
+    path.write_bytes(bytes(data))
+    code, _, err = inspect(capsys, path)
+    assert_one_line_error(code, err, str(path), f"record at offset {last['pos']}", "runs past")

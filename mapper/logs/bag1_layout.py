@@ -95,8 +95,10 @@ def _read_record(f: BinaryIO, pos: int, limit: int, label: str, scope: str) -> _
     """The record at ``pos``; it must end by ``limit`` (the file's or its chunk's end)."""
     f.seek(pos)
     raw = f.read(4)
-    if len(raw) == 4 and _U32.unpack(raw)[0] <= MAX_HEADER_BYTES:
-        raw += f.read(_U32.unpack(raw)[0] + 4)
+    if len(raw) == 4:
+        (hl,) = _U32.unpack(raw)
+        if hl <= MAX_HEADER_BYTES:
+            raw += f.read(hl + 4)
     return _parse_record(raw, 0, pos, limit, label, scope)
 
 
@@ -153,7 +155,11 @@ def _check_chunk(
         pos = rec.data_pos
         while pos < rec.end:
             o = pos - rec.data_pos
-            if data.startswith(_MESSAGE_HEAD, o) and data.startswith(_TIME, o + _TIME_AT):
+            if (
+                data.startswith(_MESSAGE_HEAD, o)
+                and data.startswith(_TIME, o + _TIME_AT)
+                and o + _MESSAGE_BYTES <= len(data)
+            ):
                 # the header every writer gives a message (~all of a bag's records): its
                 # fields without _fields' general loop
                 (dl,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
