@@ -12,12 +12,14 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_logs import oculus_ping_msg, ping, raw_bag, small_rig
 
 from mapper.cli import main
 from mapper.logs import DiveLog, DiveLogWriter, LogError, bag1_layout, schema
 from mapper.logs.bag1_layout import MAX_CHUNK_BYTES, check_layout
-from mapper.logs.codec import ImageDecodeError, decode_image, encode_image
+from mapper.logs.codec import ImageDecodeError, decode_image, encode_image, reversed_columns
 from mapper.measurements import ImuSample
 from mapper.sonar import SonarPair
 
@@ -383,3 +385,23 @@ def test_chunk_ending_inside_a_message_header_is_refused_with_the_offset(
     path.write_bytes(bytes(data))
     code, _, err = inspect(capsys, path)
     assert_one_line_error(code, err, str(path), f"record at offset {last['pos']}", "runs past")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    h=st.integers(1, 12),
+    w=st.integers(1, 40),
+    sliced=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_reversed_columns_is_numpys_reversal(h, w, sliced, seed):
+    """Any image, contiguous or a slice, whole 8-byte rows or not: the reversed columns,
+    C-contiguous, the input untouched."""
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (h, w + 3 if sliced else w), dtype=np.uint8)
+    img = img[:, 1 : w + 1] if sliced else img
+    before = img.copy()
+    got = reversed_columns(img)
+    np.testing.assert_array_equal(got, before[:, ::-1])
+    assert got.flags.c_contiguous and got.dtype == np.uint8
+    np.testing.assert_array_equal(img, before)

@@ -33,6 +33,7 @@ from mapper.logs.codec import (
     header_stamp_ns,
     ns_to_stamp,
     ranges_from_resolution,
+    reversed_columns,
 )
 from mapper.logs.errors import LogArgumentError, LogError
 from mapper.logs.imu_wire import ImuColumns, imu_columns
@@ -587,7 +588,7 @@ class DiveLog:
         bearings = centideg_to_bearings(msg.bearings, sonar.bearing_sign)
         if n_b > 1 and bearings[-1] < bearings[0]:
             bearings = bearings[::-1].copy()
-            img = img[:, ::-1]
+            img = reversed_columns(img)
         try:
             return PolarImage(
                 intensities=np.ascontiguousarray(img),
