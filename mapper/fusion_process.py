@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 from mapper.fusion.config import FusionConfig, FusionError
 from mapper.fusion.fuse import OrthogonalFusion
 from mapper.fusion.fused_pair import FusedPair
+from mapper.library_threads import one_thread_each_for_good
 from mapper.rig import Rig
 from mapper.sonar import SonarPair
 
@@ -69,6 +70,7 @@ def _fusion_worker(setup, out, stop) -> None:
     # log-reading thread took up to CPython's 5 ms switch interval each time (a pier pair's
     # fusion measured 7.5 ms alone, 24 ms beside a busy thread, 16 ms at 0.5 ms).
     sys.setswitchinterval(0.0005)
+    one_thread_each_for_good()  # this process has a core of its own
     parent = multiprocessing.parent_process()
 
     def send(msg) -> bool:

@@ -28,6 +28,7 @@ from mapper.eval.trajectory import (
     write_tum,
 )
 from mapper.export.points import write_cloud
+from mapper.library_threads import one_thread_each
 from mapper.logs import DiveLog, LogError
 from mapper.logs.preflight import navigation_problems
 from mapper.observer import DiveObserver
@@ -150,7 +151,35 @@ def reconstruct(
         ``rebuild_processes`` processes, instead of being carved live and then again when
         the graph moves it. Nothing here reads the map before ``pipeline.finish()``.
 
-    ``observer`` (e.g. the live view) is told of the log, each frame and the end."""
+    ``observer`` (e.g. the live view) is told of the log, each frame and the end.
+
+    The job's parallelism is its processes: each of them, this one for the call's length,
+    runs its BLAS and OpenMP libraries on one thread (:mod:`mapper.library_threads`)."""
+    with one_thread_each():
+        return _reconstruct(
+            log_path,
+            out_dir,
+            rig,
+            config,
+            progress,
+            write_frame_clouds,
+            fusion_process,
+            processes,
+            observer,
+        )
+
+
+def _reconstruct(
+    log_path: str | Path,
+    out_dir: str | Path,
+    rig: Rig | None,
+    config: PipelineConfig | None,
+    progress: bool,
+    write_frame_clouds: bool,
+    fusion_process: bool,
+    processes: int | None,
+    observer: DiveObserver | None,
+) -> ReconstructionResult:
     t_start = time.perf_counter()  # the user's wait: opening and checking the log count
     out = Path(out_dir)
     n_proc = min(2, os.cpu_count() or 1) if processes is None else max(1, int(processes))

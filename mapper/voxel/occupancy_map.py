@@ -13,7 +13,7 @@ from __future__ import annotations
 import multiprocessing
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor
 from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -42,6 +42,7 @@ from mapper.voxel.queries import (
     states_of,
 )
 from mapper.voxel.raycast_insert import scan_blocks
+from mapper.voxel.rebuild_pool import worker_pool
 from mapper.voxel.store import BLOCK_VOXELS, VoxelStore, _pack, _unpack
 
 if TYPE_CHECKING:
@@ -352,12 +353,11 @@ class OccupancyMap:
         summed counts are small to send back); the workers take runs from the front and
         this process carves runs from the back until the two meet, so that neither waits
         for the other when the machine is shared."""
-        ctx = multiprocessing.get_context("spawn")
         res, margin, depth = self.config.resolution, self.config.margin, self.config.veto_depth
         n_runs = max(4 * processes, min(64, len(records) // 32))
         cuts = np.linspace(0, len(records), n_runs + 1).astype(int)
         runs = [records[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
-        own = ProcessPoolExecutor(processes - 1, mp_context=ctx) if pool is None else None
+        own = worker_pool(processes - 1) if pool is None else None
         with own if own is not None else nullcontext(pool) as pool:
             futures = [pool.submit(summed_contributions, run, res, margin, depth) for run in runs]
             for run, future in zip(reversed(runs), reversed(futures), strict=True):

@@ -23,10 +23,24 @@ def rebuild_pool(processes: int) -> ProcessPoolExecutor | None:
     if int(processes) <= 1 or multiprocessing.current_process().daemon:
         return None
     n = int(processes) - 1
-    pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"))
+    pool = worker_pool(n)
     for _ in range(n):  # a submit spawns a worker while fewer than n run
         pool.submit(warm_up)
     return pool
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes for carving, each with one thread per BLAS and OpenMP
+    library (see :mod:`mapper.library_threads`): the caller carves too, one process per
+    core."""
+    ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(int(workers), mp_context=ctx, initializer=_start_worker)
+
+
+def _start_worker() -> None:
+    from mapper.library_threads import one_thread_each_for_good
+
+    one_thread_each_for_good()
 
 
 def close_pool(pool: ProcessPoolExecutor, abandon: bool = False) -> None:
