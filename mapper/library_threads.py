@@ -4,8 +4,9 @@
 the main process and the rebuild worker. NumPy's and SciPy's OpenBLAS and the OpenMP
 runtime each keep their own pool of one thread per core, and OpenBLAS's threads spin
 after each call they share, waiting for the next one: beside the other busy processes
-those spins only took cores from them. One thread each made the 10-minute dive 2.9 s
-faster on two cores (32.0 -> 29.1 s, two runs each way, the same map).
+those spins only took cores from them. On two cores, one thread each made the 10-minute
+dive 2.8 s faster (33.2 -> 30.4 s, two runs each way, the same map); OpenBLAS alone gave
+2.2 s of it.
 """
 
 from __future__ import annotations
