@@ -245,6 +245,28 @@ def test_jpeg_ping_declaring_a_huge_frame_is_refused(tmp_path, capsys):
     assert_one_line_error(code, err, str(path), "ping 0", "20000 x 20000")
 
 
+def _messages_in_chunks(data: bytes) -> list[dict]:
+    """Every record inside the bag's chunks (see :func:`records`)."""
+    return [
+        r
+        for c in records(data)
+        if c["op"] == 5
+        for r in records(data, c["pos"] + 8 + c["hl"], c["pos"] + 8 + c["hl"] + c["dl"])
+    ]
+
+
+def _fields_reordered(plain: bytes) -> bytes:
+    """The bag with every message header's fields in another order (time, op, conn):
+    still a valid header, but not the layout writers give it."""
+    data = bytearray(plain)
+    for r in _messages_in_chunks(plain):
+        if r["op"] == 2 and r["hl"] == 38:
+            h = r["header"]  # op (8 bytes), conn (13), time (17)
+            data[r["pos"] + 4 : r["pos"] + 42] = h[21:] + h[:8] + h[8:21]
+    assert data != bytearray(plain)
+    return bytes(data)
+
+
 def _chunk_messages(path) -> dict:
     """Each uncompressed chunk's messages as the layout walk reads them."""
     out = {}
@@ -268,28 +290,12 @@ def test_message_headers_read_by_their_layout_match_the_general_reading(
     path = tmp_path / "plain.bag"
     path.write_bytes(plain)
     fast = _chunk_messages(path)
-    inner = [
-        r
-        for c in records(plain)
-        if c["op"] == 5
-        for r in records(plain, c["pos"] + 8 + c["hl"], c["pos"] + 8 + c["hl"] + c["dl"])
-    ]
+    inner = _messages_in_chunks(plain)
     assert sum(map(len, fast.values())) == sum(r["op"] == 2 for r in inner) > 10
     with monkeypatch.context() as m:
         m.setattr(bag1_layout, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
         assert _chunk_messages(path) == fast
-    data = bytearray(plain)
-    chunk = next(r for r in records(plain) if r["op"] == 5)
-    begin = chunk["pos"] + 8 + chunk["hl"]
-    n = 0
-    for r in records(plain, begin, begin + chunk["dl"]):
-        if r["op"] != 2 or r["hl"] != 38:
-            continue
-        h = r["header"]  # op (8 bytes), conn (13), time (17) -> time, op, conn
-        data[r["pos"] + 4 : r["pos"] + 42] = h[21:] + h[:8] + h[8:21]
-        n += 1
-    assert n > 0
-    path.write_bytes(bytes(data))
+    path.write_bytes(_fields_reordered(plain))
     assert _chunk_messages(path) == fast
 
 
@@ -312,14 +318,7 @@ def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, m
     with monkeypatch.context() as m:
         m.setattr(bag1_messages, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
         assert samples(path) == by_index
-    data = bytearray(plain)
-    for c in (r for r in records(plain) if r["op"] == 5):
-        begin = c["pos"] + 8 + c["hl"]
-        for r in records(plain, begin, begin + c["dl"]):
-            if r["op"] == 2 and r["hl"] == 38:  # fields reordered: time, op, conn
-                h = r["header"]
-                data[r["pos"] + 4 : r["pos"] + 42] = h[21:] + h[:8] + h[8:21]
-    path.write_bytes(bytes(data))
+    path.write_bytes(_fields_reordered(plain))
     with DiveLog.open(path, small_rig()) as log:
         conn = log._conns[log.topics.imu][0]
         assert bag1_messages.connection_messages(conn.owner, conn.id) is None

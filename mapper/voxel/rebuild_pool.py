@@ -15,6 +15,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from mapper.library_threads import one_thread_each_for_good
+
 
 def rebuild_pool(processes: int) -> ProcessPoolExecutor | None:
     """A pool of ``processes - 1`` spawned workers (the caller carves too), already starting
@@ -34,13 +36,7 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     library (see :mod:`mapper.library_threads`): the caller carves too, one process per
     core."""
     ctx = multiprocessing.get_context("spawn")
-    return ProcessPoolExecutor(int(workers), mp_context=ctx, initializer=_start_worker)
-
-
-def _start_worker() -> None:
-    from mapper.library_threads import one_thread_each_for_good
-
-    one_thread_each_for_good()
+    return ProcessPoolExecutor(int(workers), mp_context=ctx, initializer=one_thread_each_for_good)
 
 
 def close_pool(pool: ProcessPoolExecutor, abandon: bool = False) -> None:
