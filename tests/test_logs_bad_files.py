@@ -312,7 +312,11 @@ def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, m
     path.write_bytes(plain)
     with DiveLog.open(path, small_rig()) as log:
         conn = log._conns[log.topics.imu][0]
-        assert len(bag1_messages.connection_messages(conn.owner, conn.id)) == 10
+        assert len(bag1_messages.connection_messages(conn.owner, [conn.id])[conn.id]) == 10
+        ping = log._conns[log.topics.horizontal][0]
+        both = bag1_messages.connection_messages(conn.owner, [conn.id, ping.id])
+        assert [len(both[conn.id]), len(both[ping.id])] == [10, 3]  # one pass, both read
+        assert both[ping.id] == [raw for _, _, raw in log._raw_messages([log.topics.horizontal])]
     by_index = samples(path)
     assert len(by_index) == 10
     with monkeypatch.context() as m:
@@ -321,7 +325,7 @@ def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, m
     path.write_bytes(_fields_reordered(plain))
     with DiveLog.open(path, small_rig()) as log:
         conn = log._conns[log.topics.imu][0]
-        assert bag1_messages.connection_messages(conn.owner, conn.id) is None
+        assert bag1_messages.connection_messages(conn.owner, [conn.id]) == {conn.id: None}
     assert samples(path) == by_index
 
 

@@ -1,4 +1,4 @@
-"""One connection's serialised messages from a ROS 1 bag, read by the bag's index with the
+"""Connections' serialised messages from a ROS 1 bag, read by the bag's index with the
 record layout that writers give a message.
 
 rosbags parses every message record's header field by field (``Header.read``); over the
@@ -12,6 +12,8 @@ laid out otherwise is left to rosbags, which also says what is wrong with a dama
 from __future__ import annotations
 
 import struct
+from collections import defaultdict
+from collections.abc import Sequence
 
 from mapper.logs.bag1_layout import (
     _CONN_AT,
@@ -26,32 +28,48 @@ _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<II")
 
 
-def connection_messages(bag, conn_id: int) -> list[bytes] | None:
-    """The serialised messages of connection ``conn_id`` of the opened rosbags ROS 1
-    ``Reader`` ``bag``, in its index's order (as ``bag.messages`` yields them); None when
-    a record is not laid out as writers lay out a message, or does not match its index
-    entry. Chunks are decompressed with the reader's own (bounded) decompressors."""
-    conn = _U32.pack(conn_id)
-    out: list[bytes] = []
-    at, data = None, b""
+def connection_messages(bag, conn_ids: Sequence[int]) -> dict[int, list[bytes] | None]:
+    """The serialised messages of each connection in ``conn_ids`` of the opened rosbags
+    ROS 1 ``Reader`` ``bag``, each in its index's order (as ``bag.messages`` yields them);
+    None for a connection with a record not laid out as writers lay out a message, or not
+    matching its index entry. Each chunk holding any of them is read and decompressed
+    once, in file order, with the reader's own (bounded) decompressors."""
+    out = {c: [b""] * len(bag.indexes[c]) for c in conn_ids}
+    at_chunk: dict[int, list] = defaultdict(list)  # chunk -> (connection, slot, entry)
+    for c in conn_ids:
+        for slot, entry in enumerate(bag.indexes[c]):
+            at_chunk[entry.chunk_pos].append((c, slot, entry))
+    heads = {c: _U32.pack(c) for c in conn_ids}
+    bad: set[int] = set()
     with open(bag.path, "rb") as f:
-        for entry in bag.indexes[conn_id]:
-            if entry.chunk_pos != at:
-                chunk = bag.chunks[entry.chunk_pos]
-                f.seek(chunk.datapos)
-                data, at = chunk.decompressor(f.read(chunk.datasize)), entry.chunk_pos
-            o = entry.offset
-            if not (
-                data.startswith(_MESSAGE_HEAD, o)
-                and data.startswith(conn, o + _CONN_AT)
-                and data.startswith(_TIME, o + _TIME_AT)
-                and o + _MESSAGE_BYTES <= len(data)
-            ):
-                return None
-            sec, nsec = _STAMP.unpack_from(data, o + _STAMP_AT)
-            (size,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
-            end = o + _MESSAGE_BYTES + size
-            if sec * 1_000_000_000 + nsec != entry.time or end > len(data):
-                return None
-            out.append(data[o + _MESSAGE_BYTES : end])
-    return out
+        for pos in sorted(at_chunk):
+            chunk = bag.chunks[pos]
+            f.seek(chunk.datapos)
+            data = chunk.decompressor(f.read(chunk.datasize))
+            for c, slot, entry in at_chunk[pos]:
+                raw = None if c in bad else _message(data, entry, heads[c])
+                if raw is None:
+                    bad.add(c)
+                else:
+                    out[c][slot] = raw
+    return {c: None if c in bad else out[c] for c in conn_ids}
+
+
+def _message(data: bytes, entry, conn: bytes) -> bytes | None:
+    """The data of the message record that index ``entry`` points at in the chunk
+    ``data``, or None when the record is not laid out as writers lay out a message of
+    connection ``conn`` at the entry's time."""
+    o = entry.offset
+    if not (
+        data.startswith(_MESSAGE_HEAD, o)
+        and data.startswith(conn, o + _CONN_AT)
+        and data.startswith(_TIME, o + _TIME_AT)
+        and o + _MESSAGE_BYTES <= len(data)
+    ):
+        return None
+    sec, nsec = _STAMP.unpack_from(data, o + _STAMP_AT)
+    (size,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
+    end = o + _MESSAGE_BYTES + size
+    if sec * 1_000_000_000 + nsec != entry.time or end > len(data):
+        return None
+    return data[o + _MESSAGE_BYTES : end]

@@ -437,24 +437,33 @@ class DiveLog:
 
     def _topics_raw(self, topics: list[str]) -> Iterator[tuple[object, int, bytes]]:
         """(connection, per-topic index, serialised message), each topic in the order it
-        was recorded, one topic after the other: a ROS 1 topic of one connection read by
-        its index (:func:`~mapper.logs.bag1_messages.connection_messages`), any other
-        through rosbags."""
+        was recorded, one topic after the other: the ROS 1 topics of one connection read
+        by the index, each bag's chunks once for all of them
+        (:func:`~mapper.logs.bag1_messages.connection_messages`), any other through
+        rosbags."""
+        single = {}
+        if not self._reader.is2:
+            single = {t: c[0] for t in topics if len(c := self._conns.get(t, [])) == 1}
+        by_bag: dict[int, list] = {}
+        for conn in single.values():
+            by_bag.setdefault(id(conn.owner), []).append(conn)
+        raws: dict[tuple[int, int], list[bytes] | None] = {}
+        for conns in by_bag.values():
+            try:
+                read = connection_messages(conns[0].owner, [c.id for c in conns])
+            except OSError as e:
+                raise LogError(
+                    f"{self.path}: cannot read messages on {', '.join(single)} ({e}); the "
+                    "file is truncated or corrupt"
+                ) from None
+            raws.update(((id(conns[0].owner), c), r) for c, r in read.items())
         for topic in topics:
-            conns = self._conns.get(topic, [])
-            raws = None
-            if len(conns) == 1 and not self._reader.is2:
-                try:
-                    raws = connection_messages(conns[0].owner, conns[0].id)
-                except OSError as e:
-                    raise LogError(
-                        f"{self.path}: cannot read messages on {topic} ({e}); the file is "
-                        "truncated or corrupt"
-                    ) from None
-            if raws is None:
+            conn = single.get(topic)
+            got = None if conn is None else raws[(id(conn.owner), conn.id)]
+            if got is None:
                 yield from self._raw_messages([topic])
             else:
-                yield from ((conns[0], idx, raw) for idx, raw in enumerate(raws))
+                yield from ((conn, idx, raw) for idx, raw in enumerate(got))
 
     def _deserialize(self, topic: str, idx: int, raw: bytes, msgtype: str) -> object:
         try:
