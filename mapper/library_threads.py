@@ -31,4 +31,4 @@ def one_thread_each_for_good() -> None:
     (which its own children inherit)."""
     for name in _THREAD_VARIABLES:
         os.environ[name] = "1"
-    threadpool_limits(limits=1)
+    one_thread_each()
