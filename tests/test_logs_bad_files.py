@@ -320,7 +320,7 @@ def test_navigation_read_by_the_index_matches_rosbags_reading(tmp_path, plain, m
     by_index = samples(path)
     assert len(by_index) == 10
     with monkeypatch.context() as m:
-        m.setattr(bag1_messages, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
+        m.setattr(bag1_layout, "_MESSAGE_HEAD", b"\xff no writer lays a header out so")
         assert samples(path) == by_index
     path.write_bytes(_fields_reordered(plain))
     with DiveLog.open(path, small_rig()) as log:

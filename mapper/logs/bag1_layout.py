@@ -55,6 +55,22 @@ _STAMP_AT = _TIME_AT + len(_TIME)
 _MESSAGE_BYTES = _STAMP_AT + 8 + 4
 
 
+def fixed_message(data: bytes, o: int) -> tuple[bytes, bytes, int] | None:
+    """The connection (4 bytes), time (8 bytes) and end offset of the message record at
+    ``data[o:]`` when it is laid out as writers lay a message out and ends within
+    ``data``; None otherwise (the general parser then reads it, or says what is wrong)."""
+    if not (
+        data.startswith(_MESSAGE_HEAD, o)
+        and data.startswith(_TIME, o + _TIME_AT)
+        and o + _MESSAGE_BYTES <= len(data)
+    ):
+        return None
+    end = o + _MESSAGE_BYTES + _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)[0]
+    if end > len(data):
+        return None
+    return data[o + _CONN_AT : o + _TIME_AT], data[o + _STAMP_AT : o + _MESSAGE_BYTES - 4], end
+
+
 def _fields(header: bytes, where: str) -> dict[str, bytes]:
     out: dict[str, bytes] = {}
     i = 0
@@ -155,19 +171,12 @@ def _check_chunk(
         pos = rec.data_pos
         while pos < rec.end:
             o = pos - rec.data_pos
-            if (
-                data.startswith(_MESSAGE_HEAD, o)
-                and data.startswith(_TIME, o + _TIME_AT)
-                and o + _MESSAGE_BYTES <= len(data)
-            ):
-                # the header every writer gives a message (~all of a bag's records): its
-                # fields without _fields' general loop
-                (dl,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
-                if dl <= rec.end - (pos + _MESSAGE_BYTES):
-                    conn = data[o + _CONN_AT : o + _CONN_AT + 4]
-                    messages[o] = (conn, data[o + _STAMP_AT : o + _STAMP_AT + 8])
-                    pos += _MESSAGE_BYTES + dl
-                    continue
+            found = fixed_message(data, o)
+            if found is not None:  # ~all of a bag's records: no general field loop
+                conn, time, end = found
+                messages[o] = (conn, time)
+                pos = rec.data_pos + end
+                continue
             inner = _parse_record(data, o, pos, rec.end, label, scope)
             if inner.op not in (2, 7):
                 raise LogError(

@@ -15,14 +15,7 @@ import struct
 from collections import defaultdict
 from collections.abc import Sequence
 
-from mapper.logs.bag1_layout import (
-    _CONN_AT,
-    _MESSAGE_BYTES,
-    _MESSAGE_HEAD,
-    _STAMP_AT,
-    _TIME,
-    _TIME_AT,
-)
+from mapper.logs.bag1_layout import _MESSAGE_BYTES, fixed_message
 
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<II")
@@ -59,17 +52,7 @@ def _message(data: bytes, entry, conn: bytes) -> bytes | None:
     """The data of the message record that index ``entry`` points at in the chunk
     ``data``, or None when the record is not laid out as writers lay out a message of
     connection ``conn`` at the entry's time."""
-    o = entry.offset
-    if not (
-        data.startswith(_MESSAGE_HEAD, o)
-        and data.startswith(conn, o + _CONN_AT)
-        and data.startswith(_TIME, o + _TIME_AT)
-        and o + _MESSAGE_BYTES <= len(data)
-    ):
+    found = fixed_message(data, entry.offset)
+    if found is None or found[0] != conn or found[1] != _STAMP.pack(*divmod(entry.time, 10**9)):
         return None
-    sec, nsec = _STAMP.unpack_from(data, o + _STAMP_AT)
-    (size,) = _U32.unpack_from(data, o + _MESSAGE_BYTES - 4)
-    end = o + _MESSAGE_BYTES + size
-    if sec * 1_000_000_000 + nsec != entry.time or end > len(data):
-        return None
-    return data[o + _MESSAGE_BYTES : end]
+    return data[entry.offset + _MESSAGE_BYTES : found[2]]
